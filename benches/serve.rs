@@ -1,8 +1,11 @@
 //! Provisional-prediction latency at R2 size (200-pixel lines, 5-line active set, FITC, m = n/3)
 //! and the service's overhead around the GP compute, measured side by side in one run:
 //!
-//! - `gp`: `condition` + `predict` of the next line called directly (the GP's own cost, with the
-//!   hyperparameters the session uses);
+//! - `gp fresh`: `condition` + `predict` of the next line called directly, from scratch
+//!   (O(n m^2));
+//! - `gp reused`: what the session does once the window is full: the previous line's posterior
+//!   `reconditioned` on the slid window (its factorisation moved with the window, O(n m)) +
+//!   `predict` (the GP's own cost of the provisional path, with the session's hyperparameters);
 //! - `session`: the same line through `Session::validate_line` + `accept_line` (the state machine,
 //!   no transport);
 //! - `grpc`: the same line sent on a Scan stream over loopback, until its provisional prediction
@@ -131,6 +134,9 @@ fn main() {
     let checked = spec.model_spec().check().unwrap();
 
     let (mut t_gp, mut t_session, mut t_grpc) = (Vec::new(), Vec::new(), Vec::new());
+    let mut t_fresh = Vec::new();
+    let mut reused_lines = 0;
+    let mut prev: Option<Box<dyn model::Posterior>> = None;
     let mut max_diff: f64 = 0.0;
     for k in 0..WARMUP + measured {
         let l = line(k);
@@ -144,14 +150,24 @@ fn main() {
             panic!("line {k}: {out:?}")
         };
 
-        // The GP alone: same data, same hyperparameters.
+        // The GP alone: same data, same hyperparameters; afresh, then reusing the previous
+        // line's posterior as the session does.
         let data = session.active_dataset().unwrap();
         let hyp = session.hyperparameters().unwrap().clone();
         let xs = spec.grid.line_inputs(k + 1);
         let t0 = Instant::now();
         let post = model::condition(&checked, &data, &hyp).unwrap();
+        let p_fresh = post.predict(xs.as_ref()).unwrap();
+        let d_fresh = t0.elapsed();
+        let t0 = Instant::now();
+        let (post, reused) =
+            model::condition_reusing(prev.as_deref(), &checked, &data, &hyp).unwrap();
         let p_gp = post.predict(xs.as_ref()).unwrap();
         let d_gp = t0.elapsed();
+        prev = Some(post);
+        for (a, b) in p_fresh.mean.iter().zip(&p_gp.mean) {
+            max_diff = max_diff.max((a - b).abs());
+        }
 
         // Through gRPC on loopback.
         let (d_grpc, p_grpc) = rt.block_on(async {
@@ -177,12 +193,15 @@ fn main() {
             max_diff = max_diff.max((a - b).abs());
         }
         if k >= WARMUP {
+            reused_lines += usize::from(reused && session.last_conditioning_reused() == Some(true));
+            t_fresh.push(ms(d_fresh));
             t_gp.push(ms(d_gp));
             t_session.push(ms(d_session));
             t_grpc.push(ms(d_grpc));
         }
     }
     let n = t_gp.len();
+    let (f50, f99) = (quantile(&mut t_fresh, 0.5), quantile(&mut t_fresh, 0.99));
     let (gp50, gp99) = (quantile(&mut t_gp, 0.5), quantile(&mut t_gp, 0.99));
     let (s50, s99) = (
         quantile(&mut t_session, 0.5),
@@ -194,7 +213,10 @@ fn main() {
         5 * PPL
     );
     println!("                         p50 ms    p99 ms");
-    println!("gp condition+predict   {gp50:8.3}  {gp99:8.3}");
+    println!("gp fresh               {f50:8.3}  {f99:8.3}   (condition afresh + predict)");
+    println!(
+        "gp reused              {gp50:8.3}  {gp99:8.3}   (slid factorisation + predict; {reused_lines}/{n} lines reused in both)"
+    );
     println!(
         "session accept_line    {s50:8.3}  {s99:8.3}   overhead p50 {:+.1} %",
         100.0 * (s50 / gp50 - 1.0)
@@ -203,7 +225,7 @@ fn main() {
         "gRPC loopback round    {g50:8.3}  {g99:8.3}   overhead p50 {:+.1} %",
         100.0 * (g50 / gp50 - 1.0)
     );
-    println!("max |prediction difference| between the three paths: {max_diff:.2e} V");
+    println!("max |prediction difference| between the four paths: {max_diff:.2e} V");
     // The server's own histogram: line received (decoded) -> provisional queued for sending,
     // without the client's transport. Its mean over every line (warm-up included) beside the
     // GP's mean over the measured lines.

@@ -31,6 +31,10 @@ pub mod names {
     pub const FIT_DURATION: &str = "sqdm_fit_duration_seconds";
     /// Counter: fits finished, label `outcome` (ok, failed, stale).
     pub const FITS: &str = "sqdm_fits_total";
+    /// Counter: provisional conditionings, label `path`: `reused` (the previous factorisation
+    /// moved with the window, O(n m)) or `fresh` (O(n m^2): first lines, new hyperparameters,
+    /// lost pixels, rescans).
+    pub const CONDITIONINGS: &str = "sqdm_conditionings_total";
     /// Gauge: live sessions.
     pub const SESSIONS: &str = "sqdm_sessions";
     /// Gauge: sessions with a fit queued or running.
@@ -109,6 +113,17 @@ impl Metrics {
         self.recorder
             .register_counter(
                 &Key::from_parts(names::FITS, vec![Label::new("outcome", outcome)]),
+                &META,
+            )
+            .increment(1);
+    }
+
+    /// Counts one provisional conditioning.
+    pub fn conditioning(&self, reused: bool) {
+        let path = if reused { "reused" } else { "fresh" };
+        self.recorder
+            .register_counter(
+                &Key::from_parts(names::CONDITIONINGS, vec![Label::new("path", path)]),
                 &META,
             )
             .increment(1);

@@ -577,7 +577,10 @@ pub enum LineOutcome {
     Predicted(LinePrediction),
     /// The line was the grid's last: there is no next line to predict.
     EndOfGrid,
-    /// No model could be built (and there was none before): why.
+    /// No valid pixel in the active set yet (the ESC lost every pixel so far), so no model: a
+    /// state the client can change by sending valid lines. Why.
+    NoData(String),
+    /// The GP failed on the data (and there was no earlier model to fall back on): why.
     NoModel(String),
 }
 
@@ -639,6 +642,9 @@ pub struct Session {
     data_version: u64,
     last_fit: FitSummary,
     last_prediction: Option<LinePrediction>,
+    /// Whether the last line's conditioning reused the previous factorisation (`None`: it
+    /// failed).
+    last_conditioning_reused: Option<bool>,
     created_at: SystemTime,
     updated_at: SystemTime,
 }
@@ -671,6 +677,7 @@ impl Session {
             data_version: 0,
             last_fit: FitSummary::default(),
             last_prediction: None,
+            last_conditioning_reused: None,
             created_at: now,
             updated_at: now,
         })
@@ -714,6 +721,12 @@ impl Session {
     /// The most recent prediction of any kind (for the image).
     pub fn last_prediction(&self) -> Option<&LinePrediction> {
         self.last_prediction.as_ref()
+    }
+
+    /// Whether the last accepted line was conditioned on by reusing the previous model's
+    /// factorisation (`Some(false)`: afresh; `None`: conditioning failed).
+    pub fn last_conditioning_reused(&self) -> Option<bool> {
+        self.last_conditioning_reused
     }
 
     /// Creation time.
@@ -899,18 +912,27 @@ impl Session {
         self.updated_at = SystemTime::now();
 
         let target = index + 1;
+        self.last_conditioning_reused = None;
         let built = match self.active_dataset() {
             None => Err("the active set has no valid pixel".to_string()),
             Some(data) => self
                 .hyperparameters_for(&data)
                 .and_then(|(h, anchor)| {
-                    let post = model::condition(&self.checked, &data, &h)?;
-                    Ok((post, h, anchor, data.len()))
+                    // The window slid by a line at unchanged hyperparameters: FITC reuses the
+                    // previous factorisation (O(n m) instead of O(n m^2)).
+                    let (post, reused) = model::condition_reusing(
+                        self.posterior.as_deref(),
+                        &self.checked,
+                        &data,
+                        &h,
+                    )?;
+                    Ok((post, reused, h, anchor, data.len()))
                 })
                 .map_err(|e| e.to_string()),
         };
         let failure = match built {
-            Ok((post, h, anchor, n)) => {
+            Ok((post, reused, h, anchor, n)) => {
+                self.last_conditioning_reused = Some(reused);
                 if self.last_fit.hyperparameters.is_empty() {
                     self.last_fit = FitSummary {
                         hyperparameters: h.named(),
@@ -936,7 +958,12 @@ impl Session {
             return LineOutcome::EndOfGrid;
         }
         let Some(post) = self.posterior.clone() else {
-            return LineOutcome::NoModel(self.last_fit.failure.clone());
+            let why = self.last_fit.failure.clone();
+            return if self.active_dataset().is_none() {
+                LineOutcome::NoData(why)
+            } else {
+                LineOutcome::NoModel(why)
+            };
         };
         match self.predict_line(post.as_ref(), target) {
             Ok(p) => {
@@ -1431,7 +1458,7 @@ mod tests {
     fn all_invalid_line_gives_no_model_and_keeps_the_session() {
         let mut s = session(4, 3);
         match accept(&mut s, 0, vec![1.0; 4], vec![false; 4]) {
-            LineOutcome::NoModel(why) => assert!(why.contains("no valid pixel"), "{why}"),
+            LineOutcome::NoData(why) => assert!(why.contains("no valid pixel"), "{why}"),
             other => panic!("{other:?}"),
         }
         assert_eq!(s.model_version(), 0);
@@ -1474,6 +1501,79 @@ mod tests {
         assert!(refined.fit.evaluations > 0);
         assert_ne!(refined.fit.hyperparameters, p1.fit.hyperparameters);
         assert!(s.last_fit().failure.is_empty());
+    }
+
+    /// The provisional path reuses the previous factorisation once the window is full, and its
+    /// predictions are those of conditioning the active set afresh; a lost pixel, a fit that
+    /// moved the hyperparameters or a rescan falls back to conditioning afresh.
+    #[test]
+    fn a_full_sliding_window_reuses_the_factorisation_and_predicts_the_same() {
+        let (ppl, lines) = (12, 30);
+        let mut s = session(ppl, lines);
+        let fresh_prediction = |s: &Session, target: u32| {
+            let data = s.active_dataset().unwrap();
+            let post = model::condition(&s.checked, &data, s.hyperparameters().unwrap()).unwrap();
+            post.predict(s.spec.grid.line_inputs(target).as_ref())
+                .unwrap()
+        };
+        let mut reused = Vec::new();
+        for k in 0..9 {
+            let LineOutcome::Predicted(p) = accept(&mut s, k, wave(k, ppl), Vec::new()) else {
+                panic!("line {k}")
+            };
+            reused.push(s.last_conditioning_reused().unwrap());
+            let want = fresh_prediction(&s, k + 1);
+            for (i, (a, b)) in p.mean.iter().zip(&want.mean).enumerate() {
+                assert!((a - b).abs() < 1e-9, "line {k} pixel {i}: mean {a} vs {b}");
+            }
+            for (a, b) in p.variance.iter().zip(&want.var) {
+                assert!((a - b).abs() < 1e-9, "line {k}: var {a} vs {b}");
+            }
+        }
+        // Lines 0-4 fill the 5-line window (n changes, the inducing inputs are re-placed).
+        assert_eq!(
+            reused,
+            [false, false, false, false, false, true, true, true, true]
+        );
+        // A lost pixel changes the geometry.
+        let mut valid = vec![true; ppl as usize];
+        valid[3] = false;
+        accept(&mut s, 9, wave(9, ppl), valid);
+        assert_eq!(s.last_conditioning_reused(), Some(false));
+        accept(&mut s, 10, wave(10, ppl), Vec::new());
+        assert_eq!(
+            s.last_conditioning_reused(),
+            Some(false),
+            "line 9 is still active"
+        );
+        // A fit that moves the hyperparameters.
+        for k in 11..16 {
+            accept(&mut s, k, wave(k, ppl), Vec::new());
+        }
+        assert_eq!(s.last_conditioning_reused(), Some(true));
+        let job = s.fit_job().unwrap();
+        let r = job.run();
+        s.apply_fit(&job, r).expect("refined");
+        accept(&mut s, 16, wave(16, ppl), Vec::new());
+        assert_eq!(
+            s.last_conditioning_reused(),
+            Some(true),
+            "the fitted model's factorisation moves with the window"
+        );
+        let mut h = s.hyperparameters().unwrap().clone();
+        h.log_ell[0] += 0.1;
+        s.hyp = Some(h);
+        accept(&mut s, 17, wave(17, ppl), Vec::new());
+        assert_eq!(s.last_conditioning_reused(), Some(false));
+        // A rescan of an older line.
+        accept(&mut s, 17, wave(17, ppl), Vec::new());
+        assert_eq!(
+            s.last_conditioning_reused(),
+            Some(true),
+            "same window, same geometry"
+        );
+        accept(&mut s, 12, wave(12, ppl), Vec::new());
+        assert_eq!(s.last_conditioning_reused(), Some(false));
     }
 
     #[test]

@@ -654,3 +654,171 @@ fn strided_views_give_the_same_answer() {
     );
     assert_eq!(p1, p2);
 }
+
+/// A raster window: `lines` lines of `ppl` pixels starting at line `first` (pitch 0.4 x 0.5),
+/// targets from a smooth surface plus a line-dependent wiggle.
+fn window(first: usize, lines: usize, ppl: usize) -> Dataset {
+    let n = lines * ppl;
+    let x = Mat::from_fn(n, 2, |i, j| {
+        if j == 0 {
+            (i % ppl) as f64 * 0.4
+        } else {
+            (first + i / ppl) as f64 * 0.5
+        }
+    });
+    let y = (0..n)
+        .map(|i| (0.7 * x[(i, 0)]).sin() + 0.3 * (0.9 * x[(i, 1)]).cos() + 0.01 * (i % 7) as f64)
+        .collect();
+    Dataset::new(x, y).unwrap()
+}
+
+fn line_at(k: usize, ppl: usize) -> Mat<f64> {
+    Mat::from_fn(ppl, 2, |i, j| {
+        if j == 0 {
+            i as f64 * 0.4
+        } else {
+            k as f64 * 0.5
+        }
+    })
+}
+
+fn shifted(z: &Mat<f64>, dy: f64) -> Mat<f64> {
+    Mat::from_fn(z.nrows(), 2, |i, j| {
+        z[(i, j)] + if j == 1 { dy } else { 0.0 }
+    })
+}
+
+fn assert_same_prediction(what: &str, a: &gpm::Predictive, b: &gpm::Predictive) {
+    assert_close(&format!("{what}: mean"), &a.mean, &b.mean, 1e-9);
+    assert_close(&format!("{what}: var"), &a.var, &b.var, 1e-9);
+    assert_eq!(a.noise_var, b.noise_var);
+}
+
+#[test]
+fn a_window_slid_rigidly_reuses_the_factorisation_and_equals_conditioning_afresh() {
+    let spec = ModelSpec::new(Method::Fitc).check().unwrap();
+    let (ppl, lines) = (30, 5);
+    let d0 = window(0, lines, ppl);
+    let mut h = gpm::initial_hyperparameters(&spec, &d0).unwrap();
+    h.log_ell = vec![1.2f64.ln()];
+    h.log_sn = 0.05f64.ln();
+    let mut prev = gpm::condition(&spec, &d0, &h).unwrap();
+    let _ = prev.predict(line_at(lines, ppl).as_ref()).unwrap();
+    for k in 1..6 {
+        let dk = window(k, lines, ppl);
+        let mut hk = h.clone();
+        hk.points = Some(shifted(h.points.as_ref().unwrap(), 0.5 * k as f64));
+        let fresh = gpm::condition(&spec, &dk, &hk).unwrap();
+        let reused = prev
+            .reconditioned(&dk, &hk)
+            .unwrap_or_else(|| panic!("line {k}: the slid window was not recognised"));
+        assert!(
+            (fresh.nlml() - reused.nlml()).abs() <= 1e-9 * fresh.nlml().abs().max(1.0),
+            "line {k}: nlml {} vs {}",
+            fresh.nlml(),
+            reused.nlml()
+        );
+        assert_eq!(reused.points_used(), fresh.points_used());
+        // The next line (the cached test set moved with the window) and points elsewhere (a
+        // cache miss in the moved frame).
+        let next = line_at(k + lines, ppl);
+        assert_same_prediction(
+            &format!("line {k}, next line"),
+            &reused.predict(next.as_ref()).unwrap(),
+            &fresh.predict(next.as_ref()).unwrap(),
+        );
+        let (xo, _) = data(k as u64, 9);
+        assert_same_prediction(
+            &format!("line {k}, scattered points"),
+            &reused.predict(xo.as_ref()).unwrap(),
+            &fresh.predict(xo.as_ref()).unwrap(),
+        );
+        // ... and the next line again, after the scattered points replaced the cache entry.
+        assert_same_prediction(
+            &format!("line {k}, next line again"),
+            &reused.predict(next.as_ref()).unwrap(),
+            &fresh.predict(next.as_ref()).unwrap(),
+        );
+        prev = reused;
+    }
+    // condition_reusing takes the same path.
+    let d6 = window(6, lines, ppl);
+    let mut h6 = h.clone();
+    h6.points = Some(shifted(h.points.as_ref().unwrap(), 3.0));
+    let (a, reused) = gpm::condition_reusing(Some(&*prev), &spec, &d6, &h6).unwrap();
+    assert!(reused);
+    let b = gpm::condition(&spec, &d6, &h6).unwrap();
+    let xs = line_at(11, ppl);
+    assert_same_prediction(
+        "condition_reusing",
+        &a.predict(xs.as_ref()).unwrap(),
+        &b.predict(xs.as_ref()).unwrap(),
+    );
+}
+
+#[test]
+fn anything_but_a_rigid_motion_at_equal_hyperparameters_conditions_afresh() {
+    let spec = ModelSpec::new(Method::Fitc).check().unwrap();
+    let (ppl, lines) = (20, 4);
+    let d0 = window(0, lines, ppl);
+    let h = gpm::initial_hyperparameters(&spec, &d0).unwrap();
+    let prev = gpm::condition(&spec, &d0, &h).unwrap();
+    let d1 = window(1, lines, ppl);
+    let z = h.points.clone().unwrap();
+    let slid = |dy: f64| Hyperparameters {
+        points: Some(shifted(&z, dy)),
+        ..h.clone()
+    };
+    assert!(
+        prev.reconditioned(&d1, &slid(0.5)).is_some(),
+        "the control case"
+    );
+    // Inducing inputs left behind, or moved by another amount.
+    assert!(prev.reconditioned(&d1, &h).is_none());
+    assert!(prev.reconditioned(&d1, &slid(0.5 + 1e-6)).is_none());
+    // Any hyperparameter changed.
+    let mut h2 = slid(0.5);
+    h2.log_ell[0] += 1e-12;
+    assert!(prev.reconditioned(&d1, &h2).is_none());
+    let mut h2 = slid(0.5);
+    h2.log_sn *= 1.0 + 1e-15;
+    assert!(prev.reconditioned(&d1, &h2).is_none());
+    let mut h2 = slid(0.5);
+    h2.log_sf += 0.1;
+    assert!(prev.reconditioned(&d1, &h2).is_none());
+    // One pixel missing (a lost dip) or one moved: not the same geometry.
+    let fewer = Dataset::new(
+        Mat::from_fn(d1.len() - 1, 2, |i, j| d1.x[(i + 1, j)]),
+        d1.y[1..].to_vec(),
+    )
+    .unwrap();
+    assert!(prev.reconditioned(&fewer, &slid(0.5)).is_none());
+    let mut moved = d1.x.clone();
+    moved[(7, 0)] += 0.1;
+    let moved = Dataset::new(moved, d1.y.clone()).unwrap();
+    assert!(prev.reconditioned(&moved, &slid(0.5)).is_none());
+    // A different mean is a different target offset, which the reuse handles exactly.
+    let mut h3 = slid(0.5);
+    h3.mean += 0.25;
+    let a = prev.reconditioned(&d1, &h3).unwrap();
+    let b = gpm::condition(&spec, &d1, &h3).unwrap();
+    let xs = line_at(5, ppl);
+    assert_same_prediction(
+        "mean moved",
+        &a.predict(xs.as_ref()).unwrap(),
+        &b.predict(xs.as_ref()).unwrap(),
+    );
+    // Fixed inducing inputs stay where they are: never reused.
+    let mut fixed = ModelSpec::new(Method::Fitc);
+    fixed.fixed_inducing = Some(z.clone());
+    let fixed = fixed.check().unwrap();
+    let pf = gpm::condition(&fixed, &d0, &h).unwrap();
+    let (r, reused) = gpm::condition_reusing(Some(&*pf), &fixed, &d1, &slid(0.5)).unwrap();
+    assert!(!reused);
+    let f = gpm::condition(&fixed, &d1, &slid(0.5)).unwrap();
+    assert_same_prediction(
+        "fixed inducing inputs",
+        &r.predict(xs.as_ref()).unwrap(),
+        &f.predict(xs.as_ref()).unwrap(),
+    );
+}

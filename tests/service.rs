@@ -213,10 +213,19 @@ async fn scan_surface(
     scan: &mut Scan,
     surface: Surface,
 ) -> Vec<(proto::LinePrediction, proto::LinePrediction)> {
-    let mut out = Vec::new();
+    let mut out: Vec<(proto::LinePrediction, proto::LinePrediction)> = Vec::new();
     for k in 0..LINES {
         scan.send(k, surface.line(k)).await;
         if k + 1 == LINES {
+            // Nothing is predicted beyond the grid: the last line gets an acknowledgement.
+            match scan.next().await {
+                Ok(Some(scan_response::Kind::LastLine(a))) => {
+                    assert_eq!((a.line_index, a.lines_received), (k, LINES));
+                    let (_, last_refined) = out.last().expect("earlier lines");
+                    assert!(a.model_version > last_refined.model_version);
+                }
+                other => panic!("expected the last line's acknowledgement, got {other:?}"),
+            }
             break;
         }
         let prov = scan.prediction().await;
@@ -279,25 +288,25 @@ async fn a_whole_scan_predicts_the_next_line_close_to_the_truth() {
         "refined differed from provisional on {moved} lines"
     );
 
-    // The session and the Predict RPC agree with the stream. The grid's last line gets no
-    // response (nothing beyond the grid is predicted), so wait until the session holds it.
-    let t0 = std::time::Instant::now();
-    let info = loop {
-        let info = client
-            .get_session(proto::GetSessionRequest {
-                session_id: id.clone(),
-                token: token.clone(),
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        if info.lines_received == LINES || t0.elapsed() > WAIT {
-            break info;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    };
+    // The session and the Predict RPC agree with the stream (the last line was acknowledged, so
+    // the session holds it).
+    let info = client
+        .get_session(proto::GetSessionRequest {
+            session_id: id.clone(),
+            token: token.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(info.lines_received, LINES);
     assert_eq!(info.state, proto::SessionState::Complete as i32);
+    // Each refit's factorisation served the next line's provisional prediction: after the
+    // window filled (line 4), every line was conditioned on by reusing it.
+    let (_, _, text) = http_get(srv.http_addr, "/metrics").await.unwrap();
+    let text = String::from_utf8(text).unwrap();
+    let reused = metric(&text, "sqdm_conditionings_total{path=\"reused\"} ");
+    let fresh = metric(&text, "sqdm_conditionings_total{path=\"fresh\"} ");
+    assert_eq!((fresh, reused), (5.0, f64::from(LINES - 5)), "{text}");
     assert_eq!(info.last_line_index, LINES as i32 - 1);
     assert!(!info.inducing_inputs.is_empty());
     let pts: Vec<proto::Point> = (0..PPL)
@@ -429,10 +438,10 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         assert_eq!(e.line_index, idx);
         assert!(e.message.starts_with(msg), "{}", e.message);
     }
-    // A line whose pixels are all invalid is stored but gives no model: an INTERNAL error reply.
+    // A line whose pixels are all invalid is stored but gives no model yet: FAILED_PRECONDITION.
     scan.send_line(bad(0, surface(0), vec![false; 8])).await;
     let e = scan.error().await;
-    assert_eq!(e.code, Code::Internal as u32);
+    assert_eq!(e.code, Code::FailedPrecondition as u32);
     assert!(e.message.contains("no valid pixel"), "{}", e.message);
     // Nothing of the bad lines was kept; a good line now works on the same stream.
     scan.send(0, surface(0)).await;
@@ -736,6 +745,12 @@ async fn health_reflection_metrics_and_views_reflect_what_happened() {
         4.0
     );
     assert_eq!(metric(&text, "sqdm_sessions "), 1.0);
+    // The window (5 lines) never filled: every line was conditioned on afresh.
+    assert_eq!(
+        metric(&text, "sqdm_conditionings_total{path=\"fresh\"} "),
+        4.0
+    );
+    assert!(!text.contains("path=\"reused\""), "{text}");
     assert!(
         text.contains("sqdm_provisional_latency_seconds_bucket{le=\"0.005\"}"),
         "{text}"

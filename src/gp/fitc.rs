@@ -36,6 +36,7 @@
 //! failed Cholesky it is raised tenfold, up to `1e4` times its start (then `Err`). GPy's absolute
 //! `1e-6` is available as [`Jitter::Absolute`] for comparisons.
 
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
@@ -43,8 +44,7 @@ use faer::linalg::triangular_inverse::invert_lower_triangular;
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
-use faer::reborrow::{Reborrow, ReborrowMut};
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::{Accum, Mat, MatRef, Par};
 
 use super::error::{GpError, Result};
 use super::exact::LN_2PI;
@@ -650,35 +650,89 @@ impl FitcEvaluator {
         let (mut xs, mut zs) = (None, None);
         let (x, z) = (col_major(x, &mut xs), col_major(z, &mut zs));
         let (p, nlml) = self.forward(x, y, z, hyp)?;
-        Ok(FitcPosterior {
+        let ws = &self.ws;
+        let factor = FitcFactor {
+            x: x.to_owned(),
             z: z.to_owned(),
+            hyp: hyp.clone(),
+            v: ws.v.clone(),
+            g: ws.g.clone(),
+            half_logdet_la: half_logdet(ws.la.as_ref()),
+            sum_log_g: ws.g.iter().map(|g| g.ln()).sum(),
+            luu: ws.luu.clone(),
+            la: ws.la.clone(),
             kern: p.kern,
             sn2: p.sn2,
+            test: Mutex::new(None),
+        };
+        Ok(FitcPosterior {
+            factor: Arc::new(factor),
+            z: z.to_owned(),
+            offset: vec![0.0; x.ncols()],
             mean: p.mean,
-            luu: self.ws.luu.clone(),
-            la: self.ws.la.clone(),
-            alpha: col_ref(self.ws.w.as_ref(), 0).to_vec(),
+            alpha: col_ref(ws.w.as_ref(), 0).to_vec(),
             hyp: hyp.clone(),
             nlml: nlml + prior_nlml,
-            n: x.nrows(),
-            jitter: self.ws.jitter,
+            prior_nlml,
+            jitter: ws.jitter,
         })
     }
+}
+
+/// The part of a FITC posterior that does not depend on the targets, in the frame of the inputs
+/// it was built on. A stationary kernel sees a rigidly moved problem as the same one, so when the
+/// active window slides by a line and the inducing inputs slide with it (hyperparameters
+/// unchanged), this factor serves the new window as is: only the O(n m) solve for the new targets
+/// remains (see [`FitcPosterior::translated`]). Shared by `Arc` between the posteriors it serves.
+#[derive(Debug)]
+struct FitcFactor {
+    x: Mat<f64>,
+    z: Mat<f64>,
+    hyp: Hyperparameters,
+    /// `Luu^-1 Kuf` (m x n).
+    v: Mat<f64>,
+    /// The diagonal of `Lambda`.
+    g: Vec<f64>,
+    half_logdet_la: f64,
+    sum_log_g: f64,
+    luu: Mat<f64>,
+    la: Mat<f64>,
+    kern: SeKernel,
+    sn2: f64,
+    /// The last test inputs predicted (in this factor's frame) with their `K(Z, xs)` and latent
+    /// variance, which do not depend on the targets either: the next line of a scan is the same
+    /// test set moved with the window.
+    test: Mutex<Option<TestCache>>,
+}
+
+#[derive(Debug)]
+struct TestCache {
+    xs: Mat<f64>,
+    ks: Mat<f64>,
+    var: Vec<f64>,
+}
+
+/// Whether `a - b` is the vector `shift` in every row, to `tol` per coordinate.
+fn rigid_shift(a: MatRef<'_, f64>, b: MatRef<'_, f64>, shift: &[f64], tol: f64) -> bool {
+    a.nrows() == b.nrows()
+        && a.ncols() == b.ncols()
+        && (0..a.ncols())
+            .all(|j| (0..a.nrows()).all(|i| (a[(i, j)] - b[(i, j)] - shift[j]).abs() <= tol))
 }
 
 /// FITC conditioned on data: predicts with O(m^2) per test point.
 #[derive(Debug, Clone)]
 pub struct FitcPosterior {
+    factor: Arc<FitcFactor>,
+    /// Inducing inputs where this posterior has them: the factor's, moved by `offset`.
     z: Mat<f64>,
-    kern: SeKernel,
-    sn2: f64,
+    /// This posterior's inputs minus the factor's (zero unless [`Self::translated`]).
+    offset: Vec<f64>,
     mean: f64,
-    luu: Mat<f64>,
-    la: Mat<f64>,
     alpha: Vec<f64>,
     hyp: Hyperparameters,
     nlml: f64,
-    n: usize,
+    prior_nlml: f64,
     jitter: f64,
 }
 
@@ -692,40 +746,158 @@ impl FitcPosterior {
     pub fn jitter(&self) -> f64 {
         self.jitter
     }
+
+    /// Tolerance of the rigid-motion test, per coordinate: `1e-9` of the shortest length scale,
+    /// which moves no kernel value by more than about `1e-9` of itself.
+    fn motion_tol(&self) -> f64 {
+        1e-9 * self
+            .hyp
+            .log_ell
+            .iter()
+            .map(|l| l.exp())
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The posterior of `(x, y)` at `hyp`, from this one's factorisation, if that problem is this
+    /// one's training problem moved rigidly: every row of `x` and every inducing input of `hyp`
+    /// shifted by one vector (to [`Self::motion_tol`]), all other hyperparameters bit-equal, and
+    /// the same priors (`prior_nlml` is carried over: priors are on kernel parameters, which do
+    /// not move). Costs O(n m + m^2) instead of O(n m^2). `None` if it is not such a problem; the
+    /// caller conditions afresh.
+    pub fn translated(&self, x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Option<Self> {
+        let f = &*self.factor;
+        let (n, d) = (f.x.nrows(), f.x.ncols());
+        let z = hyp.points.as_ref()?;
+        if x.nrows() != n
+            || x.ncols() != d
+            || y.len() != n
+            || z.nrows() != f.z.nrows()
+            || z.ncols() != d
+            || hyp.log_ell != f.hyp.log_ell
+            || hyp.log_sf.to_bits() != f.hyp.log_sf.to_bits()
+            || hyp.log_sn.to_bits() != f.hyp.log_sn.to_bits()
+            || !hyp.mean.is_finite()
+            || y.iter().any(|v| !v.is_finite())
+        {
+            return None;
+        }
+        let shift: Vec<f64> = (0..d).map(|j| x[(0, j)] - f.x[(0, j)]).collect();
+        let tol = self.motion_tol();
+        if !rigid_shift(x, f.x.as_ref(), &shift, tol)
+            || !rigid_shift(z.as_ref(), f.z.as_ref(), &shift, tol)
+        {
+            return None;
+        }
+        // s = A^-1 V Lambda^-1 r, alpha = Luu^-T s; NLML as in `forward`.
+        let m = f.z.nrows();
+        let mut s = Mat::<f64>::zeros(m, 1);
+        let mut fit = 0.0;
+        for i in 0..n {
+            let r = y[i] - hyp.mean;
+            fit += r * r / f.g[i];
+            let c = r / f.g[i];
+            for (sk, vk) in col_mut(s.as_mut(), 0)
+                .iter_mut()
+                .zip(col_ref(f.v.as_ref(), i))
+            {
+                *sk += vk * c;
+            }
+        }
+        solve_lower_triangular_in_place(f.la.as_ref(), s.as_mut(), Par::Seq);
+        let be2: f64 = col_ref(s.as_ref(), 0).iter().map(|t| t * t).sum();
+        solve_upper_triangular_in_place(f.la.transpose(), s.as_mut(), Par::Seq);
+        solve_upper_triangular_in_place(f.luu.transpose(), s.as_mut(), Par::Seq);
+        let nlml = f.half_logdet_la + 0.5 * (f.sum_log_g + n as f64 * LN_2PI + fit - be2);
+        if !nlml.is_finite() {
+            return None;
+        }
+        Some(Self {
+            factor: Arc::clone(&self.factor),
+            z: z.clone(),
+            offset: shift,
+            mean: hyp.mean,
+            alpha: col_ref(s.as_ref(), 0).to_vec(),
+            hyp: hyp.clone(),
+            nlml: nlml + self.prior_nlml,
+            prior_nlml: self.prior_nlml,
+            jitter: self.jitter,
+        })
+    }
+
+    /// `xs` moved into the factor's frame.
+    fn to_factor_frame(&self, xs: MatRef<'_, f64>) -> Mat<f64> {
+        Mat::from_fn(xs.nrows(), xs.ncols(), |i, j| xs[(i, j)] - self.offset[j])
+    }
 }
 
-fn predict_into(p: &FitcPosterior, xs: MatRef<'_, f64>, mut ks: MatMut<'_, f64>) -> Predictive {
-    p.kern.cross_into(p.z.as_ref(), xs, ks.rb_mut());
-    let ns = xs.nrows();
-    let mut mean = vec![p.mean; ns];
-    for (j, mj) in mean.iter_mut().enumerate() {
-        *mj += col_ref(ks.rb(), j)
-            .iter()
-            .zip(&p.alpha)
-            .map(|(a, b)| a * b)
-            .sum::<f64>();
+/// Mean and latent variance at `xs` (in the factor's frame) from `ks = K(Z, xs)`; the variance
+/// is `k** - |Luu^-1 k*|^2 + |La^-1 Luu^-1 k*|^2`.
+fn predict_in_frame(p: &FitcPosterior, xs: MatRef<'_, f64>) -> Predictive {
+    let f = &*p.factor;
+    let mut cache = f.test.lock().unwrap_or_else(|e| e.into_inner());
+    let tol = p.motion_tol();
+    let zero = vec![0.0; xs.ncols()];
+    let hit = cache
+        .as_ref()
+        .is_some_and(|c| rigid_shift(xs, c.xs.as_ref(), &zero, tol));
+    if !hit {
+        let mut ks = Mat::zeros(f.z.nrows(), xs.nrows());
+        f.kern.cross_into(f.z.as_ref(), xs, ks.as_mut());
+        let mut t = ks.clone();
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        let mut var: Vec<f64> = (0..xs.nrows())
+            .map(|j| f.kern.sf2 - col_ref(t.as_ref(), j).iter().map(|t| t * t).sum::<f64>())
+            .collect();
+        solve_lower_triangular_in_place(f.la.as_ref(), t.as_mut(), Par::Seq);
+        for (j, vj) in var.iter_mut().enumerate() {
+            *vj = (*vj + col_ref(t.as_ref(), j).iter().map(|t| t * t).sum::<f64>()).max(0.0);
+        }
+        let fresh = TestCache {
+            xs: xs.to_owned(),
+            ks,
+            var,
+        };
+        if xs.nrows() > TEST_CACHE_MAX_POINTS {
+            // A large one-off request: answer it without evicting the scan line's entry.
+            return prediction(p, &fresh, xs.nrows());
+        }
+        *cache = Some(fresh);
     }
-    // var = k** - |Luu^-1 k*|^2 + |La^-1 Luu^-1 k*|^2
-    solve_lower_triangular_in_place(p.luu.as_ref(), ks.rb_mut(), Par::Seq);
-    let mut var: Vec<f64> = (0..ns)
-        .map(|j| p.kern.sf2 - col_ref(ks.rb(), j).iter().map(|t| t * t).sum::<f64>())
+    prediction(p, cache.as_ref().expect("filled above"), xs.nrows())
+}
+
+/// Test sets larger than this are not kept (an m x n* matrix each).
+const TEST_CACHE_MAX_POINTS: usize = 4096;
+
+fn prediction(p: &FitcPosterior, c: &TestCache, ns: usize) -> Predictive {
+    let mean = (0..ns)
+        .map(|j| {
+            p.mean
+                + col_ref(c.ks.as_ref(), j)
+                    .iter()
+                    .zip(&p.alpha)
+                    .map(|(a, b)| a * b)
+                    .sum::<f64>()
+        })
         .collect();
-    solve_lower_triangular_in_place(p.la.as_ref(), ks.rb_mut(), Par::Seq);
-    for (j, vj) in var.iter_mut().enumerate() {
-        *vj = (*vj + col_ref(ks.rb(), j).iter().map(|t| t * t).sum::<f64>()).max(0.0);
-    }
     Predictive {
         mean,
-        var,
-        noise_var: p.sn2,
+        var: c.var.clone(),
+        noise_var: p.factor.sn2,
     }
 }
 
 impl Posterior for FitcPosterior {
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         check_inputs(xs, self.z.ncols(), "test inputs")?;
-        let mut ks = Mat::zeros(self.z.nrows(), xs.nrows());
-        let out = predict_into(self, xs, ks.as_mut());
+        let (mut cm, mut frame) = (None, None);
+        let xs = col_major(xs, &mut cm);
+        let xs = if self.offset.iter().all(|&o| o == 0.0) {
+            xs
+        } else {
+            frame.insert(self.to_factor_frame(xs)).as_ref()
+        };
+        let out = predict_in_frame(self, xs);
         Predictive::checked(out.mean, out.var, out.noise_var, "FITC prediction")
     }
 
@@ -738,7 +910,11 @@ impl Posterior for FitcPosterior {
     }
 
     fn points_used(&self) -> usize {
-        self.n
+        self.factor.x.nrows()
+    }
+
+    fn reconditioned(&self, data: &Dataset, hyp: &Hyperparameters) -> Option<Box<dyn Posterior>> {
+        Some(Box::new(self.translated(data.x.as_ref(), &data.y, hyp)?))
     }
 }
 

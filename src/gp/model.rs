@@ -406,6 +406,14 @@ pub trait Posterior: Send + Sync + std::fmt::Debug {
     fn hyperparameters(&self) -> &Hyperparameters;
     /// Training points the model uses (after any active-set selection).
     fn points_used(&self) -> usize;
+    /// The posterior of `data` at `hyp` built from this one's factorisation, when the method can
+    /// do that cheaper than [`condition`]: for FITC, when `data` and the inducing inputs are this
+    /// model's training problem moved rigidly (the active window of a raster scan sliding by a
+    /// line at unchanged hyperparameters). `None` means "condition afresh".
+    fn reconditioned(&self, data: &Dataset, hyp: &Hyperparameters) -> Option<Box<dyn Posterior>> {
+        let _ = (data, hyp);
+        None
+    }
 }
 
 /// A data-driven starting point: ell from the spread of the inputs, sf from the spread of the
@@ -449,6 +457,25 @@ pub fn condition(
         Method::SodSlidingWindow | Method::SodEvolving | Method::SodClustered => {
             super::sod::condition(spec.method, &spec.sod, spec.seed, data, hyp, &spec.priors)
         }
+    }
+}
+
+/// [`condition`], reusing `previous`'s factorisation where [`Posterior::reconditioned`] can;
+/// the flag says whether it did. Both paths give the same posterior to rounding.
+pub fn condition_reusing(
+    previous: Option<&dyn Posterior>,
+    spec: &CheckedSpec,
+    data: &Dataset,
+    hyp: &Hyperparameters,
+) -> Result<(Box<dyn Posterior>, bool)> {
+    let reused = match (spec.method, &spec.fixed_inducing) {
+        // Fixed inducing inputs do not move with the window.
+        (Method::Fitc, None) => previous.and_then(|p| p.reconditioned(data, hyp)),
+        _ => None,
+    };
+    match reused {
+        Some(post) => Ok((post, true)),
+        None => Ok((condition(spec, data, hyp)?, false)),
     }
 }
 

@@ -326,6 +326,12 @@ impl Service {
         })
     }
 
+    /// Lines held and model version of a session (for the last line's acknowledgement).
+    pub fn progress(&self, slot: &Slot) -> (u32, u64) {
+        let st = slot.lock();
+        (st.session.lines().len() as u32, st.session.model_version())
+    }
+
     /// Unbinds `tx` if it is still the session's stream.
     pub fn detach(&self, slot: &Slot, tx: &Subscriber) {
         let mut st = slot.lock();
@@ -362,14 +368,24 @@ impl Service {
         };
         let before = shape(&st.session);
         let out = st.session.accept_line(line, arrived);
+        if let Some(reused) = st.session.last_conditioning_reused() {
+            self.inner.metrics.conditioning(reused);
+        }
         // The first model, or a re-placed point set: save it, so a restart conditions on exactly
         // these hyperparameters (plain slides are replayed from the anchor).
         if shape(&st.session).is_some() && shape(&st.session) != before {
             self.save_model(slot, &st.session);
         }
-        if let LineOutcome::NoModel(why) = &out {
-            self.inner.metrics.error("model_failed");
-            tracing::warn!(session = %slot.id, "no model: {why}");
+        match &out {
+            LineOutcome::NoModel(why) => {
+                self.inner.metrics.error("model_failed");
+                tracing::warn!(session = %slot.id, "no model: {why}");
+            }
+            LineOutcome::NoData(why) => {
+                self.inner.metrics.error("no_data");
+                tracing::info!(session = %slot.id, "no model yet: {why}");
+            }
+            _ => {}
         }
         Ok(out)
     }

@@ -40,11 +40,21 @@
 //! ~1.4x cheaper than the exact GP on the same 400 points (`benches/gp_kron_sod.rs`); the
 //! asymptotic gain needs many lines. The session must pass the active lines only: every line
 //! given becomes a grid row.
+//!
+//! Single-threaded: every product, eigendecomposition and Cholesky passes `Par::Seq` (never
+//! faer's `*` operator or high-level solvers, which use its global parallelism), because fits run
+//! on a fixed pool of one thread per session and more threads would oversubscribe the cores.
 
 use std::time::Instant;
 
-use faer::linalg::solvers::DenseSolveCore;
-use faer::{Mat, MatRef, Side};
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::evd::{ComputeEigenvectors, self_adjoint_evd, self_adjoint_evd_scratch};
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::{Accum, Mat, MatRef, Par};
 
 use super::error::{GpError, Result};
 use super::exact::minimize_hyperparameters;
@@ -272,15 +282,44 @@ fn se_1d_dlog_ell(a: &[f64], k: &Mat<f64>, ell: f64) -> Mat<f64> {
     })
 }
 
-/// Eigendecomposition of a correlation factor; eigenvalues clamped at 0 (an SE Gram matrix is
-/// PSD, rounding makes the smallest ones slightly negative).
+/// `a b`, single-threaded. faer's `*` operator and high-level solvers use its global
+/// parallelism; fits run on a fixed pool of one thread per session, so every product and
+/// factorisation here passes `Par::Seq` explicitly.
+fn mul(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let mut out = Mat::zeros(a.nrows(), b.ncols());
+    matmul(out.as_mut(), Accum::Replace, a, b, 1.0, Par::Seq);
+    out
+}
+
+/// `a b c`, single-threaded.
+fn mul3(a: MatRef<'_, f64>, b: MatRef<'_, f64>, c: MatRef<'_, f64>) -> Mat<f64> {
+    mul(mul(a, b).as_ref(), c)
+}
+
+/// Eigendecomposition of a correlation factor (lower triangle read); eigenvalues clamped at 0
+/// (an SE Gram matrix is PSD, rounding makes the smallest ones slightly negative).
 fn eigen(k: &Mat<f64>, what: &'static str) -> Result<(Mat<f64>, Vec<f64>)> {
-    let evd = k
-        .self_adjoint_eigen(Side::Lower)
-        .map_err(|_| GpError::NonFinite(what))?;
-    let s = evd.S().column_vector();
-    let e = (0..k.nrows()).map(|i| s[i].max(0.0)).collect();
-    Ok((evd.U().to_owned(), e))
+    let n = k.nrows();
+    let mut u = Mat::zeros(n, n);
+    let mut s = Diag::zeros(n);
+    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
+        n,
+        ComputeEigenvectors::Yes,
+        Par::Seq,
+        Default::default(),
+    ));
+    self_adjoint_evd(
+        k.as_ref(),
+        s.as_mut(),
+        Some(u.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|_| GpError::NonFinite(what))?;
+    let s = s.column_vector();
+    let e = (0..n).map(|i| s[i].max(0.0)).collect();
+    Ok((u, e))
 }
 
 fn dot(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> f64 {
@@ -330,18 +369,18 @@ impl Eigenbasis {
 
     /// `A^-1 v` for a grid vector `v` (n_y x n_x).
     fn solve(&self, v: MatRef<'_, f64>) -> Mat<f64> {
-        let mut t = self.qy.transpose() * v * &self.qx;
+        let mut t = mul3(self.qy.transpose(), v, self.qx.as_ref());
         for j in 0..t.ncols() {
             for i in 0..t.nrows() {
                 t[(i, j)] /= self.lam[(i, j)];
             }
         }
-        &self.qy * &t * self.qx.transpose()
+        mul3(self.qy.as_ref(), t.as_ref(), self.qx.transpose())
     }
 
     /// `K v = sf^2 K_y V K_x`.
     fn k_mul(&self, v: MatRef<'_, f64>) -> Mat<f64> {
-        let mut t = &self.ky * v * &self.kx;
+        let mut t = mul3(self.ky.as_ref(), v, self.kx.as_ref());
         t *= faer::Scale(self.sf2);
         t
     }
@@ -436,24 +475,23 @@ impl KronPosterior {
                 let (kp, kq) = (missing[p], missing[q]);
                 0.5 * (b[q][(kp / nx, kp % nx)] + b[p][(kq / nx, kq % nx)])
             });
-            let llt = puu.llt(Side::Lower).map_err(|e| {
-                let index = match e {
-                    faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                        index
-                    }
-                };
+            let mut l = puu;
+            super::kernel::cholesky_lower_in_place(l.as_mut(), Par::Seq).map_err(|index| {
                 GpError::NotPositiveDefinite {
                     matrix: "P_uu (A^-1 at the lost cells)",
                     index,
                     jitter: 0.0,
                 }
             })?;
-            let l = llt.L();
             logdet += 2.0 * (0..m).map(|i| l[(i, i)].ln()).sum::<f64>();
-            puu_inv = llt.inverse();
+            // P_uu^-1 = L^-T L^-1 by two triangular solves on the identity.
+            let mut inv = Mat::<f64>::identity(m, m);
+            solve_lower_triangular_in_place(l.as_ref(), inv.as_mut(), Par::Seq);
+            solve_upper_triangular_in_place(l.transpose(), inv.as_mut(), Par::Seq);
+            puu_inv = inv;
             // alpha = P r - P_:u P_uu^-1 (P r)_u
             let pru = Mat::from_fn(m, 1, |p, _| alpha[(missing[p] / nx, missing[p] % nx)]);
-            let w = &puu_inv * &pru;
+            let w = mul(puu_inv.as_ref(), pru.as_ref());
             for (p, bp) in b.iter().enumerate() {
                 alpha -= faer::Scale(w[(p, 0)]) * bp;
             }
@@ -521,7 +559,7 @@ impl KronPosterior {
         let dky = se_1d_dlog_ell(&grid.ys, &eb.ky, self.ell_y);
         // diag(Q^T D Q)_j = q_j . (D q_j): one product instead of two.
         let diag_q = |q: &Mat<f64>, d: &Mat<f64>| -> Vec<f64> {
-            let dq = d * q;
+            let dq = mul(d.as_ref(), q.as_ref());
             (0..q.ncols())
                 .map(|j| (0..q.nrows()).map(|i| q[(i, j)] * dq[(i, j)]).sum())
                 .collect()
@@ -532,13 +570,13 @@ impl KronPosterior {
 
         let tr_x = sum_over(&|i, j| sf2 * eb.ey[i] * gx_diag[j] / eb.lam[(i, j)]);
         let g_x = self.term(tr_x, &|v| {
-            let mut t = &eb.ky * v * &dkx;
+            let mut t = mul3(eb.ky.as_ref(), v, dkx.as_ref());
             t *= faer::Scale(sf2);
             t
         });
         let tr_y = sum_over(&|i, j| sf2 * gy_diag[i] * eb.ex[j] / eb.lam[(i, j)]);
         let g_y = self.term(tr_y, &|v| {
-            let mut t = &dky * v * &eb.kx;
+            let mut t = mul3(dky.as_ref(), v, eb.kx.as_ref());
             t *= faer::Scale(sf2);
             t
         });
@@ -586,7 +624,7 @@ impl super::model::Posterior for KronPosterior {
         let kys = se_1d(&self.ys, &py, self.ell_y); // n_y x n*
         // k*^T v = sf^2 sum_i k_y*[i] (V k_x*)[i] for a grid vector V.
         let cross = |v: &Mat<f64>| -> Vec<f64> {
-            let t = v * &kxs; // n_y x n*
+            let t = mul(v.as_ref(), kxs.as_ref()); // n_y x n*
             (0..ns)
                 .map(|c| sf2 * (0..t.nrows()).map(|i| kys[(i, c)] * t[(i, c)]).sum::<f64>())
                 .collect()
@@ -597,15 +635,15 @@ impl super::model::Posterior for KronPosterior {
             .collect();
 
         // k*^T A^-1 k* = sf^4 sum_ij (Q_y^T k_y*)_i^2 (Q_x^T k_x*)_j^2 / L_ij
-        let u = eb.qy.transpose() * &kys; // n_y x n*
-        let mut v = eb.qx.transpose() * &kxs; // n_x x n*
+        let u = mul(eb.qy.transpose(), kys.as_ref()); // n_y x n*
+        let mut v = mul(eb.qx.transpose(), kxs.as_ref()); // n_x x n*
         for c in 0..ns {
             for j in 0..v.nrows() {
                 v[(j, c)] *= v[(j, c)];
             }
         }
         let inv_lam = Mat::from_fn(eb.lam.nrows(), eb.lam.ncols(), |i, j| 1.0 / eb.lam[(i, j)]);
-        let w = &inv_lam * &v; // n_y x n*
+        let w = mul(inv_lam.as_ref(), v.as_ref()); // n_y x n*
         let mut var: Vec<f64> = (0..ns)
             .map(|c| {
                 let q: f64 = (0..u.nrows())

@@ -194,6 +194,62 @@ fn evolving_gp_thresholds_decide_admission() {
 }
 
 #[test]
+fn evolving_set_admits_unjudged_removes_by_id_and_fits_a_given_set() {
+    let data = evolving_data();
+    let h = hyp(vec![0.0], 1.0, 0.01, 0.0);
+    // Thresholds nothing exceeds: offers are all rejected, admit_all takes them anyway.
+    let high = SodSpec {
+        error_threshold: 2.0,
+        std_threshold: 2.0,
+        ..SodSpec::default()
+    };
+    let mut set = EvolvingActiveSet::new(4, 2, &high, h.clone(), Priors::default()).unwrap();
+    set.admit_all(data.x.as_ref(), &data.y).unwrap();
+    // Six admitted in order into capacity 4: ids 2..=5 stay.
+    assert_eq!(set.ids(), vec![2, 3, 4, 5]);
+    assert_eq!((set.len(), set.next_id(), set.capacity()), (4, 6, 4));
+    let (x, y) = rows(&data, &[2, 3, 4, 5]);
+    let exact = ExactPosterior::new(x.as_ref(), &y, &h, &Priors::default()).unwrap();
+    assert_eq!(set.posterior().unwrap().nlml(), exact.nlml());
+    // A bad point leaves the set as it was.
+    let bad = Mat::from_fn(1, 2, |_, _| f64::NAN);
+    assert!(set.admit_all(bad.as_ref(), &[0.0]).is_err());
+    assert_eq!(set.ids(), vec![2, 3, 4, 5]);
+
+    assert_eq!(set.retain(|id| id % 2 == 0).unwrap(), 2);
+    assert_eq!(set.ids(), vec![2, 4]);
+    let (x, y) = rows(&data, &[2, 4]);
+    let exact = ExactPosterior::new(x.as_ref(), &y, &h, &Priors::default()).unwrap();
+    assert_eq!(set.posterior().unwrap().nlml(), exact.nlml());
+    assert_eq!(set.retain(|_| false).unwrap(), 2);
+    assert!(set.is_empty() && set.posterior().is_none());
+
+    // fit_active_set fits on every given point: it selects nothing.
+    let d = scan(3, 8, 5);
+    let h0 = hyp(vec![0.0, 0.0], 1.0, 0.3, 0.0);
+    let budget = FitBudget {
+        max_evals: 20,
+        deadline: None,
+    };
+    let (post, report) = sod::fit_active_set(&d, &h0, &Priors::default(), &budget).unwrap();
+    assert_eq!(post.points_used(), d.len());
+    let at = ExactPosterior::new(
+        d.x.as_ref(),
+        &d.y,
+        &report.hyperparameters,
+        &Priors::default(),
+    )
+    .unwrap();
+    assert_eq!(post.nlml(), at.nlml());
+    assert!(
+        report.nlml
+            < ExactPosterior::new(d.x.as_ref(), &d.y, &h0, &Priors::default())
+                .unwrap()
+                .nlml()
+    );
+}
+
+#[test]
 fn evolving_set_fit_adopts_better_hyperparameters() {
     let data = scan(3, 12, 3);
     let h0 = hyp(vec![0.0, 0.0], 1.0, 0.3, 0.0);

@@ -13,6 +13,9 @@
 //!   would admit every point. Points are judged one at a time, each under the GP that includes
 //!   the points admitted before it (so a line's neighbours are not all admitted); each admission
 //!   refactors the exact GP, O(n_I^3), i.e. O(a n_I^3) for a line with a admissions.
+//!   [`EvolvingActiveSet`] is the stateful form a session keeps for the whole scan (fed line by
+//!   line; [`fit_active_set`] fits on it as it is); [`condition`] and [`fit`] with
+//!   `Method::SodEvolving` run the same policy from scratch over the data they are given.
 //! - **Clustering** (Sigaud 2010): k-means with the covariance as similarity (a point belongs to
 //!   the centroid of highest `k(x, c)`, centroids are the members' means, k-means++ seeding with
 //!   the kernel-induced distance `|phi(x) - phi(c)|^2 = 2 (sf^2 - k(x, c))`, seeded by
@@ -221,6 +224,81 @@ impl EvolvingActiveSet {
         })
     }
 
+    /// Admits the rows of `x` in order without judging them (evicting the oldest past capacity),
+    /// then reconditions once. For the first data, before any GP exists to judge them. On failure
+    /// the set is as before.
+    pub fn admit_all(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
+        if x.nrows() != y.len() || x.ncols() != self.d {
+            return Err(GpError::InvalidInput(format!(
+                "admitted points must be {} coordinates each, one target per point",
+                self.d
+            )));
+        }
+        if (0..x.nrows()).any(|i| (0..self.d).any(|j| !x[(i, j)].is_finite()))
+            || y.iter().any(|v| !v.is_finite())
+        {
+            return Err(GpError::InvalidInput(
+                "admitted points must be finite".into(),
+            ));
+        }
+        if y.is_empty() {
+            return Ok(());
+        }
+        let saved = self.points.clone();
+        for (i, &yi) in y.iter().enumerate() {
+            let id = self.offered;
+            self.offered += 1;
+            self.points
+                .push_back((id, (0..self.d).map(|j| x[(i, j)]).collect(), yi));
+            if self.points.len() > self.capacity {
+                self.points.pop_front();
+            }
+        }
+        if let Err(e) = self.recondition() {
+            self.points = saved;
+            return Err(e);
+        }
+        Ok(())
+    }
+
+    /// Removes the points whose id fails `keep` (e.g. a rescanned line's old points) and
+    /// reconditions. If the reconditioning fails the points stay removed and the set has no GP
+    /// (the prior judges) until the next admission.
+    pub fn retain(&mut self, mut keep: impl FnMut(u64) -> bool) -> Result<usize> {
+        let before = self.points.len();
+        self.points.retain(|p| keep(p.0));
+        let removed = before - self.points.len();
+        if removed > 0 {
+            if self.points.is_empty() {
+                self.post = None;
+            } else if let Err(e) = self.recondition() {
+                self.post = None;
+                return Err(e);
+            }
+        }
+        Ok(removed)
+    }
+
+    /// Points offered or admitted so far: the id the next point will get.
+    pub fn next_id(&self) -> u64 {
+        self.offered
+    }
+
+    /// Points in the set.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether the set holds no point.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Most points the set holds, n_I.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
     /// Offers the rows of `x` in order; returns how many were admitted.
     pub fn offer_all(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<usize> {
         if x.nrows() != y.len() {
@@ -293,6 +371,21 @@ impl EvolvingActiveSet {
         let nlml = self.post.as_ref().map_or(f64::NAN, |p| p.nlml());
         Ok(out.report(nlml, start))
     }
+}
+
+/// Optimises the exact-GP hyperparameters on all of `data` (an active set already chosen, e.g.
+/// by a session's [`EvolvingActiveSet`]) from `init` within `budget`, then conditions on it.
+pub fn fit_active_set(
+    data: &Dataset,
+    init: &Hyperparameters,
+    priors: &Priors,
+    budget: &FitBudget,
+) -> Result<(ActiveSetPosterior, FitReport)> {
+    let start = Instant::now();
+    let out = fit_exact_on(std::slice::from_ref(data), init, priors, budget)?;
+    let post = ActiveSetPosterior::new(data, (0..data.len()).collect(), &out.hyp, priors)?;
+    let report = out.report(post.nlml(), start);
+    Ok((post, report))
 }
 
 /// The evolving-GP active set of `data` (rows in acquisition order) at fixed `hyp`: the rows

@@ -90,8 +90,10 @@ pub struct SessionView {
     pub lines_received: u32,
     /// Index of the line received last, -1 if none.
     pub last_line_index: i64,
-    /// Lines of the active set.
+    /// Lines the model's training points come from (for the evolving GP: its scan-long set).
     pub active_lines: Vec<u32>,
+    /// Training points of the current model (for the evolving GP: its set size).
+    pub active_points: u32,
     /// Increases with every model built.
     pub model_version: u64,
     /// A fit is queued or running.
@@ -125,7 +127,8 @@ fn view(id: &str, st: &SlotState) -> SessionView {
         lines: s.spec().grid.lines,
         lines_received: info.lines_received,
         last_line_index: i64::from(info.last_line_index),
-        active_lines: s.active_lines(),
+        active_lines: s.model_lines(),
+        active_points: info.active_points,
         model_version: s.model_version(),
         fitting: st.fit_running,
         last_fit: FitView {

@@ -5,8 +5,12 @@
 //! Pixel `(i, line)` sits at `(origin_x + i * pitch_x, origin_y + line * pitch_y)`. The active set
 //! is the `active_lines` received lines with the highest indices not above the line received last
 //! (the paper's "last five scanned lines"); invalid pixels (ESC lost the dip) are left out.
+//!
+//! The evolving GP (`Method::SodEvolving`) is the exception: its active set is a
+//! [`sod::EvolvingActiveSet`] that lives for the whole scan (see [`Session::accept_line`]), so it
+//! can keep points from lines long past while they still carry information.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
@@ -18,6 +22,7 @@ use crate::gp::model::{
     ModelSpec, Posterior, SodSpec,
 };
 use crate::gp::prior::{ParamRef, Prior, Priors};
+use crate::gp::sod::{self, EvolvingActiveSet};
 use crate::proto;
 use crate::service::ServiceError;
 
@@ -599,12 +604,42 @@ pub struct FitJob {
     pub points_anchor: Option<u32>,
     /// The training-set size the job's point count was chosen for.
     pub points_n: usize,
+    /// `data` is already the active set (the evolving GP's): fit on all of it instead of
+    /// letting the method select from it again.
+    pub preselected: bool,
 }
 
 impl FitJob {
     /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
     pub fn run(&self) -> Result<(Box<dyn Posterior>, FitReport), GpError> {
+        if self.preselected {
+            let (post, report) =
+                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &self.budget)?;
+            return Ok((Box::new(post), report));
+        }
         model::fit(&self.spec, &self.data, &self.init, &self.budget)
+    }
+}
+
+/// The evolving GP's active set over the whole scan, and where each of its points was measured.
+#[derive(Debug, Clone)]
+struct EvolvingState {
+    set: EvolvingActiveSet,
+    /// `(line, pixel)` of every point in the set, by point id.
+    origin: BTreeMap<u64, (u32, u32)>,
+}
+
+impl EvolvingState {
+    /// Forgets the origins of evicted points.
+    fn sync_origin(&mut self) {
+        let ids: BTreeSet<u64> = self.set.ids().into_iter().collect();
+        self.origin.retain(|id, _| ids.contains(id));
+    }
+
+    /// Lines the set's points come from, ascending.
+    fn lines(&self) -> Vec<u32> {
+        let v: BTreeSet<u32> = self.origin.values().map(|&(l, _)| l).collect();
+        v.into_iter().collect()
     }
 }
 
@@ -635,6 +670,8 @@ pub struct Session {
     /// Training points the current point set's size was chosen for.
     points_n: usize,
     posterior: Option<Arc<dyn Posterior>>,
+    /// `Some` once a `SodEvolving` session has data.
+    evolving: Option<EvolvingState>,
     model_version: u64,
     data_version: u64,
     last_fit: FitSummary,
@@ -667,6 +704,7 @@ impl Session {
             points_anchor: None,
             points_n: 0,
             posterior: None,
+            evolving: None,
             model_version: 0,
             data_version: 0,
             last_fit: FitSummary::default(),
@@ -890,24 +928,32 @@ impl Session {
     /// Takes a validated line (already committed to the store): the active set moves, the current
     /// hyperparameters are conditioned on it and the next line is predicted. If the GP fails the
     /// previous model stays in use (and predicts), and `fit.failure` says why.
+    ///
+    /// Evolving GP: instead of taking the last lines, the line's valid pixels are offered in
+    /// pixel order to the scan-long active set (see [`Self::evolve`]), and the provisional
+    /// prediction is the exact GP on that set.
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
         self.newest_deadline = Some(arrived + line.budget);
-        self.lines.insert(index, line);
+        let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
         self.data_version += 1;
         self.updated_at = SystemTime::now();
 
         let target = index + 1;
-        let built = match self.active_dataset() {
-            None => Err("the active set has no valid pixel".to_string()),
-            Some(data) => self
-                .hyperparameters_for(&data)
-                .and_then(|(h, anchor)| {
-                    let post = model::condition(&self.checked, &data, &h)?;
-                    Ok((post, h, anchor, data.len()))
-                })
-                .map_err(|e| e.to_string()),
+        let built = if self.spec.method == Method::SodEvolving {
+            self.evolve(index, rescan)
+        } else {
+            match self.active_dataset() {
+                None => Err("the active set has no valid pixel".to_string()),
+                Some(data) => self
+                    .hyperparameters_for(&data)
+                    .and_then(|(h, anchor)| {
+                        let post = model::condition(&self.checked, &data, &h)?;
+                        Ok((post, h, anchor, data.len()))
+                    })
+                    .map_err(|e| e.to_string()),
+            }
         };
         let failure = match built {
             Ok((post, h, anchor, n)) => {
@@ -951,6 +997,130 @@ impl Session {
         }
     }
 
+    /// Evolving GP: offers the valid pixels of line `index` (just stored) to the scan-long active
+    /// set, judged under the current hyperparameters (a fit's result takes over here, at the next
+    /// line). Capacity n_I is `sod.active_size`, or `active_lines x pixels_per_line` (the paper's
+    /// two lines). While the set has no GP yet (the first line with valid pixels, or after a
+    /// rescan emptied it) every point is admitted unjudged: there is no model to judge by. A
+    /// rescanned line first takes its old points out of the set (they describe the surface as it
+    /// was before), then its new pixels are offered like any new line's and count as the newest.
+    /// On a GP failure midway the points handled so far stay admitted and the error is returned.
+    /// Returns the set's posterior with the hyperparameters it used.
+    #[allow(clippy::type_complexity)]
+    fn evolve(
+        &mut self,
+        index: u32,
+        rescan: bool,
+    ) -> Result<(Box<dyn Posterior>, Hyperparameters, u32, usize), String> {
+        let anchor = self.active_lines().first().copied().unwrap_or(0);
+        let g = self.spec.grid;
+        let line = &self.lines[&index];
+        let pixels: Vec<u32> = (0..g.pixels_per_line)
+            .filter(|&i| line.valid[i as usize])
+            .collect();
+        let ys: Vec<f64> = pixels.iter().map(|&i| line.values[i as usize]).collect();
+        let x = Mat::from_fn(pixels.len(), 2, |r, c| {
+            let (px, py) = g.position(pixels[r], index);
+            if c == 0 { px } else { py }
+        });
+        let h = match &self.hyp {
+            Some(h) => h.clone(),
+            None => match self.active_dataset() {
+                Some(d) => self.hyperparameters_for(&d).map_err(|e| e.to_string())?.0,
+                None => return Err("the active set has no valid pixel".into()),
+            },
+        };
+        if self.evolving.is_none() {
+            if pixels.is_empty() {
+                return Err("the active set has no valid pixel".into());
+            }
+            let capacity = match self.spec.sod.active_size {
+                0 => self.spec.active_lines as usize * g.pixels_per_line as usize,
+                n => n,
+            };
+            let set = EvolvingActiveSet::new(
+                capacity,
+                2,
+                &self.spec.sod,
+                h.clone(),
+                self.checked.priors.clone(),
+            )
+            .map_err(|e| e.to_string())?;
+            self.evolving = Some(EvolvingState {
+                set,
+                origin: BTreeMap::new(),
+            });
+        }
+        let Some(ev) = self.evolving.as_mut() else {
+            return Err("no evolving active set".into());
+        };
+        if ev.set.hyperparameters() != &h {
+            ev.set
+                .set_hyperparameters(h.clone())
+                .map_err(|e| e.to_string())?;
+        }
+        let mut result = Ok(());
+        if rescan {
+            let origin = &ev.origin;
+            result = ev
+                .set
+                .retain(|id| origin.get(&id).is_none_or(|&(l, _)| l != index))
+                .map(|_| ());
+            ev.sync_origin();
+        }
+        // Point k of this line gets id first + k, admitted or not.
+        let first = ev.set.next_id();
+        if result.is_ok() && !pixels.is_empty() {
+            result = if ev.set.posterior().is_none() {
+                ev.set.admit_all(x.as_ref(), &ys)
+            } else {
+                (0..pixels.len())
+                    .try_for_each(|k| ev.set.offer(&[x[(k, 0)], x[(k, 1)]], ys[k]).map(|_| ()))
+            };
+        }
+        let handled = (ev.set.next_id() - first) as usize;
+        for (id, &pixel) in (first..).zip(&pixels[..handled]) {
+            ev.origin.insert(id, (index, pixel));
+        }
+        ev.sync_origin();
+        result.map_err(|e| e.to_string())?;
+        let post = ev
+            .set
+            .posterior()
+            .ok_or("the evolving active set is empty")?
+            .clone();
+        let n = ev.set.len();
+        Ok((Box::new(post), h, anchor, n))
+    }
+
+    /// Lines the current training points come from, ascending: the evolving GP's set (which can
+    /// reach far below the newest line), or the active lines.
+    pub fn model_lines(&self) -> Vec<u32> {
+        match &self.evolving {
+            Some(ev) => ev.lines(),
+            None => self.active_lines(),
+        }
+    }
+
+    /// Training points of the current model: the evolving GP's set size, or what the posterior
+    /// uses; 0 before a model.
+    pub fn model_points(&self) -> usize {
+        match &self.evolving {
+            Some(ev) => ev.set.len(),
+            None => self.posterior.as_ref().map_or(0, |p| p.points_used()),
+        }
+    }
+
+    /// The training data of the next fit: the evolving GP's set (oldest first) or the valid
+    /// pixels of the active lines.
+    pub fn training_dataset(&self) -> Option<Dataset> {
+        match &self.evolving {
+            Some(ev) if !ev.set.is_empty() => ev.set.active().ok(),
+            Some(_) => None,
+            None => self.active_dataset(),
+        }
+    }
+
     fn make_prediction(
         &self,
         kind: PredictionKind,
@@ -978,7 +1148,7 @@ impl Session {
             return None;
         }
         let init = self.hyp.clone()?;
-        let data = self.active_dataset()?;
+        let data = self.training_dataset()?;
         Some(FitJob {
             spec: self.checked.clone(),
             data,
@@ -990,6 +1160,7 @@ impl Session {
             data_version: self.data_version,
             points_anchor: self.points_anchor,
             points_n: self.points_n,
+            preselected: self.evolving.is_some(),
         })
     }
 
@@ -1065,23 +1236,43 @@ impl Session {
         predict_with(post.as_ref(), points)
     }
 
-    /// Restores a session from the store: its lines and latest hyperparameters. The posterior is
-    /// rebuilt at the next line.
+    /// Restores a session from the store: its lines (in commit order) and latest
+    /// hyperparameters. The posterior is rebuilt by [`Self::resume`].
+    ///
+    /// The evolving GP's active set is not stored: it is rebuilt deterministically by replaying
+    /// the lines in commit order through [`Self::evolve`] (rescans included) under the stored
+    /// hyperparameters, so the same store always gives the same set. It equals the set before
+    /// the restart when the hyperparameters did not change during the scan (`optimize` false);
+    /// after refits it can differ, since the original set judged early lines under earlier
+    /// hyperparameters, which the store does not keep. Cost: one offer per stored valid pixel,
+    /// O(n_I^3) per admission.
     pub fn restore(
         spec: SessionSpec,
         lines: Vec<ScanLine>,
         hyp: Option<Hyperparameters>,
     ) -> Result<Self, ServiceError> {
         let mut s = Self::new(spec)?;
-        for l in lines {
-            s.newest = Some(l.index);
-            s.lines.insert(l.index, l);
-            s.data_version += 1;
-        }
         if let Some(h) = &hyp {
             s.last_fit.hyperparameters = h.named();
         }
         s.hyp = hyp;
+        for l in lines {
+            let index = l.index;
+            let rescan = s.lines.insert(index, l).is_some();
+            s.newest = Some(index);
+            s.data_version += 1;
+            if s.spec.method == Method::SodEvolving {
+                match s.evolve(index, rescan) {
+                    // As in accept_line: the first model's guess becomes the hyperparameters.
+                    Ok((_, h, _, _)) => {
+                        s.hyp.get_or_insert(h);
+                    }
+                    Err(e) => {
+                        s.last_fit.failure = format!("replaying line {index} failed: {e}");
+                    }
+                }
+            }
+        }
         s.points_anchor = s.active_lines().first().copied();
         Ok(s)
     }
@@ -1101,11 +1292,26 @@ impl Session {
         if self.hyp.is_some() && points_anchor.is_some() {
             self.points_anchor = points_anchor;
         }
-        let Some(data) = self.active_dataset() else {
-            return Ok(());
+        let (post, h, anchor, n) = if let Some(ev) = &self.evolving {
+            // Already replayed by restore: the set's GP is the model.
+            let Some(p) = ev.set.posterior() else {
+                return if self.last_fit.failure.is_empty() {
+                    Ok(())
+                } else {
+                    Err(self.last_fit.failure.clone())
+                };
+            };
+            let post: Box<dyn Posterior> = Box::new(p.clone());
+            let anchor = self.active_lines().first().copied().unwrap_or(0);
+            (post, ev.set.hyperparameters().clone(), anchor, ev.set.len())
+        } else {
+            let Some(data) = self.active_dataset() else {
+                return Ok(());
+            };
+            let (h, anchor) = self.hyperparameters_for(&data).map_err(|e| e.to_string())?;
+            let post = model::condition(&self.checked, &data, &h).map_err(|e| e.to_string())?;
+            (post, h, anchor, data.len())
         };
-        let (h, anchor) = self.hyperparameters_for(&data).map_err(|e| e.to_string())?;
-        let post = model::condition(&self.checked, &data, &h).map_err(|e| e.to_string())?;
         if self.last_fit.hyperparameters.is_empty() {
             self.last_fit = FitSummary {
                 hyperparameters: h.named(),
@@ -1115,7 +1321,7 @@ impl Session {
         }
         self.hyp = Some(h);
         self.points_anchor = Some(anchor);
-        self.points_n = data.len();
+        self.points_n = n;
         self.posterior = Some(Arc::from(post));
         self.model_version += 1;
         Ok(())
@@ -1127,6 +1333,7 @@ impl Session {
             t.duration_since(SystemTime::UNIX_EPOCH)
                 .map_or(0.0, |d| d.as_secs_f64())
         };
+        let lines = self.model_lines();
         proto::SessionInfo {
             session_id: id.to_string(),
             config: Some(self.spec.to_proto()),
@@ -1150,6 +1357,9 @@ impl Session {
                 .unwrap_or_default(),
             created_at: secs(self.created_at),
             updated_at: secs(self.updated_at),
+            active_points: self.model_points() as u32,
+            active_first_line: lines.first().map_or(-1, |&l| l as i32),
+            active_last_line: lines.last().map_or(-1, |&l| l as i32),
         }
     }
 
@@ -1528,6 +1738,190 @@ mod tests {
         assert!(s.last_fit().failure.contains("no step"));
         assert!(s.posterior().is_some());
         assert_eq!(s.last_fit().to_proto().failure, s.last_fit().failure);
+    }
+
+    /// An evolving-GP session on a `ppl x lines` grid (pitch 1 nm x 2 nm) with fixed starting
+    /// hyperparameters, so which points carry information is known.
+    fn evolving(ppl: u32, lines: u32, threshold: f64, optimize: bool) -> Session {
+        let mut c = config(ppl, lines);
+        c.method = proto::Method::SodEvolving as i32;
+        c.optimize = Some(optimize);
+        c.max_evaluations = 10;
+        c.initial = Some(proto::Hyperparameters {
+            length_scales: vec![2.0, 200.0],
+            signal_std: 1.0,
+            noise_std: 1e-3,
+            mean: 0.0,
+        });
+        c.sod = Some(proto::SodOptions {
+            error_threshold: threshold,
+            std_threshold: threshold,
+            ..Default::default()
+        });
+        Session::new(spec(&c).unwrap()).unwrap()
+    }
+
+    /// A surface constant in y over lines `< 10`, another one from line 10 on.
+    fn shifted(k: u32, n: u32) -> Vec<f64> {
+        (0..n)
+            .map(|i| {
+                let x = f64::from(i);
+                if k < 10 {
+                    (0.5 * x).sin()
+                } else {
+                    (0.5 * x).cos() + 1.0
+                }
+            })
+            .collect()
+    }
+
+    fn predicted(out: LineOutcome) -> LinePrediction {
+        match out {
+            LineOutcome::Predicted(p) => p,
+            other => panic!("expected a prediction, got {other:?}"),
+        }
+    }
+
+    /// Points of the evolving set from line `k`.
+    fn points_from(s: &Session, k: u32) -> usize {
+        let ev = s.evolving.as_ref().unwrap();
+        ev.origin.values().filter(|o| o.0 == k).count()
+    }
+
+    #[test]
+    fn evolving_set_keeps_old_informative_lines_and_skips_redundant_ones() {
+        let mut s = evolving(8, 20, 0.02, false);
+        for k in 0..10 {
+            let p = predicted(accept(&mut s, k, shifted(k, 8), Vec::new()));
+            // The provisional prediction is the GP on the evolving set.
+            assert_eq!(p.points_used as usize, s.model_points());
+            assert_eq!(s.training_dataset().unwrap().len(), s.model_points());
+        }
+        // 80 points offered, capacity 16 (two lines): the repeats of the surface stayed out, so
+        // the whole first line, older than the last two (8, 9), is still in the set.
+        let lines = s.model_lines();
+        assert_eq!(points_from(&s, 0), 8, "{lines:?}");
+        assert!(s.model_points() < 16, "{lines:?}");
+        assert!((4..=8).all(|k| points_from(&s, k) == 0), "{lines:?}");
+
+        // A new surface from line 10: its points carry information, enter and evict the oldest;
+        // its own repeats stay out again.
+        for k in 10..14 {
+            let p = predicted(accept(&mut s, k, shifted(k, 8), Vec::new()));
+            assert_eq!(p.points_used as usize, s.model_points());
+        }
+        let lines = s.model_lines();
+        assert_eq!(s.model_points(), 16, "{lines:?}");
+        assert!((0..10).all(|k| points_from(&s, k) == 0), "{lines:?}");
+        assert_eq!(lines.first(), Some(&10), "{lines:?}");
+        assert!(points_from(&s, 10) + points_from(&s, 11) >= 12, "{lines:?}");
+        // A sliding window would hold 12 and 13 only.
+        assert_eq!(s.active_lines(), vec![12, 13]);
+        let info = s.info("id", false);
+        assert_eq!(info.active_points, 16);
+        assert_eq!(info.active_first_line, 10);
+        assert_eq!(info.active_last_line, *lines.last().unwrap() as i32);
+    }
+
+    #[test]
+    fn evolving_first_line_is_admitted_whole_then_judged() {
+        // Thresholds no point exceeds: only the unjudged first line is in the set.
+        let mut s = evolving(8, 6, 10.0, false);
+        let info = s.info("id", false);
+        assert_eq!((info.active_points, info.active_first_line), (0, -1));
+        let p = predicted(accept(
+            &mut s,
+            0,
+            wave(0, 8),
+            vec![false; 8]
+                .into_iter()
+                .enumerate()
+                .map(|(i, _)| i != 3)
+                .collect(),
+        ));
+        assert_eq!(p.points_used, 7);
+        let p = predicted(accept(&mut s, 1, wave(1, 8), Vec::new()));
+        assert_eq!(p.points_used, 7);
+        assert_eq!(s.model_lines(), vec![0]);
+    }
+
+    #[test]
+    fn evolving_fit_runs_on_the_set_and_refines_with_it() {
+        let mut s = evolving(8, 20, 0.02, true);
+        for k in 0..8 {
+            accept(&mut s, k, shifted(k, 8), Vec::new());
+        }
+        let job = s.fit_job().unwrap();
+        assert!(job.preselected);
+        assert_eq!(job.data.len(), s.model_points());
+        assert!(s.model_lines().iter().any(|&l| l < 6));
+        let refined = s.apply_fit(&job, job.run()).expect("a refined prediction");
+        assert_eq!(refined.points_used as usize, s.model_points());
+        assert!(refined.fit.evaluations > 0);
+        // The next line is judged under the fitted hyperparameters.
+        let fitted = s.hyperparameters().cloned().unwrap();
+        accept(&mut s, 8, shifted(8, 8), Vec::new());
+        assert_eq!(s.hyperparameters(), Some(&fitted));
+        let ev = s.evolving.as_ref().unwrap();
+        assert_eq!(ev.set.hyperparameters(), &fitted);
+    }
+
+    #[test]
+    fn evolving_rescan_replaces_the_old_points_of_the_line() {
+        let mut s = evolving(8, 20, 0.02, false);
+        for k in 0..4 {
+            accept(&mut s, k, shifted(k, 8), Vec::new());
+        }
+        assert!(s.model_lines().contains(&0));
+        // Line 0 again, 5 V higher: its old points leave, the new ones are news and enter.
+        let new: Vec<f64> = shifted(0, 8).iter().map(|v| v + 5.0).collect();
+        accept(&mut s, 0, new.clone(), Vec::new());
+        let d = s.training_dataset().unwrap();
+        let y0 = s.spec().grid.position(0, 0).1;
+        let on_line0: Vec<f64> = (0..d.len())
+            .filter(|&r| d.x[(r, 1)] == y0)
+            .map(|r| d.y[r])
+            .collect();
+        assert!(!on_line0.is_empty());
+        assert!(on_line0.iter().all(|v| new.contains(v)), "{on_line0:?}");
+        // The rescanned points are the newest: last in the set.
+        assert_eq!(d.x[(d.len() - 1, 1)], y0);
+        assert_eq!(s.model_points(), d.len());
+    }
+
+    #[test]
+    fn evolving_restore_replays_to_the_same_set_and_predictions() {
+        let mut a = evolving(8, 20, 0.02, false);
+        let mut stored = Vec::new();
+        for (k, values) in (0..13)
+            .map(|k| (k, shifted(k, 8)))
+            .chain([(5, shifted(12, 8)), (13, shifted(13, 8))])
+        {
+            let mut l = line(k, values);
+            l.valid = (0..8).map(|i| (i + k) % 5 != 0).collect();
+            let l = a.validate_line(&l, &SessionDefaults::default()).unwrap();
+            stored.push(l.clone());
+            a.accept_line(l, Instant::now());
+        }
+        let mut b =
+            Session::restore(a.spec().clone(), stored, a.hyperparameters().cloned()).unwrap();
+        b.resume(a.model_version(), a.points_anchor()).unwrap();
+        assert!(b.model_version() > a.model_version());
+        assert_eq!(b.model_lines(), a.model_lines());
+        assert_eq!(b.model_points(), a.model_points());
+        // Old lines survive, so the replay is more than the last two lines.
+        assert!(b.model_lines().len() > 2, "{:?}", b.model_lines());
+        let pts: Vec<(f64, f64)> = (0..8)
+            .flat_map(|i| [14, 3].map(|k| a.spec().grid.position(i, k)))
+            .collect();
+        let (pa, pb) = (
+            a.predict_points(&pts).unwrap(),
+            b.predict_points(&pts).unwrap(),
+        );
+        for i in 0..pts.len() {
+            assert!((pa.mean[i] - pb.mean[i]).abs() < 1e-9);
+            assert!((pa.var[i] - pb.var[i]).abs() < 1e-9);
+        }
     }
 
     #[test]

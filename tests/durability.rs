@@ -1,8 +1,9 @@
 //! Crash safety of the real binary with `--data-dir`: SIGKILL in the middle of a scan, restart
 //! on the same directory, finish the scan. No acknowledged line may be lost, and the restored
 //! session must predict what a session that never crashed predicts (optimize = false and fixed
-//! initial hyperparameters make both deterministic). A corrupt or foreign store is refused at
-//! start with a message naming the file.
+//! initial hyperparameters make both deterministic), for FITC and for the evolving GP (whose
+//! scan-long active set is rebuilt by replaying the stored lines). A corrupt or foreign store is
+//! refused at start with a message naming the file.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -248,6 +249,35 @@ fn assert_close(what: &str, a: &proto::PredictResponse, b: &proto::PredictRespon
 
 #[tokio::test]
 async fn sigkill_mid_scan_loses_no_acknowledged_line_and_predicts_as_if_uninterrupted() {
+    sigkill_mid_scan(config(), "sigkill").await;
+}
+
+#[tokio::test]
+async fn evolving_gp_after_sigkill_predicts_as_if_uninterrupted() {
+    let mut cfg = config();
+    cfg.method = proto::Method::SodEvolving as i32;
+    cfg.initial = Some(proto::Hyperparameters {
+        length_scales: vec![4.0, 40.0],
+        ..cfg.initial.unwrap()
+    });
+    cfg.sod = Some(proto::SodOptions {
+        error_threshold: 0.01,
+        std_threshold: 0.01,
+        ..Default::default()
+    });
+    let restarted = sigkill_mid_scan(cfg, "sigkill-evolving").await;
+    // The rebuilt set reaches below the last two lines: it is not the sliding window.
+    assert!(restarted.active_points > 0);
+    assert!(
+        restarted.active_first_line < restarted.last_line_index - 1,
+        "{restarted:?}"
+    );
+}
+
+/// Runs a scan of `cfg` in process and on the binary with a SIGKILL and restart midway, and
+/// checks both predict the same; returns the restored session's info right after the restart.
+async fn sigkill_mid_scan(cfg: proto::SessionConfig, name: &str) -> proto::SessionInfo {
+    let config = || cfg.clone();
     // The reference: a session that never crashes, in process. Predictions after each line.
     let reference = server::start(ServeConfig {
         fit_threads: 1,
@@ -273,7 +303,7 @@ async fn sigkill_mid_scan_loses_no_acknowledged_line_and_predicts_as_if_uninterr
     after.push(predict(&mut rc, &r.session_id, &r.token).await);
 
     // The crash run.
-    let dir = tmp_dir("sigkill");
+    let dir = tmp_dir(name);
     let mut bin = start_binary(&dir).await;
     let mut c = client(bin.grpc).await;
     let unauthenticated = c
@@ -375,6 +405,7 @@ async fn sigkill_mid_scan_loses_no_acknowledged_line_and_predicts_as_if_uninterr
     drop(bin);
     reference.shutdown().await;
     let _ = std::fs::remove_dir_all(&dir);
+    i
 }
 
 /// Runs the binary on `dir` and expects it to exit non-zero at once; returns its stderr.

@@ -80,6 +80,16 @@ impl Learner for LearnerService {
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
         let who = self.guard.check_metadata(request.metadata())?;
         self.guard.key_request(who).map_err(|s| self.limited(s))?;
+        let requested = match request.metadata().get(crate::service::AFFINITY_HEADER) {
+            None => None,
+            Some(v) => Some(v.to_str().map(str::to_owned).map_err(|_| {
+                let e = ServiceError::InvalidArgument(format!(
+                    "metadata {} must be ASCII",
+                    crate::service::AFFINITY_HEADER
+                ));
+                Status::from(self.svc.count(e))
+            })?),
+        };
         let req = request.into_inner();
         let svc = &self.svc;
         let (session_id, (token, config)) = self
@@ -88,7 +98,7 @@ impl Learner for LearnerService {
                 who,
                 |id| svc.get(id).is_some(),
                 || {
-                    svc.create(req.config.as_ref())
+                    svc.create(req.config.as_ref(), requested.as_deref())
                         .map(|(id, tok, cfg)| (id, (tok, cfg)))
                 },
             )

@@ -908,3 +908,59 @@ async fn the_binary_serves_until_sigterm_and_exits_cleanly() {
         .unwrap();
     assert!(status.success(), "{status:?}");
 }
+
+/// The affinity key a client sends on CreateSession (what the Envoy router hashes) becomes the
+/// session id, so that the id alone reaches the session's replica; a taken or malformed key is
+/// refused by name, and without the header the server picks the id.
+#[tokio::test]
+async fn create_session_adopts_the_affinity_key_as_the_session_id() {
+    let srv = start(Limits::default()).await;
+    let mut client = LearnerClient::new(channel(&srv).await);
+    let create_with = |key: &'static str| {
+        let mut req = tonic::Request::new(proto::CreateSessionRequest {
+            config: Some(grid_config(PPL, LINES)),
+        });
+        req.metadata_mut()
+            .insert("x-sqdm-session-id", key.parse().unwrap());
+        req
+    };
+    let key = "0123456789abcdef0123456789abcdef";
+    let r = client
+        .create_session(create_with(key))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.session_id, key);
+    let info = client
+        .get_session(proto::GetSessionRequest {
+            session_id: key.into(),
+            token: r.token.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.session_id, key);
+
+    let e = client.create_session(create_with(key)).await.unwrap_err();
+    assert_eq!(e.code(), Code::AlreadyExists, "{e:?}");
+    assert!(e.message().contains("x-sqdm-session-id"), "{}", e.message());
+    for bad in ["short", "has a space in it 0123", "semi;colon-0123456789"] {
+        let e = client.create_session(create_with(bad)).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{bad}: {e:?}");
+        assert!(
+            e.message().starts_with("metadata x-sqdm-session-id"),
+            "{}",
+            e.message()
+        );
+    }
+    // A UUID (the Python example's key) is accepted as is.
+    let uuid = "3f2b9a4e-8c1d-4e5f-9a0b-1c2d3e4f5a6b";
+    let r = client.create_session(create_with(uuid)).await.unwrap();
+    assert_eq!(r.into_inner().session_id, uuid);
+    // Without the header: a random 128-bit hex id.
+    let (id, _) = create(&mut client, grid_config(PPL, LINES)).await;
+    assert!(
+        id.len() == 32 && id.chars().all(|c| c.is_ascii_hexdigit()),
+        "{id}"
+    );
+}

@@ -155,7 +155,8 @@ pub fn write_outputs(
 
 /// Metadata key a Kubernetes/Envoy deployment hashes to keep all calls of a session on one
 /// replica (deploy/README.md). The session id is not known before CreateSession, so the client
-/// picks a random key per session and sends it on every call of that session.
+/// picks a random key per session and sends it on every call of that session; the server adopts
+/// it as the session id.
 pub const AFFINITY_HEADER: &str = "x-sqdm-session-id";
 
 /// A fresh random affinity key (128-bit hex).

@@ -792,10 +792,10 @@ impl FitcPosterior {
         let m = f.z.nrows();
         let mut s = Mat::<f64>::zeros(m, 1);
         let mut fit = 0.0;
-        for i in 0..n {
-            let r = y[i] - hyp.mean;
-            fit += r * r / f.g[i];
-            let c = r / f.g[i];
+        for (i, (&yi, &gi)) in y.iter().zip(&f.g).enumerate() {
+            let r = yi - hyp.mean;
+            fit += r * r / gi;
+            let c = r / gi;
             for (sk, vk) in col_mut(s.as_mut(), 0)
                 .iter_mut()
                 .zip(col_ref(f.v.as_ref(), i))

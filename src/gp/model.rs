@@ -294,12 +294,12 @@ impl ModelSpec {
                 _ => {}
             }
         }
-        if let Some(z) = &self.fixed_inducing {
-            if z.nrows() == 0 {
-                return Err(GpError::InvalidInput(
-                    "fixed inducing inputs are empty".into(),
-                ));
-            }
+        if let Some(z) = &self.fixed_inducing
+            && z.nrows() == 0
+        {
+            return Err(GpError::InvalidInput(
+                "fixed inducing inputs are empty".into(),
+            ));
         }
         if self.sod.clusters == 0 {
             return Err(GpError::InvalidInput("sod.clusters must be >= 1".into()));

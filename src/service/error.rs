@@ -18,6 +18,9 @@ pub enum ServiceError {
     /// A server limit is reached (RESOURCE_EXHAUSTED).
     #[error("{0}")]
     ResourceExhausted(String),
+    /// The session id asked for is taken (ALREADY_EXISTS).
+    #[error("{0}")]
+    AlreadyExists(String),
     /// The request is valid but not in this state of the stream (FAILED_PRECONDITION).
     #[error("{0}")]
     FailedPrecondition(String),
@@ -37,6 +40,7 @@ impl ServiceError {
             Self::NotFound(_) => "not_found",
             Self::PermissionDenied(_) => "permission_denied",
             Self::ResourceExhausted(_) => "resource_exhausted",
+            Self::AlreadyExists(_) => "already_exists",
             Self::FailedPrecondition(_) => "failed_precondition",
             Self::Unavailable(_) => "unavailable",
             Self::Internal(_) => "internal",
@@ -50,6 +54,7 @@ impl ServiceError {
             Self::NotFound(_) => tonic::Code::NotFound,
             Self::PermissionDenied(_) => tonic::Code::PermissionDenied,
             Self::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
+            Self::AlreadyExists(_) => tonic::Code::AlreadyExists,
             Self::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
             Self::Unavailable(_) => tonic::Code::Unavailable,
             Self::Internal(_) => tonic::Code::Internal,

@@ -157,6 +157,24 @@ fn random_hex<const N: usize>() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// Request metadata a Kubernetes/Envoy deployment hashes to route every call of a session to
+/// one replica (deploy/README.md). On CreateSession its value becomes the session id.
+pub const AFFINITY_HEADER: &str = "x-sqdm-session-id";
+
+/// A client-chosen session id must be 16-64 characters of `[A-Za-z0-9_-]` (a UUID or 128-bit
+/// hex fits): it appears in URLs, logs and store keys, and a short one would collide.
+pub fn check_requested_id(id: &str) -> Result<(), ServiceError> {
+    let ok_char = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
+    if (16..=64).contains(&id.len()) && id.chars().all(ok_char) {
+        Ok(())
+    } else {
+        Err(ServiceError::InvalidArgument(format!(
+            "metadata {AFFINITY_HEADER} must be 16-64 characters of [A-Za-z0-9_-] (it becomes \
+             the session id), got {id:?}"
+        )))
+    }
+}
+
 /// What `open` on a stream reports back.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Opened {
@@ -199,8 +217,7 @@ impl Service {
                 tracing::warn!(session = %s.id, "restored without a model: {why}");
             }
             tracing::info!(session = %s.id, lines = session.lines().len(), "session restored");
-            let slot = self.insert(s.id, s.token, session, None);
-            if let Some(slot) = slot {
+            if let Ok(slot) = self.insert(s.id, s.token, session, None) {
                 self.schedule_fit(&slot);
             }
         }
@@ -213,7 +230,7 @@ impl Service {
         token: String,
         session: Session,
         max: Option<usize>,
-    ) -> Option<Arc<Slot>> {
+    ) -> Result<Arc<Slot>, bool> {
         let slot = Arc::new(Slot {
             id: id.clone(),
             token,
@@ -228,11 +245,14 @@ impl Service {
         });
         let mut reg = self.registry();
         if max.is_some_and(|m| reg.len() >= m) {
-            return None;
+            return Err(true);
+        }
+        if reg.contains_key(&id) {
+            return Err(false);
         }
         reg.insert(id, slot.clone());
         self.inner.metrics.sessions.set(reg.len() as f64);
-        Some(slot)
+        Ok(slot)
     }
 
     fn registry(&self) -> MutexGuard<'_, HashMap<String, Arc<Slot>>> {
@@ -259,23 +279,36 @@ impl Service {
     }
 
     /// Creates a session: `(id, token, config with defaults filled in)`.
+    ///
+    /// `requested_id` (the client's affinity key, see [`check_requested_id`]) becomes the session
+    /// id if given, so that the id alone routes to the session's replica; else a random one.
     pub fn create(
         &self,
         cfg: Option<&proto::SessionConfig>,
+        requested_id: Option<&str>,
     ) -> Result<(String, String, proto::SessionConfig), ServiceError> {
+        if let Some(id) = requested_id {
+            check_requested_id(id).map_err(|e| self.count(e))?;
+        }
         let spec =
             SessionSpec::from_proto(cfg, &self.inner.cfg.defaults).map_err(|e| self.count(e))?;
         let filled = spec.to_proto();
         let session = Session::new(spec).map_err(|e| self.count(e))?;
-        let id = random_hex::<16>();
+        let id = requested_id.map_or_else(random_hex::<16>, str::to_owned);
         let token = random_hex::<32>();
         let max = self.inner.cfg.limits.max_sessions;
         // Check and insert under one registry lock, so concurrent creates cannot overshoot.
         self.insert(id.clone(), token.clone(), session, Some(max))
-            .ok_or_else(|| {
-                self.count(ServiceError::ResourceExhausted(format!(
-                    "the server holds its maximum of {max} sessions; close one first"
-                )))
+            .map_err(|full| {
+                self.count(if full {
+                    ServiceError::ResourceExhausted(format!(
+                        "the server holds its maximum of {max} sessions; close one first"
+                    ))
+                } else {
+                    ServiceError::AlreadyExists(format!(
+                        "session_id {id:?} (metadata {AFFINITY_HEADER}) is taken; pick another key"
+                    ))
+                })
             })?;
         if let Err(e) = self.inner.store.create(&id, &token, &filled) {
             if let Some(slot) = self.get(&id) {
@@ -682,8 +715,8 @@ mod tests {
     #[test]
     fn ids_and_tokens_are_random_hex_of_the_right_length() {
         let svc = service(4, Duration::from_secs(60));
-        let (id1, tok1, _) = svc.create(Some(&config(4, 4))).unwrap();
-        let (id2, tok2, _) = svc.create(Some(&config(4, 4))).unwrap();
+        let (id1, tok1, _) = svc.create(Some(&config(4, 4)), None).unwrap();
+        let (id2, tok2, _) = svc.create(Some(&config(4, 4)), None).unwrap();
         assert_eq!(id1.len(), 32);
         assert_eq!(tok1.len(), 64);
         assert!(
@@ -698,11 +731,11 @@ mod tests {
     #[test]
     fn tokens_limits_and_close() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, filled) = svc.create(Some(&config(4, 4))).unwrap();
+        let (id, tok, filled) = svc.create(Some(&config(4, 4)), None).unwrap();
         assert_eq!(filled.active_lines, 4);
-        svc.create(Some(&config(4, 4))).unwrap();
+        svc.create(Some(&config(4, 4)), None).unwrap();
         assert!(matches!(
-            svc.create(Some(&config(4, 4))),
+            svc.create(Some(&config(4, 4)), None),
             Err(ServiceError::ResourceExhausted(_))
         ));
         assert!(matches!(
@@ -724,7 +757,7 @@ mod tests {
         ));
         assert_eq!(svc.list().len(), 1);
         // The freed place can be taken again.
-        svc.create(Some(&config(4, 4))).unwrap();
+        svc.create(Some(&config(4, 4)), None).unwrap();
         let text = svc.metrics().render();
         assert!(
             text.contains("sqdm_errors_total{kind=\"resource_exhausted\"} 1"),
@@ -740,7 +773,7 @@ mod tests {
     #[test]
     fn a_bad_line_leaves_the_session_untouched() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&config(4, 4))).unwrap();
+        let (id, tok, _) = svc.create(Some(&config(4, 4)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
         let bad = proto::ScanLine {
             line_index: 0,
@@ -760,8 +793,8 @@ mod tests {
     fn idle_sessions_are_evicted_after_the_ttl() {
         let svc = service(4, Duration::from_secs(1));
         let t0 = tokio::time::Instant::now();
-        let (idle, _, _) = svc.create(Some(&config(4, 4))).unwrap();
-        let (busy, busy_tok, _) = svc.create(Some(&config(4, 4))).unwrap();
+        let (idle, _, _) = svc.create(Some(&config(4, 4)), None).unwrap();
+        let (busy, busy_tok, _) = svc.create(Some(&config(4, 4)), None).unwrap();
         std::thread::sleep(Duration::from_millis(60));
         svc.authorize(&busy, &busy_tok).unwrap();
         assert_eq!(svc.evict_idle(t0 + Duration::from_millis(900)), 0);
@@ -819,7 +852,7 @@ mod tests {
     #[test]
     fn lines_during_a_fit_coalesce_into_one_fit_of_the_newest_data() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, true))).unwrap();
+        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
         let (tx, mut rx) = mpsc::channel(16);
         svc.attach(&slot, tx).unwrap();
@@ -865,7 +898,7 @@ mod tests {
     #[test]
     fn without_optimize_only_provisional_predictions_are_made() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, false))).unwrap();
+        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, false)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
         let (tx, mut rx) = mpsc::channel(16);
         svc.attach(&slot, tx).unwrap();
@@ -893,7 +926,7 @@ mod tests {
     #[tokio::test]
     async fn the_eviction_task_runs_until_shutdown() {
         let svc = service(4, Duration::from_millis(40));
-        svc.create(Some(&config(4, 4))).unwrap();
+        svc.create(Some(&config(4, 4)), None).unwrap();
         let (shutdown_tx, shutdown_rx) = tokio::sync::watch::channel(false);
         let task = tokio::spawn(evict_idle_sessions(svc.clone(), shutdown_rx));
         let t0 = std::time::Instant::now();

@@ -46,9 +46,22 @@ pub struct SurfacePlan {
     /// Also measure FITC's compute time (V+, alone) at these total scan times, s.
     #[serde(default)]
     pub comptime_at: Vec<f64>,
+    /// CG evaluations per fit on this surface, overriding the config's learner options (R2's
+    /// learner scans would otherwise cost hours of CPU; see docs/experiments.md).
+    #[serde(default)]
+    pub max_evaluations: Option<u32>,
 }
 
 impl SurfacePlan {
+    /// The learner options of this plan's scans.
+    fn learner(&self, base: &LearnerOptions) -> LearnerOptions {
+        let mut o = base.clone();
+        if let Some(n) = self.max_evaluations {
+            o.max_evaluations = n;
+        }
+        o
+    }
+
     fn key(&self) -> String {
         match self.band {
             Some((a, n)) => format!("{:?}-band{a}-{n}", self.surface),
@@ -125,8 +138,8 @@ impl Default for ReproduceConfig {
 }
 
 impl ReproduceConfig {
-    /// The full reproduction: R1 at 5-40 min, both dips, every method; R2 at 60-300 min without a
-    /// learner, and FITC and SSGPR on a band of R2 (see the plans).
+    /// The full reproduction: R1 at 5-40 min, both dips, every method; the whole R2 image, both
+    /// dips, at 15-300 min without a learner and at 60, 120 and 180 min with every GP method.
     pub fn full() -> Self {
         let r2_times: Vec<f64> = [15.0, 30.0, 45.0, 60.0, 90.0, 120.0, 180.0, 300.0]
             .iter()
@@ -146,6 +159,7 @@ impl ReproduceConfig {
                     band: None,
                     // The paper measured R1 at 20 min.
                     comptime_at: vec![1200.0],
+                    max_evaluations: None,
                 },
                 // R2 at full size for the sources without a learner (simulation only, cheap).
                 SurfacePlan {
@@ -156,28 +170,23 @@ impl ReproduceConfig {
                     comptime: false,
                     band: None,
                     comptime_at: vec![],
+                    max_evaluations: None,
                 },
-                // The learner on R2 costs seconds a line (n = 1000, m = 333): a 40-line band
-                // (lines 20-59) from the flat part, which the ESC alone scans as its first line,
-                // into the molecule island, scanned at the full image's line time.
+                // The learner on the whole R2 image, every GP method. At n = 1000, m = 333 a FITC
+                // NLML + gradient costs ~20 ms and SSGPR's ~50 ms, so the server's default budget
+                // (100 evaluations a line) would make one 200-line scan 7-17 min of CPU; 20
+                // evaluations, warm-started from the previous line's solution, keep the whole
+                // sweep within an hour on two cores.
                 SurfacePlan {
                     surface: SurfaceKind::R2,
                     dips: vec![Dip::Plus, Dip::Minus],
-                    methods: vec![Source::None, Source::Previous, Source::Linear, Source::Fitc],
-                    times_s: vec![1800.0, 3600.0, 7200.0, 10800.0],
+                    methods: PAPER_METHODS[3..].to_vec(),
+                    times_s: vec![3600.0, 7200.0, 10800.0],
                     comptime: true,
-                    band: Some((20, 40)),
+                    band: None,
                     // The paper measured R2 at 180 min.
                     comptime_at: vec![10800.0],
-                },
-                SurfacePlan {
-                    surface: SurfaceKind::R2,
-                    dips: vec![Dip::Plus],
-                    methods: vec![Source::Ssgpr],
-                    times_s: vec![1800.0, 3600.0, 10800.0],
-                    comptime: false,
-                    band: Some((20, 40)),
-                    comptime_at: vec![],
+                    max_evaluations: Some(20),
                 },
             ],
             jobs: std::thread::available_parallelism()
@@ -209,6 +218,7 @@ impl ReproduceConfig {
                 comptime: false,
                 band: None,
                 comptime_at: vec![],
+                max_evaluations: None,
             },
             // The learner is the cost (a debug build: ~30 s a scan): one scan, at 20 min.
             SurfacePlan {
@@ -219,6 +229,7 @@ impl ReproduceConfig {
                 comptime: true,
                 band: None,
                 comptime_at: vec![],
+                max_evaluations: None,
             },
         ];
         c.comptime_rerun = false;
@@ -631,7 +642,7 @@ pub async fn run(
                                 source: m,
                                 plant: cfg.plant.clone(),
                                 esc: cfg.esc.clone(),
-                                learner: cfg.learner.clone(),
+                                learner: p.learner(&cfg.learner),
                                 scan: ScanConfig {
                                     scan_time_s: t * factor,
                                     ..cfg.scan.clone()
@@ -769,7 +780,7 @@ pub async fn run(
                         source: Source::Fitc,
                         plant: cfg.plant.clone(),
                         esc: cfg.esc.clone(),
-                        learner: cfg.learner.clone(),
+                        learner: p.learner(&cfg.learner),
                         scan: ScanConfig {
                             scan_time_s: t * factor,
                             ..cfg.scan.clone()

@@ -24,11 +24,12 @@ use crate::feedforward::{
     EscOnly, Feedforward, FeedforwardError, FfKind, LearnerLineStats, LinearExtrapolation,
     Prediction, PreviousLine,
 };
-use crate::plant::Dip;
+use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
 
-/// Session options the client sends to the learner (0 / absent = the server's defaults).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+/// Session options the client sends to the learner (0 / absent = the server's defaults, except
+/// the noise prior, which the client sets from the plant by default).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerOptions {
     /// Kernel form: "isotropic", "ard", or absent = the method's default (isotropic for FITC
@@ -40,13 +41,59 @@ pub struct LearnerOptions {
     pub inducing_ratio: f64,
     /// CG evaluations per fit.
     pub max_evaluations: u32,
-    /// A Gaussian prior on log sigma_n: (sigma_n in V, std of its log). The ESC's pixel values
-    /// carry a known error (~0.1-1 mV); without a prior sigma_n can collapse towards zero.
+    /// A Gaussian prior on log sigma_n: (sigma_n in V, std of its log); overrides
+    /// `noise_prior_dip_widths`.
     pub noise_prior: Option<(f64, f64)>,
+    /// The same prior with sigma_n as a fraction of the plant's dip width w, used when
+    /// `noise_prior` is absent; `null` = no prior (sigma_n by maximum likelihood alone).
+    /// Default (0.05, 0.02): sigma_n held near w / 20 (1 mV). A measured line's error is mostly
+    /// the ESC's lag, smooth along the line, so the likelihood explains it as signal and fits
+    /// sigma_n to ~0; FITC and SSGPR then extrapolate the lag into the next line and the ESC
+    /// loses the dip at short scan times (docs/experiments.md). Errors well under w cost the ESC
+    /// nothing, so the feedforward need not resolve them.
+    pub noise_prior_dip_widths: Option<(f64, f64)>,
+    /// Further priors, sent as they are (GPML's: on the log hyperparameters or the mean).
+    pub priors: Vec<PriorOption>,
+}
+
+impl Default for LearnerOptions {
+    fn default() -> Self {
+        Self {
+            kernel: None,
+            active_lines: 0,
+            inducing_ratio: 0.0,
+            max_evaluations: 0,
+            noise_prior: None,
+            noise_prior_dip_widths: Some((0.05, 0.02)),
+            priors: Vec::new(),
+        }
+    }
+}
+
+/// One prior of [`LearnerOptions::priors`]: exactly one of `gaussian` and `clamped`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorOption {
+    /// `log_ell`, `log_ell_x`, `log_ell_y`, `log_sf`, `log_sn` or `mean`.
+    pub parameter: String,
+    /// A normal prior: (mean, std) of the parameter (log space for the log ones).
+    #[serde(default)]
+    pub gaussian: Option<(f64, f64)>,
+    /// The parameter held at this value.
+    #[serde(default)]
+    pub clamped: Option<f64>,
 }
 
 impl LearnerOptions {
-    fn apply(&self, c: &mut SessionConfig) {
+    /// The prior on log sigma_n sent for a plant of dip width `dip_width_v`: (sigma_n in V, std).
+    pub fn noise_prior_for(&self, dip_width_v: f64) -> Option<(f64, f64)> {
+        self.noise_prior.or_else(|| {
+            self.noise_prior_dip_widths
+                .map(|(fraction, std)| (fraction * dip_width_v, std))
+        })
+    }
+
+    fn apply(&self, c: &mut SessionConfig, dip_width_v: f64) {
         c.kernel = match self.kernel.as_deref() {
             Some("isotropic") | Some("iso") => proto::KernelForm::Isotropic,
             Some("ard") => proto::KernelForm::Ard,
@@ -55,13 +102,30 @@ impl LearnerOptions {
         c.active_lines = self.active_lines;
         c.inducing_ratio = self.inducing_ratio;
         c.max_evaluations = self.max_evaluations;
-        if let Some((sn, std)) = self.noise_prior {
+        if let Some((sn, std)) = self.noise_prior_for(dip_width_v) {
             c.priors.push(proto::Prior {
                 parameter: "log_sn".into(),
                 kind: Some(proto::prior::Kind::Gaussian(proto::GaussianPrior {
                     mean: sn.ln(),
                     std,
                 })),
+            });
+        }
+        for p in &self.priors {
+            let kind = match (p.gaussian, p.clamped) {
+                (Some((mean, std)), None) => {
+                    Some(proto::prior::Kind::Gaussian(proto::GaussianPrior {
+                        mean,
+                        std,
+                    }))
+                }
+                (None, Some(v)) => Some(proto::prior::Kind::Clamped(v)),
+                // Neither or both: sent without a kind, which the server refuses naming the field.
+                _ => None,
+            };
+            c.priors.push(proto::Prior {
+                parameter: p.parameter.clone(),
+                kind,
             });
         }
     }
@@ -143,6 +207,7 @@ impl Source {
         self,
         learner: Option<(LearnerClient<Channel>, Handle)>,
         options: &LearnerOptions,
+        plant: &PlantConfig,
         seed: u64,
         label: String,
     ) -> Result<Box<dyn Feedforward>, FeedforwardError> {
@@ -156,6 +221,7 @@ impl Source {
                 })?;
                 let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
                 f.options = options.clone();
+                f.dip_width_v = plant.dip_width_v;
                 Box::new(f)
             }
             (_, None) => unreachable!("every other source has a method"),
@@ -199,6 +265,8 @@ pub struct LearnerFeedforward {
     label: String,
     /// Session options.
     pub options: LearnerOptions,
+    /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
+    pub dip_width_v: f64,
     stream: Option<Stream>,
 }
 
@@ -218,6 +286,7 @@ impl LearnerFeedforward {
             seed,
             label,
             options: LearnerOptions::default(),
+            dip_width_v: PlantConfig::default().dip_width_v,
             stream: None,
         }
     }
@@ -251,7 +320,7 @@ impl Feedforward for LearnerFeedforward {
             label: self.label.clone(),
             ..Default::default()
         };
-        self.options.apply(&mut config);
+        self.options.apply(&mut config, self.dip_width_v);
         let mut client = self.client.clone();
         let affinity = crate::run::affinity_key();
         let stream = self.handle.block_on(async move {
@@ -405,5 +474,56 @@ impl Feedforward for LearnerFeedforward {
                     .await
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn log_sn_priors(o: &LearnerOptions, w: f64) -> Vec<proto::Prior> {
+        let mut c = SessionConfig::default();
+        o.apply(&mut c, w);
+        c.priors
+            .into_iter()
+            .filter(|p| p.parameter == "log_sn")
+            .collect()
+    }
+
+    #[test]
+    fn the_default_noise_prior_follows_the_dip_width_and_an_explicit_one_wins() {
+        let d = LearnerOptions::default();
+        let (wide, narrow) = (log_sn_priors(&d, 0.04), log_sn_priors(&d, 0.02));
+        assert_eq!((wide.len(), narrow.len()), (1, 1));
+        let mean = |p: &proto::Prior| match &p.kind {
+            Some(proto::prior::Kind::Gaussian(g)) => g.mean,
+            k => panic!("{k:?}"),
+        };
+        // Twice the width, twice sigma_n.
+        assert!((mean(&wide[0]) - mean(&narrow[0]) - 2f64.ln()).abs() < 1e-12);
+        let explicit = LearnerOptions {
+            noise_prior: Some((3e-4, 0.5)),
+            ..Default::default()
+        };
+        let p = log_sn_priors(&explicit, 0.04);
+        assert_eq!(p.len(), 1);
+        assert!((mean(&p[0]) - 3e-4f64.ln()).abs() < 1e-12);
+        let off = LearnerOptions {
+            noise_prior_dip_widths: None,
+            ..Default::default()
+        };
+        assert!(log_sn_priors(&off, 0.02).is_empty());
+    }
+
+    #[test]
+    fn a_config_without_the_field_keeps_the_default_and_null_turns_it_off() {
+        let o: LearnerOptions = serde_json::from_str(r#"{"kernel": "ard"}"#).unwrap();
+        assert_eq!(
+            o.noise_prior_dip_widths,
+            LearnerOptions::default().noise_prior_dip_widths
+        );
+        let o: LearnerOptions =
+            serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
+        assert_eq!(o.noise_prior_dip_widths, None);
     }
 }

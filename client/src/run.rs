@@ -67,6 +67,7 @@ pub async fn run_job(
         let mut ff = job.source.build(
             learner.map(|c| (c, handle)),
             &job.learner,
+            &job.plant,
             job.scan.seed,
             label,
         )?;

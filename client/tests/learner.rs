@@ -142,3 +142,58 @@ async fn default_scan_fitc_beats_previous_line_on_full_r1() {
     assert!(f < p, "FITC {f} vs previous {p}");
     server.shutdown().await;
 }
+
+/// The noise prior the client sends by default (sigma_n near w / 20) keeps FITC on the dip at the
+/// shortest R1 scan time; without it sigma_n collapses and the scan aborts (docs/experiments.md,
+/// "Why FITC and SSGPR lose the dip at 5 min"). Full-size R1, V+, 5 min: ~2 s of fits in release.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn noise_prior_keeps_fitc_on_the_dip_at_5_min_on_r1() {
+    let server = start_local_learner().await.unwrap();
+    let client = connect(&format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap();
+    let s = Arc::new(
+        Surface::build(&SurfaceConfig::default(), &PlantConfig::default())
+            .expect("R1 needs shared/data/ptcda.xyz"),
+    );
+    let sn_of = |r: &sqdm_client::report::Report| -> Vec<f64> {
+        r.lines
+            .iter()
+            .filter_map(|l| l.learner.as_ref())
+            .filter_map(|l| l.hyperparameters.iter().find(|(n, _)| n == "sn"))
+            .map(|&(_, v)| v)
+            .collect()
+    };
+    let mut with = job(Source::Fitc, 300.0);
+    with.scan.seed = 1;
+    let mut without = with.clone();
+    without.learner.noise_prior_dip_widths = None;
+    let (fitc, _) = run_job(s.clone(), with, Some(client.clone()), |_, _| {})
+        .await
+        .unwrap();
+    let (bare, _) = run_job(s.clone(), without, Some(client), |_, _| {})
+        .await
+        .unwrap();
+    let w = PlantConfig::default().dip_width_v;
+    let (sn, sn_bare) = (sn_of(&fitc), sn_of(&bare));
+    eprintln!(
+        "R1 V+ 5 min: FITC {:?} mV^2 (sn {:.2e}..{:.2e} V), without the prior aborted at {:?} \
+         (last sn {:.2e} V)",
+        fitc.mse_mv2,
+        sn.iter().cloned().fold(f64::INFINITY, f64::min),
+        sn.iter().cloned().fold(0.0, f64::max),
+        bare.aborted.as_ref().map(|a| a.line),
+        sn_bare.last().copied().unwrap_or(f64::NAN),
+    );
+    assert!(fitc.completed, "{:?}", fitc.aborted);
+    // The prior is applied: every fitted sigma_n stays within a factor 2 of w / 20.
+    assert!(!sn.is_empty());
+    assert!(sn.iter().all(|&v| v > 0.025 * w && v < 0.1 * w), "{sn:?}");
+    // Without it, sigma_n collapses far below the ESC's error and the ESC loses the dip.
+    assert!(
+        !bare.completed,
+        "FITC without the noise prior completed at 5 min"
+    );
+    assert!(sn_bare.iter().any(|&v| v < 0.005 * w), "{sn_bare:?}");
+    server.shutdown().await;
+}

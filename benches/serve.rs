@@ -9,11 +9,13 @@
 //! - `session`: the same line through `Session::validate_line` + `accept_line` (the state machine,
 //!   no transport);
 //! - `grpc`: the same line sent on a Scan stream over loopback, until its provisional prediction
-//!   is received (client-side round trip: an upper bound on "line received -> prediction sent").
+//!   is received (client-side round trip: an upper bound on "line received -> prediction sent");
+//! - `server`: the server's own received -> sent time of each line on that stream (the growth of
+//!   its latency histogram's sum, read after every line), without the client and the transport.
 //!
 //! Sessions run with `optimize = false` so no background fit competes for the CPU: the overhead
-//! measured is the service's, not the fit's. Each line is measured in all three ways before the
-//! next, so all three see the same machine load.
+//! measured is the service's, not the fit's. Each line is measured every way before the next, so
+//! all see the same machine load.
 //!
 //! Run: `cargo bench --bench serve` (env `SQDM_BENCH_LINES`, default 120 measured lines).
 
@@ -84,6 +86,23 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// `(sum seconds, count)` of the server's provisional-latency histogram.
+fn server_latency(srv: &server::RunningServer) -> (f64, f64) {
+    let text = srv.service().metrics().render();
+    let get = |name: &str| {
+        text.lines()
+            .find_map(|l| {
+                l.strip_prefix(name)
+                    .and_then(|v| v.trim().parse::<f64>().ok())
+            })
+            .unwrap_or(f64::NAN)
+    };
+    (
+        get("sqdm_provisional_latency_seconds_sum "),
+        get("sqdm_provisional_latency_seconds_count "),
+    )
+}
+
 fn main() {
     // `cargo bench` passes `--bench`; `cargo test --benches` passes nothing else: run either way.
     let measured: u32 = std::env::var("SQDM_BENCH_LINES")
@@ -137,6 +156,8 @@ fn main() {
     let mut t_fresh = Vec::new();
     let mut reused_lines = 0;
     let mut prev: Option<Box<dyn model::Posterior>> = None;
+    let mut server_sum = 0.0;
+    let mut t_server = Vec::new();
     let mut max_diff: f64 = 0.0;
     for k in 0..WARMUP + measured {
         let l = line(k);
@@ -186,6 +207,18 @@ fn main() {
                 }
             }
         });
+        // The server's own received -> sent time of this line: the growth of its histogram's
+        // sum (recorded just after the send, so wait for the count to catch up).
+        let before_sum = server_sum;
+        let t_wait = Instant::now();
+        let d_server = loop {
+            let (sum, count) = server_latency(&srv);
+            if count >= f64::from(k + 1) || t_wait.elapsed() > Duration::from_secs(1) {
+                server_sum = sum;
+                break sum - before_sum;
+            }
+            std::thread::yield_now();
+        };
         for (a, b) in p_grpc.mean.iter().zip(&p_gp.mean) {
             max_diff = max_diff.max((a - b).abs());
         }
@@ -198,6 +231,7 @@ fn main() {
             t_gp.push(ms(d_gp));
             t_session.push(ms(d_session));
             t_grpc.push(ms(d_grpc));
+            t_server.push(1e3 * d_server);
         }
     }
     let n = t_gp.len();
@@ -226,24 +260,10 @@ fn main() {
         100.0 * (g50 / gp50 - 1.0)
     );
     println!("max |prediction difference| between the four paths: {max_diff:.2e} V");
-    // The server's own histogram: line received (decoded) -> provisional queued for sending,
-    // without the client's transport. Its mean over every line (warm-up included) beside the
-    // GP's mean over the measured lines.
-    let text = srv.service().metrics().render();
-    let get = |name: &str| {
-        text.lines()
-            .find_map(|l| {
-                l.strip_prefix(name)
-                    .and_then(|v| v.trim().parse::<f64>().ok())
-            })
-            .unwrap_or(f64::NAN)
-    };
-    let server_mean = 1e3 * get("sqdm_provisional_latency_seconds_sum ")
-        / get("sqdm_provisional_latency_seconds_count ");
-    let gp_mean = t_gp.iter().sum::<f64>() / t_gp.len() as f64;
+    let (v50, v99) = (quantile(&mut t_server, 0.5), quantile(&mut t_server, 0.99));
     println!(
-        "server-side received->sent mean {server_mean:.3} ms (all {} lines) vs gp mean {gp_mean:.3} ms",
-        WARMUP + measured
+        "server received->sent  {v50:8.3}  {v99:8.3}   overhead p50 {:+.1} %   (the server's own histogram, per line)",
+        100.0 * (v50 / gp50 - 1.0)
     );
     rt.block_on(srv.shutdown());
 }

@@ -293,13 +293,19 @@ impl ScanDriver {
             }));
             return self.tx.send(msg).await.is_ok();
         }
-        let svc = self.svc.clone();
-        let s = slot.clone();
-        let outcome =
-            tokio::task::spawn_blocking(move || svc.receive_line(&s, &line, arrived)).await;
-        let outcome = match outcome {
-            Ok(o) => o,
-            Err(e) => Err(ServiceError::Internal(format!("worker failed: {e}"))),
+        // A line the session will most likely condition on by reusing its factorisation (under
+        // a millisecond at R2 size) runs here: the hop to a blocking thread and back would cost
+        // a third as much again. Anything that may need a full conditioning (O(n m^2), ~10 ms at
+        // R2) goes to the blocking pool, off the runtime's threads.
+        let outcome = if self.svc.expects_cheap_line(slot) {
+            self.svc.receive_line(slot, &line, arrived)
+        } else {
+            let svc = self.svc.clone();
+            let s = slot.clone();
+            match tokio::task::spawn_blocking(move || svc.receive_line(&s, &line, arrived)).await {
+                Ok(o) => o,
+                Err(e) => Err(ServiceError::Internal(format!("worker failed: {e}"))),
+            }
         };
         let msg = match outcome {
             Ok(LineOutcome::Predicted(p)) => {

@@ -359,6 +359,13 @@ impl Service {
         })
     }
 
+    /// Whether the session's next line will most likely be cheap to take: its last one reused
+    /// the previous factorisation (a full window sliding at unchanged hyperparameters). A guess:
+    /// a lost pixel or a refit in between makes the next one a full conditioning after all.
+    pub fn expects_cheap_line(&self, slot: &Slot) -> bool {
+        slot.lock().session.last_conditioning_reused() == Some(true)
+    }
+
     /// Lines held and model version of a session (for the last line's acknowledgement).
     pub fn progress(&self, slot: &Slot) -> (u32, u64) {
         let st = slot.lock();

@@ -21,6 +21,24 @@ fn small_r1() -> Surface {
     Surface::build(&cfg, &PlantConfig::default()).expect("R1 needs shared/data/ptcda.xyz")
 }
 
+/// The full-size R1 surface (63 x 63).
+fn full_r1() -> Surface {
+    Surface::build(&SurfaceConfig::default(), &PlantConfig::default())
+        .expect("R1 needs shared/data/ptcda.xyz")
+}
+
+/// A learner in this process and a client of it.
+async fn learner() -> (
+    sqdm_learner::server::RunningServer,
+    sqdm_learner::proto::learner_client::LearnerClient<tonic::transport::Channel>,
+) {
+    let server = start_local_learner().await.unwrap();
+    let client = connect(&format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap();
+    (server, client)
+}
+
 fn job(source: Source, t: f64) -> Job {
     Job {
         dip: Dip::Plus,
@@ -38,10 +56,7 @@ fn job(source: Source, t: f64) -> Job {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fitc_feedforward_beats_previous_line_on_r1() {
-    let server = start_local_learner().await.unwrap();
-    let client = connect(&format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let (server, client) = learner().await;
     let s = Arc::new(small_r1());
     // 2 min for 24 lines: 2.5 s a line, 1.25 s backward scan for the learner.
     let t = 120.0;
@@ -90,10 +105,7 @@ async fn fitc_feedforward_beats_previous_line_on_r1() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn load_test_counts_lines_and_latencies() {
-    let server = start_local_learner().await.unwrap();
-    let client = connect(&format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let (server, client) = learner().await;
     let cfg = sqdm_client::load::LoadConfig {
         microscopes: 2,
         duration_s: 2.0,
@@ -115,14 +127,8 @@ async fn load_test_counts_lines_and_latencies() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "full-size R1 scan: release-mode speed needed (~35 s)"]
 async fn default_scan_fitc_beats_previous_line_on_full_r1() {
-    let server = start_local_learner().await.unwrap();
-    let client = connect(&format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
-    let s = Arc::new(
-        Surface::build(&SurfaceConfig::default(), &PlantConfig::default())
-            .expect("R1 needs shared/data/ptcda.xyz"),
-    );
+    let (server, client) = learner().await;
+    let s = Arc::new(full_r1());
     assert_eq!((s.grid.width, s.grid.height), (63, 63));
     let t = ScanConfig::default().scan_time_s;
     let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
@@ -148,14 +154,8 @@ async fn default_scan_fitc_beats_previous_line_on_full_r1() {
 /// "Why FITC and SSGPR lose the dip at 5 min"). Full-size R1, V+, 5 min: ~2 s of fits in release.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn noise_prior_keeps_fitc_on_the_dip_at_5_min_on_r1() {
-    let server = start_local_learner().await.unwrap();
-    let client = connect(&format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
-    let s = Arc::new(
-        Surface::build(&SurfaceConfig::default(), &PlantConfig::default())
-            .expect("R1 needs shared/data/ptcda.xyz"),
-    );
+    let (server, client) = learner().await;
+    let s = Arc::new(full_r1());
     let sn_of = |r: &sqdm_client::report::Report| -> Vec<f64> {
         r.lines
             .iter()

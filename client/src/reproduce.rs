@@ -139,7 +139,7 @@ impl Default for ReproduceConfig {
 
 impl ReproduceConfig {
     /// The full reproduction: R1 at 5-40 min, both dips, every method; the whole R2 image, both
-    /// dips, at 15-300 min without a learner and at 60, 120 and 180 min with every GP method.
+    /// dips, at 15-300 min without a learner and at 30-300 min with every GP method.
     pub fn full() -> Self {
         let r2_times: Vec<f64> = [15.0, 30.0, 45.0, 60.0, 90.0, 120.0, 180.0, 300.0]
             .iter()
@@ -181,7 +181,7 @@ impl ReproduceConfig {
                     surface: SurfaceKind::R2,
                     dips: vec![Dip::Plus, Dip::Minus],
                     methods: PAPER_METHODS[3..].to_vec(),
-                    times_s: vec![3600.0, 7200.0, 10800.0],
+                    times_s: vec![1800.0, 2700.0, 3600.0, 7200.0, 10800.0, 18000.0],
                     comptime: true,
                     band: None,
                     // The paper measured R2 at 180 min.

@@ -6,6 +6,9 @@
 //! evaluates), and one full per-line update (new line in, warm-started fit with the default
 //! budget, next line predicted: mean and variance).
 //!
+//! The summary also times one evolving-GP admission into a full set (the O(N^2) factor update
+//! against refactoring).
+//!
 //! Everything runs single-threaded (faer's global parallelism set to `Par::Seq`, as gp::exact
 //! uses). After criterion a summary prints medians measured side by side. `GP_KRON_SOD_BENCH=summary`
 //! runs only the summary. The data are the closed-form surface of `benches/gp_fitc.rs`, so the
@@ -295,6 +298,40 @@ fn summary() {
             );
             println!("MEDIAN {name}_{mname}_line_update_cpu_ms={c:.3}");
         }
+        // One evolving-GP admission into a full set (N points: the oldest leaves): the O(N^2)
+        // factor update the set uses, against refactoring the new set, which it did before.
+        let post =
+            exact::ExactPosterior::new(ev.data.x.as_ref(), &ev.data.y, &ev.hyp, &Priors::default())
+                .unwrap();
+        let next = lines(width, 6, 1, &[]);
+        let xnew = [next.x[(0, 0)], next.x[(0, 1)]];
+        let mut ys = ev.data.y[1..].to_vec();
+        ys.push(next.y[0]);
+        let xs = Mat::from_fn(n, 2, |i, j| {
+            if i + 1 == n {
+                xnew[j]
+            } else {
+                ev.data.x[(i + 1, j)]
+            }
+        });
+        let u = show(
+            "evolving admission: factor update",
+            both(25, 20, || {
+                black_box(post.updated(&xnew, &ys, true, &Priors::default()).unwrap());
+            }),
+        );
+        let r = show(
+            "evolving admission: refactor",
+            both(25, 20, || {
+                black_box(
+                    exact::ExactPosterior::new(xs.as_ref(), &ys, &ev.hyp, &Priors::default())
+                        .unwrap(),
+                );
+            }),
+        );
+        println!("  cpu ratio refactor / update = {:.1}", r / u);
+        println!("MEDIAN {name}_evolving_admission_update_cpu_ms={u:.4}");
+        println!("MEDIAN {name}_evolving_admission_refactor_cpu_ms={r:.4}");
     }
 }
 

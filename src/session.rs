@@ -1273,7 +1273,7 @@ impl Session {
     /// the restart when the hyperparameters did not change during the scan (`optimize` false);
     /// after refits it can differ, since the original set judged early lines under earlier
     /// hyperparameters, which the store does not keep. Cost: one offer per stored valid pixel,
-    /// O(n_I^3) per admission.
+    /// O(n_I^2) per admission.
     pub fn restore(
         spec: SessionSpec,
         lines: Vec<ScanLine>,

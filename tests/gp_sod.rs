@@ -159,7 +159,12 @@ fn evolving_gp_admits_on_error_or_std_and_evicts_the_oldest() {
     let (x, y) = rows(&data, &idx);
     let exact = ExactPosterior::new(x.as_ref(), &y, &h, &Priors::default()).unwrap();
     assert_eq!(post.nlml(), exact.nlml());
-    assert_eq!(set.posterior().unwrap().nlml(), exact.nlml());
+    // The set updates its factor in O(n^2) per admission: equal to rounding.
+    let set_nlml = set.posterior().unwrap().nlml();
+    assert!(
+        (set_nlml - exact.nlml()).abs() < 1e-12 * exact.nlml().abs(),
+        "{set_nlml}"
+    );
     let xs = test_points();
     assert_eq!(
         post.predict(xs.as_ref()).unwrap(),
@@ -398,4 +403,84 @@ fn fits_lower_the_nlml_and_match_condition_at_the_result() {
             );
         }
     }
+}
+
+/// The evolving set's O(n^2) factor update (append a point, drop the oldest) is the exact GP on
+/// the new set: NLML, mean and variance to 1e-9 after each of 300 updates at capacity 40 (no
+/// drift), and it declines (so the caller refactors) a duplicate input at a tiny noise level.
+#[test]
+fn factor_update_equals_refactoring_over_many_slides() {
+    let data = scan(20, 17, 9);
+    let h = hyp(vec![0.9f64.ln(), 1.3f64.ln()], 0.8, 0.03, 0.1);
+    let priors = Priors(vec![(
+        ParamRef::LogSn,
+        Prior::Gaussian {
+            mean: -3.0,
+            std: 0.5,
+        },
+    )]);
+    let cap = 40;
+    let row = |i: usize| vec![data.x[(i, 0)], data.x[(i, 1)]];
+    let mut first = 0;
+    let mut post = ExactPosterior::new(
+        Mat::from_fn(10, 2, |i, j| data.x[(i, j)]).as_ref(),
+        &data.y[..10],
+        &h,
+        &priors,
+    )
+    .unwrap();
+    let probe = Mat::from_fn(5, 2, |i, j| if j == 0 { 0.7 * i as f64 } else { 4.1 });
+    for next in 10..310 {
+        let drop = next - first + 1 > cap;
+        if drop {
+            first += 1;
+        }
+        let ys = &data.y[first..=next];
+        post = post
+            .updated(&row(next), ys, drop, &priors)
+            .unwrap_or_else(|| panic!("update {next} declined"));
+        let fresh = ExactPosterior::new(
+            Mat::from_fn(next + 1 - first, 2, |i, j| data.x[(first + i, j)]).as_ref(),
+            ys,
+            &h,
+            &priors,
+        )
+        .unwrap();
+        assert_eq!(post.points_used(), fresh.points_used());
+        assert!(
+            (post.nlml() - fresh.nlml()).abs() < 1e-9 * fresh.nlml().abs().max(1.0),
+            "update {next}: nlml {} vs {}",
+            post.nlml(),
+            fresh.nlml()
+        );
+        let (a, b) = (
+            post.predict(probe.as_ref()).unwrap(),
+            fresh.predict(probe.as_ref()).unwrap(),
+        );
+        for k in 0..5 {
+            assert!(
+                (a.mean[k] - b.mean[k]).abs() < 1e-9,
+                "update {next}: mean {k}"
+            );
+            assert!((a.var[k] - b.var[k]).abs() < 1e-9, "update {next}: var {k}");
+        }
+    }
+    assert_eq!(post.points_used(), cap);
+    // A duplicate of a training input at sn = 1e-7: the new pivot is rounding.
+    let tiny = hyp(vec![0.9f64.ln(), 1.3f64.ln()], 0.8, 1e-7, 0.1);
+    let p = ExactPosterior::new(
+        Mat::from_fn(10, 2, |i, j| data.x[(i, j)]).as_ref(),
+        &data.y[..10],
+        &tiny,
+        &Priors::default(),
+    )
+    .unwrap();
+    let mut ys = data.y[..10].to_vec();
+    ys.push(data.y[3]);
+    assert!(p.updated(&row(3), &ys, false, &Priors::default()).is_none());
+    // Wrong target count.
+    assert!(
+        p.updated(&row(11), &data.y[..10], false, &Priors::default())
+            .is_none()
+    );
 }

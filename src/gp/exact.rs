@@ -56,6 +56,8 @@ struct Factor {
     k: Mat<f64>,
     /// Lower Cholesky factor of `K + sn^2 I (+ jitter)`.
     l: Mat<f64>,
+    /// The jitter on the diagonal of `l`'s matrix (usually 0).
+    jitter: f64,
     al: Vec<f64>,
     nlml: f64,
 }
@@ -69,7 +71,7 @@ fn factor(x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Result<Factor
         ky[(i, i)] += sn2;
     }
     let mut l = Mat::zeros(n, n);
-    cholesky_with_jitter(
+    let jitter = cholesky_with_jitter(
         ky.as_ref(),
         l.as_mut(),
         0.0,
@@ -91,9 +93,24 @@ fn factor(x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Result<Factor
         sn2,
         k,
         l,
+        jitter,
         al: col_ref(al.as_ref(), 0).to_vec(),
         nlml,
     })
+}
+
+/// `alpha = (L L^T)^-1 r` and the NLML (no priors) from a Cholesky factor.
+fn solve_factor(l: MatRef<'_, f64>, r: &[f64]) -> Result<(Vec<f64>, f64)> {
+    let n = r.len();
+    let mut al = Mat::from_fn(n, 1, |i, _| r[i]);
+    solve_lower_triangular_in_place(l, al.as_mut(), Par::Seq);
+    let fit: f64 = col_ref(al.as_ref(), 0).iter().map(|v| v * v).sum();
+    solve_upper_triangular_in_place(l.transpose(), al.as_mut(), Par::Seq);
+    let nlml = 0.5 * fit + half_logdet(l) + 0.5 * n as f64 * LN_2PI;
+    if !nlml.is_finite() {
+        return Err(GpError::NonFinite("exact NLML"));
+    }
+    Ok((col_ref(al.as_ref(), 0).to_vec(), nlml))
 }
 
 /// NLML of the exact GP (no priors) and, if `grad` is given, its gradient in the layout
@@ -161,6 +178,7 @@ pub struct ExactPosterior {
     x: Mat<f64>,
     kern: SeKernel,
     l: Mat<f64>,
+    jitter: f64,
     al: Vec<f64>,
     hyp: Hyperparameters,
     sn2: f64,
@@ -189,6 +207,7 @@ impl ExactPosterior {
             x: x.to_owned(),
             kern: f.kern,
             l: f.l,
+            jitter: f.jitter,
             al: f.al,
             hyp: Hyperparameters {
                 points: None,
@@ -197,6 +216,90 @@ impl ExactPosterior {
             sn2: f.sn2,
             nlml,
         })
+    }
+
+    /// The GP with the point `(x, y)` appended and, if `drop_first`, the first training point
+    /// removed, in O(n^2) instead of refactoring in O(n^3): the Cholesky factor grows by one row
+    /// (`l = L^-1 k`, `d = sqrt(k** + sn^2 + jitter - |l|^2)`), and dropping the first point
+    /// leaves `L22 L22^T + l21 l21^T` to factor, a rank-one update of `L22`. `y` holds the
+    /// targets of the new training set, in its order. `None` if the new pivot is not safely
+    /// positive (near-duplicate input at a tiny noise): the caller refactors, with jitter.
+    pub fn updated(&self, x: &[f64], y: &[f64], drop_first: bool, priors: &Priors) -> Option<Self> {
+        let (n, d) = (self.x.nrows(), self.x.ncols());
+        if x.len() != d || y.len() != n + 1 - usize::from(drop_first) || (drop_first && n < 2) {
+            return None;
+        }
+        let xs = Mat::from_fn(1, d, |_, j| x[j]);
+        let mut l = self.kern.cross(self.x.as_ref(), xs.as_ref());
+        solve_lower_triangular_in_place(self.l.as_ref(), l.as_mut(), Par::Seq);
+        let q: f64 = col_ref(l.as_ref(), 0).iter().map(|v| v * v).sum();
+        let d2 = self.kern.sf2 + self.sn2 + self.jitter - q;
+        // Below this the new pivot is mostly rounding: refactor instead.
+        if !(d2 > 1e-10 * (self.kern.sf2 + self.sn2)) {
+            return None;
+        }
+        let start = usize::from(drop_first);
+        let m = n + 1 - start;
+        let mut lf = Mat::<f64>::zeros(m, m);
+        for j in start..n {
+            for i in j..n {
+                lf[(i - start, j - start)] = self.l[(i, j)];
+            }
+        }
+        for j in start..n {
+            lf[(m - 1, j - start)] = l[(j, 0)];
+        }
+        lf[(m - 1, m - 1)] = d2.sqrt();
+        if drop_first {
+            // The dropped point's column below its pivot: [L[1.., 0]; l[0]].
+            let mut v: Vec<f64> = (1..n).map(|i| self.l[(i, 0)]).collect();
+            v.push(l[(0, 0)]);
+            rank_one_update(&mut lf, &mut v);
+        }
+        let xn = Mat::from_fn(m, d, |i, j| {
+            if i + 1 == m {
+                x[j]
+            } else {
+                self.x[(i + start, j)]
+            }
+        });
+        let r: Vec<f64> = y.iter().map(|v| v - self.hyp.mean).collect();
+        let (al, mut nlml) = solve_factor(lf.as_ref(), &r).ok()?;
+        let hyp = &self.hyp;
+        let theta = [hyp.log_ell.as_slice(), &[hyp.log_sf, hyp.log_sn, hyp.mean]].concat();
+        let layout = ParamLayout {
+            n_ell: hyp.log_ell.len(),
+            d,
+            m: 0,
+        };
+        let mut scratch = vec![0.0; theta.len()];
+        priors.apply(&layout, &theta, &mut nlml, &mut scratch);
+        Some(Self {
+            x: xn,
+            kern: self.kern.clone(),
+            l: lf,
+            jitter: self.jitter,
+            al,
+            hyp: self.hyp.clone(),
+            sn2: self.sn2,
+            nlml,
+        })
+    }
+}
+
+/// `L <- chol(L L^T + v v^T)` in place for lower `L` (Golub & Van Loan's rank-one update), O(n^2).
+fn rank_one_update(l: &mut Mat<f64>, v: &mut [f64]) {
+    let n = l.nrows();
+    for k in 0..n {
+        let lkk = l[(k, k)];
+        let r = lkk.hypot(v[k]);
+        let (c, s) = (r / lkk, v[k] / lkk);
+        l[(k, k)] = r;
+        for i in k + 1..n {
+            let lik = (l[(i, k)] + s * v[i]) / c;
+            v[i] = c * v[i] - s * lik;
+            l[(i, k)] = lik;
+        }
     }
 }
 

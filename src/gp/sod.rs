@@ -12,7 +12,9 @@
 //!   used, not the measurement std: the latter never drops below `sn`, so a threshold below `sn`
 //!   would admit every point. Points are judged one at a time, each under the GP that includes
 //!   the points admitted before it (so a line's neighbours are not all admitted); each admission
-//!   refactors the exact GP, O(n_I^3), i.e. O(a n_I^3) for a line with a admissions.
+//!   updates the exact GP's Cholesky factor instead of refactoring it (one row appended, and
+//!   evicting the oldest is a rank-one update: [`ExactPosterior::updated`]), O(n_I^2), i.e.
+//!   O(a n_I^2) for a line with a admissions.
 //!   [`EvolvingActiveSet`] is the stateful form a session keeps for the whole scan (fed line by
 //!   line; [`fit_active_set`] fits on it as it is); [`condition`] and [`fit`] with
 //!   `Method::SodEvolving` run the same policy from scratch over the data they are given.
@@ -211,7 +213,15 @@ impl EvolvingActiveSet {
         } else {
             None
         };
-        if let Err(e) = self.recondition() {
+        // One point in, at most the oldest out: an O(n^2) update of the factor, not a refactor.
+        let ys: Vec<f64> = self.points.iter().map(|p| p.2).collect();
+        let updated = self
+            .post
+            .as_ref()
+            .and_then(|p| p.updated(x, &ys, evicted.is_some(), &self.priors));
+        if let Some(post) = updated {
+            self.post = Some(post);
+        } else if let Err(e) = self.recondition() {
             // Keep the set consistent with its posterior: undo the admission.
             self.points.pop_back();
             if let Some(p) = evicted {

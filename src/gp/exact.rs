@@ -234,8 +234,8 @@ impl ExactPosterior {
         solve_lower_triangular_in_place(self.l.as_ref(), l.as_mut(), Par::Seq);
         let q: f64 = col_ref(l.as_ref(), 0).iter().map(|v| v * v).sum();
         let d2 = self.kern.sf2 + self.sn2 + self.jitter - q;
-        // Below this the new pivot is mostly rounding: refactor instead.
-        if !(d2 > 1e-10 * (self.kern.sf2 + self.sn2)) {
+        // Below this (or NaN) the new pivot is mostly rounding: refactor instead.
+        if d2.is_nan() || d2 <= 1e-10 * (self.kern.sf2 + self.sn2) {
             return None;
         }
         let start = usize::from(drop_first);

@@ -194,15 +194,7 @@ impl ExactPosterior {
         priors: &Priors,
     ) -> Result<Self> {
         let f = factor(x, y, hyp)?;
-        let mut nlml = f.nlml;
-        let theta = [hyp.log_ell.as_slice(), &[hyp.log_sf, hyp.log_sn, hyp.mean]].concat();
-        let layout = ParamLayout {
-            n_ell: hyp.log_ell.len(),
-            d: x.ncols(),
-            m: 0,
-        };
-        let mut scratch = vec![0.0; theta.len()];
-        priors.apply(&layout, &theta, &mut nlml, &mut scratch);
+        let nlml = f.nlml + prior_nlml(hyp, x.ncols(), priors);
         Ok(Self {
             x: x.to_owned(),
             kern: f.kern,
@@ -264,16 +256,8 @@ impl ExactPosterior {
             }
         });
         let r: Vec<f64> = y.iter().map(|v| v - self.hyp.mean).collect();
-        let (al, mut nlml) = solve_factor(lf.as_ref(), &r).ok()?;
-        let hyp = &self.hyp;
-        let theta = [hyp.log_ell.as_slice(), &[hyp.log_sf, hyp.log_sn, hyp.mean]].concat();
-        let layout = ParamLayout {
-            n_ell: hyp.log_ell.len(),
-            d,
-            m: 0,
-        };
-        let mut scratch = vec![0.0; theta.len()];
-        priors.apply(&layout, &theta, &mut nlml, &mut scratch);
+        let (al, nlml) = solve_factor(lf.as_ref(), &r).ok()?;
+        let nlml = nlml + prior_nlml(&self.hyp, d, priors);
         Some(Self {
             x: xn,
             kern: self.kern.clone(),
@@ -285,6 +269,19 @@ impl ExactPosterior {
             nlml,
         })
     }
+}
+
+/// `-log p(hyp)` of `priors` (kernel parameters only: the exact GP has no points).
+fn prior_nlml(hyp: &Hyperparameters, d: usize, priors: &Priors) -> f64 {
+    let theta = [hyp.log_ell.as_slice(), &[hyp.log_sf, hyp.log_sn, hyp.mean]].concat();
+    let layout = ParamLayout {
+        n_ell: hyp.log_ell.len(),
+        d,
+        m: 0,
+    };
+    let (mut f, mut scratch) = (0.0, vec![0.0; theta.len()]);
+    priors.apply(&layout, &theta, &mut f, &mut scratch);
+    f
 }
 
 /// `L <- chol(L L^T + v v^T)` in place for lower `L` (Golub & Van Loan's rank-one update), O(n^2).

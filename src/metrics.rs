@@ -99,9 +99,14 @@ impl Metrics {
 
     /// Counts one error of `kind`.
     pub fn error(&self, kind: &'static str) {
+        self.count(names::ERRORS, "kind", kind);
+    }
+
+    /// Adds one to counter `name{label="value"}`, registering it on first use.
+    fn count(&self, name: &'static str, label: &'static str, value: &'static str) {
         self.recorder
             .register_counter(
-                &Key::from_parts(names::ERRORS, vec![Label::new("kind", kind)]),
+                &Key::from_parts(name, vec![Label::new(label, value)]),
                 &META,
             )
             .increment(1);
@@ -110,23 +115,13 @@ impl Metrics {
     /// Counts one finished fit.
     pub fn fit(&self, outcome: &'static str, took: Duration) {
         self.fit_duration.record(took.as_secs_f64());
-        self.recorder
-            .register_counter(
-                &Key::from_parts(names::FITS, vec![Label::new("outcome", outcome)]),
-                &META,
-            )
-            .increment(1);
+        self.count(names::FITS, "outcome", outcome);
     }
 
     /// Counts one provisional conditioning.
     pub fn conditioning(&self, reused: bool) {
         let path = if reused { "reused" } else { "fresh" };
-        self.recorder
-            .register_counter(
-                &Key::from_parts(names::CONDITIONINGS, vec![Label::new("path", path)]),
-                &META,
-            )
-            .increment(1);
+        self.count(names::CONDITIONINGS, "path", path);
     }
 
     /// The Prometheus text exposition.

@@ -9,12 +9,13 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+mod common;
+
 use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, ServeConfig};
 use tokio::io::AsyncBufReadExt;
 use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
 const PPL: u32 = 24;
@@ -41,14 +42,7 @@ fn line(k: u32) -> proto::ScanLine {
 
 fn config() -> proto::SessionConfig {
     proto::SessionConfig {
-        grid: Some(proto::GridGeometry {
-            pixels_per_line: PPL,
-            lines: LINES,
-            pitch_x: 1.0,
-            pitch_y: 1.0,
-            origin_x: 0.0,
-            origin_y: 0.0,
-        }),
+        grid: common::grid(PPL, LINES),
         dip: proto::Dip::VMinus as i32,
         method: proto::Method::Fitc as i32,
         initial: Some(proto::Hyperparameters {
@@ -147,28 +141,9 @@ struct Scan {
 }
 
 async fn open(c: &mut LearnerClient<Channel>, id: &str, token: &str) -> Scan {
-    let (tx, rx) = mpsc::channel(16);
-    tx.send(proto::ScanRequest {
-        kind: Some(scan_request::Kind::Open(proto::OpenScan {
-            session_id: id.into(),
-            token: token.into(),
-        })),
-    })
-    .await
-    .unwrap();
-    let mut rx = c
-        .scan(ReceiverStream::new(rx))
+    let (tx, rx, opened) = common::open_scan(c, id, token, WAIT)
         .await
-        .expect("scan opens")
-        .into_inner();
-    let first = tokio::time::timeout(WAIT, rx.message())
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
-    let Some(scan_response::Kind::Opened(opened)) = first.kind else {
-        panic!("expected opened, got {first:?}");
-    };
+        .expect("scan opens");
     Scan { tx, rx, opened }
 }
 

@@ -4,6 +4,8 @@
 use std::net::SocketAddr;
 use std::time::Duration;
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sqdm_learner::auth::{RateLimit, Secret, SecurityConfig};
@@ -24,14 +26,7 @@ const WAIT: Duration = Duration::from_secs(20);
 
 fn config() -> proto::SessionConfig {
     proto::SessionConfig {
-        grid: Some(proto::GridGeometry {
-            pixels_per_line: PPL,
-            lines: LINES,
-            pitch_x: 1.0,
-            pitch_y: 1.0,
-            origin_x: 0.0,
-            origin_y: 0.0,
-        }),
+        grid: common::grid(PPL, LINES),
         method: proto::Method::Fitc as i32,
         initial: Some(proto::Hyperparameters {
             length_scales: vec![3.0],
@@ -100,31 +95,6 @@ async fn create(
     Ok((r.session_id, r.token))
 }
 
-/// Opens a Scan stream; returns its sender and response stream (the first response unread).
-async fn scan(
-    c: &mut LearnerClient<Channel>,
-    id: &str,
-    token: &str,
-) -> (
-    mpsc::Sender<proto::ScanRequest>,
-    Result<tonic::Streaming<proto::ScanResponse>, tonic::Status>,
-) {
-    let (tx, rx) = mpsc::channel(16);
-    tx.send(proto::ScanRequest {
-        kind: Some(scan_request::Kind::Open(proto::OpenScan {
-            session_id: id.into(),
-            token: token.into(),
-        })),
-    })
-    .await
-    .unwrap();
-    let resp = c
-        .scan(ReceiverStream::new(rx))
-        .await
-        .map(|r| r.into_inner());
-    (tx, resp)
-}
-
 async fn next(
     rx: &mut tonic::Streaming<proto::ScanResponse>,
 ) -> Result<scan_response::Kind, tonic::Status> {
@@ -136,7 +106,7 @@ async fn next(
 
 /// The status a Scan stream ends with when `open` is refused.
 async fn scan_refusal(c: &mut LearnerClient<Channel>, id: &str, token: &str) -> Code {
-    let (_tx, resp) = scan(c, id, token).await;
+    let (_tx, resp) = common::start_scan(c, id, token).await;
     match resp {
         Err(s) => s.code(),
         Ok(mut rx) => next(&mut rx)
@@ -148,7 +118,7 @@ async fn scan_refusal(c: &mut LearnerClient<Channel>, id: &str, token: &str) -> 
 
 /// Sends lines 0..n, waiting for each acknowledgement.
 async fn feed(c: &mut LearnerClient<Channel>, id: &str, token: &str, n: u32) {
-    let (tx, resp) = scan(c, id, token).await;
+    let (tx, resp) = common::start_scan(c, id, token).await;
     let mut rx = resp.unwrap();
     assert!(matches!(
         next(&mut rx).await.unwrap(),
@@ -383,7 +353,7 @@ async fn limits_refuse_with_resource_exhausted_or_out_of_range() {
     assert!(e.message().contains("too large"), "{e:?}");
 
     // Session rate: burst 6. `a` has spent 1 (close of b spent b's). Scan open = 1, then lines.
-    let (tx, resp) = scan(&mut c, &a, &ta).await;
+    let (tx, resp) = common::start_scan(&mut c, &a, &ta).await;
     let mut rx = resp.unwrap();
     assert!(matches!(
         next(&mut rx).await.unwrap(),
@@ -756,14 +726,7 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
                 };
                 let (tx, rx) = mpsc::channel(16);
                 if rng.random_bool(0.9) {
-                    let _ = tx
-                        .send(proto::ScanRequest {
-                            kind: Some(scan_request::Kind::Open(proto::OpenScan {
-                                session_id: id,
-                                token,
-                            })),
-                        })
-                        .await;
+                    let _ = tx.send(common::open_request(id, token)).await;
                 }
                 let resp = tokio::time::timeout(WAIT, c.scan(ReceiverStream::new(rx)))
                     .await

@@ -2,6 +2,8 @@
 
 use std::time::Duration;
 
+mod common;
+
 use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, RunningServer, ServeConfig};
@@ -68,14 +70,7 @@ fn rms(a: &[f64], b: &[f64]) -> f64 {
 
 fn grid_config(ppl: u32, lines: u32) -> proto::SessionConfig {
     proto::SessionConfig {
-        grid: Some(proto::GridGeometry {
-            pixels_per_line: ppl,
-            lines,
-            pitch_x: 1.0,
-            pitch_y: 1.0,
-            origin_x: 0.0,
-            origin_y: 0.0,
-        }),
+        grid: common::grid(ppl, lines),
         dip: proto::Dip::VMinus as i32,
         max_evaluations: 20,
         label: "test scan".into(),
@@ -142,25 +137,8 @@ impl Scan {
         id: &str,
         token: &str,
     ) -> Result<(Self, proto::ScanOpened), tonic::Status> {
-        let (tx, rx) = mpsc::channel(16);
-        tx.send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Open(proto::OpenScan {
-                session_id: id.into(),
-                token: token.into(),
-            })),
-        })
-        .await
-        .unwrap();
-        let mut rx = client.scan(ReceiverStream::new(rx)).await?.into_inner();
-        match tokio::time::timeout(WAIT, rx.message())
-            .await
-            .expect("answer in time")?
-        {
-            Some(proto::ScanResponse {
-                kind: Some(scan_response::Kind::Opened(o)),
-            }) => Ok((Self { tx, rx }, o)),
-            other => panic!("expected `opened`, got {other:?}"),
-        }
+        let (tx, rx, opened) = common::open_scan(client, id, token, WAIT).await?;
+        Ok((Self { tx, rx }, opened))
     }
 
     async fn send(&self, line_index: u32, values: Vec<f64>) {
@@ -459,12 +437,7 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
 
     // A second `open` ends the stream; the session survives and a new stream resumes.
     scan.tx
-        .send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Open(proto::OpenScan {
-                session_id: id.clone(),
-                token: token.clone(),
-            })),
-        })
+        .send(common::open_request(id.clone(), token.clone()))
         .await
         .unwrap();
     loop {

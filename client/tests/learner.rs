@@ -39,6 +39,32 @@ async fn learner() -> (
     (server, client)
 }
 
+/// Scans `s` at total time `t` with previous-line and with FITC feedforward; both must complete
+/// and FITC's MSE must be the lower. FITC's report and outcome.
+async fn fitc_beats_previous_line(
+    s: &Arc<Surface>,
+    t: f64,
+    client: sqdm_learner::proto::learner_client::LearnerClient<tonic::transport::Channel>,
+) -> (sqdm_client::report::Report, sqdm_client::scan::ScanOutcome) {
+    let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
+        .await
+        .unwrap();
+    let (fitc, outcome) = run_job(s.clone(), job(Source::Fitc, t), Some(client), |_, _| {})
+        .await
+        .unwrap();
+    assert!(
+        prev.completed && fitc.completed,
+        "{:?} {:?}",
+        prev.aborted,
+        fitc.aborted
+    );
+    let (p, f) = (prev.mse_mv2.unwrap(), fitc.mse_mv2.unwrap());
+    let (w, h) = (s.grid.width, s.grid.height);
+    eprintln!("R1 {w}x{h} V+ T={t}s: previous {p:.4} mV^2, FITC {f:.4} mV^2");
+    assert!(f < p, "FITC {f} vs previous {p}");
+    (fitc, outcome)
+}
+
 fn job(source: Source, t: f64) -> Job {
     Job {
         dip: Dip::Plus,
@@ -60,21 +86,7 @@ async fn fitc_feedforward_beats_previous_line_on_r1() {
     let s = Arc::new(small_r1());
     // 2 min for 24 lines: 2.5 s a line, 1.25 s backward scan for the learner.
     let t = 120.0;
-    let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
-        .await
-        .unwrap();
-    let (fitc, outcome) = run_job(s.clone(), job(Source::Fitc, t), Some(client), |_, _| {})
-        .await
-        .unwrap();
-    assert!(
-        prev.completed && fitc.completed,
-        "{:?} {:?}",
-        prev.aborted,
-        fitc.aborted
-    );
-    let (p, f) = (prev.mse_mv2.unwrap(), fitc.mse_mv2.unwrap());
-    eprintln!("R1 24x24 V+ T={t}s: previous {p:.4} mV^2, FITC {f:.4} mV^2");
-    assert!(f < p, "FITC {f} vs previous {p}");
+    let (fitc, outcome) = fitc_beats_previous_line(&s, t, client).await;
     let sum = fitc
         .learner_summary
         .as_ref()
@@ -131,21 +143,7 @@ async fn default_scan_fitc_beats_previous_line_on_full_r1() {
     let s = Arc::new(full_r1());
     assert_eq!((s.grid.width, s.grid.height), (63, 63));
     let t = ScanConfig::default().scan_time_s;
-    let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
-        .await
-        .unwrap();
-    let (fitc, _) = run_job(s.clone(), job(Source::Fitc, t), Some(client), |_, _| {})
-        .await
-        .unwrap();
-    assert!(
-        prev.completed && fitc.completed,
-        "{:?} {:?}",
-        prev.aborted,
-        fitc.aborted
-    );
-    let (p, f) = (prev.mse_mv2.unwrap(), fitc.mse_mv2.unwrap());
-    eprintln!("R1 63x63 V+ T={t}s: previous {p:.4} mV^2, FITC {f:.4} mV^2");
-    assert!(f < p, "FITC {f} vs previous {p}");
+    fitc_beats_previous_line(&s, t, client).await;
     server.shutdown().await;
 }
 

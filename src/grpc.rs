@@ -311,14 +311,14 @@ impl ScanDriver {
             Ok(LineOutcome::Predicted(p)) => {
                 response(scan_response::Kind::Prediction(p.to_proto()))
             }
-            Ok(LineOutcome::EndOfGrid) => {
-                let (lines_received, model_version) = self.svc.progress(slot);
-                response(scan_response::Kind::LastLine(proto::LastLineStored {
-                    line_index: index,
-                    lines_received,
-                    model_version,
-                }))
-            }
+            Ok(LineOutcome::EndOfGrid {
+                lines_received,
+                model_version,
+            }) => response(scan_response::Kind::LastLine(proto::LastLineStored {
+                line_index: index,
+                lines_received,
+                model_version,
+            })),
             Ok(LineOutcome::NoData(why)) => {
                 response(scan_response::Kind::Error(proto::ScanError {
                     code: tonic::Code::FailedPrecondition as u32,

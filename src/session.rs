@@ -580,8 +580,14 @@ impl LinePrediction {
 pub enum LineOutcome {
     /// The provisional prediction of the next line.
     Predicted(LinePrediction),
-    /// The line was the grid's last: there is no next line to predict.
-    EndOfGrid,
+    /// The line was the grid's last: there is no next line to predict. What its
+    /// acknowledgement reports.
+    EndOfGrid {
+        /// Distinct lines held.
+        lines_received: u32,
+        /// The model version after the line.
+        model_version: u64,
+    },
     /// No valid pixel in the active set yet (the ESC lost every pixel so far), so no model: a
     /// state the client can change by sending valid lines. Why.
     NoData(String),
@@ -1002,7 +1008,10 @@ impl Session {
             self.last_fit.failure = format!("conditioning on line {index} failed: {e}");
         }
         if target >= self.spec.grid.lines {
-            return LineOutcome::EndOfGrid;
+            return LineOutcome::EndOfGrid {
+                lines_received: self.lines.len() as u32,
+                model_version: self.model_version,
+            };
         }
         let Some(post) = self.posterior.clone() else {
             let why = self.last_fit.failure.clone();
@@ -1661,7 +1670,13 @@ mod tests {
     fn last_line_of_the_grid_predicts_nothing() {
         let mut s = session(4, 3);
         let out = accept(&mut s, 2, vec![1.0; 4], Vec::new());
-        assert_eq!(out, LineOutcome::EndOfGrid);
+        assert_eq!(
+            out,
+            LineOutcome::EndOfGrid {
+                lines_received: 1,
+                model_version: 1
+            }
+        );
         assert_eq!(s.phase(), Phase::Active);
     }
 

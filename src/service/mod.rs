@@ -366,12 +366,6 @@ impl Service {
         slot.lock().session.last_conditioning_reused() == Some(true)
     }
 
-    /// Lines held and model version of a session (for the last line's acknowledgement).
-    pub fn progress(&self, slot: &Slot) -> (u32, u64) {
-        let st = slot.lock();
-        (st.session.lines().len() as u32, st.session.model_version())
-    }
-
     /// Unbinds `tx` if it is still the session's stream.
     pub fn detach(&self, slot: &Slot, tx: &Subscriber) {
         let mut st = slot.lock();

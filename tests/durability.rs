@@ -188,13 +188,9 @@ async fn predict(c: &mut LearnerClient<Channel>, id: &str, token: &str) -> proto
 }
 
 async fn info(c: &mut LearnerClient<Channel>, id: &str, token: &str) -> proto::SessionInfo {
-    c.get_session(proto::GetSessionRequest {
-        session_id: id.into(),
-        token: token.into(),
-    })
-    .await
-    .expect("session info")
-    .into_inner()
+    common::get_session(c, id, token)
+        .await
+        .expect("session info")
 }
 
 /// Sends the last line (which gets no response: nothing beyond the grid) and waits until the
@@ -355,11 +351,7 @@ async fn sigkill_mid_scan(cfg: proto::SessionConfig, name: &str) -> proto::Sessi
     let end = predict(&mut c, &s.session_id, &s.token).await;
     assert_close("after the whole scan", &end, &after[LINES as usize - 1]);
     // The token is not lost either: a wrong one is still refused after the restart.
-    let wrong = c
-        .get_session(proto::GetSessionRequest {
-            session_id: s.session_id.clone(),
-            token: "0".repeat(64),
-        })
+    let wrong = common::get_session(&mut c, s.session_id.clone(), "0".repeat(64))
         .await
         .unwrap_err();
     assert_eq!(wrong.code(), tonic::Code::PermissionDenied);

@@ -208,11 +208,7 @@ async fn session_calls_need_the_sessions_own_token() {
     ] {
         let e = predict(&mut c, &a, token).await.unwrap_err();
         assert_eq!(e.code(), Code::PermissionDenied, "Predict, {what}: {e:?}");
-        let e = c
-            .get_session(proto::GetSessionRequest {
-                session_id: a.clone(),
-                token: token.into(),
-            })
+        let e = common::get_session(&mut c, a.clone(), token)
             .await
             .unwrap_err();
         assert_eq!(e.code(), Code::PermissionDenied, "GetSession, {what}");
@@ -648,14 +644,9 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
     let (vid, vtok) = create(&mut c, None).await.unwrap();
     feed(&mut c, &vid, &vtok, 4).await;
     let before = predict(&mut c, &vid, &vtok).await.unwrap();
-    let info_before = c
-        .get_session(proto::GetSessionRequest {
-            session_id: vid.clone(),
-            token: vtok.clone(),
-        })
+    let info_before = common::get_session(&mut c, vid.clone(), vtok.clone())
         .await
-        .unwrap()
-        .into_inner();
+        .unwrap();
 
     let mut rng = ChaCha8Rng::seed_from_u64(0x5eed_f022);
     let mut live: Vec<(String, String, u32, u32)> = Vec::new();
@@ -778,12 +769,7 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
                     Some((i, t, _, _)) if rng.random() => (i.clone(), t.clone()),
                     _ => (random_string(&mut rng), random_string(&mut rng)),
                 };
-                let r = c
-                    .get_session(proto::GetSessionRequest {
-                        session_id: id,
-                        token,
-                    })
-                    .await;
+                let r = common::get_session(&mut c, id, token).await;
                 note(r.map(|_| ()));
             }
             _ => {
@@ -831,14 +817,9 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
     assert_eq!(after.mean, before.mean);
     assert_eq!(after.variance, before.variance);
     assert_eq!(after.model_version, before.model_version);
-    let info_after = c
-        .get_session(proto::GetSessionRequest {
-            session_id: vid.clone(),
-            token: vtok.clone(),
-        })
+    let info_after = common::get_session(&mut c, vid.clone(), vtok.clone())
         .await
-        .unwrap()
-        .into_inner();
+        .unwrap();
     assert_eq!(info_after.lines_received, info_before.lines_received);
     // And it still learns.
     feed(&mut c, &vid, &vtok, 5).await;

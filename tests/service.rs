@@ -110,21 +110,6 @@ async fn create(
     (r.session_id, r.token)
 }
 
-/// GetSession.
-async fn get(
-    client: &mut LearnerClient<Channel>,
-    id: impl Into<String>,
-    token: impl Into<String>,
-) -> Result<proto::SessionInfo, tonic::Status> {
-    client
-        .get_session(proto::GetSessionRequest {
-            session_id: id.into(),
-            token: token.into(),
-        })
-        .await
-        .map(tonic::Response::into_inner)
-}
-
 /// An open Scan stream.
 struct Scan {
     tx: mpsc::Sender<proto::ScanRequest>,
@@ -283,7 +268,9 @@ async fn a_whole_scan_predicts_the_next_line_close_to_the_truth() {
 
     // The session and the Predict RPC agree with the stream (the last line was acknowledged, so
     // the session holds it).
-    let info = get(&mut client, id.clone(), token.clone()).await.unwrap();
+    let info = common::get_session(&mut client, id.clone(), token.clone())
+        .await
+        .unwrap();
     assert_eq!(info.lines_received, LINES);
     assert_eq!(info.state, proto::SessionState::Complete as i32);
     // Each refit's factorisation served the next line's provisional prediction: after the
@@ -432,7 +419,9 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
     // Nothing of the bad lines was kept; a good line now works on the same stream.
     scan.send(0, surface(0)).await;
     scan.provisional(0).await;
-    let info = get(&mut client, id.clone(), token.clone()).await.unwrap();
+    let info = common::get_session(&mut client, id.clone(), token.clone())
+        .await
+        .unwrap();
     assert_eq!(info.lines_received, 1);
 
     // A second `open` ends the stream; the session survives and a new stream resumes.
@@ -472,7 +461,9 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         "{}",
         e.message()
     );
-    let e = get(&mut client, id.clone(), "nope").await.unwrap_err();
+    let e = common::get_session(&mut client, id.clone(), "nope")
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::PermissionDenied);
     create(&mut client, grid_config(8, 6)).await;
     let e = client
@@ -491,7 +482,7 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         })
         .await
         .unwrap();
-    let e = get(&mut client, id.clone(), token.clone())
+    let e = common::get_session(&mut client, id.clone(), token.clone())
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
@@ -895,7 +886,9 @@ async fn create_session_adopts_the_affinity_key_as_the_session_id() {
         .unwrap()
         .into_inner();
     assert_eq!(r.session_id, key);
-    let info = get(&mut client, key, r.token.clone()).await.unwrap();
+    let info = common::get_session(&mut client, key, r.token.clone())
+        .await
+        .unwrap();
     assert_eq!(info.session_id, key);
 
     let e = client.create_session(create_with(key)).await.unwrap_err();

@@ -79,3 +79,17 @@ pub async fn open_scan(
         other => panic!("expected `opened`, got {other:?}"),
     }
 }
+
+/// GetSession.
+pub async fn get_session(
+    c: &mut LearnerClient<Channel>,
+    id: impl Into<String>,
+    token: impl Into<String>,
+) -> Result<proto::SessionInfo, tonic::Status> {
+    c.get_session(proto::GetSessionRequest {
+        session_id: id.into(),
+        token: token.into(),
+    })
+    .await
+    .map(tonic::Response::into_inner)
+}

@@ -87,7 +87,7 @@ struct Common {
     /// (field names as in the report; missing fields keep their defaults).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// PTCDA geometry (`Z x y z q`); absent = ../shared/data/ptcda.xyz beside the repository.
+    /// PTCDA geometry (`Z x y z q`) for R1/R2; absent = the one bundled (client/data/ptcda.xyz).
     #[arg(long, env = "SQDM_PTCDA")]
     ptcda: Option<PathBuf>,
     /// Pixels per line and lines (overrides the surface's default size).

@@ -18,6 +18,11 @@ use thiserror::Error;
 
 use crate::plant::{Dip, PlantConfig, SimRng};
 
+/// PTCDA (C24H8O6) atom positions and point charges, shipped in the repository; where they come
+/// from is in the file's header.
+const PTCDA_XYZ: &str = include_str!("../data/ptcda.xyz");
+const PTCDA_SOURCE: &str = "client/data/ptcda.xyz (bundled)";
+
 /// Coulomb's constant in V Å / e.
 const COULOMB_V_A: f64 = 14.399_645;
 /// One debye in e Å.
@@ -36,11 +41,6 @@ pub enum SurfaceError {
         /// The I/O error.
         source: std::io::Error,
     },
-    /// No geometry file was found in the usual places.
-    #[error(
-        "no PTCDA geometry found (looked for shared/data/ptcda.xyz beside the repository and in its parents); pass --ptcda PATH or set SQDM_PTCDA"
-    )]
-    NotFound,
     /// A line of the geometry file is malformed.
     #[error("{path}:{line}: expected `Z x y z q`")]
     Parse {
@@ -230,12 +230,24 @@ pub struct Molecule {
 }
 
 impl Molecule {
-    /// Reads `Z x y z q` lines (`#` starts a comment).
+    /// Reads a `Z x y z q` file (`#` starts a comment).
     pub fn read(path: &Path) -> Result<Self, SurfaceError> {
         let text = std::fs::read_to_string(path).map_err(|source| SurfaceError::Io {
             path: path.to_owned(),
             source,
         })?;
+        Self::parse(&text, path)
+    }
+
+    /// The PTCDA molecule shipped with the client (`client/data/ptcda.xyz`, compiled in), so a
+    /// scan needs no file beside the binary or the repository.
+    pub fn ptcda() -> Self {
+        Self::parse(PTCDA_XYZ, Path::new(PTCDA_SOURCE))
+            .expect("the bundled client/data/ptcda.xyz parses (tested)")
+    }
+
+    /// Parses `Z x y z q` lines; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, SurfaceError> {
         let mut atoms = Vec::new();
         for (n, line) in text.lines().enumerate() {
             let line = line.split('#').next().unwrap_or("").trim();
@@ -277,27 +289,6 @@ impl Molecule {
             }
         }
         Ok(Self { atoms })
-    }
-
-    /// Finds `ptcda.xyz`: `SQDM_PTCDA`, else `shared/data/ptcda.xyz` in the repository's parent
-    /// or any ancestor (the shared folder sits beside the repository; worktrees sit deeper).
-    pub fn locate_ptcda() -> Result<PathBuf, SurfaceError> {
-        if let Some(p) = std::env::var_os("SQDM_PTCDA") {
-            return Ok(PathBuf::from(p));
-        }
-        let starts = [
-            Some(PathBuf::from(env!("CARGO_MANIFEST_DIR"))),
-            std::env::current_dir().ok(),
-        ];
-        for start in starts.into_iter().flatten() {
-            for dir in start.ancestors() {
-                let p = dir.join("shared").join("data").join("ptcda.xyz");
-                if p.is_file() {
-                    return Ok(p);
-                }
-            }
-        }
-        Err(SurfaceError::NotFound)
     }
 
     /// Places a copy rotated by `angle` (rad) about z with its centroid at (x, y, z) Å.
@@ -530,12 +521,16 @@ impl Surface {
     }
 }
 
+/// The molecule of R1/R2: `ptcda_path`, else `SQDM_PTCDA`, else the bundled geometry.
 fn load_ptcda(cfg: &SurfaceConfig) -> Result<Molecule, SurfaceError> {
-    let path = match &cfg.ptcda_path {
-        Some(p) => p.clone(),
-        None => Molecule::locate_ptcda()?,
-    };
-    Molecule::read(&path)
+    match cfg
+        .ptcda_path
+        .clone()
+        .or_else(|| std::env::var_os("SQDM_PTCDA").map(PathBuf::from))
+    {
+        Some(path) => Molecule::read(&path),
+        None => Ok(Molecule::ptcda()),
+    }
 }
 
 /// Largest change between neighbouring pixels, along or across lines, of a row-major map.
@@ -563,6 +558,26 @@ pub fn max_line_step(map: &[f64], w: usize, h: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bundled_ptcda_is_the_neutral_38_atom_molecule() {
+        let m = Molecule::ptcda();
+        assert_eq!(m.atoms.len(), 38, "C24H8O6");
+        let q: f64 = m.atoms.iter().map(|a| a[3]).sum();
+        assert!(q.abs() < 1e-9, "net charge {q}");
+        // Centred on its centroid, and flat (a planar molecule).
+        for k in 0..3 {
+            let c: f64 = m.atoms.iter().map(|a| a[k]).sum::<f64>() / 38.0;
+            assert!(c.abs() < 1e-9, "centroid axis {k}: {c}");
+        }
+        assert!(m.atoms.iter().all(|a| a[2].abs() < 0.25), "not flat");
+    }
+
+    #[test]
+    fn a_bad_geometry_file_names_its_line() {
+        let e = Molecule::parse("1 0 0 0 0.1\n6 0 0 x 0\n", Path::new("m.xyz")).unwrap_err();
+        assert_eq!(e.to_string(), "m.xyz:2: expected `Z x y z q`");
+    }
 
     #[test]
     fn image_charge_grounds_the_plane() {

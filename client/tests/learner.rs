@@ -18,13 +18,14 @@ fn small_r1() -> Surface {
         pitch_nm: Some(0.135),
         ..Default::default()
     };
-    Surface::build(&cfg, &PlantConfig::default()).expect("R1 needs shared/data/ptcda.xyz")
+    Surface::build(&cfg, &PlantConfig::default())
+        .expect("R1 builds from the bundled PTCDA geometry")
 }
 
 /// The full-size R1 surface (63 x 63).
 fn full_r1() -> Surface {
     Surface::build(&SurfaceConfig::default(), &PlantConfig::default())
-        .expect("R1 needs shared/data/ptcda.xyz")
+        .expect("R1 builds from the bundled PTCDA geometry")
 }
 
 /// A learner in this process and a client of it.

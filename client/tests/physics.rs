@@ -16,7 +16,8 @@ fn small_r1() -> Surface {
         pitch_nm: Some(0.135),
         ..Default::default()
     };
-    Surface::build(&cfg, &PlantConfig::default()).expect("R1 needs shared/data/ptcda.xyz")
+    Surface::build(&cfg, &PlantConfig::default())
+        .expect("R1 builds from the bundled PTCDA geometry")
 }
 
 fn scan(s: &Surface, ff: &mut dyn Feedforward, t: f64, seed: u64) -> Report {

@@ -104,7 +104,7 @@ pub struct SurfaceConfig {
     pub seed: u64,
     /// Number of point charges of the random surface.
     pub random_charges: usize,
-    /// Geometry of PTCDA (`Z x y z q` in Å and e); absent = found beside the repository.
+    /// Geometry of PTCDA (`Z x y z q` in Å and e); absent = the bundled one.
     pub ptcda_path: Option<PathBuf>,
 }
 

@@ -22,3 +22,4 @@ pub mod reproduce;
 pub mod run;
 pub mod scan;
 pub mod surface;
+pub mod surface_file;

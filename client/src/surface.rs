@@ -52,6 +52,9 @@ pub enum SurfaceError {
     /// A config value is out of range.
     #[error("invalid surface config: {0}")]
     Config(String),
+    /// A surface given as files could not be built.
+    #[error(transparent)]
+    File(#[from] crate::surface_file::SurfaceFileError),
 }
 
 /// Which surface.
@@ -106,6 +109,9 @@ pub struct SurfaceConfig {
     pub random_charges: usize,
     /// Geometry of PTCDA (`Z x y z q` in Å and e); absent = the bundled one.
     pub ptcda_path: Option<PathBuf>,
+    /// Maps read from files (`surface_file`); when given they are the surface and `kind` is not
+    /// used. `pitch_nm` then overrides the files' pitch.
+    pub maps: Vec<crate::surface_file::MapFile>,
 }
 
 impl Default for SurfaceConfig {
@@ -127,6 +133,7 @@ impl Default for SurfaceConfig {
             seed: 1,
             random_charges: 6,
             ptcda_path: None,
+            maps: Vec::new(),
         }
     }
 }
@@ -334,6 +341,9 @@ pub struct Surface {
 impl Surface {
     /// Builds the surface `cfg` describes with the spectrum of `plant`.
     pub fn build(cfg: &SurfaceConfig, plant: &PlantConfig) -> Result<Self, SurfaceError> {
+        if !cfg.maps.is_empty() {
+            return Ok(crate::surface_file::load(cfg, plant)?);
+        }
         let (def_px, def_pitch) = match cfg.kind {
             SurfaceKind::R1 => (63, 0.05),
             SurfaceKind::R2 => (200, 0.05),

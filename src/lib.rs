@@ -17,6 +17,7 @@
 //! - [`http`]: axum routes: `/healthz`, `/readyz`, `/metrics`, JSON and PNG session views.
 //! - [`metrics`]: the server's own (non-global) Prometheus recorder and its metrics.
 //! - [`image`]: the PNG rendering of a scan so far with the predicted next line.
+//! - [`gsf`]: Gwyddion Simple Field files (the scan so far for SPM software; the client's exports).
 //! - [`server`]: `start(ServeConfig)` assembles gRPC (+ health, reflection) and HTTP; graceful
 //!   shutdown.
 #![warn(missing_docs)]
@@ -24,6 +25,7 @@
 pub mod auth;
 pub mod gp;
 pub mod grpc;
+pub mod gsf;
 pub mod http;
 pub mod image;
 pub mod metrics;

@@ -12,7 +12,6 @@
 
 pub mod esc;
 pub mod feedforward;
-pub mod gsf;
 pub mod image;
 pub mod learner;
 pub mod load;

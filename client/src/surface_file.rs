@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::gsf::{GsfError, GsfField};
+use sqdm_learner::gsf::{GsfError, GsfField};
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::{Grid, Surface, SurfaceConfig};
 

@@ -1,30 +1,50 @@
 #!/usr/bin/env bash
-# Runs the Python client example's tests (examples/python) against the real server:
-# a venv under the cargo target dir with the pinned requirements (reused while they are
-# unchanged), a debug build of `sqdm-learner`, then pytest.
+# The Python client package (python/) and its pytest suite (python/tests), against the real
+# server: a venv under the cargo target dir with the pinned python/requirements.txt (reused while
+# that file is unchanged), a debug build of `sqdm-learner`, the package built into a wheel the way
+# `pip install ./python` builds it (isolated build environment, stubs generated from proto/, the
+# same pins applied as constraints) and installed from that wheel, then pytest. Pytest runs from a
+# neutral directory so it imports the installed package, not python/sqdm_learner.
 set -euo pipefail
 export PIP_DISABLE_PIP_VERSION_CHECK=1
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 VENV="${SQDM_PY_VENV:-$TARGET/python-client-venv}"
-REQ="$ROOT/examples/python/requirements.txt"
+REQ="$ROOT/python/requirements.txt"
+# The whole pytest run is bounded; each test bounds its own waits well below this.
+PYTEST_TIMEOUT="${SQDM_PYTEST_TIMEOUT:-900}"
 
 stamp="$VENV/.requirements.sha256"
 want="$(sha256sum "$REQ" | cut -d' ' -f1)"
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     rm -rf "$VENV"
     python3 -m venv "$VENV"
-    "$VENV/bin/pip" install -q -r "$REQ"
+    "$VENV/bin/python" -m pip install -q -r "$REQ"
     echo "$want" >"$stamp"
 fi
 
 # The same build as `cargo test --workspace` (same feature unification, so a no-op after it): it
-# links target/debug/sqdm-learner for the integration tests, and this test uses that binary.
+# links target/debug/sqdm-learner for the integration tests, and these tests use that binary.
 cargo test --workspace --locked --no-run
 export SQDM_LEARNER_BIN="$TARGET/debug/sqdm-learner"
-# Stubs generated from proto/ go under the target dir, not the source tree.
-proto_hash="$(sha256sum "$ROOT/proto/sqdm/learner/v1/learner.proto" | cut -c1-16)"
-export SQDM_STUBS_DIR="$TARGET/python-client-stubs/$proto_hash"
-mkdir -p "$(dirname "$SQDM_STUBS_DIR")"
-cd "$ROOT/examples/python"
-exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider test_client.py "$@"
+
+wheels="$TARGET/python-client-wheel"
+rm -rf "$wheels"
+PIP_CONSTRAINT="$REQ" "$VENV/bin/python" -m pip wheel -q --no-deps -w "$wheels" "$ROOT/python"
+wheel=("$wheels"/sqdm_learner-*.whl)
+"$VENV/bin/python" -m pip install -q --no-deps --force-reinstall "${wheel[0]}"
+export SQDM_WHEEL="${wheel[0]}"
+
+mkdir -p "$TARGET/python-client-run"
+cd "$TARGET/python-client-run"
+set +e
+timeout -k 30 "$PYTEST_TIMEOUT" "$VENV/bin/python" -P -m pytest -q -p no:cacheprovider \
+    --rootdir "$ROOT/python" -c "$ROOT/python/pyproject.toml" "$ROOT/python/tests" "$@"
+rc=$?
+set -e
+case $rc in
+    0) ;;
+    5) echo "test-python-client: pytest collected no tests" >&2; exit 1 ;;
+    124|137) echo "test-python-client: pytest did not finish within ${PYTEST_TIMEOUT} s" >&2; exit 1 ;;
+    *) exit "$rc" ;;
+esac

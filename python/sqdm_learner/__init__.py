@@ -1,0 +1,66 @@
+"""Python client of sqdm-learner: online sparse-GP feedforward for scanning quantum dot microscopy.
+
+    import numpy as np
+    import sqdm_learner as sq
+
+    with sq.Client("127.0.0.1:50051", api_key=None) as client:
+        session = client.create_session(sq.session_config(64, 64, 2.5, method="fitc"))
+        with session.scan() as scan:
+            scan.send_line(0, np.full(64, -0.6))
+            p = scan.next_prediction(kind="provisional", timeout=10)
+            print(p.mean, p.std)
+        print(session.info().last_fit.hyperparameters)
+        session.close()
+
+Arrays in and out are numpy float64; units are the proto's (nm, V, V^2, s). The raw messages
+(``sqdm_learner.pb2``) and stubs (``sqdm_learner.pb2_grpc``) are generated from
+proto/sqdm/learner/v1/learner.proto when the package is built and ship inside it.
+"""
+
+from ._stubs import pb2, pb2_grpc
+from ._stubs import source as _source
+from .client import AFFINITY_HEADER, NO_RECONNECT, Client, ReconnectPolicy, ScanStream, Session
+from .errors import (
+    AlreadyExists,
+    DeadlineExceeded,
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    OutOfRange,
+    PermissionDenied,
+    ReconnectFailed,
+    ResourceExhausted,
+    ResponseTimeout,
+    RpcError,
+    ScanClosed,
+    SqdmError,
+    Unauthenticated,
+    Unavailable,
+)
+from .types import (
+    FitSummary,
+    Grid,
+    Hyperparameters,
+    LastLineStored,
+    LinePrediction,
+    LineRejected,
+    Prediction,
+    Resumed,
+    ScanEvent,
+    SessionInfo,
+    SessionSummary,
+    session_config,
+)
+
+__version__ = "0.1.0"
+#: sha256 of the learner.proto the bundled stubs were generated from.
+PROTO_SHA256: str = _source.PROTO_SHA256
+
+__all__ = [
+    "AFFINITY_HEADER", "NO_RECONNECT", "PROTO_SHA256", "AlreadyExists", "Client", "DeadlineExceeded",
+    "FailedPrecondition", "FitSummary", "Grid", "Hyperparameters", "InvalidArgument", "LastLineStored",
+    "LinePrediction", "LineRejected", "NotFound", "OutOfRange", "PermissionDenied", "Prediction",
+    "ReconnectFailed", "ReconnectPolicy", "ResourceExhausted", "ResponseTimeout", "Resumed", "RpcError",
+    "ScanClosed", "ScanEvent", "ScanStream", "Session", "SessionInfo", "SessionSummary", "SqdmError",
+    "Unauthenticated", "Unavailable", "pb2", "pb2_grpc", "session_config",
+]

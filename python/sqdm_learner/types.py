@@ -1,0 +1,446 @@
+"""Plain-Python views of the API's messages, with numpy arrays for every vector.
+
+Units are the proto's: positions in nm, potentials in volts, variances in V^2, times in seconds.
+Each view keeps the message it came from as ``raw``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import grpc
+import numpy as np
+import numpy.typing as npt
+
+from ._stubs import pb2
+
+_METHODS = {
+    "fitc": pb2.METHOD_FITC,
+    "ssgpr": pb2.METHOD_SSGPR,
+    "exact": pb2.METHOD_EXACT,
+    "sod_sliding_window": pb2.METHOD_SOD_SLIDING_WINDOW,
+    "sod_evolving": pb2.METHOD_SOD_EVOLVING,
+    "sod_clustered": pb2.METHOD_SOD_CLUSTERED,
+    "kronecker": pb2.METHOD_KRONECKER,
+}
+_DIPS = {"v_minus": pb2.DIP_V_MINUS, "v_plus": pb2.DIP_V_PLUS}
+_KERNELS = {"isotropic": pb2.KERNEL_FORM_ISOTROPIC, "ard": pb2.KERNEL_FORM_ARD}
+
+
+def _enum(arg: str, value: str | int | None, table: Mapping[str, int]) -> int:
+    if value is None:
+        return 0
+    if isinstance(value, int):
+        return value
+    key = value.lower().replace("-", "_")
+    if key not in table:
+        raise ValueError(f"{arg}={value!r}: expected one of {sorted(table)}")
+    return table[key]
+
+
+def _name(enum: Any, value: int, prefix: str) -> str:
+    try:
+        return enum.Name(value).removeprefix(prefix).lower()
+    except ValueError:
+        return str(value)
+
+
+def points_array(points: npt.ArrayLike, arg: str = "points") -> np.ndarray:
+    """``points`` as a finite float64 array of shape (n, 2) (x, y in nm)."""
+    a = np.asarray(points, dtype=np.float64)
+    if a.ndim == 1 and a.size == 2:
+        a = a.reshape(1, 2)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"{arg} must have shape (n, 2) (x, y in nm), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{arg} has non-finite entries")
+    return a
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """Starting hyperparameters in physical units.
+
+    Attributes:
+        length_scales: One length-scale (isotropic) or (ell_x, ell_y) (ARD), nm.
+        signal_std: sigma_f, volts.
+        noise_std: sigma_n, volts.
+        mean: The constant mean c, volts.
+    """
+
+    length_scales: Sequence[float]
+    signal_std: float
+    noise_std: float
+    mean: float = 0.0
+
+    def to_proto(self) -> Any:
+        return pb2.Hyperparameters(
+            length_scales=[float(v) for v in self.length_scales],
+            signal_std=float(self.signal_std),
+            noise_std=float(self.noise_std),
+            mean=float(self.mean),
+        )
+
+
+def session_config(
+    pixels_per_line: int,
+    lines: int,
+    pitch_x: float,
+    pitch_y: float | None = None,
+    *,
+    origin: tuple[float, float] = (0.0, 0.0),
+    dip: str = "v_minus",
+    method: str = "fitc",
+    kernel: str | None = None,
+    active_lines: int = 0,
+    inducing_ratio: float = 0.0,
+    initial: Hyperparameters | None = None,
+    inducing_inputs: npt.ArrayLike | None = None,
+    optimize: bool | None = None,
+    max_evaluations: int = 0,
+    seed: int = 0,
+    label: str = "",
+) -> Any:
+    """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
+
+    Args:
+        pixels_per_line: Pixels per scan line (x), >= 2.
+        lines: Lines in the image (y), >= 2.
+        pitch_x: Pixel spacing along a line, nm.
+        pitch_y: Line spacing, nm (default: ``pitch_x``).
+        origin: Position of pixel 0 of line 0, nm.
+        dip: ``"v_minus"`` or ``"v_plus"``.
+        method: ``"fitc"``, ``"ssgpr"``, ``"exact"``, ``"sod_sliding_window"``,
+            ``"sod_evolving"``, ``"sod_clustered"`` or ``"kronecker"``.
+        kernel: ``"isotropic"``, ``"ard"`` or None (the method's default).
+        active_lines: Lines in the active training set.
+        inducing_ratio: Inducing inputs (FITC) or spectral points (SSGPR) per training point.
+        initial: Starting hyperparameters (else a data-driven guess).
+        inducing_inputs: Fixed FITC inducing inputs, shape (m, 2), nm.
+        optimize: Retrain the hyperparameters after each line (server default: True).
+        max_evaluations: CG function evaluations per fit.
+        seed: Seeds every random choice of the session.
+        label: A name a person recognises the scan by.
+
+    Raises:
+        ValueError: An argument has an unknown name or a wrong shape (the message names it).
+    """
+    py = pitch_x if pitch_y is None else pitch_y
+    cfg = pb2.SessionConfig(
+        grid=pb2.GridGeometry(
+            pixels_per_line=int(pixels_per_line),
+            lines=int(lines),
+            pitch_x=float(pitch_x),
+            pitch_y=float(py),
+            origin_x=float(origin[0]),
+            origin_y=float(origin[1]),
+        ),
+        dip=_enum("dip", dip, _DIPS),
+        method=_enum("method", method, _METHODS),
+        kernel=_enum("kernel", kernel, _KERNELS),
+        active_lines=int(active_lines),
+        inducing_ratio=float(inducing_ratio),
+        max_evaluations=int(max_evaluations),
+        seed=int(seed),
+        label=label,
+    )
+    if initial is not None:
+        cfg.initial.CopyFrom(initial.to_proto())
+    if inducing_inputs is not None:
+        for x, y in points_array(inducing_inputs, "inducing_inputs"):
+            cfg.inducing_inputs.add(x=float(x), y=float(y))
+    if optimize is not None:
+        cfg.optimize = bool(optimize)
+    return cfg
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The raster: pixel (i, line) sits at (origin_x + i * pitch_x, origin_y + line * pitch_y), nm."""
+
+    pixels_per_line: int
+    lines: int
+    pitch_x: float
+    pitch_y: float
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+
+    @classmethod
+    def from_proto(cls, g: Any) -> "Grid":
+        return cls(g.pixels_per_line, g.lines, g.pitch_x, g.pitch_y, g.origin_x, g.origin_y)
+
+    def line_positions(self, line: int) -> np.ndarray:
+        """The (pixels_per_line, 2) positions of one line's pixels, nm."""
+        x = self.origin_x + np.arange(self.pixels_per_line) * self.pitch_x
+        return np.column_stack([x, np.full_like(x, self.origin_y + line * self.pitch_y)])
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A prediction at arbitrary points (``Session.predict``).
+
+    Attributes:
+        mean: Predicted potential per point, volts.
+        variance: Predictive variance of the latent potential per point, V^2.
+        noise_variance: sigma_n^2, V^2; add it to ``variance`` for a measurement's variance.
+        model_version: The model that predicted.
+    """
+
+    mean: np.ndarray
+    variance: np.ndarray
+    noise_variance: float
+    model_version: int
+    raw: Any = field(repr=False, compare=False, default=None)
+
+    @classmethod
+    def from_proto(cls, p: Any) -> "Prediction":
+        return cls(
+            np.asarray(p.mean, dtype=np.float64),
+            np.asarray(p.variance, dtype=np.float64),
+            p.noise_variance,
+            p.model_version,
+            p,
+        )
+
+
+@dataclass(frozen=True)
+class FitSummary:
+    """What the last hyperparameter fit (or, before any, the initial guess) produced.
+
+    Attributes:
+        hyperparameters: By name in physical units: ``ell`` or ``ell_x``/``ell_y`` (nm),
+            ``sf`` and ``sn`` (V), ``mean`` (V).
+        nlml: Negative log marginal likelihood there (plus -log prior).
+        failure: Empty, or why the fit or the conditioning failed.
+    """
+
+    hyperparameters: dict[str, float]
+    nlml: float
+    evaluations: int
+    fit_seconds: float
+    deadline_hit: bool
+    converged: bool
+    failure: str
+
+    @classmethod
+    def from_proto(cls, f: Any) -> "FitSummary":
+        return cls(
+            {h.name: h.value for h in f.hyperparameters},
+            f.nlml,
+            f.evaluations,
+            f.fit_seconds,
+            f.deadline_hit,
+            f.converged,
+            f.failure,
+        )
+
+    def length_scales(self) -> np.ndarray:
+        """(ell_x, ell_y) in nm, whether the kernel is isotropic or ARD."""
+        h = self.hyperparameters
+        if "ell" in h:
+            return np.array([h["ell"], h["ell"]])
+        return np.array([h["ell_x"], h["ell_y"]])
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """``GetSession``'s answer.
+
+    Attributes:
+        method: ``"fitc"``, ``"ssgpr"``, ... (from the config).
+        state: ``"waiting"``, ``"active"``, ``"fitting"``, ``"complete"`` or ``"closed"``.
+        inducing_inputs: (m, 2). FITC: the inducing inputs, nm. SSGPR: the spectral points
+            scaled by the length-scales, s_r (dimensionless); see :meth:`spectral_frequencies`.
+            Empty (0, 2) for the other methods.
+        created_at, updated_at: Seconds since the Unix epoch.
+    """
+
+    session_id: str
+    config: Any
+    method: str
+    state: str
+    lines_received: int
+    last_line_index: int
+    model_version: int
+    last_fit: FitSummary
+    inducing_inputs: np.ndarray
+    created_at: float
+    updated_at: float
+    active_points: int
+    active_first_line: int
+    active_last_line: int
+    raw: Any = field(repr=False, compare=False, default=None)
+
+    @classmethod
+    def from_proto(cls, s: Any) -> "SessionInfo":
+        pts = np.array([(p.x, p.y) for p in s.inducing_inputs], dtype=np.float64).reshape(-1, 2)
+        return cls(
+            s.session_id,
+            s.config,
+            _name(pb2.Method, s.config.method, "METHOD_"),
+            _name(pb2.SessionState, s.state, "SESSION_STATE_"),
+            s.lines_received,
+            s.last_line_index,
+            s.model_version,
+            FitSummary.from_proto(s.last_fit),
+            pts,
+            s.created_at,
+            s.updated_at,
+            s.active_points,
+            s.active_first_line,
+            s.active_last_line,
+            s,
+        )
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.from_proto(self.config.grid)
+
+    def spectral_frequencies(self) -> np.ndarray:
+        """SSGPR: the angular frequencies w_r = s_r / ell (rad/nm), shape (m, 2).
+
+        The model is f(x) = sum_r a_r cos(w_r . x) + b_r sin(w_r . x), i.e. the covariance
+        sf^2/m sum_r cos(w_r . (a - b)).
+
+        Raises:
+            ValueError: The session is not an SSGPR session.
+        """
+        if self.method != "ssgpr":
+            raise ValueError(f"spectral_frequencies() is for SSGPR sessions; this one is {self.method}")
+        return self.inducing_inputs / self.last_fit.length_scales()
+
+
+@dataclass(frozen=True)
+class SessionSummary:
+    """One entry of ``ListSessions``."""
+
+    session_id: str
+    label: str
+    method: str
+    state: str
+    lines_received: int
+    lines: int
+    model_version: int
+
+    @classmethod
+    def from_proto(cls, s: Any) -> "SessionSummary":
+        return cls(
+            s.session_id,
+            s.label,
+            _name(pb2.Method, s.method, "METHOD_"),
+            _name(pb2.SessionState, s.state, "SESSION_STATE_"),
+            s.lines_received,
+            s.lines,
+            s.model_version,
+        )
+
+
+# --- Scan stream events ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LinePrediction:
+    """The feedforward prediction of one line.
+
+    Attributes:
+        kind: ``"provisional"`` (at once, current hyperparameters) or ``"refined"`` (after the fit).
+        mean: Predicted potential per pixel, volts.
+        variance: Predictive variance of the latent potential per pixel, V^2.
+        noise_variance: sigma_n^2, V^2.
+        fit: The fit behind a refined prediction (None for a provisional one).
+    """
+
+    target_line: int
+    source_line: int
+    kind: str
+    mean: np.ndarray
+    variance: np.ndarray
+    noise_variance: float
+    model_version: int
+    points_used: int
+    fit: FitSummary | None
+    raw: Any = field(repr=False, compare=False, default=None)
+
+    @classmethod
+    def from_proto(cls, p: Any) -> "LinePrediction":
+        kind = _name(pb2.PredictionKind, p.kind, "PREDICTION_KIND_")
+        return cls(
+            p.target_line,
+            p.source_line,
+            kind,
+            np.asarray(p.mean, dtype=np.float64),
+            np.asarray(p.variance, dtype=np.float64),
+            p.noise_variance,
+            p.model_version,
+            p.points_used,
+            FitSummary.from_proto(p.fit) if p.HasField("fit") and kind == "refined" else None,
+            p,
+        )
+
+    @property
+    def std(self) -> np.ndarray:
+        """Predictive standard deviation of the latent potential, volts."""
+        return np.sqrt(np.maximum(self.variance, 0.0))
+
+
+@dataclass(frozen=True)
+class LineRejected:
+    """The server did not take a line (or built no model for it); the stream carries on.
+
+    Attributes:
+        code: INVALID_ARGUMENT (bad line, the message names the field), FAILED_PRECONDITION
+            (stored, but no valid pixel yet), INTERNAL (stored, the GP failed, no earlier model),
+            RESOURCE_EXHAUSTED (over the line rate, not stored).
+    """
+
+    line_index: int
+    code: grpc.StatusCode
+    message: str
+
+    @classmethod
+    def from_proto(cls, e: Any) -> "LineRejected":
+        code = next((c for c in grpc.StatusCode if c.value[0] == e.code), grpc.StatusCode.UNKNOWN)
+        return cls(e.line_index, code, e.message)
+
+
+@dataclass(frozen=True)
+class LastLineStored:
+    """The grid's last line was stored (nothing is predicted beyond the grid)."""
+
+    line_index: int
+    lines_received: int
+    model_version: int
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """The stream broke and was re-opened; the lines the server lacked were sent again.
+
+    Attributes:
+        lines_received: ``ScanOpened.lines_received`` of the new stream.
+        last_line_index: ``ScanOpened.last_line_index`` of the new stream (-1 if none).
+        resent: The line indices sent again, in the order sent.
+        attempt: Which reconnection attempt succeeded (1 = the first).
+        reason: Why the previous stream ended.
+    """
+
+    lines_received: int
+    last_line_index: int
+    resent: tuple[int, ...]
+    attempt: int
+    reason: str
+
+
+ScanEvent = LinePrediction | LineRejected | LastLineStored | Resumed
+
+
+def finite_values(values: npt.ArrayLike, arg: str = "values") -> np.ndarray:
+    """``values`` as a 1-D finite float64 array."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.ndim != 1:
+        raise ValueError(f"{arg} must be one-dimensional, got shape {a.shape}")
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise ValueError(f"{arg}[{bad[0]}] is {a[bad[0]]} (must be finite volts)")
+    return a

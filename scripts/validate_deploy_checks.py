@@ -309,7 +309,7 @@ def crosscheck(rendered: Path, envoy_path: Path, unit: Path, env_example: Path) 
     require(re.search(r"^ExecStart=/usr/local/bin/sqdm-learner serve\b", unit_text, re.M) is not None,
             "unit runs /usr/local/bin/sqdm-learner serve")
     # Whether each SQDM_* name is a real flag is checked against the built binary's --help by
-    # examples/python/test_client.py (test_deploy_settings_name_real_flags).
+    # python/tests/test_server.py (test_deploy_settings_name_real_flags).
     checks.append(f"systemd TimeoutStopSec={stop}s outlasts the drain")
 
     for c in checks:

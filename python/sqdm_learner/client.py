@@ -419,13 +419,16 @@ class ScanStream:
                         conn.was_opened = True
                         conn.opened.put(resp.opened)
                     continue
+                ev: ScanEvent
                 if kind == "prediction":
-                    ev: ScanEvent = LinePrediction.from_proto(resp.prediction)
-                    if ev.kind == "provisional":
-                        self._ack(ev.source_line)
+                    pred = LinePrediction.from_proto(resp.prediction)
+                    if pred.kind == "provisional":
+                        self._ack(pred.source_line)
+                    ev = pred
                 elif kind == "error":
-                    ev = LineRejected.from_proto(resp.error)
-                    self._ack(ev.line_index)
+                    rej = LineRejected.from_proto(resp.error)
+                    self._ack(rej.line_index)
+                    ev = rej
                 elif kind == "last_line":
                     ll = resp.last_line
                     ev = LastLineStored(ll.line_index, ll.lines_received, ll.model_version)

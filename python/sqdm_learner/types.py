@@ -28,7 +28,7 @@ _DIPS = {"v_minus": pb2.DIP_V_MINUS, "v_plus": pb2.DIP_V_PLUS}
 _KERNELS = {"isotropic": pb2.KERNEL_FORM_ISOTROPIC, "ard": pb2.KERNEL_FORM_ARD}
 
 
-def _enum(arg: str, value: str | int | None, table: Mapping[str, int]) -> int:
+def _enum(arg: str, value: str | int | None, table: Mapping[str, Any]) -> Any:
     if value is None:
         return 0
     if isinstance(value, int):
@@ -250,9 +250,11 @@ class SessionInfo:
     Attributes:
         method: ``"fitc"``, ``"ssgpr"``, ... (from the config).
         state: ``"waiting"``, ``"active"``, ``"fitting"``, ``"complete"`` or ``"closed"``.
-        inducing_inputs: (m, 2). FITC: the inducing inputs, nm. SSGPR: the spectral points
-            scaled by the length-scales, s_r (dimensionless); see :meth:`spectral_frequencies`.
-            Empty (0, 2) for the other methods.
+        inducing_inputs: (m, 2). FITC: the learned inducing inputs, nm, in grid coordinates
+            (empty when the config fixes them: the model uses ``config.inducing_inputs``).
+            SSGPR: the spectral points scaled by the length-scales, s_r (dimensionless); the
+            frequencies are :meth:`spectral_frequencies`. Empty (0, 2) for the other methods.
+        last_fit: Its ``hyperparameters`` are the current model's.
         created_at, updated_at: Seconds since the Unix epoch.
     """
 

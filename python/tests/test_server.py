@@ -165,6 +165,27 @@ def test_api_key_is_sent_as_bearer(start_server):
     assert srv.stop() == 0
 
 
+def test_tls_with_a_trusted_self_signed_certificate(start_server, tmp_path):
+    """--tls-cert/--tls-key on the server, root_certificates= on the client; a plaintext client
+    gets a clear UNAVAILABLE instead of a hang."""
+    key, crt = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                    "-nodes", "-keyout", str(key), "-out", str(crt), "-days", "1", "-subj", "/CN=localhost",
+                    "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True, timeout=60)
+    srv = start_server("--tls-cert", str(crt), "--tls-key", str(key))
+    with sq.Client(srv.grpc_addr, root_certificates=crt.read_bytes()) as client:
+        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False))
+        with s.scan() as stream:
+            stream.send_line(0, np.full(PIXELS, -0.6))
+            assert isinstance(stream.next(10), sq.LinePrediction)
+        s.close()
+    quick = sq.ReconnectPolicy(max_attempts=1, deadline=1.0)
+    with sq.Client(srv.grpc_addr, reconnect=quick) as plain:
+        with pytest.raises(sq.Unavailable):
+            plain.list_sessions(timeout=5)
+    assert srv.stop() == 0
+
+
 def test_unreachable_server_is_a_clear_error():
     port = free_port()  # nothing listens there
     with sq.Client(f"127.0.0.1:{port}", reconnect=sq.ReconnectPolicy(max_attempts=2, deadline=2.0)) as client:

@@ -78,6 +78,22 @@ def test_example_scan(server):
         assert e.value.code == grpc.StatusCode.NOT_FOUND and "GetSession" in str(e.value)
 
 
+def test_example_cli(server):
+    """The script as a person starts it: exit 0 and the session's life in its output; an address
+    where nothing listens is exit 2 with a message that names it."""
+    script = str(EXAMPLES / "sqdm_client.py")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SQDM_")}
+    out = subprocess.run([sys.executable, script, "--target", server.grpc_addr, "--pixels", "8", "--lines", "4",
+                          "--budget", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "refined" in out.stdout and "session closed" in out.stdout, out.stdout
+    dead = f"127.0.0.1:{free_port()}"
+    out = subprocess.run([sys.executable, script, "--target", dead], capture_output=True, text=True, timeout=60,
+                         env=env)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert dead in out.stderr and "UNAVAILABLE" in out.stderr, out.stderr
+
+
 def test_bad_line_is_reported_and_stream_survives(server):
     with sq.Client(server.grpc_addr) as client:
         s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, dip="v_plus", optimize=False))

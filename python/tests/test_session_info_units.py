@@ -202,3 +202,24 @@ def test_exact_ard_hyperparameters_units_and_axis_order(server):
     K_sw = se(X, X, ell[::-1], sf) + sn**2 * np.eye(len(X))
     m_sw = c + Ks_sw @ np.linalg.solve(K_sw, r)
     assert rel(pred.mean - c, m_sw - c) > 1e-3
+
+
+def test_fitc_learned_inducing_inputs_slide_with_the_active_window(server):
+    """As the proto says: when the window slides by a line, the learned inducing inputs move by
+    pitch_y in y (x unchanged); with optimize = false nothing else moves them."""
+    img = surface()
+    with sq.Client(server.grpc_addr) as client:
+        s = client.create_session(sq.session_config(PIXELS, LINES, PITCH_X, PITCH_Y, origin=ORIGIN,
+                                                    method="fitc", optimize=False, active_lines=3))
+        zs = []
+        with s.scan() as stream:
+            for j in range(6):
+                stream.send_line(j, img[j])
+                stream.next_prediction(kind="provisional", target_line=j + 1, timeout=10)
+                if j >= 2:  # the window is full (3 lines, 48 points): m stays 16
+                    zs.append(s.info().inducing_inputs)
+        s.close()
+    for a, b in zip(zs, zs[1:]):
+        assert a.shape == b.shape == (16, 2)
+        assert np.array_equal(b[:, 0], a[:, 0])
+        assert np.allclose(b[:, 1] - a[:, 1], PITCH_Y, rtol=0, atol=1e-12)

@@ -255,7 +255,8 @@ class Session:
         self.client._unary("CloseSession", req, self.metadata(), timeout, False)
 
     def scan(self, *, open_timeout: float = 10.0, reconnect: ReconnectPolicy | None = None) -> "ScanStream":
-        """Opens the Scan stream (see :class:`ScanStream`).
+        """Opens the Scan stream (see :class:`ScanStream`), retrying an unreachable server with
+        the policy's backoff.
 
         Raises:
             NotFound, PermissionDenied: Unknown session or wrong token.
@@ -276,6 +277,8 @@ class _Connection:
         self.requests.put(pb2.ScanRequest(open=pb2.OpenScan(session_id=s.id, token=s.token)))
         self.opened: queue.Queue = queue.Queue(maxsize=1)
         self.was_opened = False
+        # Set by the reader if the stream ended before the ScanStream adopted it.
+        self.died_unadopted = False
         self.call = s.client.stub.Scan(iter(self.requests.get, _END), metadata=s.metadata())
         self.reader = threading.Thread(target=stream._read, args=(self,), name="sqdm-scan-reader", daemon=True)
         self.reader.start()
@@ -316,9 +319,21 @@ class ScanStream:
         self._closing = False
         self._conn: _Connection | None = None
         self.reconnects = 0
-        conn, opened = self._open_with_retry(reason="")
-        self._conn = conn
+        try:
+            conn, opened = self._open_with_retry(reason="")
+        except errors.ScanClosed as e:
+            if e.cause is not None and not isinstance(e, errors.ReconnectFailed):
+                raise e.cause from None  # NotFound, PermissionDenied, ...: the server's verdict
+            raise
         self.opened = opened
+        with self._lock:
+            self._conn = conn
+            died = conn.died_unadopted
+            if died:
+                self._conn = None
+        if died:
+            threading.Thread(target=self._resume, args=("the stream ended right after it opened",),
+                             daemon=True).start()
 
     # --- the public API ---------------------------------------------------------------------
 
@@ -445,9 +460,11 @@ class ScanStream:
             conn.opened.put(err or errors.ScanClosed(reason or "stream ended before ScanOpened"))
             return
         with self._lock:
-            if self._closing or self._conn is not conn:
-                if self._closing:
-                    self._events.put(errors.ScanClosed("the stream was closed"))
+            if self._closing:
+                self._events.put(errors.ScanClosed("the stream was closed"))
+                return
+            if self._conn is not conn:
+                conn.died_unadopted = True  # the adopter sees it and resumes
                 return
             self._conn = None
         if err is not None and not _is_reset(err.code, err.details):
@@ -534,5 +551,10 @@ class ScanStream:
             self._conn = conn
             self.opened = opened
             self.reconnects += 1
+            died = conn.died_unadopted
+            if died:
+                self._conn = None
         self._events.put(Resumed(opened.lines_received, opened.last_line_index, tuple(resend),
                                  getattr(self, "_last_attempt", 1), reason))
+        if died:
+            self._resume("the stream ended right after it re-opened")

@@ -158,7 +158,11 @@ def test_affinity_key_is_the_session_id_and_unique(server):
             assert again.info().session_id == s.id and again.affinity_key == s.id
             with pytest.raises(sq.PermissionDenied):
                 other.attach(s.id, "not-the-token")
+            with pytest.raises(sq.PermissionDenied):  # the Scan stream's verdict, not a retry loop
+                other.attach(s.id, "not-the-token", config=s.config).scan()
         s.close()
+        with pytest.raises(sq.NotFound):
+            s.scan()
 
 
 def test_api_key_is_sent_as_bearer(start_server):

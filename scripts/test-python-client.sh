@@ -29,7 +29,9 @@ cargo test --workspace --locked --no-run
 export SQDM_LEARNER_BIN="$TARGET/debug/sqdm-learner"
 
 wheels="$TARGET/python-client-wheel"
-rm -rf "$wheels"
+# setuptools builds in python/build (git-ignored); a module left there from an older tree would
+# end up in the wheel.
+rm -rf "$wheels" "$ROOT/python/build"
 PIP_CONSTRAINT="$REQ" "$VENV/bin/python" -m pip wheel -q --no-deps -w "$wheels" "$ROOT/python"
 wheel=("$wheels"/sqdm_learner-*.whl)
 "$VENV/bin/python" -m pip install -q --no-deps --force-reinstall "${wheel[0]}"

@@ -22,7 +22,7 @@
 #![warn(missing_docs)]
 
 pub mod auth;
-pub mod gp;
+pub use sqdm_gp as gp;
 pub mod grpc;
 pub mod http;
 pub mod image;

@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sqdm_learner::gp::minimize::{MinimizeOptions, Objective, minimize};
-use sqdm_learner::gp::{GpError, Result};
+use sqdm_gp::minimize::{MinimizeOptions, Objective, minimize};
+use sqdm_gp::{GpError, Result};
 
 /// Chained Rosenbrock, same operation order as the reference script.
 fn rosenbrock(x: &[f64], g: &mut [f64]) -> f64 {

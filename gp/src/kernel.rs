@@ -1,22 +1,19 @@
 //! The squared-exponential kernel `k(a, b) = sf^2 exp(-1/2 (a-b)^T M (a-b))`, `M = ell^-2 I`
-//! (isotropic) or `diag(ell)^-2` (ARD), and the dense linear-algebra helpers the GP methods share
-//! (Cholesky with jitter escalation, the data-driven initial hyperparameters).
+//! (isotropic) or `diag(ell)^-2` (ARD), how much jitter its Gram matrices get, and the
+//! data-driven initial hyperparameters every method starts from.
 //!
 //! Kernel matrices are built by direct loops rather than the `|a|^2 + |b|^2 - 2 a.b` GEMM form:
 //! for d = 2 the two take the same time (`Kuf` at R2, 333 x 1000: 0.62 ms each, measured in
-//! `benches/gp_fitc.rs`; the vectorised `exp` dominates), and the direct form has no
+//! `gp/benches/gp_fitc.rs`; the vectorised `exp` dominates), and the direct form has no
 //! cancellation for nearby points (the GEMM form loses the digits of the distance of two points
 //! a pixel apart at positions of hundreds of nm).
 
-use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::cholesky::llt::factor::{
-    LltRegularization, cholesky_in_place, cholesky_in_place_scratch,
-};
 use faer::reborrow::{Reborrow, ReborrowMut};
-use faer::{Mat, MatMut, MatRef, Par};
+use faer::{Mat, MatMut, MatRef};
 
 use super::error::{GpError, Result};
-use super::model::{Dataset, Hyperparameters, KernelForm};
+use super::linalg::{col_major, col_mut, col_ref, is_col_major};
+use super::types::{Dataset, Hyperparameters, KernelForm};
 
 /// SE kernel at fixed hyperparameters, in the form the loops need.
 #[derive(Debug, Clone, PartialEq)]
@@ -188,58 +185,6 @@ fn exp_nonpositive<const FMA: bool>(x: f64) -> f64 {
     if x < -708.0 { 0.0 } else { y }
 }
 
-/// Whether every column of `m` is contiguous.
-pub(crate) fn is_col_major(m: MatRef<'_, f64>) -> bool {
-    m.row_stride() == 1 || m.nrows() <= 1
-}
-
-/// `m` itself if its columns are contiguous, else a column-major copy held in `store`. Views
-/// that are not (a transpose, a row selection) are copied once, so the loops can use slices.
-pub(crate) fn col_major<'a>(
-    m: MatRef<'a, f64>,
-    store: &'a mut Option<Mat<f64>>,
-) -> MatRef<'a, f64> {
-    if is_col_major(m) {
-        m
-    } else {
-        store.insert(m.to_owned()).as_ref()
-    }
-}
-
-/// Column `j` of a column-major view as a slice (every matrix here is column-major).
-pub(crate) fn col_mut(m: MatMut<'_, f64>, j: usize) -> &mut [f64] {
-    m.col_mut(j)
-        .try_as_col_major_mut()
-        .expect("column-major matrix")
-        .as_slice_mut()
-}
-
-/// Column `j` of a column-major view as a slice.
-pub(crate) fn col_ref(m: MatRef<'_, f64>, j: usize) -> &[f64] {
-    m.col(j)
-        .try_as_col_major()
-        .expect("column-major matrix")
-        .as_slice()
-}
-
-/// Checks that `x` is `n x d` with finite entries.
-pub(crate) fn check_inputs(x: MatRef<'_, f64>, d: usize, what: &str) -> Result<()> {
-    if x.ncols() != d {
-        return Err(GpError::InvalidInput(format!(
-            "{what} has {} columns, expected {d}",
-            x.ncols()
-        )));
-    }
-    for j in 0..x.ncols() {
-        for i in 0..x.nrows() {
-            if !x[(i, j)].is_finite() {
-                return Err(GpError::InvalidInput(format!("non-finite entry in {what}")));
-            }
-        }
-    }
-    Ok(())
-}
-
 /// How much jitter to add to a kernel matrix before its Cholesky factorisation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Jitter {
@@ -259,84 +204,6 @@ impl Jitter {
             Jitter::Absolute(v) => v,
         }
     }
-}
-
-/// Factor `a` (symmetric; the lower triangle is read) in place into its lower Cholesky factor
-/// (the strict upper triangle is left as it was). `Err(pivot)` if `a` is not positive definite.
-pub(crate) fn cholesky_lower_in_place(
-    a: MatMut<'_, f64>,
-    par: Par,
-) -> std::result::Result<(), usize> {
-    let n = a.nrows();
-    let mut buf = MemBuffer::new(cholesky_in_place_scratch::<f64>(n, par, Default::default()));
-    let stack = MemStack::new(&mut buf);
-    match cholesky_in_place(
-        a,
-        LltRegularization::default(),
-        par,
-        stack,
-        Default::default(),
-    ) {
-        Ok(_) => Ok(()),
-        Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
-            Err(index)
-        }
-    }
-}
-
-/// Cholesky of `k + jitter I` into `l` (overwritten, lower triangle valid, upper zeroed), with
-/// the jitter escalated tenfold on failure while it is at most `max_jitter`. Returns the jitter
-/// used. `k` must have a finite diagonal.
-pub(crate) fn cholesky_with_jitter(
-    k: MatRef<'_, f64>,
-    mut l: MatMut<'_, f64>,
-    jitter: f64,
-    max_jitter: f64,
-    matrix: &'static str,
-    par: Par,
-) -> Result<f64> {
-    let n = k.nrows();
-    let mut jit = jitter;
-    loop {
-        l.copy_from(k);
-        for i in 0..n {
-            l[(i, i)] += jit;
-        }
-        match cholesky_lower_in_place(l.rb_mut(), par) {
-            Ok(()) => {
-                for j in 1..n {
-                    for i in 0..j {
-                        l[(i, j)] = 0.0;
-                    }
-                }
-                // A NaN in k passes the factorisation silently.
-                if (0..n).all(|i| l[(i, i)].is_finite() && l[(i, i)] > 0.0) {
-                    return Ok(jit);
-                }
-                return Err(GpError::NonFinite(matrix));
-            }
-            Err(index) => {
-                let next = if jit > 0.0 {
-                    jit * 10.0
-                } else {
-                    max_jitter * 1e-6
-                };
-                if next.is_nan() || next > max_jitter || jit >= max_jitter {
-                    return Err(GpError::NotPositiveDefinite {
-                        matrix,
-                        index,
-                        jitter: jit,
-                    });
-                }
-                jit = next;
-            }
-        }
-    }
-}
-
-/// `sum log diag(l)`, half the log-determinant of `l l^T`.
-pub(crate) fn half_logdet(l: MatRef<'_, f64>) -> f64 {
-    (0..l.nrows()).map(|i| l[(i, i)].ln()).sum()
 }
 
 /// The data-driven start of an SE model: `ell` a tenth of the largest input extent but at least
@@ -438,25 +305,5 @@ mod tests {
         assert!(SeKernel::from_log(&[0.0, 0.0, 0.0], 0.0, 2).is_err());
         assert!(SeKernel::from_log(&[f64::NAN], 0.0, 2).is_err());
         assert!(SeKernel::from_log(&[0.0], 1e6, 2).is_err());
-    }
-
-    #[test]
-    fn jitter_escalates_then_fails() {
-        // Rank-1 matrix: needs jitter.
-        let k = Mat::from_fn(4, 4, |_, _| 1.0);
-        let mut l = Mat::zeros(4, 4);
-        let j = cholesky_with_jitter(k.as_ref(), l.as_mut(), 0.0, 1e-2, "K", Par::Seq).unwrap();
-        assert!(j > 0.0 && j <= 1e-2);
-        // Indefinite beyond any allowed jitter.
-        let k = Mat::from_fn(2, 2, |i, j| if i == j { 1.0 } else { 2.0 });
-        let e = cholesky_with_jitter(
-            k.as_ref(),
-            l.as_mut().submatrix_mut(0, 0, 2, 2),
-            1e-6,
-            1e-2,
-            "K",
-            Par::Seq,
-        );
-        assert!(matches!(e, Err(GpError::NotPositiveDefinite { .. })));
     }
 }

@@ -57,12 +57,15 @@ use faer::linalg::triangular_solve::{
 use faer::{Accum, Mat, MatRef, Par};
 
 use super::error::{GpError, Result};
-use super::exact::minimize_hyperparameters;
-use super::minimize::Objective;
-use super::model::{Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Predictive};
+use super::linalg::{LN_2PI, cholesky_lower_in_place, half_logdet};
+use super::method::GpMethod;
+use super::minimize::{Objective, minimize_hyperparameters};
 use super::prior::Priors;
-
-const LOG_2PI: f64 = 1.837_877_066_409_345_5;
+use super::spec::CheckedSpec;
+use super::types::{
+    Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
+    Predictive,
+};
 
 /// Training data on a 2-D grid: line `i` at `ys[i]`, pixel `j` at `xs[j]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -389,7 +392,6 @@ impl Eigenbasis {
 /// A Kronecker GP conditioned on a grid at fixed hyperparameters.
 #[derive(Debug, Clone)]
 pub struct KronPosterior {
-    hyp: Hyperparameters,
     xs: Vec<f64>,
     ys: Vec<f64>,
     ell_x: f64,
@@ -401,8 +403,7 @@ pub struct KronPosterior {
     b: Vec<Mat<f64>>,
     /// `P_uu^-1` (m x m).
     puu_inv: Mat<f64>,
-    nlml: f64,
-    n_observed: usize,
+    summary: PosteriorSummary,
 }
 
 /// NLML (+ -log prior) and, if asked, its gradient in the [`Hyperparameters::to_vec`] layout.
@@ -419,7 +420,7 @@ pub fn nlml_and_gradient(
     let mut g = post.likelihood_gradient(grid);
     // The prior's value is already in post.nlml; take only its gradient here.
     let mut unused = 0.0;
-    priors.apply(&post.hyp.layout(2), &post.hyp.to_vec(), &mut unused, &mut g);
+    priors.apply(&post.summary.hyperparameters.layout(2), &post.summary.hyperparameters.to_vec(), &mut unused, &mut g);
     if g.iter().any(|v| !v.is_finite()) {
         return Err(GpError::NonFinite("Kronecker NLML gradient"));
     }
@@ -476,14 +477,14 @@ impl KronPosterior {
                 0.5 * (b[q][(kp / nx, kp % nx)] + b[p][(kq / nx, kq % nx)])
             });
             let mut l = puu;
-            super::kernel::cholesky_lower_in_place(l.as_mut(), Par::Seq).map_err(|index| {
+            cholesky_lower_in_place(l.as_mut(), Par::Seq).map_err(|index| {
                 GpError::NotPositiveDefinite {
                     matrix: "P_uu (A^-1 at the lost cells)",
                     index,
                     jitter: 0.0,
                 }
             })?;
-            logdet += 2.0 * (0..m).map(|i| l[(i, i)].ln()).sum::<f64>();
+            logdet += 2.0 * half_logdet(l.as_ref());
             // P_uu^-1 = L^-T L^-1 by two triangular solves on the identity.
             let mut inv = Mat::<f64>::identity(m, m);
             solve_lower_triangular_in_place(l.as_ref(), inv.as_mut(), Par::Seq);
@@ -501,15 +502,12 @@ impl KronPosterior {
         }
         let n_observed = nx * ny - m;
         let fit = dot(r.as_ref(), alpha.as_ref());
-        let mut nlml = 0.5 * (fit + logdet + n_observed as f64 * LOG_2PI);
-        let layout = hyp.layout(2);
-        let mut scratch = vec![0.0; layout.len()];
-        priors.apply(&layout, &hyp.to_vec(), &mut nlml, &mut scratch);
+        let mut nlml = 0.5 * (fit + logdet + n_observed as f64 * LN_2PI);
+        priors.add_nlml(&hyp.layout(2), &hyp.to_vec(), &mut nlml);
         if !nlml.is_finite() {
             return Err(GpError::NonFinite("Kronecker NLML"));
         }
         Ok(Self {
-            hyp: hyp.clone(),
             xs: grid.xs.clone(),
             ys: grid.ys.clone(),
             ell_x,
@@ -518,8 +516,11 @@ impl KronPosterior {
             alpha,
             b,
             puu_inv,
-            nlml,
-            n_observed,
+            summary: PosteriorSummary {
+                hyperparameters: hyp.clone(),
+                nlml,
+                points_used: n_observed,
+            },
         })
     }
 
@@ -594,7 +595,7 @@ impl KronPosterior {
         });
         let g_mean = -self.alpha.sum();
 
-        let mut g = if self.hyp.log_ell.len() == 1 {
+        let mut g = if self.summary.hyperparameters.log_ell.len() == 1 {
             vec![g_x + g_y]
         } else {
             vec![g_x, g_y]
@@ -604,7 +605,7 @@ impl KronPosterior {
     }
 }
 
-impl super::model::Posterior for KronPosterior {
+impl Posterior for KronPosterior {
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         if xs.ncols() != 2 {
             return Err(GpError::InvalidInput(format!(
@@ -631,7 +632,7 @@ impl super::model::Posterior for KronPosterior {
         };
         let mean: Vec<f64> = cross(&self.alpha)
             .into_iter()
-            .map(|v| self.hyp.mean + v)
+            .map(|v| self.summary.hyperparameters.mean + v)
             .collect();
 
         // k*^T A^-1 k* = sf^4 sum_ij (Q_y^T k_y*)_i^2 (Q_x^T k_x*)_j^2 / L_ij
@@ -672,16 +673,8 @@ impl super::model::Posterior for KronPosterior {
         Predictive::checked(mean, var, eb.sn2, "Kronecker prediction")
     }
 
-    fn nlml(&self) -> f64 {
-        self.nlml
-    }
-
-    fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-
-    fn points_used(&self) -> usize {
-        self.n_observed
+    fn summary(&self) -> &PosteriorSummary {
+        &self.summary
     }
 }
 
@@ -698,30 +691,50 @@ impl Objective for KronObjective<'_> {
         let (post, g) = nlml_and_gradient(self.grid, &h, self.priors, true)?;
         let g = g.ok_or(GpError::NonFinite("Kronecker gradient"))?;
         grad.copy_from_slice(&g);
-        Ok(post.nlml)
+        Ok(post.summary.nlml)
     }
 }
 
-/// Optimises the hyperparameters on `grid` from `init` within `budget`, then conditions.
-pub fn fit(
-    grid: &GridData,
-    init: &Hyperparameters,
-    priors: &Priors,
-    budget: &FitBudget,
-) -> Result<(KronPosterior, FitReport)> {
-    let start = Instant::now();
-    let init = Hyperparameters {
-        points: None,
-        ..init.clone()
-    };
-    let layout = init.layout(2);
-    let mut obj = KronObjective {
-        grid,
-        layout,
-        priors,
-    };
-    let out = minimize_hyperparameters(&mut obj, &layout, priors, &init, budget)?;
-    let post = KronPosterior::new(grid, &out.hyp, priors)?;
-    let report = out.report(post.nlml, start);
-    Ok((post, report))
+/// The Kronecker method on the grid the data form ([`GridData::from_dataset`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Kronecker;
+
+impl GpMethod for Kronecker {
+    fn condition(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        hyp: &Hyperparameters,
+    ) -> Result<Box<dyn Posterior>> {
+        let grid = GridData::from_dataset(data)?;
+        Ok(Box::new(KronPosterior::new(&grid, hyp, &spec.priors)?))
+    }
+
+    /// Optimises the hyperparameters on the data's grid from `init` within `budget`, then
+    /// conditions.
+    fn fit(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        let grid = GridData::from_dataset(data)?;
+        let start = Instant::now();
+        let priors = &spec.priors;
+        let init = Hyperparameters {
+            points: None,
+            ..init.clone()
+        };
+        let layout = init.layout(2);
+        let mut obj = KronObjective {
+            grid: &grid,
+            layout,
+            priors,
+        };
+        let out = minimize_hyperparameters(&mut obj, &layout, priors, &init, budget)?;
+        let post = KronPosterior::new(&grid, &out.hyp, priors)?;
+        let report = out.report(post.summary.nlml, start);
+        Ok((Box::new(post), report))
+    }
 }

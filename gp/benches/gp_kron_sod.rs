@@ -19,12 +19,12 @@ use std::time::{Duration, Instant};
 
 use criterion::Criterion;
 use faer::Mat;
-use sqdm_learner::gp::exact;
-use sqdm_learner::gp::kron::{GridData, KronPosterior, nlml_and_gradient};
-use sqdm_learner::gp::model::{
+use sqdm_gp::exact;
+use sqdm_gp::kron::{GridData, KronPosterior, nlml_and_gradient};
+use sqdm_gp::model::{
     self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec, Posterior,
 };
-use sqdm_learner::gp::prior::Priors;
+use sqdm_gp::prior::Priors;
 
 /// The surface of `benches/gp_fitc.rs`: tip position (x, y) in nm, pixel pitch 1 nm.
 fn surface(x: f64, y: f64, width: f64) -> f64 {

@@ -3,13 +3,13 @@
 use faer::Mat;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sqdm_learner::gp::exact::ExactPosterior;
-use sqdm_learner::gp::kernel::SeKernel;
-use sqdm_learner::gp::model::{
+use sqdm_gp::exact::ExactPosterior;
+use sqdm_gp::kernel::SeKernel;
+use sqdm_gp::model::{
     self, Dataset, FitBudget, Hyperparameters, Method, ModelSpec, Posterior, SodSpec,
 };
-use sqdm_learner::gp::prior::{ParamRef, Prior, Priors};
-use sqdm_learner::gp::sod::{
+use sqdm_gp::prior::{ParamRef, Prior, Priors};
+use sqdm_gp::sod::{
     self, Admission, ClusteredPosterior, EvolvingActiveSet, evolving_active_set, kmeans_covariance,
 };
 

@@ -19,9 +19,9 @@ use std::time::{Duration, Instant};
 use criterion::Criterion;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
-use sqdm_learner::gp::fitc::{FitcEvaluator, FitcOptions, evenly_spread_subset, inducing_count};
-use sqdm_learner::gp::kernel::{Jitter, SeKernel, scaled_exp_neg_half};
-use sqdm_learner::gp::model::{
+use sqdm_gp::fitc::{FitcEvaluator, FitcOptions, evenly_spread_subset, inducing_count};
+use sqdm_gp::kernel::{Jitter, SeKernel, scaled_exp_neg_half};
+use sqdm_gp::model::{
     self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec,
 };
 

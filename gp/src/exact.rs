@@ -12,15 +12,18 @@ use std::time::Instant;
 use faer::{Mat, MatRef, Par};
 
 use super::error::{GpError, Result};
-use super::kernel::{SeKernel, check_inputs, cholesky_with_jitter, col_ref, half_logdet};
-use super::minimize::{MinimizeOptions, Objective, minimize};
-use super::model::{
-    CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, Predictive,
+use super::kernel::SeKernel;
+use super::linalg::{
+    LN_2PI, check_inputs, cholesky_with_jitter, col_ref, half_logdet, tenfold_jitters,
 };
+use super::method::GpMethod;
+use super::minimize::{Objective, minimize_hyperparameters};
 use super::prior::Priors;
-
-/// `log(2 pi)`.
-pub(crate) const LN_2PI: f64 = 1.837_877_066_409_345_5;
+use super::spec::CheckedSpec;
+use super::types::{
+    Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
+    Predictive,
+};
 
 /// The exact GP only adds jitter when `K + sn^2 I` fails to factor (tiny sn, duplicate inputs):
 /// first `1e-10 sf^2`, tenfold up to this fraction of `sf^2`. The gradient ignores it.
@@ -74,27 +77,19 @@ fn factor(x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Result<Factor
     let jitter = cholesky_with_jitter(
         ky.as_ref(),
         l.as_mut(),
-        0.0,
-        MAX_JITTER_REL * kern.sf2,
+        tenfold_jitters(0.0, MAX_JITTER_REL * kern.sf2),
         "K + sn^2 I",
         Par::Seq,
     )?;
     let r: Vec<f64> = y.iter().map(|v| v - hyp.mean).collect();
-    let mut al = Mat::from_fn(n, 1, |i, _| r[i]);
-    solve_lower_triangular_in_place(l.as_ref(), al.as_mut(), Par::Seq);
-    let fit: f64 = col_ref(al.as_ref(), 0).iter().map(|v| v * v).sum();
-    solve_upper_triangular_in_place(l.transpose(), al.as_mut(), Par::Seq);
-    let nlml = 0.5 * fit + half_logdet(l.as_ref()) + 0.5 * n as f64 * LN_2PI;
-    if !nlml.is_finite() {
-        return Err(GpError::NonFinite("exact NLML"));
-    }
+    let (al, nlml) = solve_factor(l.as_ref(), &r)?;
     Ok(Factor {
         kern,
         sn2,
         k,
         l,
         jitter,
-        al: col_ref(al.as_ref(), 0).to_vec(),
+        al,
         nlml,
     })
 }
@@ -180,9 +175,8 @@ pub struct ExactPosterior {
     l: Mat<f64>,
     jitter: f64,
     al: Vec<f64>,
-    hyp: Hyperparameters,
     sn2: f64,
-    nlml: f64,
+    summary: PosteriorSummary,
 }
 
 impl ExactPosterior {
@@ -201,12 +195,15 @@ impl ExactPosterior {
             l: f.l,
             jitter: f.jitter,
             al: f.al,
-            hyp: Hyperparameters {
-                points: None,
-                ..hyp.clone()
-            },
             sn2: f.sn2,
-            nlml,
+            summary: PosteriorSummary {
+                hyperparameters: Hyperparameters {
+                    points: None,
+                    ..hyp.clone()
+                },
+                nlml,
+                points_used: x.nrows(),
+            },
         })
     }
 
@@ -255,18 +252,22 @@ impl ExactPosterior {
                 self.x[(i + start, j)]
             }
         });
-        let r: Vec<f64> = y.iter().map(|v| v - self.hyp.mean).collect();
+        let hyp = &self.summary.hyperparameters;
+        let r: Vec<f64> = y.iter().map(|v| v - hyp.mean).collect();
         let (al, nlml) = solve_factor(lf.as_ref(), &r).ok()?;
-        let nlml = nlml + prior_nlml(&self.hyp, d, priors);
+        let nlml = nlml + prior_nlml(hyp, d, priors);
         Some(Self {
             x: xn,
             kern: self.kern.clone(),
             l: lf,
             jitter: self.jitter,
             al,
-            hyp: self.hyp.clone(),
             sn2: self.sn2,
-            nlml,
+            summary: PosteriorSummary {
+                hyperparameters: hyp.clone(),
+                nlml,
+                points_used: m,
+            },
         })
     }
 }
@@ -279,8 +280,8 @@ fn prior_nlml(hyp: &Hyperparameters, d: usize, priors: &Priors) -> f64 {
         d,
         m: 0,
     };
-    let (mut f, mut scratch) = (0.0, vec![0.0; theta.len()]);
-    priors.apply(&layout, &theta, &mut f, &mut scratch);
+    let mut f = 0.0;
+    priors.add_nlml(&layout, &theta, &mut f);
     f
 }
 
@@ -304,7 +305,7 @@ impl Posterior for ExactPosterior {
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         check_inputs(xs, self.x.ncols(), "test inputs")?;
         let ks = self.kern.cross(self.x.as_ref(), xs);
-        let mut mean = vec![self.hyp.mean; xs.nrows()];
+        let mut mean = vec![self.summary.hyperparameters.mean; xs.nrows()];
         for (j, m) in mean.iter_mut().enumerate() {
             *m += col_ref(ks.as_ref(), j)
                 .iter()
@@ -323,16 +324,8 @@ impl Posterior for ExactPosterior {
         Predictive::checked(mean, var, self.sn2, "exact prediction")
     }
 
-    fn nlml(&self) -> f64 {
-        self.nlml
-    }
-
-    fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-
-    fn points_used(&self) -> usize {
-        self.x.nrows()
+    fn summary(&self) -> &PosteriorSummary {
+        &self.summary
     }
 }
 
@@ -353,89 +346,48 @@ impl Objective for ExactObjective<'_> {
     }
 }
 
-/// What [`minimize_hyperparameters`] found.
-pub(crate) struct Optimised {
-    pub hyp: Hyperparameters,
-    pub evals: usize,
-    pub converged: bool,
-    pub deadline_hit: bool,
-}
+/// The exact GP on all given points.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Exact;
 
-impl Optimised {
-    /// The fit's report, with the NLML of the posterior built at `self.hyp` and the time since
-    /// the fit began.
-    pub(crate) fn report(self, nlml: f64, start: Instant) -> FitReport {
-        FitReport {
-            hyperparameters: self.hyp,
-            nlml,
-            evals: self.evals,
-            elapsed: start.elapsed(),
-            deadline_hit: self.deadline_hit,
-            converged: self.converged,
-        }
+impl GpMethod for Exact {
+    fn condition(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        hyp: &Hyperparameters,
+    ) -> Result<Box<dyn Posterior>> {
+        Ok(Box::new(ExactPosterior::new(
+            data.x.as_ref(),
+            &data.y,
+            hyp,
+            &spec.priors,
+        )?))
     }
-}
 
-/// Runs CG from `init` (clamped parameters set first) within `budget`. A deadline already past
-/// returns `init` at once, with `deadline_hit`. `Err` only if the objective cannot be evaluated
-/// at `init` at all.
-pub(crate) fn minimize_hyperparameters<O: Objective>(
-    obj: &mut O,
-    layout: &ParamLayout,
-    priors: &Priors,
-    init: &Hyperparameters,
-    budget: &FitBudget,
-) -> Result<Optimised> {
-    let mut x0 = init.to_vec();
-    priors.clamp(layout, &mut x0);
-    let expired = budget.deadline.is_some_and(|d| Instant::now() >= d);
-    if expired || budget.max_evals == 0 {
-        return Ok(Optimised {
-            hyp: Hyperparameters::from_vec(layout, &x0)?,
-            evals: 0,
-            converged: false,
-            deadline_hit: expired,
-        });
+    /// Fits the exact GP's hyperparameters from `init` within `budget`, then conditions.
+    fn fit(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        let start = Instant::now();
+        let init = Hyperparameters {
+            points: None,
+            ..init.clone()
+        };
+        let layout = init.layout(data.dim());
+        let mut obj = ExactObjective {
+            x: data.x.as_ref(),
+            y: &data.y,
+            layout,
+            priors: &spec.priors,
+        };
+        let opt = minimize_hyperparameters(&mut obj, &layout, &spec.priors, &init, budget)?;
+        let post = ExactPosterior::new(data.x.as_ref(), &data.y, &opt.hyp, &spec.priors)?;
+        let report = opt.report(post.nlml(), start);
+        Ok((Box::new(post), report))
     }
-    let opts = MinimizeOptions {
-        max_evals: budget.max_evals,
-        deadline: budget.deadline,
-    };
-    let out = minimize(obj, &x0, &opts).map_err(|e| GpError::FitFailed(e.to_string()))?;
-    if !out.f.is_finite() || out.x.iter().any(|v| !v.is_finite()) {
-        return Err(GpError::FitFailed(
-            "optimiser returned a non-finite point".into(),
-        ));
-    }
-    Ok(Optimised {
-        hyp: Hyperparameters::from_vec(layout, &out.x)?,
-        evals: out.evals,
-        converged: out.converged,
-        deadline_hit: out.deadline_hit,
-    })
-}
-
-/// Fits the exact GP's hyperparameters from `init` within `budget`, then conditions.
-pub fn fit(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    init: &Hyperparameters,
-    budget: &FitBudget,
-) -> Result<(ExactPosterior, FitReport)> {
-    let start = Instant::now();
-    let init = Hyperparameters {
-        points: None,
-        ..init.clone()
-    };
-    let layout = init.layout(data.dim());
-    let mut obj = ExactObjective {
-        x: data.x.as_ref(),
-        y: &data.y,
-        layout,
-        priors: &spec.priors,
-    };
-    let opt = minimize_hyperparameters(&mut obj, &layout, &spec.priors, &init, budget)?;
-    let post = ExactPosterior::new(data.x.as_ref(), &data.y, &opt.hyp, &spec.priors)?;
-    let report = opt.report(post.nlml(), start);
-    Ok((post, report))
 }

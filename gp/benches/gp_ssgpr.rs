@@ -16,11 +16,11 @@ use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use sqdm_learner::gp::model::{
+use sqdm_gp::model::{
     self, CheckedSpec, Dataset, FitBudget, Hyperparameters, Method, ModelSpec,
 };
-use sqdm_learner::gp::prior::Priors;
-use sqdm_learner::gp::ssgpr;
+use sqdm_gp::prior::Priors;
+use sqdm_gp::ssgpr;
 
 const LINES: usize = 5;
 

@@ -10,10 +10,15 @@
 //! - a wall-clock deadline, checked before every evaluation after the first;
 //! - the returned point is the best one seen, which is minimize.m's `X` except when a line search
 //!   accepted a point after having seen a lower value.
+//!
+//! [`minimize_hyperparameters`] is the driver the methods share: a [`Hyperparameters`] start,
+//! clamped priors and a [`FitBudget`] in, the optimised hyperparameters out.
 
 use std::time::Instant;
 
 use super::error::{GpError, Result};
+use super::prior::Priors;
+use super::types::{FitBudget, FitReport, Hyperparameters, ParamLayout};
 
 /// A differentiable objective: the NLML of a model as a function of its flat parameter vector.
 pub trait Objective {
@@ -338,4 +343,66 @@ pub fn minimize<O: Objective + ?Sized>(
         }
     }
     finish(ev, out)
+}
+
+/// What [`minimize_hyperparameters`] found.
+pub(crate) struct Optimised {
+    pub hyp: Hyperparameters,
+    pub evals: usize,
+    pub converged: bool,
+    pub deadline_hit: bool,
+}
+
+impl Optimised {
+    /// The fit's report, with the NLML of the posterior built at `self.hyp` and the time since
+    /// the fit began.
+    pub(crate) fn report(self, nlml: f64, start: Instant) -> FitReport {
+        FitReport {
+            hyperparameters: self.hyp,
+            nlml,
+            evals: self.evals,
+            elapsed: start.elapsed(),
+            deadline_hit: self.deadline_hit,
+            converged: self.converged,
+        }
+    }
+}
+
+/// Runs CG from `init` (clamped parameters set first) within `budget`. A deadline already past
+/// returns `init` at once, with `deadline_hit`. `Err` only if the objective cannot be evaluated
+/// at `init` at all.
+pub(crate) fn minimize_hyperparameters<O: Objective>(
+    obj: &mut O,
+    layout: &ParamLayout,
+    priors: &Priors,
+    init: &Hyperparameters,
+    budget: &FitBudget,
+) -> Result<Optimised> {
+    let mut x0 = init.to_vec();
+    priors.clamp(layout, &mut x0);
+    let expired = budget.deadline.is_some_and(|d| Instant::now() >= d);
+    if expired || budget.max_evals == 0 {
+        return Ok(Optimised {
+            hyp: Hyperparameters::from_vec(layout, &x0)?,
+            evals: 0,
+            converged: false,
+            deadline_hit: expired,
+        });
+    }
+    let opts = MinimizeOptions {
+        max_evals: budget.max_evals,
+        deadline: budget.deadline,
+    };
+    let out = minimize(obj, &x0, &opts).map_err(|e| GpError::FitFailed(e.to_string()))?;
+    if !out.f.is_finite() || out.x.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::FitFailed(
+            "optimiser returned a non-finite point".into(),
+        ));
+    }
+    Ok(Optimised {
+        hyp: Hyperparameters::from_vec(layout, &out.x)?,
+        evals: out.evals,
+        converged: out.converged,
+        deadline_hit: out.deadline_hit,
+    })
 }

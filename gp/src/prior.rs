@@ -1,7 +1,7 @@
 //! Priors on hyperparameters, as GPML's `infPrior`: `-log p(theta)` is added to the NLML and its
 //! gradient; a clamped parameter is held at its value (its gradient is zeroed, so CG never moves it).
 
-use super::model::ParamLayout;
+use super::types::ParamLayout;
 
 /// Which hyperparameter a prior acts on.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -70,13 +70,35 @@ impl Priors {
             for i in Self::indices(r, layout) {
                 match p {
                     Prior::Gaussian { mean, std } => {
-                        let z = (theta[i] - mean) / std;
-                        *nlml += 0.5 * z * z + std.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
-                        grad[i] += z / std;
+                        let (f, g) = gaussian(theta[i], mean, std);
+                        *nlml += f;
+                        grad[i] += g;
                     }
                     Prior::Clamped(_) => grad[i] = 0.0,
                 }
             }
         }
     }
+
+    /// Adds `-log p(theta)` to `nlml`, the value of [`Self::apply`] without its gradient (for a
+    /// posterior's reported NLML). Added term by term in the same order, so the two agree to the
+    /// bit.
+    pub fn add_nlml(&self, layout: &ParamLayout, theta: &[f64], nlml: &mut f64) {
+        for &(r, p) in &self.0 {
+            if let Prior::Gaussian { mean, std } = p {
+                for i in Self::indices(r, layout) {
+                    *nlml += gaussian(theta[i], mean, std).0;
+                }
+            }
+        }
+    }
+}
+
+/// `-log N(theta; mean, std^2)` and its derivative in `theta`.
+fn gaussian(theta: f64, mean: f64, std: f64) -> (f64, f64) {
+    let z = (theta - mean) / std;
+    (
+        0.5 * z * z + std.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln(),
+        z / std,
+    )
 }

@@ -27,8 +27,6 @@
 
 use std::time::Instant;
 
-use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::triangular_solve::{
@@ -40,11 +38,16 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::error::{GpError, Result};
+use super::kernel::initial_se;
+use super::linalg::{cholesky_with_jitter, half_logdet};
+use super::method::GpMethod;
 use super::minimize::{MinimizeOptions, Objective, minimize};
-use super::model::{
-    CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, Predictive,
-};
 use super::prior::Priors;
+use super::spec::{CheckedSpec, inducing_count};
+use super::types::{
+    Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
+    Predictive,
+};
 
 /// Random draws of the spectral points tried by [`initial_hyperparameters`] (the reference
 /// implementation's initialisation keeps the best NLML of several draws).
@@ -55,50 +58,19 @@ pub const INIT_DRAWS: usize = 10;
 /// against `Phi^T Phi`; the formulas then hold up to the jitter.
 const JITTERS: [f64; 4] = [1e-10, 1e-8, 1e-6, 1e-4];
 
-/// Lower Cholesky factor of the SPD matrix `a`, escalating a diagonal jitter on failure.
+/// Lower Cholesky factor of the SPD matrix `a`: plain, then with the [`JITTERS`] (relative to
+/// its mean diagonal) on failure.
 fn cholesky(a: &Mat<f64>) -> Result<Mat<f64>> {
+    const WHAT: &str = "SSGPR A = Phi^T Phi + lambda I";
     let n = a.nrows();
     let scale = (0..n).map(|i| a[(i, i)]).sum::<f64>() / n.max(1) as f64;
     if !scale.is_finite() {
-        return Err(GpError::NonFinite("SSGPR A = Phi^T Phi + lambda I"));
+        return Err(GpError::NonFinite(WHAT));
     }
-    let mut mem = MemBuffer::new(cholesky_in_place_scratch::<f64>(
-        n,
-        Par::Seq,
-        Default::default(),
-    ));
-    let mut last = (0, 0.0);
-    for jitter in std::iter::once(0.0).chain(JITTERS.iter().map(|j| j * scale)) {
-        let mut l = a.clone();
-        for i in 0..n {
-            l[(i, i)] += jitter;
-        }
-        match cholesky_in_place(
-            l.as_mut(),
-            Default::default(),
-            Par::Seq,
-            MemStack::new(&mut mem),
-            Default::default(),
-        ) {
-            Ok(_) if (0..n).all(|i| l[(i, i)].is_finite() && l[(i, i)] > 0.0) => {
-                for j in 1..n {
-                    for i in 0..j {
-                        l[(i, j)] = 0.0;
-                    }
-                }
-                return Ok(l);
-            }
-            Ok(_) => last = (0, jitter),
-            Err(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index }) => {
-                last = (index, jitter)
-            }
-        }
-    }
-    Err(GpError::NotPositiveDefinite {
-        matrix: "SSGPR A = Phi^T Phi + lambda I",
-        index: last.0,
-        jitter: last.1,
-    })
+    let jitters = std::iter::once(0.0).chain(JITTERS.iter().map(|j| j * scale));
+    let mut l = Mat::zeros(n, n);
+    cholesky_with_jitter(a.as_ref(), l.as_mut(), jitters, WHAT, Par::Seq)?;
+    Ok(l)
 }
 
 /// Checks `hyp` against inputs of dimension `d`; returns (ell, sf^2, sn^2, the points s).
@@ -286,7 +258,7 @@ impl Core {
         let quad = (e.iter().map(|v| v * v).sum::<f64>()
             + lambda * beta.iter().map(|v| v * v).sum::<f64>())
             / sn2;
-        let half_logdet_a: f64 = (0..2 * m).map(|i| l[(i, i)].ln()).sum();
+        let half_logdet_a = half_logdet(l.as_ref());
         let nlml = 0.5 * quad + half_logdet_a - m as f64 * lambda.ln()
             + 0.5 * n as f64 * (2.0 * std::f64::consts::PI * sn2).ln();
         if !nlml.is_finite() {
@@ -390,10 +362,13 @@ pub fn nlml_and_gradient(
 /// NLML (+ `-log p(theta)`) only, without the O(n m^2) gradient work beyond the factorisation.
 pub fn nlml(data: &Dataset, hyp: &Hyperparameters, priors: &Priors) -> Result<f64> {
     let core = Core::new(data.x.as_ref(), &data.y, hyp)?;
-    let layout = hyp.layout(data.dim());
-    let mut f = core.nlml;
-    let mut scratch = vec![0.0; layout.len()];
-    priors.apply(&layout, &hyp.to_vec(), &mut f, &mut scratch);
+    with_priors(core.nlml, data, hyp, priors)
+}
+
+/// `nlml + -log p(hyp)`, refused if not finite.
+fn with_priors(nlml: f64, data: &Dataset, hyp: &Hyperparameters, priors: &Priors) -> Result<f64> {
+    let mut f = nlml;
+    priors.add_nlml(&hyp.layout(data.dim()), &hyp.to_vec(), &mut f);
     if !f.is_finite() {
         return Err(GpError::NonFinite("SSGPR NLML with priors"));
     }
@@ -431,34 +406,28 @@ impl Objective for SsgprObjective<'_> {
 /// SSGPR conditioned on data: predicts in O(m^2) per test point.
 #[derive(Debug, Clone)]
 pub struct SsgprPosterior {
-    hyp: Hyperparameters,
     w: Mat<f64>,
     l: Mat<f64>,
     beta: Vec<f64>,
     sn2: f64,
-    nlml: f64,
-    n: usize,
+    summary: PosteriorSummary,
 }
 
 impl SsgprPosterior {
     /// Conditions on `data` at `hyp`; `nlml` includes the priors.
     pub fn new(data: &Dataset, hyp: &Hyperparameters, priors: &Priors) -> Result<Self> {
         let core = Core::new(data.x.as_ref(), &data.y, hyp)?;
-        let layout = hyp.layout(data.dim());
-        let mut f = core.nlml;
-        let mut scratch = vec![0.0; layout.len()];
-        priors.apply(&layout, &hyp.to_vec(), &mut f, &mut scratch);
-        if !f.is_finite() {
-            return Err(GpError::NonFinite("SSGPR NLML with priors"));
-        }
+        let nlml = with_priors(core.nlml, data, hyp, priors)?;
         Ok(Self {
-            hyp: hyp.clone(),
             w: core.w,
             l: core.l,
             beta: core.beta,
             sn2: core.sn2,
-            nlml: f,
-            n: data.len(),
+            summary: PosteriorSummary {
+                hyperparameters: hyp.clone(),
+                nlml,
+                points_used: data.len(),
+            },
         })
     }
 }
@@ -495,114 +464,114 @@ impl Posterior for SsgprPosterior {
         // Latent variance sn^2 ||L^-1 phi*||^2 (the noisy one adds sn^2).
         let mut v = phis.transpose().to_owned();
         solve_lower_triangular_in_place(self.l.as_ref(), v.as_mut(), Par::Seq);
-        let mean: Vec<f64> = (0..ns).map(|i| self.hyp.mean + mu[(i, 0)]).collect();
+        let c = self.summary.hyperparameters.mean;
+        let mean: Vec<f64> = (0..ns).map(|i| c + mu[(i, 0)]).collect();
         let var: Vec<f64> = (0..ns)
             .map(|j| (self.sn2 * (0..mm).map(|i| v[(i, j)].powi(2)).sum::<f64>()).max(0.0))
             .collect();
         Predictive::checked(mean, var, self.sn2, "SSGPR prediction")
     }
 
-    fn nlml(&self) -> f64 {
-        self.nlml
-    }
-
-    fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-
-    fn points_used(&self) -> usize {
-        self.n
+    fn summary(&self) -> &PosteriorSummary {
+        &self.summary
     }
 }
 
-/// The shared data-driven start ([`super::kernel::initial_se`]: ell from the input extent and
-/// spacing, sf = std(y), sn = sf/10, mean = mean(y), as FITC) plus `m = round(n *
-/// inducing_ratio)` spectral points drawn from the SE spectral density (N(0, I) in the scaled
-/// parametrisation): the best NLML of [`INIT_DRAWS`] draws from a ChaCha8 stream seeded by
-/// `spec.seed`. Clamped priors are applied before the draws are compared.
-pub fn initial_hyperparameters(spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
-    let d = data.dim();
-    let base = super::kernel::initial_se(spec.kernel, data);
-    let m = super::fitc::inducing_count(data.len(), spec.inducing_ratio);
-    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
-    let mut best: Option<(f64, Hyperparameters)> = None;
-    let mut last_err = None;
-    for _ in 0..INIT_DRAWS {
-        let mut hyp = base.clone();
-        hyp.points = Some(Mat::from_fn(m, d, |_, _| StandardNormal.sample(&mut rng)));
-        let layout = hyp.layout(d);
-        let mut v = hyp.to_vec();
-        spec.priors.clamp(&layout, &mut v);
-        let hyp = Hyperparameters::from_vec(&layout, &v)?;
-        match nlml(data, &hyp, &spec.priors) {
-            Ok(f) if best.as_ref().is_none_or(|(b, _)| f < *b) => best = Some((f, hyp)),
-            Ok(_) => {}
-            Err(e) => last_err = Some(e),
+/// Sparse spectrum GP regression, spectral points learned.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Ssgpr;
+
+impl GpMethod for Ssgpr {
+    /// The shared data-driven start ([`initial_se`]: ell from the input extent and
+    /// spacing, sf = std(y), sn = sf/10, mean = mean(y), as FITC) plus `m = round(n *
+    /// inducing_ratio)` spectral points drawn from the SE spectral density (N(0, I) in the scaled
+    /// parametrisation): the best NLML of [`INIT_DRAWS`] draws from a ChaCha8 stream seeded by
+    /// `spec.seed`. Clamped priors are applied before the draws are compared.
+    fn initial_hyperparameters(&self, spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
+        let d = data.dim();
+        let base = initial_se(spec.kernel, data);
+        let m = inducing_count(data.len(), spec.inducing_ratio);
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+        let mut best: Option<(f64, Hyperparameters)> = None;
+        let mut last_err = None;
+        for _ in 0..INIT_DRAWS {
+            let mut hyp = base.clone();
+            hyp.points = Some(Mat::from_fn(m, d, |_, _| StandardNormal.sample(&mut rng)));
+            let layout = hyp.layout(d);
+            let mut v = hyp.to_vec();
+            spec.priors.clamp(&layout, &mut v);
+            let hyp = Hyperparameters::from_vec(&layout, &v)?;
+            match nlml(data, &hyp, &spec.priors) {
+                Ok(f) if best.as_ref().is_none_or(|(b, _)| f < *b) => best = Some((f, hyp)),
+                Ok(_) => {}
+                Err(e) => last_err = Some(e),
+            }
         }
+        best.map(|(_, h)| h).ok_or_else(|| {
+            last_err.unwrap_or_else(|| GpError::FitFailed("no SSGPR initialisation".into()))
+        })
     }
-    best.map(|(_, h)| h).ok_or_else(|| {
-        last_err.unwrap_or_else(|| GpError::FitFailed("no SSGPR initialisation".into()))
-    })
-}
 
-/// The posterior at `hyp`, boxed.
-pub fn condition(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    hyp: &Hyperparameters,
-) -> Result<Box<dyn Posterior>> {
-    Ok(Box::new(SsgprPosterior::new(data, hyp, &spec.priors)?))
-}
+    fn condition(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        hyp: &Hyperparameters,
+    ) -> Result<Box<dyn Posterior>> {
+        Ok(Box::new(SsgprPosterior::new(data, hyp, &spec.priors)?))
+    }
 
-/// Warm-started CG on the NLML (+ priors) from `init`, within `budget`, then conditions at the
-/// best point seen. A budget of 0 evaluations only conditions.
-pub fn fit(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    init: &Hyperparameters,
-    budget: &FitBudget,
-) -> Result<(Box<dyn Posterior>, FitReport)> {
-    let start = Instant::now();
-    let d = data.dim();
-    // Validate the shape before flattening.
-    unpack(init, d)?;
-    let layout = init.layout(d);
-    let mut x0 = init.to_vec();
-    spec.priors.clamp(&layout, &mut x0);
-    if budget.max_evals == 0 {
-        let hyp = Hyperparameters::from_vec(&layout, &x0)?;
+    /// Warm-started CG on the NLML (+ priors) from `init`, within `budget`, then conditions at the
+    /// best point seen. A budget of 0 evaluations only conditions.
+    fn fit(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        let start = Instant::now();
+        let d = data.dim();
+        // Validate the shape before flattening.
+        unpack(init, d)?;
+        let layout = init.layout(d);
+        let mut x0 = init.to_vec();
+        spec.priors.clamp(&layout, &mut x0);
+        if budget.max_evals == 0 {
+            let hyp = Hyperparameters::from_vec(&layout, &x0)?;
+            let post = SsgprPosterior::new(data, &hyp, &spec.priors)?;
+            let report = FitReport {
+                hyperparameters: hyp,
+                nlml: post.summary.nlml,
+                evals: 0,
+                elapsed: start.elapsed(),
+                deadline_hit: false,
+                converged: false,
+            };
+            return Ok((Box::new(post), report));
+        }
+        let mut obj = SsgprObjective::new(data, layout, &spec.priors);
+        let out = minimize(
+            &mut obj,
+            &x0,
+            &MinimizeOptions {
+                max_evals: budget.max_evals,
+                deadline: budget.deadline,
+            },
+        )
+        .map_err(|e| GpError::FitFailed(format!("SSGPR objective fails at the start: {e}")))?;
+        let hyp = Hyperparameters::from_vec(&layout, &out.x)?;
         let post = SsgprPosterior::new(data, &hyp, &spec.priors)?;
         let report = FitReport {
             hyperparameters: hyp,
-            nlml: post.nlml,
-            evals: 0,
+            nlml: post.summary.nlml,
+            evals: out.evals,
             elapsed: start.elapsed(),
-            deadline_hit: false,
-            converged: false,
+            deadline_hit: out.deadline_hit,
+            converged: out.converged,
         };
-        return Ok((Box::new(post), report));
+        Ok((Box::new(post), report))
     }
-    let mut obj = SsgprObjective::new(data, layout, &spec.priors);
-    let out = minimize(
-        &mut obj,
-        &x0,
-        &MinimizeOptions {
-            max_evals: budget.max_evals,
-            deadline: budget.deadline,
-        },
-    )
-    .map_err(|e| GpError::FitFailed(format!("SSGPR objective fails at the start: {e}")))?;
-    let hyp = Hyperparameters::from_vec(&layout, &out.x)?;
-    let post = SsgprPosterior::new(data, &hyp, &spec.priors)?;
-    let report = FitReport {
-        hyperparameters: hyp,
-        nlml: post.nlml,
-        evals: out.evals,
-        elapsed: start.elapsed(),
-        deadline_hit: out.deadline_hit,
-        converged: out.converged,
-    };
-    Ok((Box::new(post), report))
 }
 
 #[cfg(test)]

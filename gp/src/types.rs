@@ -1,13 +1,12 @@
-//! The one interface the session layer uses: a checked model spec, a dataset, hyperparameters in,
-//! a posterior (for predictions) and a fit report out. Each method lives in its own module; this
-//! file only dispatches.
+//! The ground floor: the data types every GP method and the dispatcher share (the method
+//! enum, hyperparameters and their flat layout, datasets, budgets and reports, predictions) and
+//! the [`Posterior`] trait. Nothing here knows a method.
 
 use std::time::{Duration, Instant};
 
 use faer::{Mat, MatRef};
 
 use super::error::{GpError, Result};
-use super::prior::Priors;
 
 /// The GP approximation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -206,119 +205,6 @@ impl Dataset {
     }
 }
 
-/// What a model is, before it has data: the user's choices, unchecked.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelSpec {
-    /// The approximation.
-    pub method: Method,
-    /// Isotropic or ARD length-scales.
-    pub kernel: KernelForm,
-    /// Inducing inputs (FITC) or spectral points (SSGPR) per training point, in (0, 1].
-    pub inducing_ratio: f64,
-    /// Fixed FITC inducing inputs (m x d); `None` = a subset of the training inputs, learned.
-    pub fixed_inducing: Option<Mat<f64>>,
-    /// Priors on the hyperparameters.
-    pub priors: Priors,
-    /// Seeds every random choice.
-    pub seed: u64,
-    /// Subset-of-data options.
-    pub sod: SodSpec,
-}
-
-/// Options of the subset-of-data policies.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SodSpec {
-    /// Evolving GP: a point enters if its absolute prediction error exceeds this.
-    pub error_threshold: f64,
-    /// Evolving GP: ... or its predictive standard deviation exceeds this.
-    pub std_threshold: f64,
-    /// Clustering: number of clusters.
-    pub clusters: usize,
-    /// Sliding window and evolving GP: active-set size n_I. 0 = the paper's two lines' worth,
-    /// taken from the data as twice the largest number of points sharing one y (column 1).
-    pub active_size: usize,
-}
-
-impl Default for SodSpec {
-    fn default() -> Self {
-        Self {
-            error_threshold: 1e-3,
-            std_threshold: 1e-3,
-            clusters: 4,
-            active_size: 0,
-        }
-    }
-}
-
-impl ModelSpec {
-    /// The paper's defaults for `method`: isotropic SE for FITC and SSGPR, ARD for the others,
-    /// m = n/3 inducing inputs or spectral points.
-    pub fn new(method: Method) -> Self {
-        let kernel = match method {
-            Method::Fitc | Method::Ssgpr => KernelForm::Isotropic,
-            _ => KernelForm::Ard,
-        };
-        Self {
-            method,
-            kernel,
-            inducing_ratio: 1.0 / 3.0,
-            fixed_inducing: None,
-            priors: Priors::default(),
-            seed: 0,
-            sod: SodSpec::default(),
-        }
-    }
-
-    /// Validates the spec (params -> checked params, as linfa does).
-    pub fn check(self) -> Result<CheckedSpec> {
-        if !(self.inducing_ratio > 0.0 && self.inducing_ratio <= 1.0) {
-            return Err(GpError::InvalidInput(format!(
-                "inducing_ratio {} is not in (0, 1]",
-                self.inducing_ratio
-            )));
-        }
-        for (_, p) in &self.priors.0 {
-            match *p {
-                super::prior::Prior::Gaussian { mean, std }
-                    if !(mean.is_finite() && std.is_finite() && std > 0.0) =>
-                {
-                    return Err(GpError::InvalidInput(format!(
-                        "Gaussian prior needs finite mean and std > 0, got ({mean}, {std})"
-                    )));
-                }
-                super::prior::Prior::Clamped(v) if !v.is_finite() => {
-                    return Err(GpError::InvalidInput(
-                        "clamped prior value is not finite".into(),
-                    ));
-                }
-                _ => {}
-            }
-        }
-        if let Some(z) = &self.fixed_inducing
-            && z.nrows() == 0
-        {
-            return Err(GpError::InvalidInput(
-                "fixed inducing inputs are empty".into(),
-            ));
-        }
-        if self.sod.clusters == 0 {
-            return Err(GpError::InvalidInput("sod.clusters must be >= 1".into()));
-        }
-        Ok(CheckedSpec(self))
-    }
-}
-
-/// A [`ModelSpec`] that passed [`ModelSpec::check`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct CheckedSpec(ModelSpec);
-
-impl std::ops::Deref for CheckedSpec {
-    type Target = ModelSpec;
-    fn deref(&self) -> &ModelSpec {
-        &self.0
-    }
-}
-
 /// How much a fit may spend.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitBudget {
@@ -332,7 +218,7 @@ pub struct FitBudget {
 /// One FITC evaluation at R2 (n = 1000, m = 333) takes ~20 ms single-threaded on the 2-core
 /// reference machine, so 12 plus the final conditioning fit the 0.35 s per-line target with
 /// margin (R1: ~15 ms); warm-started from the previous line, more evaluations did not improve
-/// the next-line prediction in `benches/gp_fitc.rs`'s data. A cold start (the first lines of a
+/// the next-line prediction in `gp/benches/gp_fitc.rs`'s data. A cold start (the first lines of a
 /// scan) wants more, e.g. GPML's 100.
 impl Default for FitBudget {
     fn default() -> Self {
@@ -396,120 +282,42 @@ impl Predictive {
     }
 }
 
+/// What every posterior reports besides its predictions: held by each method's posterior, so
+/// the [`Posterior`] accessors are written once (here) rather than once per method.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PosteriorSummary {
+    /// The hyperparameters the posterior was built with.
+    pub hyperparameters: Hyperparameters,
+    /// NLML (+ -log prior) of the training data at them.
+    pub nlml: f64,
+    /// Training points the model uses (after any active-set selection).
+    pub points_used: usize,
+}
+
 /// A model conditioned on data at fixed hyperparameters.
 pub trait Posterior: Send + Sync + std::fmt::Debug {
     /// Predicts at the rows of `xs` (n* x d). Never returns NaN: a non-finite result is an error.
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive>;
+    /// Hyperparameters, NLML and size of this posterior; the three accessors below read it.
+    fn summary(&self) -> &PosteriorSummary;
     /// NLML (+ -log prior) of the training data at these hyperparameters.
-    fn nlml(&self) -> f64;
+    fn nlml(&self) -> f64 {
+        self.summary().nlml
+    }
     /// The hyperparameters this posterior was built with.
-    fn hyperparameters(&self) -> &Hyperparameters;
+    fn hyperparameters(&self) -> &Hyperparameters {
+        &self.summary().hyperparameters
+    }
     /// Training points the model uses (after any active-set selection).
-    fn points_used(&self) -> usize;
+    fn points_used(&self) -> usize {
+        self.summary().points_used
+    }
     /// The posterior of `data` at `hyp` built from this one's factorisation, when the method can
-    /// do that cheaper than [`condition`]: for FITC, when `data` and the inducing inputs are this
-    /// model's training problem moved rigidly (the active window of a raster scan sliding by a
-    /// line at unchanged hyperparameters). `None` means "condition afresh".
+    /// do that cheaper than conditioning afresh: for FITC, when `data` and the inducing inputs
+    /// are this model's training problem moved rigidly (the active window of a raster scan
+    /// sliding by a line at unchanged hyperparameters). `None` means "condition afresh".
     fn reconditioned(&self, data: &Dataset, hyp: &Hyperparameters) -> Option<Box<dyn Posterior>> {
         let _ = (data, hyp);
         None
-    }
-}
-
-/// A data-driven starting point: ell from the spread of the inputs, sf from the spread of the
-/// targets, sn a tenth of sf, mean the target mean; inducing inputs or spectral points as the
-/// method initialises them (seeded by `spec.seed`).
-pub fn initial_hyperparameters(spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
-    match spec.method {
-        Method::Exact
-        | Method::Kronecker
-        | Method::SodSlidingWindow
-        | Method::SodEvolving
-        | Method::SodClustered => Ok(super::kernel::initial_se(spec.kernel, data)),
-        Method::Fitc => super::fitc::initial_hyperparameters(spec, data),
-        Method::Ssgpr => super::ssgpr::initial_hyperparameters(spec, data),
-    }
-}
-
-/// The posterior at fixed hyperparameters (no optimisation).
-pub fn condition(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    hyp: &Hyperparameters,
-) -> Result<Box<dyn Posterior>> {
-    match spec.method {
-        Method::Exact => Ok(Box::new(super::exact::ExactPosterior::new(
-            data.x.as_ref(),
-            &data.y,
-            hyp,
-            &spec.priors,
-        )?)),
-        Method::Fitc => Ok(Box::new(super::fitc::condition(spec, data, hyp)?)),
-        Method::Ssgpr => super::ssgpr::condition(spec, data, hyp),
-        Method::Kronecker => {
-            let grid = super::kron::GridData::from_dataset(data)?;
-            Ok(Box::new(super::kron::KronPosterior::new(
-                &grid,
-                hyp,
-                &spec.priors,
-            )?))
-        }
-        Method::SodSlidingWindow | Method::SodEvolving | Method::SodClustered => {
-            super::sod::condition(spec.method, &spec.sod, spec.seed, data, hyp, &spec.priors)
-        }
-    }
-}
-
-/// [`condition`], reusing `previous`'s factorisation where [`Posterior::reconditioned`] can;
-/// the flag says whether it did. Both paths give the same posterior to rounding.
-pub fn condition_reusing(
-    previous: Option<&dyn Posterior>,
-    spec: &CheckedSpec,
-    data: &Dataset,
-    hyp: &Hyperparameters,
-) -> Result<(Box<dyn Posterior>, bool)> {
-    let reused = match (spec.method, &spec.fixed_inducing) {
-        // Fixed inducing inputs do not move with the window.
-        (Method::Fitc, None) => previous.and_then(|p| p.reconditioned(data, hyp)),
-        _ => None,
-    };
-    match reused {
-        Some(post) => Ok((post, true)),
-        None => Ok((condition(spec, data, hyp)?, false)),
-    }
-}
-
-/// Optimises the hyperparameters from `init` (a warm start) within `budget`, then conditions.
-/// On failure the caller keeps its previous model.
-pub fn fit(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    init: &Hyperparameters,
-    budget: &FitBudget,
-) -> Result<(Box<dyn Posterior>, FitReport)> {
-    match spec.method {
-        Method::Exact => {
-            let (post, report) = super::exact::fit(spec, data, init, budget)?;
-            Ok((Box::new(post), report))
-        }
-        Method::Fitc => {
-            let (post, report) = super::fitc::fit(spec, data, init, budget)?;
-            Ok((Box::new(post), report))
-        }
-        Method::Ssgpr => super::ssgpr::fit(spec, data, init, budget),
-        Method::Kronecker => {
-            let grid = super::kron::GridData::from_dataset(data)?;
-            let (post, report) = super::kron::fit(&grid, init, &spec.priors, budget)?;
-            Ok((Box::new(post), report))
-        }
-        Method::SodSlidingWindow | Method::SodEvolving | Method::SodClustered => super::sod::fit(
-            spec.method,
-            &spec.sod,
-            spec.seed,
-            data,
-            init,
-            &spec.priors,
-            budget,
-        ),
     }
 }

@@ -16,7 +16,7 @@
 //!   evicting the oldest is a rank-one update: [`ExactPosterior::updated`]), O(n_I^2), i.e.
 //!   O(a n_I^2) for a line with a admissions.
 //!   [`EvolvingActiveSet`] is the stateful form a session keeps for the whole scan (fed line by
-//!   line; [`fit_active_set`] fits on it as it is); [`condition`] and [`fit`] with
+//!   line; [`fit_active_set`] fits on it as it is); [`SubsetOfData`] with
 //!   `Method::SodEvolving` run the same policy from scratch over the data they are given.
 //! - **Clustering** (Sigaud 2010): k-means with the covariance as similarity (a point belongs to
 //!   the centroid of highest `k(x, c)`, centroids are the members' means, k-means++ seeding with
@@ -27,9 +27,10 @@
 //!   objective is the sum of the local NLMLs (the NLML of the block-diagonal model), with the
 //!   clusters held fixed during the optimisation.
 //!
-//! Every policy selects its active set at the given hyperparameters; [`fit`] selects at `init`,
-//! optimises on that active set with [`super::minimize`], then conditions afresh at the result
-//! (so its posterior is exactly what [`condition`] returns at the fitted hyperparameters).
+//! Every policy selects its active set at the given hyperparameters; [`SubsetOfData`]'s `fit`
+//! selects at `init`, optimises on that active set with [`super::minimize`], then conditions
+//! afresh at the result (so its posterior is exactly what its `condition` returns at the fitted
+//! hyperparameters).
 
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -39,14 +40,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::error::{GpError, Result};
-use super::exact::{self, ExactPosterior, Optimised, minimize_hyperparameters};
+// The one arrow between methods: SoD is the exact GP on a chosen subset.
+use super::exact::{self, ExactPosterior};
 use super::kernel::SeKernel;
-use super::minimize::Objective;
-use super::model::{
-    Dataset, FitBudget, FitReport, Hyperparameters, Method, ParamLayout, Posterior, Predictive,
-    SodSpec,
-};
+use super::method::GpMethod;
+use super::minimize::{Objective, Optimised, minimize_hyperparameters};
 use super::prior::Priors;
+use super::spec::{CheckedSpec, SodSpec};
+use super::types::{
+    Dataset, FitBudget, FitReport, Hyperparameters, Method, ParamLayout, Posterior,
+    PosteriorSummary, Predictive,
+};
 
 /// Most k-means iterations; Lloyd's algorithm on a few hundred points converges in far fewer.
 const KMEANS_MAX_ITER: usize = 100;
@@ -115,14 +119,9 @@ impl Posterior for ActiveSetPosterior {
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         self.exact.predict(xs)
     }
-    fn nlml(&self) -> f64 {
-        self.exact.nlml()
-    }
-    fn hyperparameters(&self) -> &Hyperparameters {
-        self.exact.hyperparameters()
-    }
-    fn points_used(&self) -> usize {
-        self.indices.len()
+    /// The exact GP's: it holds exactly the active set's points.
+    fn summary(&self) -> &PosteriorSummary {
+        self.exact.summary()
     }
 }
 
@@ -605,9 +604,7 @@ pub struct ClusteredPosterior {
     kern: SeKernel,
     clustering: Clustering,
     locals: Vec<ExactPosterior>,
-    hyp: Hyperparameters,
-    nlml: f64,
-    n: usize,
+    summary: PosteriorSummary,
 }
 
 impl ClusteredPosterior {
@@ -650,16 +647,16 @@ impl ClusteredPosterior {
             nlml += p.nlml();
             locals.push(p);
         }
-        let layout = hyp.layout(data.dim());
-        let mut scratch = vec![0.0; layout.len()];
-        priors.apply(&layout, &hyp.to_vec(), &mut nlml, &mut scratch);
+        priors.add_nlml(&hyp.layout(data.dim()), &hyp.to_vec(), &mut nlml);
         Ok(Self {
             kern,
             clustering,
             locals,
-            hyp: hyp.clone(),
-            nlml,
-            n: data.len(),
+            summary: PosteriorSummary {
+                hyperparameters: hyp.clone(),
+                nlml,
+                points_used: data.len(),
+            },
         })
     }
 
@@ -695,7 +692,7 @@ impl Posterior for ClusteredPosterior {
         let resp = self.responsible(xs);
         let mut mean = vec![0.0; xs.nrows()];
         let mut var = vec![0.0; xs.nrows()];
-        let mut noise_var = (2.0 * self.hyp.log_sn).exp();
+        let mut noise_var = (2.0 * self.summary.hyperparameters.log_sn).exp();
         for (c, local) in self.locals.iter().enumerate() {
             let idx: Vec<usize> = (0..xs.nrows()).filter(|&i| resp[i] == c).collect();
             if idx.is_empty() {
@@ -715,91 +712,89 @@ impl Posterior for ClusteredPosterior {
             noise_var,
         })
     }
-    fn nlml(&self) -> f64 {
-        self.nlml
-    }
-    fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-    fn points_used(&self) -> usize {
-        self.n
+    fn summary(&self) -> &PosteriorSummary {
+        &self.summary
     }
 }
 
-/// The SoD posterior of `method` on `data` (acquisition order) at `hyp`.
-pub fn condition(
-    method: Method,
-    sod: &SodSpec,
-    seed: u64,
-    data: &Dataset,
-    hyp: &Hyperparameters,
-    priors: &Priors,
-) -> Result<Box<dyn Posterior>> {
-    match method {
-        Method::SodSlidingWindow => {
-            let idx = sliding_window(data.len(), active_size(sod, data)).collect();
-            Ok(Box::new(ActiveSetPosterior::new(data, idx, hyp, priors)?))
-        }
-        Method::SodEvolving => {
-            let idx = evolving_active_set(data, active_size(sod, data), sod, hyp, priors)?;
-            Ok(Box::new(ActiveSetPosterior::new(data, idx, hyp, priors)?))
-        }
-        Method::SodClustered => Ok(Box::new(ClusteredPosterior::new(
-            data,
-            sod.clusters,
-            seed,
-            hyp,
-            priors,
-        )?)),
-        other => Err(GpError::Unsupported(format!(
-            "{other:?} is not a subset-of-data method"
-        ))),
-    }
-}
+/// The three subset-of-data policies; `spec.method` picks one.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SubsetOfData;
 
-/// Selects the active set (or clusters) at `init`, optimises the hyperparameters on it within
-/// `budget`, then conditions at the result with [`condition`].
-pub fn fit(
-    method: Method,
-    sod: &SodSpec,
-    seed: u64,
-    data: &Dataset,
-    init: &Hyperparameters,
-    priors: &Priors,
-    budget: &FitBudget,
-) -> Result<(Box<dyn Posterior>, FitReport)> {
-    let start = Instant::now();
-    let out = match method {
-        Method::SodSlidingWindow | Method::SodEvolving => {
-            let idx: Vec<usize> = if method == Method::SodSlidingWindow {
-                sliding_window(data.len(), active_size(sod, data)).collect()
-            } else {
-                evolving_active_set(data, active_size(sod, data), sod, init, priors)?
-            };
-            let (x, y) = rows(data, &idx);
-            fit_exact_on(&[Dataset::new(x, y)?], init, priors, budget)?
-        }
-        Method::SodClustered => {
-            let d = data.dim();
-            let kern = SeKernel::from_log(&init.log_ell, init.log_sf, d)?;
-            let parts: Vec<Dataset> =
-                kmeans_covariance(data.x.as_ref(), sod.clusters, &kern, seed)?
-                    .members()
-                    .iter()
-                    .map(|idx| {
-                        let (x, y) = rows(data, idx);
-                        Dataset::new(x, y)
-                    })
-                    .collect::<Result<_>>()?;
-            fit_exact_on(&parts, init, priors, budget)?
-        }
-        other => {
-            return Err(GpError::Unsupported(format!(
+impl GpMethod for SubsetOfData {
+    /// The SoD posterior of `spec.method` on `data` (acquisition order) at `hyp`.
+    fn condition(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        hyp: &Hyperparameters,
+    ) -> Result<Box<dyn Posterior>> {
+        let (sod, priors) = (&spec.sod, &spec.priors);
+        match spec.method {
+            Method::SodSlidingWindow => {
+                let idx = sliding_window(data.len(), active_size(sod, data)).collect();
+                Ok(Box::new(ActiveSetPosterior::new(data, idx, hyp, priors)?))
+            }
+            Method::SodEvolving => {
+                let idx = evolving_active_set(data, active_size(sod, data), sod, hyp, priors)?;
+                Ok(Box::new(ActiveSetPosterior::new(data, idx, hyp, priors)?))
+            }
+            Method::SodClustered => Ok(Box::new(ClusteredPosterior::new(
+                data,
+                sod.clusters,
+                spec.seed,
+                hyp,
+                priors,
+            )?)),
+            other => Err(GpError::Unsupported(format!(
                 "{other:?} is not a subset-of-data method"
-            )));
+            ))),
         }
-    };
-    let post = condition(method, sod, seed, data, &out.hyp, priors)?;
-    let report = out.report(post.nlml(), start);
-    Ok((post, report))
+    }
+
+    /// Selects the active set (or clusters) at `init`, optimises the hyperparameters on it within
+    /// `budget`, then conditions at the result with [`Self::condition`].
+    fn fit(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        let start = Instant::now();
+        let (method, sod, priors) = (spec.method, &spec.sod, &spec.priors);
+        let out = match method {
+            Method::SodSlidingWindow | Method::SodEvolving => {
+                let idx: Vec<usize> = if method == Method::SodSlidingWindow {
+                    sliding_window(data.len(), active_size(sod, data)).collect()
+                } else {
+                    evolving_active_set(data, active_size(sod, data), sod, init, priors)?
+                };
+                let (x, y) = rows(data, &idx);
+                fit_exact_on(&[Dataset::new(x, y)?], init, priors, budget)?
+            }
+            Method::SodClustered => {
+                let d = data.dim();
+                let kern = SeKernel::from_log(&init.log_ell, init.log_sf, d)?;
+                let parts: Vec<Dataset> =
+                    kmeans_covariance(data.x.as_ref(), sod.clusters, &kern, spec.seed)?
+                        .members()
+                        .iter()
+                        .map(|idx| {
+                            let (x, y) = rows(data, idx);
+                            Dataset::new(x, y)
+                        })
+                        .collect::<Result<_>>()?;
+                fit_exact_on(&parts, init, priors, budget)?
+            }
+            other => {
+                return Err(GpError::Unsupported(format!(
+                    "{other:?} is not a subset-of-data method"
+                )));
+            }
+        };
+        let post = self.condition(spec, data, &out.hyp)?;
+        let report = out.report(post.nlml(), start);
+        Ok((post, report))
+    }
 }

@@ -8,12 +8,12 @@ use faer::{Mat, Side};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use sqdm_learner::gp::minimize::Objective;
-use sqdm_learner::gp::model::{
+use sqdm_gp::minimize::Objective;
+use sqdm_gp::model::{
     self, Dataset, FitBudget, Hyperparameters, KernelForm, Method, ModelSpec,
 };
-use sqdm_learner::gp::prior::{ParamRef, Prior, Priors};
-use sqdm_learner::gp::ssgpr::{self, SsgprObjective};
+use sqdm_gp::prior::{ParamRef, Prior, Priors};
+use sqdm_gp::ssgpr::{self, SsgprObjective};
 
 fn truth(a: f64, b: f64) -> f64 {
     (0.9 * a).sin() + 0.5 * (1.3 * b).cos() + 0.3

@@ -21,9 +21,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
 use sqdm_gp::fitc::{FitcEvaluator, FitcOptions, evenly_spread_subset, inducing_count};
 use sqdm_gp::kernel::{Jitter, SeKernel, scaled_exp_neg_half};
-use sqdm_gp::model::{
-    self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec,
-};
+use sqdm_gp::model::{self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec};
 
 /// The synthetic surface in volts at tip position (x, y) in nm (pixel pitch 1 nm): a smooth
 /// background, one molecule-sized bump and a small deterministic high-frequency term standing

@@ -12,7 +12,7 @@ use std::time::Instant;
 use faer::{Mat, MatRef, Par};
 
 use super::error::{GpError, Result};
-use super::kernel::SeKernel;
+use super::kernel::{SeKernel, se_and_noise};
 use super::linalg::{
     LN_2PI, check_inputs, cholesky_with_jitter, col_ref, half_logdet, tenfold_jitters,
 };
@@ -43,12 +43,7 @@ fn setup(x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Result<(SeKern
     if y.iter().any(|v| !v.is_finite()) {
         return Err(GpError::InvalidInput("non-finite target".into()));
     }
-    let kern = SeKernel::from_log(&hyp.log_ell, hyp.log_sf, d)?;
-    let sn2 = (2.0 * hyp.log_sn).exp();
-    if !(sn2.is_finite() && sn2 > 0.0 && hyp.mean.is_finite()) {
-        return Err(GpError::NonFinite("noise or mean hyperparameter"));
-    }
-    Ok((kern, sn2))
+    se_and_noise(hyp, d)
 }
 
 /// Factorisation of the exact GP at fixed hyperparameters.

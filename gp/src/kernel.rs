@@ -108,6 +108,17 @@ impl SeKernel {
     }
 }
 
+/// The SE kernel and the noise variance `sn^2` of `hyp` for inputs of dimension `d`; refuses a
+/// non-finite or zero `sn^2` and a non-finite mean (the exact GP and FITC check alike).
+pub(crate) fn se_and_noise(hyp: &Hyperparameters, d: usize) -> Result<(SeKernel, f64)> {
+    let kern = SeKernel::from_log(&hyp.log_ell, hyp.log_sf, d)?;
+    let sn2 = (2.0 * hyp.log_sn).exp();
+    if !(sn2.is_finite() && sn2 > 0.0 && hyp.mean.is_finite()) {
+        return Err(GpError::NonFinite("noise or mean hyperparameter"));
+    }
+    Ok((kern, sn2))
+}
+
 /// `v <- scale * exp(-v / 2)` for `v >= 0` (squared distances), vectorised.
 ///
 /// libm's scalar `exp` was ~9% of a FITC evaluation at R2 (n m + m^2 calls); this is a

@@ -420,7 +420,12 @@ pub fn nlml_and_gradient(
     let mut g = post.likelihood_gradient(grid);
     // The prior's value is already in post.nlml; take only its gradient here.
     let mut unused = 0.0;
-    priors.apply(&post.summary.hyperparameters.layout(2), &post.summary.hyperparameters.to_vec(), &mut unused, &mut g);
+    priors.apply(
+        &post.summary.hyperparameters.layout(2),
+        &post.summary.hyperparameters.to_vec(),
+        &mut unused,
+        &mut g,
+    );
     if g.iter().any(|v| !v.is_finite()) {
         return Err(GpError::NonFinite("Kronecker NLML gradient"));
     }

@@ -14,7 +14,11 @@ pub trait GpMethod: Sync {
     /// spread of the inputs, sf from the spread of the targets, sn a tenth of sf, mean the target
     /// mean), no points; FITC and SSGPR add their inducing inputs or spectral points (seeded by
     /// `spec.seed`).
-    fn initial_hyperparameters(&self, spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
+    fn initial_hyperparameters(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+    ) -> Result<Hyperparameters> {
         Ok(initial_se(spec.kernel, data))
     }
 

@@ -487,7 +487,11 @@ impl GpMethod for Ssgpr {
     /// inducing_ratio)` spectral points drawn from the SE spectral density (N(0, I) in the scaled
     /// parametrisation): the best NLML of [`INIT_DRAWS`] draws from a ChaCha8 stream seeded by
     /// `spec.seed`. Clamped priors are applied before the draws are compared.
-    fn initial_hyperparameters(&self, spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
+    fn initial_hyperparameters(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+    ) -> Result<Hyperparameters> {
         let d = data.dim();
         let base = initial_se(spec.kernel, data);
         let m = inducing_count(data.len(), spec.inducing_ratio);

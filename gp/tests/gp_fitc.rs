@@ -432,10 +432,7 @@ fn fitc_fit_recovers_known_hyperparameters() {
         deadline: None,
     };
     let mut fixed = ModelSpec::new(Method::Fitc);
-    fixed.fixed_inducing = Some(sqdm_gp::fitc::evenly_spread_subset(
-        data.x.as_ref(),
-        85,
-    ));
+    fixed.fixed_inducing = Some(sqdm_gp::fitc::evenly_spread_subset(data.x.as_ref(), 85));
     let mut learned = ModelSpec::new(Method::Fitc);
     learned.inducing_ratio = 0.5;
     for spec in [fixed, learned] {

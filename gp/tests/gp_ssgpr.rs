@@ -9,9 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use sqdm_gp::minimize::Objective;
-use sqdm_gp::model::{
-    self, Dataset, FitBudget, Hyperparameters, KernelForm, Method, ModelSpec,
-};
+use sqdm_gp::model::{self, Dataset, FitBudget, Hyperparameters, KernelForm, Method, ModelSpec};
 use sqdm_gp::prior::{ParamRef, Prior, Priors};
 use sqdm_gp::ssgpr::{self, SsgprObjective};
 

@@ -13,7 +13,7 @@ use faer::{Accum, Mat, MatRef};
 use super::FitcOptions;
 use super::posterior::{FitcFactor, FitcPosterior};
 use crate::error::{GpError, Result};
-use crate::kernel::{Jitter, SeKernel};
+use crate::kernel::{Jitter, SeKernel, se_and_noise};
 use crate::linalg::{
     LN_2PI, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major, col_mut,
     col_ref, half_logdet, tenfold_jitters,
@@ -261,11 +261,7 @@ impl FitcEvaluator {
         if y.iter().any(|v| !v.is_finite()) {
             return Err(GpError::InvalidInput("non-finite target".into()));
         }
-        let kern = SeKernel::from_log(&hyp.log_ell, hyp.log_sf, d)?;
-        let sn2 = (2.0 * hyp.log_sn).exp();
-        if !(sn2.is_finite() && sn2 > 0.0 && hyp.mean.is_finite()) {
-            return Err(GpError::NonFinite("noise or mean hyperparameter"));
-        }
+        let (kern, sn2) = se_and_noise(hyp, d)?;
         let par = self.opts.par;
         let ws = &mut self.ws;
         for (mat, r, c) in [

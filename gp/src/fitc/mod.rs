@@ -44,9 +44,9 @@ use std::time::Instant;
 
 use faer::{Mat, MatRef, Par};
 
+pub use crate::spec::inducing_count;
 pub use evaluator::{FitcEvaluator, FitcWorkspace};
 pub use posterior::FitcPosterior;
-pub use crate::spec::inducing_count;
 
 use crate::error::{GpError, Result};
 use crate::kernel::{Jitter, initial_se};
@@ -166,7 +166,11 @@ pub struct Fitc;
 impl GpMethod for Fitc {
     /// [`initial_se`] plus `round(n * inducing_ratio)` evenly spread training inputs as `Z` (none
     /// if `spec.fixed_inducing` holds them).
-    fn initial_hyperparameters(&self, spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
+    fn initial_hyperparameters(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+    ) -> Result<Hyperparameters> {
         let mut h = initial_se(spec.kernel, data);
         if spec.fixed_inducing.is_some() {
             inducing_of(spec, &h, data.dim())?;
@@ -187,7 +191,8 @@ impl GpMethod for Fitc {
         let z = inducing_of(spec, hyp, d)?;
         let h = learned_view(spec, hyp);
         let pn = prior_nlml(&spec.priors, &h.layout(d), &h);
-        let post = FitcEvaluator::default().posterior(data.x.as_ref(), &data.y, z.as_ref(), &h, pn)?;
+        let post =
+            FitcEvaluator::default().posterior(data.x.as_ref(), &data.y, z.as_ref(), &h, pn)?;
         Ok(Box::new(post))
     }
 

@@ -3,7 +3,7 @@
 //! per-line update: a warm-started fit with the default budget (100 evaluations) on the newest
 //! five lines, then the prediction of the next line.
 //!
-//! `cargo bench --bench gp_ssgpr` (add `-- cpu/` or `-- wall/` for one clock). Each group runs
+//! `cargo bench -p sqdm-gp --bench gp_ssgpr` (add `-- cpu/` or `-- wall/` for one clock). Each group runs
 //! under two clocks: `wall/` (criterion's default) and `cpu/` (this thread's CPU time).
 
 use std::hint::black_box;

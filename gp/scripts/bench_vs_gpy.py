@@ -10,7 +10,7 @@ time.thread_time, the bench's CLOCK_THREAD_CPUTIME_ID); with one BLAS thread GPy
 work on the calling thread, so the CPU comparison is like for like.
 
 Run: python3 -m venv /tmp/gpyenv && /tmp/gpyenv/bin/pip install GPy
-     /tmp/gpyenv/bin/python scripts/bench_vs_gpy.py [--no-rust]
+     cd gp && /tmp/gpyenv/bin/python scripts/bench_vs_gpy.py [--no-rust]   (paths are from gp/)
 """
 
 import os

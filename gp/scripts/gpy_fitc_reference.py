@@ -9,7 +9,7 @@ and variance. The gradient is GPy's, converted to the Rust layout
 [log ell.., log sf, log sn, mean, Z (m x d row-major)].
 
 Run: python3 -m venv /tmp/gpyenv && /tmp/gpyenv/bin/pip install GPy
-     /tmp/gpyenv/bin/python scripts/gpy_fitc_reference.py
+     cd gp && /tmp/gpyenv/bin/python scripts/gpy_fitc_reference.py   (paths are from gp/)
 """
 
 import json

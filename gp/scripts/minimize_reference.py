@@ -3,7 +3,7 @@
 written out again in plain Python (no numpy) with a negative `length` (a budget in function
 evaluations) and red = 1, run on Rosenbrock functions. Prints the fixture JSON on stdout:
 
-    python3 scripts/minimize_reference.py > tests/fixtures/minimize_reference.json
+    cd gp && python3 scripts/minimize_reference.py > tests/fixtures/minimize_reference.json
 
 Each case records every evaluated f in order, the final X and the evaluation count, so the Rust
 port can be compared step by step.

@@ -1,5 +1,6 @@
 //! The one interface of a GP method: every approximation (exact, FITC, SSGPR, Kronecker, subset
-//! of data) implements [`GpMethod`], and [`super::model`] dispatches to it by [`Method`](super::types::Method).
+//! of data) implements [`GpMethod`]; the dispatcher (`model`, one layer up) picks the
+//! implementation by [`Method`](super::types::Method).
 
 use super::error::Result;
 use super::kernel::initial_se;

@@ -25,7 +25,7 @@
 //! whole Z-gradient is two O(n m d) reductions: with `P = Guf .* Kuf`, `S = Guu .* Kuu`,
 //! `dZ[:, j] = -(Z[:, j] .* rowsum(P) - P X[:, j] + 2 (Z[:, j] .* rowsum(S) - S Z[:, j])) / ell_j^2`.
 //!
-//! Measured (`cargo bench --bench gp_fitc`, 2-core AVX-512 machine, thread CPU time): one NLML +
+//! Measured (`cargo bench -p sqdm-gp --bench gp_fitc`, 2-core AVX-512 machine, thread CPU time): one NLML +
 //! gradient at R2 (n = 1000, m = 333) 21 ms, 3.0x the time faer's GEMM takes for `4 n m^2`
 //! flops (6.9 ms); at R1 (n = 315, m = 105) 1.05 ms. faer's triangular solves and half-GEMMs
 //! run at ~48 GFLOP/s here against ~67 for a full GEMM, which with the m^3 and O(n m) terms is

@@ -23,7 +23,7 @@
 #![warn(missing_docs)]
 
 pub mod auth;
-pub mod gp;
+pub use sqdm_gp as gp;
 pub mod grpc;
 pub mod gsf;
 pub mod http;

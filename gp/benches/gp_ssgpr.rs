@@ -3,7 +3,7 @@
 //! per-line update: a warm-started fit with the default budget (100 evaluations) on the newest
 //! five lines, then the prediction of the next line.
 //!
-//! `cargo bench --bench gp_ssgpr` (add `-- cpu/` or `-- wall/` for one clock). Each group runs
+//! `cargo bench -p sqdm-gp --bench gp_ssgpr` (add `-- cpu/` or `-- wall/` for one clock). Each group runs
 //! under two clocks: `wall/` (criterion's default) and `cpu/` (this thread's CPU time).
 
 use std::hint::black_box;
@@ -16,11 +16,9 @@ use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use sqdm_learner::gp::model::{
-    self, CheckedSpec, Dataset, FitBudget, Hyperparameters, Method, ModelSpec,
-};
-use sqdm_learner::gp::prior::Priors;
-use sqdm_learner::gp::ssgpr;
+use sqdm_gp::model::{self, CheckedSpec, Dataset, FitBudget, Hyperparameters, Method, ModelSpec};
+use sqdm_gp::prior::Priors;
+use sqdm_gp::ssgpr;
 
 const LINES: usize = 5;
 

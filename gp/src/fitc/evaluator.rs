@@ -1,87 +1,24 @@
-//! FITC (Snelson & Ghahramani 2006; GPML `infFITC`): NLML, its analytic gradient w.r.t. every
-//! hyperparameter and the inducing inputs `Z`, and the posterior. O(n m^2) per evaluation.
-//!
-//! Notation (lower Cholesky factors throughout): `Kuu + eps I = Luu Luu^T`, `V = Luu^-1 Kuf`,
-//! `g = diag(Kff) + sn^2 - colsum(V.^2)` (`Lambda = diag(g)`), `A = I + V Lambda^-1 V^T = La La^T`,
-//! `r = y - c` (`diag(Kff) - colsum(V.^2)` is clamped at 0 against rounding; the gradient treats
-//! the clamp as inactive). The FITC covariance is `K~ = V^T V + Lambda` and
-//! `NLML = 1/2 log|K~| + 1/2 r^T K~^-1 r + n/2 log 2 pi` via Woodbury.
-//!
-//! # Gradient
-//! The NLML depends on the kernel only through `Kuu`, `Kuf` and `diag(Kff)`; its gradient w.r.t.
-//! those three is formed once and every parameter is then a reduction against them:
-//! `dNLML = <Guu, dKuu> + <Guf, dKuf> + <Gd, d diag(Kff)>`. Starting from GPML's per-parameter
-//! formula (with `al = K~^-1 r`, `B = Kuu^-1 Kuf`, `w = B al`, `W = La^-1 V Lambda^-1`,
-//! `u = al.^2 + colsum(W.^2)`) and using `V Lambda^-1 V^T = A - I` to turn the n-sized products
-//! into m x m ones:
-//! ```text
-//! Gd  = 1/2 (1/g - u)
-//! Guf = Luu^-T [ V diag(u - 1/g) + A^-1 V Lambda^-1 ] - w al^T
-//! Guu = 1/2 [ w w^T + Luu^-T (A^-1 - I - V diag(u - 1/g) V^T) Luu^-1 ]
-//! ```
-//! Cost: six O(n m^2) products (the `V` solve, the `A` and `V D V^T` half-GEMMs, three
-//! triangular solves with n right-hand sides) plus O(m^3) factorisations. Because
-//! `dKuf[k, i] / dZ[k, j] = -Kuf[k, i] (Z[k, j] - X[i, j]) / ell_j^2` touches one row only, the
-//! whole Z-gradient is two O(n m d) reductions: with `P = Guf .* Kuf`, `S = Guu .* Kuu`,
-//! `dZ[:, j] = -(Z[:, j] .* rowsum(P) - P X[:, j] + 2 (Z[:, j] .* rowsum(S) - S Z[:, j])) / ell_j^2`.
-//!
-//! Measured (`cargo bench --bench gp_fitc`, 2-core AVX-512 machine, thread CPU time): one NLML +
-//! gradient at R2 (n = 1000, m = 333) 21 ms, 3.0x the time faer's GEMM takes for `4 n m^2`
-//! flops (6.9 ms); at R1 (n = 315, m = 105) 1.05 ms. faer's triangular solves and half-GEMMs
-//! run at ~48 GFLOP/s here against ~67 for a full GEMM, which with the m^3 and O(n m) terms is
-//! the gap.
-//!
-//! # Jitter
-//! Default `eps = 1e-6 sf^2`, which is GPML 4's `1e-6 trace(Kuu)/m` for the SE kernel; on a
-//! failed Cholesky it is raised tenfold, up to `1e4` times its start (then `Err`). GPy's absolute
-//! `1e-6` is available as [`Jitter::Absolute`] for comparisons.
+//! The FITC evaluator: NLML and its gradient (the module doc of [`super`] has the formulas) on a
+//! preallocated workspace, and the posterior built from its last forward pass.
 
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
 use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
 use faer::linalg::triangular_inverse::invert_lower_triangular;
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatRef};
 
-use super::error::{GpError, Result};
-use super::exact::LN_2PI;
-use super::exact::minimize_hyperparameters;
-use super::kernel::initial_se;
-use super::kernel::{
-    Jitter, SeKernel, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major,
-    col_mut, col_ref, half_logdet,
+use super::FitcOptions;
+use super::posterior::{FitcFactor, FitcPosterior};
+use crate::error::{GpError, Result};
+use crate::kernel::{Jitter, SeKernel, se_and_noise};
+use crate::linalg::{
+    LN_2PI, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major, col_mut,
+    col_ref, half_logdet, tenfold_jitters,
 };
-use super::minimize::Objective;
-use super::model::{
-    CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, Predictive,
-};
-use super::prior::Priors;
-
-/// Numerical options of a FITC evaluation.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FitcOptions {
-    /// Jitter added to `Kuu` before its first factorisation attempt.
-    pub jitter: Jitter,
-    /// The jitter may grow tenfold per failed attempt up to this factor times its start.
-    pub max_escalation: f64,
-    /// faer parallelism. The service runs many sessions at once, so one thread per fit is the
-    /// default: in `benches/gp_fitc.rs` `Par::rayon(2)` was slower at R1 (1.35 vs 1.05 ms) and
-    /// at best level at R2 while occupying both cores.
-    pub par: Par,
-}
-
-impl Default for FitcOptions {
-    fn default() -> Self {
-        Self {
-            jitter: Jitter::Relative(1e-6),
-            max_escalation: 1e4,
-            par: Par::Seq,
-        }
-    }
-}
+use crate::types::{Hyperparameters, PosteriorSummary};
 
 /// Preallocated buffers of one FITC model: reused across evaluations so the per-line update does
 /// not reallocate in the optimiser's loop (they are resized only when n or m change).
@@ -324,11 +261,7 @@ impl FitcEvaluator {
         if y.iter().any(|v| !v.is_finite()) {
             return Err(GpError::InvalidInput("non-finite target".into()));
         }
-        let kern = SeKernel::from_log(&hyp.log_ell, hyp.log_sf, d)?;
-        let sn2 = (2.0 * hyp.log_sn).exp();
-        if !(sn2.is_finite() && sn2 > 0.0 && hyp.mean.is_finite()) {
-            return Err(GpError::NonFinite("noise or mean hyperparameter"));
-        }
+        let (kern, sn2) = se_and_noise(hyp, d)?;
         let par = self.opts.par;
         let ws = &mut self.ws;
         for (mat, r, c) in [
@@ -352,8 +285,7 @@ impl FitcEvaluator {
         ws.jitter = cholesky_with_jitter(
             ws.kuu.as_ref(),
             ws.luu.as_mut(),
-            jit0,
-            jit0 * self.opts.max_escalation,
+            tenfold_jitters(jit0, jit0 * self.opts.max_escalation),
             "Kuu",
             par,
         )?;
@@ -671,393 +603,13 @@ impl FitcEvaluator {
             offset: vec![0.0; x.ncols()],
             mean: p.mean,
             alpha: col_ref(ws.w.as_ref(), 0).to_vec(),
-            hyp: hyp.clone(),
-            nlml: nlml + prior_nlml,
             prior_nlml,
             jitter: ws.jitter,
+            summary: PosteriorSummary {
+                hyperparameters: hyp.clone(),
+                nlml: nlml + prior_nlml,
+                points_used: x.nrows(),
+            },
         })
     }
-}
-
-/// The part of a FITC posterior that does not depend on the targets, in the frame of the inputs
-/// it was built on. A stationary kernel sees a rigidly moved problem as the same one, so when the
-/// active window slides by a line and the inducing inputs slide with it (hyperparameters
-/// unchanged), this factor serves the new window as is: only the O(n m) solve for the new targets
-/// remains (see [`FitcPosterior::translated`]). Shared by `Arc` between the posteriors it serves.
-#[derive(Debug)]
-struct FitcFactor {
-    x: Mat<f64>,
-    z: Mat<f64>,
-    hyp: Hyperparameters,
-    /// `Luu^-1 Kuf` (m x n).
-    v: Mat<f64>,
-    /// The diagonal of `Lambda`.
-    g: Vec<f64>,
-    half_logdet_la: f64,
-    sum_log_g: f64,
-    luu: Mat<f64>,
-    la: Mat<f64>,
-    kern: SeKernel,
-    sn2: f64,
-    /// The last test inputs predicted (in this factor's frame) with their `K(Z, xs)` and latent
-    /// variance, which do not depend on the targets either: the next line of a scan is the same
-    /// test set moved with the window.
-    test: Mutex<Option<TestCache>>,
-}
-
-#[derive(Debug)]
-struct TestCache {
-    xs: Mat<f64>,
-    ks: Mat<f64>,
-    var: Vec<f64>,
-}
-
-/// Whether `a - b` is the vector `shift` in every row, to `tol` per coordinate.
-fn rigid_shift(a: MatRef<'_, f64>, b: MatRef<'_, f64>, shift: &[f64], tol: f64) -> bool {
-    a.nrows() == b.nrows()
-        && a.ncols() == b.ncols()
-        && (0..a.ncols())
-            .all(|j| (0..a.nrows()).all(|i| (a[(i, j)] - b[(i, j)] - shift[j]).abs() <= tol))
-}
-
-/// FITC conditioned on data: predicts with O(m^2) per test point.
-#[derive(Debug, Clone)]
-pub struct FitcPosterior {
-    factor: Arc<FitcFactor>,
-    /// Inducing inputs where this posterior has them: the factor's, moved by `offset`.
-    z: Mat<f64>,
-    /// This posterior's inputs minus the factor's (zero unless [`Self::translated`]).
-    offset: Vec<f64>,
-    mean: f64,
-    alpha: Vec<f64>,
-    hyp: Hyperparameters,
-    nlml: f64,
-    prior_nlml: f64,
-    jitter: f64,
-}
-
-impl FitcPosterior {
-    /// The inducing inputs.
-    pub fn inducing(&self) -> MatRef<'_, f64> {
-        self.z.as_ref()
-    }
-
-    /// The jitter that made `Kuu` factor.
-    pub fn jitter(&self) -> f64 {
-        self.jitter
-    }
-
-    /// Tolerance of the rigid-motion test, per coordinate: `1e-9` of the shortest length scale,
-    /// which moves no kernel value by more than about `1e-9` of itself.
-    fn motion_tol(&self) -> f64 {
-        1e-9 * self
-            .hyp
-            .log_ell
-            .iter()
-            .map(|l| l.exp())
-            .fold(f64::INFINITY, f64::min)
-    }
-
-    /// The posterior of `(x, y)` at `hyp`, from this one's factorisation, if that problem is this
-    /// one's training problem moved rigidly: every row of `x` and every inducing input of `hyp`
-    /// shifted by one vector (to [`Self::motion_tol`]), all other hyperparameters bit-equal, and
-    /// the same priors (`prior_nlml` is carried over: priors are on kernel parameters, which do
-    /// not move). Costs O(n m + m^2) instead of O(n m^2). `None` if it is not such a problem; the
-    /// caller conditions afresh.
-    pub fn translated(&self, x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Option<Self> {
-        let f = &*self.factor;
-        let (n, d) = (f.x.nrows(), f.x.ncols());
-        let z = hyp.points.as_ref()?;
-        if x.nrows() != n
-            || x.ncols() != d
-            || y.len() != n
-            || z.nrows() != f.z.nrows()
-            || z.ncols() != d
-            || hyp.log_ell != f.hyp.log_ell
-            || hyp.log_sf.to_bits() != f.hyp.log_sf.to_bits()
-            || hyp.log_sn.to_bits() != f.hyp.log_sn.to_bits()
-            || !hyp.mean.is_finite()
-            || y.iter().any(|v| !v.is_finite())
-        {
-            return None;
-        }
-        let shift: Vec<f64> = (0..d).map(|j| x[(0, j)] - f.x[(0, j)]).collect();
-        let tol = self.motion_tol();
-        if !rigid_shift(x, f.x.as_ref(), &shift, tol)
-            || !rigid_shift(z.as_ref(), f.z.as_ref(), &shift, tol)
-        {
-            return None;
-        }
-        // s = A^-1 V Lambda^-1 r, alpha = Luu^-T s; NLML as in `forward`.
-        let m = f.z.nrows();
-        let mut s = Mat::<f64>::zeros(m, 1);
-        let mut fit = 0.0;
-        for (i, (&yi, &gi)) in y.iter().zip(&f.g).enumerate() {
-            let r = yi - hyp.mean;
-            fit += r * r / gi;
-            let c = r / gi;
-            for (sk, vk) in col_mut(s.as_mut(), 0)
-                .iter_mut()
-                .zip(col_ref(f.v.as_ref(), i))
-            {
-                *sk += vk * c;
-            }
-        }
-        solve_lower_triangular_in_place(f.la.as_ref(), s.as_mut(), Par::Seq);
-        let be2: f64 = col_ref(s.as_ref(), 0).iter().map(|t| t * t).sum();
-        solve_upper_triangular_in_place(f.la.transpose(), s.as_mut(), Par::Seq);
-        solve_upper_triangular_in_place(f.luu.transpose(), s.as_mut(), Par::Seq);
-        let nlml = f.half_logdet_la + 0.5 * (f.sum_log_g + n as f64 * LN_2PI + fit - be2);
-        if !nlml.is_finite() {
-            return None;
-        }
-        Some(Self {
-            factor: Arc::clone(&self.factor),
-            z: z.clone(),
-            offset: shift,
-            mean: hyp.mean,
-            alpha: col_ref(s.as_ref(), 0).to_vec(),
-            hyp: hyp.clone(),
-            nlml: nlml + self.prior_nlml,
-            prior_nlml: self.prior_nlml,
-            jitter: self.jitter,
-        })
-    }
-
-    /// `xs` moved into the factor's frame.
-    fn to_factor_frame(&self, xs: MatRef<'_, f64>) -> Mat<f64> {
-        Mat::from_fn(xs.nrows(), xs.ncols(), |i, j| xs[(i, j)] - self.offset[j])
-    }
-}
-
-/// Mean and latent variance at `xs` (in the factor's frame) from `ks = K(Z, xs)`; the variance
-/// is `k** - |Luu^-1 k*|^2 + |La^-1 Luu^-1 k*|^2`.
-fn predict_in_frame(p: &FitcPosterior, xs: MatRef<'_, f64>) -> Predictive {
-    let f = &*p.factor;
-    let mut cache = f.test.lock().unwrap_or_else(|e| e.into_inner());
-    let tol = p.motion_tol();
-    let zero = vec![0.0; xs.ncols()];
-    let hit = cache
-        .as_ref()
-        .is_some_and(|c| rigid_shift(xs, c.xs.as_ref(), &zero, tol));
-    if !hit {
-        let mut ks = Mat::zeros(f.z.nrows(), xs.nrows());
-        f.kern.cross_into(f.z.as_ref(), xs, ks.as_mut());
-        let mut t = ks.clone();
-        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
-        let mut var: Vec<f64> = (0..xs.nrows())
-            .map(|j| f.kern.sf2 - col_ref(t.as_ref(), j).iter().map(|t| t * t).sum::<f64>())
-            .collect();
-        solve_lower_triangular_in_place(f.la.as_ref(), t.as_mut(), Par::Seq);
-        for (j, vj) in var.iter_mut().enumerate() {
-            *vj = (*vj + col_ref(t.as_ref(), j).iter().map(|t| t * t).sum::<f64>()).max(0.0);
-        }
-        let fresh = TestCache {
-            xs: xs.to_owned(),
-            ks,
-            var,
-        };
-        if xs.nrows() > TEST_CACHE_MAX_POINTS {
-            // A large one-off request: answer it without evicting the scan line's entry.
-            return prediction(p, &fresh, xs.nrows());
-        }
-        *cache = Some(fresh);
-    }
-    prediction(p, cache.as_ref().expect("filled above"), xs.nrows())
-}
-
-/// Test sets larger than this are not kept (an m x n* matrix each).
-const TEST_CACHE_MAX_POINTS: usize = 4096;
-
-fn prediction(p: &FitcPosterior, c: &TestCache, ns: usize) -> Predictive {
-    let mean = (0..ns)
-        .map(|j| {
-            p.mean
-                + col_ref(c.ks.as_ref(), j)
-                    .iter()
-                    .zip(&p.alpha)
-                    .map(|(a, b)| a * b)
-                    .sum::<f64>()
-        })
-        .collect();
-    Predictive {
-        mean,
-        var: c.var.clone(),
-        noise_var: p.factor.sn2,
-    }
-}
-
-impl Posterior for FitcPosterior {
-    fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
-        check_inputs(xs, self.z.ncols(), "test inputs")?;
-        let (mut cm, mut frame) = (None, None);
-        let xs = col_major(xs, &mut cm);
-        let xs = if self.offset.iter().all(|&o| o == 0.0) {
-            xs
-        } else {
-            frame.insert(self.to_factor_frame(xs)).as_ref()
-        };
-        let out = predict_in_frame(self, xs);
-        Predictive::checked(out.mean, out.var, out.noise_var, "FITC prediction")
-    }
-
-    fn nlml(&self) -> f64 {
-        self.nlml
-    }
-
-    fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-
-    fn points_used(&self) -> usize {
-        self.factor.x.nrows()
-    }
-
-    fn reconditioned(&self, data: &Dataset, hyp: &Hyperparameters) -> Option<Box<dyn Posterior>> {
-        Some(Box::new(self.translated(data.x.as_ref(), &data.y, hyp)?))
-    }
-}
-
-/// `m` rows of `x` spread evenly through it (row `floor((k + 1/2) n / m)` for `k < m`): on a
-/// raster that is every `n/m`-th pixel, deterministic, and never two copies of one row.
-pub fn evenly_spread_subset(x: MatRef<'_, f64>, m: usize) -> Mat<f64> {
-    let n = x.nrows();
-    let m = m.clamp(1, n.max(1));
-    Mat::from_fn(m, x.ncols(), |k, j| {
-        let i = ((2 * k + 1) * n) / (2 * m);
-        x[(i.min(n - 1), j)]
-    })
-}
-
-/// The number of inducing inputs for `n` training points: `round(n * ratio)`, at least 1.
-pub fn inducing_count(n: usize, ratio: f64) -> usize {
-    ((n as f64 * ratio).round() as usize).clamp(1, n.max(1))
-}
-
-/// The inducing inputs a FITC model uses: `spec.fixed_inducing` if set, else `hyp.points`.
-fn inducing_of<'a>(
-    spec: &'a CheckedSpec,
-    hyp: &'a Hyperparameters,
-    d: usize,
-) -> Result<&'a Mat<f64>> {
-    let z = match (&spec.fixed_inducing, &hyp.points) {
-        (Some(z), _) => z,
-        (None, Some(z)) => z,
-        (None, None) => {
-            return Err(GpError::InvalidInput(
-                "FITC needs inducing inputs (hyperparameters have no points)".into(),
-            ));
-        }
-    };
-    if z.ncols() != d || z.nrows() == 0 {
-        return Err(GpError::InvalidInput(format!(
-            "inducing inputs are {} x {}, inputs have dimension {d}",
-            z.nrows(),
-            z.ncols()
-        )));
-    }
-    Ok(z)
-}
-
-/// The hyperparameters as the optimiser sees them: with fixed inducing inputs the points are not
-/// part of the vector (layout m = 0).
-fn learned_view(spec: &CheckedSpec, hyp: &Hyperparameters) -> Hyperparameters {
-    Hyperparameters {
-        points: if spec.fixed_inducing.is_some() {
-            None
-        } else {
-            hyp.points.clone()
-        },
-        ..hyp.clone()
-    }
-}
-
-/// `-log p(theta)` of the priors at `hyp`.
-fn prior_nlml(priors: &Priors, layout: &ParamLayout, hyp: &Hyperparameters) -> f64 {
-    let v = hyp.to_vec();
-    let mut f = 0.0;
-    let mut g = vec![0.0; v.len()];
-    priors.apply(layout, &v, &mut f, &mut g);
-    f
-}
-
-/// The FITC initial hyperparameters: [`initial_se`] plus `round(n * inducing_ratio)` evenly
-/// spread training inputs as `Z` (none if `spec.fixed_inducing` holds them).
-pub fn initial_hyperparameters(spec: &CheckedSpec, data: &Dataset) -> Result<Hyperparameters> {
-    let mut h = initial_se(spec.kernel, data);
-    if spec.fixed_inducing.is_some() {
-        inducing_of(spec, &h, data.dim())?;
-    } else {
-        let m = inducing_count(data.len(), spec.inducing_ratio);
-        h.points = Some(evenly_spread_subset(data.x.as_ref(), m));
-    }
-    Ok(h)
-}
-
-/// The FITC posterior at fixed hyperparameters.
-pub fn condition(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    hyp: &Hyperparameters,
-) -> Result<FitcPosterior> {
-    let d = data.dim();
-    let z = inducing_of(spec, hyp, d)?;
-    let h = learned_view(spec, hyp);
-    let pn = prior_nlml(&spec.priors, &h.layout(d), &h);
-    FitcEvaluator::default().posterior(data.x.as_ref(), &data.y, z.as_ref(), &h, pn)
-}
-
-/// FITC's NLML + gradient + priors as a function of the flat parameter vector.
-struct FitcObjective<'a> {
-    x: MatRef<'a, f64>,
-    y: &'a [f64],
-    fixed: Option<MatRef<'a, f64>>,
-    layout: ParamLayout,
-    priors: &'a Priors,
-    ev: FitcEvaluator,
-}
-
-impl Objective for FitcObjective<'_> {
-    fn eval(&mut self, v: &[f64], grad: &mut [f64]) -> Result<f64> {
-        let h = Hyperparameters::from_vec(&self.layout, v)?;
-        let z = match (self.fixed, &h.points) {
-            (Some(z), _) => z,
-            (None, Some(z)) => z.as_ref(),
-            (None, None) => return Err(GpError::InvalidInput("no inducing inputs".into())),
-        };
-        let mut f = self.ev.nlml(self.x, self.y, z, &h, Some(grad))?;
-        self.priors.apply(&self.layout, v, &mut f, grad);
-        Ok(f)
-    }
-}
-
-/// Fits FITC's hyperparameters and (unless fixed) inducing inputs from `init` within `budget`,
-/// then conditions. The workspace is allocated once per fit and reused by every evaluation.
-pub fn fit(
-    spec: &CheckedSpec,
-    data: &Dataset,
-    init: &Hyperparameters,
-    budget: &FitBudget,
-) -> Result<(FitcPosterior, FitReport)> {
-    let start = Instant::now();
-    let d = data.dim();
-    inducing_of(spec, init, d)?;
-    let init = learned_view(spec, init);
-    let layout = init.layout(d);
-    let mut obj = FitcObjective {
-        x: data.x.as_ref(),
-        y: &data.y,
-        fixed: spec.fixed_inducing.as_ref().map(|z| z.as_ref()),
-        layout,
-        priors: &spec.priors,
-        ev: FitcEvaluator::default(),
-    };
-    let opt = minimize_hyperparameters(&mut obj, &layout, &spec.priors, &init, budget)?;
-    let z = inducing_of(spec, &opt.hyp, d)?;
-    let pn = prior_nlml(&spec.priors, &layout, &opt.hyp);
-    let post = obj
-        .ev
-        .posterior(data.x.as_ref(), &data.y, z.as_ref(), &opt.hyp, pn)?;
-    let report = opt.report(post.nlml(), start);
-    Ok((post, report))
 }

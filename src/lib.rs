@@ -22,6 +22,7 @@
 #![warn(missing_docs)]
 
 pub mod auth;
+pub mod client;
 pub mod gp;
 pub mod grpc;
 pub mod http;

@@ -6,35 +6,68 @@
 //! wall-clock time from sending the line, else the PROVISIONAL one, else (nothing in time) the
 //! previous line.
 
-use std::str::FromStr;
-use std::time::{Duration, Instant};
-
-use serde::{Deserialize, Serialize};
-use sqdm_learner::proto::{
-    self, CloseSessionRequest, CreateSessionRequest, GridGeometry, OpenScan, PredictionKind,
-    ScanLine, ScanRequest, ScanResponse, SessionConfig, learner_client::LearnerClient,
-    scan_request, scan_response,
-};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use sqdm_learner::client::{ClientError, LearnerSession, scan_line};
+use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use tokio::runtime::Handle;
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
-use crate::feedforward::{
-    EscOnly, Feedforward, FeedforwardError, FfKind, LearnerLineStats, LinearExtrapolation,
-    Prediction, PreviousLine,
-};
+use crate::feedforward::{Feedforward, FeedforwardError, FfKind, LearnerLineStats, Prediction};
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
+
+/// The generated gRPC client on a tonic channel, as every learner source holds it.
+pub type LearnerClient = sqdm_learner::proto::learner_client::LearnerClient<Channel>;
+
+/// The kernel's form over (x, y).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[value(rename_all = "kebab-case")]
+pub enum KernelForm {
+    /// One length scale for x and y.
+    #[value(alias = "iso")]
+    Isotropic,
+    /// A length scale per axis.
+    Ard,
+}
+
+impl KernelForm {
+    fn to_proto(self) -> proto::KernelForm {
+        match self {
+            KernelForm::Isotropic => proto::KernelForm::Isotropic,
+            KernelForm::Ard => proto::KernelForm::Ard,
+        }
+    }
+}
+
+impl Serialize for KernelForm {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let v = clap::ValueEnum::to_possible_value(self)
+            .ok_or_else(|| serde::ser::Error::custom("kernel form without a name"))?;
+        s.serialize_str(v.get_name())
+    }
+}
+
+/// By hand so that a typo names the field and the choices, where serde's derived message would
+/// name only the value.
+impl<'de> Deserialize<'de> for KernelForm {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        <KernelForm as clap::ValueEnum>::from_str(&s, false).map_err(|_| {
+            serde::de::Error::custom(format!(
+                "kernel {s:?} is not a kernel form: use \"isotropic\" (or \"iso\") or \"ard\""
+            ))
+        })
+    }
+}
 
 /// Session options the client sends to the learner (0 / absent = the server's defaults, except
 /// the noise prior, which the client sets from the plant by default).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerOptions {
-    /// Kernel form: "isotropic", "ard", or absent = the method's default (isotropic for FITC
-    /// and SSGPR, ARD otherwise, as the paper).
-    pub kernel: Option<String>,
+    /// Kernel form: "isotropic" ("iso"), "ard", or absent = the method's default (isotropic for
+    /// FITC and SSGPR, ARD otherwise, as the paper). Any other name is an error.
+    pub kernel: Option<KernelForm>,
     /// Lines in the active training set.
     pub active_lines: u32,
     /// Inducing inputs (FITC) or spectral points (SSGPR) per training point.
@@ -94,11 +127,9 @@ impl LearnerOptions {
     }
 
     fn apply(&self, c: &mut SessionConfig, dip_width_v: f64) {
-        c.kernel = match self.kernel.as_deref() {
-            Some("isotropic") | Some("iso") => proto::KernelForm::Isotropic,
-            Some("ard") => proto::KernelForm::Ard,
-            _ => proto::KernelForm::Unspecified,
-        } as i32;
+        c.kernel = self
+            .kernel
+            .map_or(proto::KernelForm::Unspecified, KernelForm::to_proto) as i32;
         c.active_lines = self.active_lines;
         c.inducing_ratio = self.inducing_ratio;
         c.max_evaluations = self.max_evaluations;
@@ -131,134 +162,10 @@ impl LearnerOptions {
     }
 }
 
-/// Every feedforward source the command line offers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Source {
-    /// ESC only.
-    None,
-    /// Previous line.
-    Previous,
-    /// Linear extrapolation from the last two lines.
-    Linear,
-    /// FITC on the learner.
-    Fitc,
-    /// SSGPR on the learner.
-    Ssgpr,
-    /// Exact GP on the learner's active set.
-    Exact,
-    /// Subset of data, sliding window.
-    SodSw,
-    /// Subset of data, evolving GP.
-    SodEvolving,
-    /// Subset of data, clustered.
-    SodClustered,
-    /// Kronecker method.
-    Kronecker,
-}
-
-impl Source {
-    /// All sources, in the command line's order.
-    pub const ALL: [Source; 10] = [
-        Source::None,
-        Source::Previous,
-        Source::Linear,
-        Source::Fitc,
-        Source::Ssgpr,
-        Source::Exact,
-        Source::SodSw,
-        Source::SodEvolving,
-        Source::SodClustered,
-        Source::Kronecker,
-    ];
-
-    /// The command-line name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Source::None => "none",
-            Source::Previous => "previous",
-            Source::Linear => "linear",
-            Source::Fitc => "fitc",
-            Source::Ssgpr => "ssgpr",
-            Source::Exact => "exact",
-            Source::SodSw => "sod-sw",
-            Source::SodEvolving => "sod-evolving",
-            Source::SodClustered => "sod-clustered",
-            Source::Kronecker => "kronecker",
-        }
-    }
-
-    /// The learner's method, for the sources the learner computes.
-    pub fn method(self) -> Option<proto::Method> {
-        Some(match self {
-            Source::None | Source::Previous | Source::Linear => return None,
-            Source::Fitc => proto::Method::Fitc,
-            Source::Ssgpr => proto::Method::Ssgpr,
-            Source::Exact => proto::Method::Exact,
-            Source::SodSw => proto::Method::SodSlidingWindow,
-            Source::SodEvolving => proto::Method::SodEvolving,
-            Source::SodClustered => proto::Method::SodClustered,
-            Source::Kronecker => proto::Method::Kronecker,
-        })
-    }
-
-    /// The feedforward; learner sources need `learner` (a connected client and a runtime handle).
-    pub fn build(
-        self,
-        learner: Option<(LearnerClient<Channel>, Handle)>,
-        options: &LearnerOptions,
-        plant: &PlantConfig,
-        seed: u64,
-        label: String,
-    ) -> Result<Box<dyn Feedforward>, FeedforwardError> {
-        Ok(match (self, self.method()) {
-            (Source::None, _) => Box::new(EscOnly),
-            (Source::Previous, _) => Box::new(PreviousLine),
-            (Source::Linear, _) => Box::new(LinearExtrapolation),
-            (_, Some(method)) => {
-                let (client, handle) = learner.ok_or_else(|| {
-                    FeedforwardError::Learner(format!("{} needs a learner", self.name()))
-                })?;
-                let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
-                f.options = options.clone();
-                f.dip_width_v = plant.dip_width_v;
-                Box::new(f)
-            }
-            (_, None) => unreachable!("every other source has a method"),
-        })
-    }
-}
-
-impl FromStr for Source {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Source::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| {
-                let names: Vec<_> = Source::ALL.iter().map(|m| m.name()).collect();
-                format!("unknown feedforward `{s}` (one of {})", names.join(", "))
-            })
-    }
-}
-
-impl std::fmt::Display for Source {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-struct Stream {
-    session_id: String,
-    token: String,
-    tx: mpsc::Sender<ScanRequest>,
-    rx: tonic::Streaming<ScanResponse>,
-}
-
 /// A learner session as feedforward. Blocking: call it from a thread outside the runtime
 /// (`spawn_blocking`), it drives its gRPC calls on `handle`.
 pub struct LearnerFeedforward {
-    client: LearnerClient<Channel>,
+    client: LearnerClient,
     handle: Handle,
     method: proto::Method,
     seed: u64,
@@ -267,13 +174,13 @@ pub struct LearnerFeedforward {
     pub options: LearnerOptions,
     /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
     pub dip_width_v: f64,
-    stream: Option<Stream>,
+    session: Option<LearnerSession>,
 }
 
 impl LearnerFeedforward {
     /// A source that will create its session at `start`.
     pub fn new(
-        client: LearnerClient<Channel>,
+        client: LearnerClient,
         handle: Handle,
         method: proto::Method,
         seed: u64,
@@ -287,21 +194,12 @@ impl LearnerFeedforward {
             label,
             options: LearnerOptions::default(),
             dip_width_v: PlantConfig::default().dip_width_v,
-            stream: None,
+            session: None,
         }
     }
-}
 
-fn err(e: impl std::fmt::Display) -> FeedforwardError {
-    FeedforwardError::Learner(e.to_string())
-}
-
-impl Feedforward for LearnerFeedforward {
-    fn name(&self) -> String {
-        self.method.as_str_name().to_string()
-    }
-
-    fn start(&mut self, grid: &Grid, dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
+    /// The session config of a scan of `grid` tracking `dip`.
+    fn session_config(&self, grid: &Grid, dip: Dip) -> SessionConfig {
         let mut config = SessionConfig {
             grid: Some(GridGeometry {
                 pixels_per_line: grid.width as u32,
@@ -321,50 +219,28 @@ impl Feedforward for LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
-        let mut client = self.client.clone();
-        let affinity = crate::run::affinity_key();
-        let stream = self.handle.block_on(async move {
-            let created = client
-                .create_session(crate::run::with_affinity(
-                    CreateSessionRequest {
-                        config: Some(config),
-                    },
-                    &affinity,
-                ))
-                .await
-                .map_err(err)?
-                .into_inner();
-            let (tx, rx) = mpsc::channel(16);
-            tx.send(ScanRequest {
-                kind: Some(scan_request::Kind::Open(OpenScan {
-                    session_id: created.session_id.clone(),
-                    token: created.token.clone(),
-                })),
-            })
-            .await
-            .map_err(err)?;
-            let mut rx = client
-                .scan(crate::run::with_affinity(
-                    ReceiverStream::new(rx),
-                    &affinity,
-                ))
-                .await
-                .map_err(err)?
-                .into_inner();
-            match rx.message().await.map_err(err)? {
-                Some(ScanResponse {
-                    kind: Some(scan_response::Kind::Opened(_)),
-                }) => {}
-                other => return Err(err(format!("expected ScanOpened, got {other:?}"))),
-            }
-            Ok::<_, FeedforwardError>(Stream {
-                session_id: created.session_id,
-                token: created.token,
-                tx,
-                rx,
-            })
-        })?;
-        self.stream = Some(stream);
+        config
+    }
+}
+
+fn err(e: ClientError) -> FeedforwardError {
+    FeedforwardError::Learner(e.to_string())
+}
+
+impl Feedforward for LearnerFeedforward {
+    fn name(&self) -> String {
+        self.method.as_str_name().to_string()
+    }
+
+    fn start(&mut self, grid: &Grid, dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
+        let config = self.session_config(grid, dip);
+        let client = self.client.clone();
+        let session = self.handle.block_on(async move {
+            let mut s = LearnerSession::create(client, config).await?;
+            s.open().await?;
+            Ok(s)
+        });
+        self.session = Some(session.map_err(err)?);
         Ok(())
     }
 
@@ -373,106 +249,71 @@ impl Feedforward for LearnerFeedforward {
         measured: &[Vec<f64>],
         backward_s: f64,
     ) -> Result<Prediction, FeedforwardError> {
-        let stream = self
-            .stream
+        let session = self
+            .session
             .as_mut()
-            .ok_or_else(|| err("predict_next before start"))?;
+            .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
         let line = measured.len().saturating_sub(1);
         let values = measured.last().cloned().unwrap_or_default();
-        self.handle.block_on(async {
-            let sent = Instant::now();
-            let deadline =
-                tokio::time::Instant::from_std(sent + Duration::from_secs_f64(backward_s));
-            stream
-                .tx
-                .send(ScanRequest {
-                    kind: Some(scan_request::Kind::Line(ScanLine {
-                        line_index: line as u32,
-                        values,
-                        valid: vec![],
-                        budget_seconds: backward_s,
-                    })),
-                })
-                .await
-                .map_err(err)?;
-            let mut stats = LearnerLineStats {
-                budget_s: backward_s,
-                compute_s: backward_s,
-                ..Default::default()
-            };
-            let mut best: Option<(FfKind, proto::LinePrediction)> = None;
-            loop {
-                let msg = match tokio::time::timeout_at(deadline, stream.rx.message()).await {
-                    Err(_) => break,
-                    Ok(m) => m.map_err(err)?,
-                };
-                let Some(ScanResponse {
-                    kind: Some(scan_response::Kind::Prediction(p)),
-                }) = msg
-                else {
-                    if msg.is_none() {
-                        return Err(err("the server closed the scan stream"));
-                    }
-                    continue;
-                };
-                // Late answers to earlier lines are dropped.
-                if p.target_line as usize != line + 1 {
-                    continue;
-                }
-                let t = sent.elapsed().as_secs_f64();
-                match p.kind() {
-                    PredictionKind::Refined => {
-                        stats.refined_s = Some(t);
-                        stats.compute_s = t;
-                        best = Some((FfKind::Refined, p));
-                        break;
-                    }
-                    _ => {
-                        stats.provisional_s.get_or_insert(t);
-                        best = Some((FfKind::Provisional, p));
-                    }
-                }
-            }
-            Ok(match best {
-                Some((kind, p)) => {
-                    stats.model_version = p.model_version;
-                    stats.points_used = p.points_used;
-                    if let Some(fit) = &p.fit {
-                        stats.fit_seconds = Some(fit.fit_seconds);
-                        stats.deadline_hit = fit.deadline_hit;
-                        stats.hyperparameters = fit
-                            .hyperparameters
-                            .iter()
-                            .map(|h| (h.name.clone(), h.value))
-                            .collect();
-                    }
-                    Prediction {
-                        values: Some(p.mean),
-                        kind: Some(kind),
-                        learner: Some(stats),
-                    }
-                }
-                None => Prediction {
-                    values: None,
-                    kind: Some(FfKind::Fallback),
-                    learner: Some(stats),
-                },
-            })
+        let answers = self
+            .handle
+            .block_on(session.line_with_deadline(scan_line(line as u32, values, backward_s)))
+            .map_err(err)?;
+        if let Some(e) = &answers.rejected {
+            tracing::warn!(
+                line,
+                code = e.code,
+                "the learner rejected the line: {}",
+                e.message
+            );
+        }
+        let refined_s = answers.refined.as_ref().map(|t| t.after.as_secs_f64());
+        let mut stats = LearnerLineStats {
+            budget_s: backward_s,
+            // The whole budget when the refined prediction did not come in time.
+            compute_s: refined_s.unwrap_or(backward_s),
+            provisional_s: answers.provisional.as_ref().map(|t| t.after.as_secs_f64()),
+            refined_s,
+            ..Default::default()
+        };
+        let kind = if answers.refined.is_some() {
+            FfKind::Refined
+        } else {
+            FfKind::Provisional
+        };
+        let Some(best) = answers.best() else {
+            return Ok(Prediction {
+                values: None,
+                kind: Some(FfKind::Fallback),
+                learner: Some(stats),
+            });
+        };
+        let p = &best.prediction;
+        stats.model_version = p.model_version;
+        stats.points_used = p.points_used;
+        if let Some(fit) = &p.fit {
+            stats.fit_seconds = Some(fit.fit_seconds);
+            stats.deadline_hit = fit.deadline_hit;
+            stats.hyperparameters = fit
+                .hyperparameters
+                .iter()
+                .map(|h| (h.name.clone(), h.value))
+                .collect();
+        }
+        Ok(Prediction {
+            values: Some(p.mean.clone()),
+            kind: Some(kind),
+            learner: Some(stats),
         })
     }
 
     fn finish(&mut self) {
-        if let Some(s) = self.stream.take() {
-            let mut client = self.client.clone();
-            drop(s.tx);
-            let _ = self.handle.block_on(async move {
-                client
-                    .close_session(CloseSessionRequest {
-                        session_id: s.session_id,
-                        token: s.token,
-                    })
-                    .await
-            });
+        if let Some(s) = self.session.take() {
+            // Closing is a courtesy (the server evicts idle sessions): its failure changes
+            // nothing about the scan.
+            if let Err(e) = self.handle.block_on(s.close()) {
+                tracing::debug!("closing the learner session: {e}");
+            }
         }
     }
 }
@@ -518,6 +359,7 @@ mod tests {
     #[test]
     fn a_config_without_the_field_keeps_the_default_and_null_turns_it_off() {
         let o: LearnerOptions = serde_json::from_str(r#"{"kernel": "ard"}"#).unwrap();
+        assert_eq!(o.kernel, Some(KernelForm::Ard));
         assert_eq!(
             o.noise_prior_dip_widths,
             LearnerOptions::default().noise_prior_dip_widths
@@ -525,5 +367,22 @@ mod tests {
         let o: LearnerOptions =
             serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
         assert_eq!(o.noise_prior_dip_widths, None);
+    }
+
+    #[test]
+    fn a_kernel_name_that_is_not_a_form_is_an_error_naming_the_field() {
+        let e = serde_json::from_str::<LearnerOptions>(r#"{"kernel": "isotropc"}"#).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("kernel \"isotropc\""), "{msg}");
+        assert!(msg.contains("ard"), "{msg}");
+        let o: LearnerOptions = serde_json::from_str(r#"{"kernel": "iso"}"#).unwrap();
+        assert_eq!(o.kernel, Some(KernelForm::Isotropic));
+        let mut c = SessionConfig::default();
+        o.apply(&mut c, 0.02);
+        assert_eq!(c.kernel, proto::KernelForm::Isotropic as i32);
+        // Written back under its full name, and read again.
+        let json = serde_json::to_string(&o).unwrap();
+        assert!(json.contains(r#""kernel":"isotropic""#), "{json}");
+        assert_eq!(serde_json::from_str::<LearnerOptions>(&json).unwrap(), o);
     }
 }

@@ -1,15 +1,22 @@
 //! sqdm-client: the microscope side of sqdm-learner.
 //!
-//! - [`plant`]: the frequency-shift spectrum, its dips and the PLL sensor.
-//! - [`esc`]: the extremum seeking controller (the feedback part).
-//! - [`feedforward`]: where `V_FF` comes from (none, previous line, linear, the learner).
+//! Layers, each using only those above it:
+//! - [`plant`]: the frequency-shift spectrum, its dips and the PLL sensor; [`esc`]: the
+//!   extremum seeking controller (the feedback part); [`surface`]: test surfaces from
+//!   electrostatics; [`image`]: PNG maps and plots.
+//! - [`feedforward`]: where `V_FF` comes from (none, previous line, linear); [`learner`]: the
+//!   learner service as a source (over `sqdm_learner::client::LearnerSession`); [`source`]: the
+//!   list of every source and how each is built.
 //! - [`scan`]: one simulated 2DOF scan; [`report`]: its MSE and per-line record.
-//! - [`reproduce`]: the paper's experiments (MSE against scan time, compute time per line).
-//! - [`surface`]: test surfaces from electrostatics; [`image`]: PNG maps and plots.
+//! - [`run`]: a scan end to end (settings, a learner in this process, images and report);
+//!   [`error`]: what running can fail with.
+//! - [`sweep`]: MSE against scan time over sources, surfaces and dips; [`reproduce`]: the paper's
+//!   experiments; [`load`]: N simulated microscopes against one learner.
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how the configs reject NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod error;
 pub mod esc;
 pub mod feedforward;
 pub mod image;
@@ -20,4 +27,6 @@ pub mod report;
 pub mod reproduce;
 pub mod run;
 pub mod scan;
+pub mod source;
 pub mod surface;
+pub mod sweep;

@@ -14,17 +14,32 @@ use hdrhistogram::Histogram;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
-use sqdm_learner::proto::{
-    self, CloseSessionRequest, CreateSessionRequest, GridGeometry, OpenScan, PredictionKind,
-    ScanLine, ScanRequest, ScanResponse, SessionConfig, learner_client::LearnerClient,
-    scan_request, scan_response,
-};
-use tokio::sync::{Mutex, mpsc};
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::Channel;
+use sqdm_learner::client::{ClientError, LearnerSession, scan_line};
+use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
+use thiserror::Error;
+use tokio::sync::Mutex;
 
+use crate::learner::LearnerClient;
 use crate::plant::{Dip, PlantConfig, SimRng};
-use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
+use crate::source::Source;
+use crate::surface::{Grid, Surface, SurfaceConfig, SurfaceError, SurfaceKind};
+
+/// Why the load test could not run (failed calls during it are counted, not returned).
+#[derive(Debug, Error)]
+pub enum LoadError {
+    /// A server that is not on loopback without `--allow-remote`.
+    #[error("{0} is not a loopback address; pass --allow-remote to load a remote server")]
+    NotLoopback(String),
+    /// A source the learner does not compute.
+    #[error("the load test needs a learner method (fitc, ssgpr, ...), not {0}")]
+    NotALearnerMethod(Source),
+    /// A setting out of range (the message names it).
+    #[error("{0}")]
+    Config(String),
+    /// A microscope's surface could not be built.
+    #[error(transparent)]
+    Surface(#[from] SurfaceError),
+}
 
 /// Load-test parameters.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -39,7 +54,7 @@ pub struct LoadConfig {
     /// Pixels per line and lines per image.
     pub pixels: usize,
     /// Learner method.
-    pub method: String,
+    pub method: Source,
     /// Noise added to each line, V.
     pub noise_v: f64,
     /// Seeds the surfaces and noise.
@@ -53,7 +68,7 @@ impl Default for LoadConfig {
             duration_s: 10.0,
             line_period_s: 1.0,
             pixels: 32,
-            method: "fitc".into(),
+            method: Source::Fitc,
             noise_v: 2e-4,
             seed: 1,
         }
@@ -75,7 +90,7 @@ pub struct LoadReport {
     pub refined_ms: [f64; 3],
     /// Lines whose refined prediction missed the budget.
     pub deadlines_missed: u64,
-    /// Failed calls (each also ends that microscope's current image).
+    /// Failed calls (each also ends that microscope's current image) and rejected lines.
     pub errors: u64,
     /// The first few error messages.
     pub error_samples: Vec<String>,
@@ -103,7 +118,7 @@ impl Tally {
 }
 
 /// Refuses anything but loopback unless `allow_remote`.
-pub fn check_loopback(url: &str, allow_remote: bool) -> Result<(), String> {
+pub fn check_loopback(url: &str, allow_remote: bool) -> Result<(), LoadError> {
     if allow_remote {
         return Ok(());
     }
@@ -122,25 +137,40 @@ pub fn check_loopback(url: &str, allow_remote: bool) -> Result<(), String> {
     if ok {
         Ok(())
     } else {
-        Err(format!(
-            "{url} is not a loopback address; pass --allow-remote to load a remote server"
-        ))
+        Err(LoadError::NotLoopback(url.to_string()))
+    }
+}
+
+impl LoadConfig {
+    /// Refuses settings the test cannot run with, naming the field.
+    pub fn check(&self) -> Result<(), LoadError> {
+        if self.microscopes == 0 || !(self.duration_s > 0.0) || !(self.line_period_s > 0.0) {
+            return Err(LoadError::Config(
+                "microscopes, duration_s and line_period_s must be > 0".into(),
+            ));
+        }
+        if self.method.method().is_none() {
+            return Err(LoadError::NotALearnerMethod(self.method));
+        }
+        Ok(())
     }
 }
 
 /// Runs the load test against `client`.
-pub async fn run(client: LearnerClient<Channel>, cfg: LoadConfig) -> Result<LoadReport, String> {
+pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, LoadError> {
+    cfg.check()?;
     let method = cfg
         .method
-        .parse::<crate::learner::Source>()?
         .method()
-        .ok_or("the load test needs a learner method (fitc, ssgpr, ...)")?;
+        .ok_or(LoadError::NotALearnerMethod(cfg.method))?;
     let plant = PlantConfig::default();
+    let histogram = || {
+        Histogram::new_with_bounds(1, 600_000_000, 3)
+            .map_err(|e| LoadError::Config(format!("latency histogram: {e}")))
+    };
     let tally = Arc::new(Mutex::new(Tally {
-        provisional: Some(
-            Histogram::new_with_bounds(1, 600_000_000, 3).map_err(|e| e.to_string())?,
-        ),
-        refined: Some(Histogram::new_with_bounds(1, 600_000_000, 3).map_err(|e| e.to_string())?),
+        provisional: Some(histogram()?),
+        refined: Some(histogram()?),
         ..Default::default()
     }));
     let start = Instant::now();
@@ -155,8 +185,7 @@ pub async fn run(client: LearnerClient<Channel>, cfg: LoadConfig) -> Result<Load
                 ..Default::default()
             },
             &plant,
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let (client, tally, cfg) = (client.clone(), tally.clone(), cfg.clone());
         tasks.push(tokio::spawn(async move {
             microscope(client, surface, method, cfg, m as u64, end, tally).await
@@ -192,8 +221,28 @@ pub async fn run(client: LearnerClient<Channel>, cfg: LoadConfig) -> Result<Load
     })
 }
 
+/// The session config of one microscope's image.
+fn session_config(g: &Grid, method: proto::Method, id: u64, image: u64) -> SessionConfig {
+    SessionConfig {
+        grid: Some(GridGeometry {
+            pixels_per_line: g.width as u32,
+            lines: g.height as u32,
+            pitch_x: g.pitch_x_nm,
+            pitch_y: g.pitch_y_nm,
+            origin_x: 0.0,
+            origin_y: 0.0,
+        }),
+        dip: proto::Dip::VPlus as i32,
+        method: method as i32,
+        seed: id,
+        label: format!("load-{id}-{image}"),
+        ..Default::default()
+    }
+}
+
+/// One microscope: image after image until `end`.
 async fn microscope(
-    mut client: LearnerClient<Channel>,
+    client: LearnerClient,
     surface: Surface,
     method: proto::Method,
     cfg: LoadConfig,
@@ -204,139 +253,89 @@ async fn microscope(
     let mut rng = SimRng::seed_from_u64(cfg.seed ^ (id << 32));
     let noise = Normal::new(0.0, cfg.noise_v.max(0.0)).ok();
     let g = surface.grid;
-    let budget = cfg.line_period_s / 2.0;
+    let reference = surface.reference(Dip::Plus);
     let mut image = 0u64;
     while Instant::now() < end {
-        let affinity = crate::run::affinity_key();
-        let created = match client
-            .create_session(crate::run::with_affinity(
-                CreateSessionRequest {
-                    config: Some(SessionConfig {
-                        grid: Some(GridGeometry {
-                            pixels_per_line: g.width as u32,
-                            lines: g.height as u32,
-                            pitch_x: g.pitch_x_nm,
-                            pitch_y: g.pitch_y_nm,
-                            origin_x: 0.0,
-                            origin_y: 0.0,
-                        }),
-                        dip: proto::Dip::VPlus as i32,
-                        method: method as i32,
-                        seed: id,
-                        label: format!("load-{id}-{image}"),
-                        ..Default::default()
-                    }),
-                },
-                &affinity,
-            ))
-            .await
-        {
-            Ok(r) => r.into_inner(),
+        let config = session_config(&g, method, id, image);
+        let mut session = match LearnerSession::create(client.clone(), config).await {
+            Ok(s) => s,
             Err(e) => {
-                tally.lock().await.error(format!("create: {e}"));
+                tally.lock().await.error(e.to_string());
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 continue;
             }
         };
         image += 1;
-        let (tx, rx) = mpsc::channel(8);
-        let open = ScanRequest {
-            kind: Some(scan_request::Kind::Open(OpenScan {
-                session_id: created.session_id.clone(),
-                token: created.token.clone(),
-            })),
+        let mut noisy = |line: usize| -> Vec<f64> {
+            reference[line * g.width..(line + 1) * g.width]
+                .iter()
+                .map(|v| v + noise.map(|n| n.sample(&mut rng)).unwrap_or(0.0))
+                .collect()
         };
-        let result: Result<(), String> = async {
-            tx.send(open).await.map_err(|e| e.to_string())?;
-            let mut rx = client
-                .scan(crate::run::with_affinity(
-                    ReceiverStream::new(rx),
-                    &affinity,
-                ))
-                .await
-                .map_err(|e| format!("scan: {e}"))?
-                .into_inner();
-            rx.message().await.map_err(|e| format!("open: {e}"))?;
-            let reference = surface.reference(Dip::Plus);
-            for line in 0..g.height {
-                let t_line = Instant::now();
-                if t_line >= end {
-                    break;
-                }
-                let values: Vec<f64> = reference[line * g.width..(line + 1) * g.width]
-                    .iter()
-                    .map(|v| v + noise.map(|n| n.sample(&mut rng)).unwrap_or(0.0))
-                    .collect();
-                tx.send(ScanRequest {
-                    kind: Some(scan_request::Kind::Line(ScanLine {
-                        line_index: line as u32,
-                        values,
-                        valid: vec![],
-                        budget_seconds: budget,
-                    })),
-                })
-                .await
-                .map_err(|e| e.to_string())?;
-                let deadline =
-                    tokio::time::Instant::from_std(t_line + Duration::from_secs_f64(budget));
-                let (mut prov, mut refined) = (None, None);
-                let last = line + 1 == g.height;
-                while !last && refined.is_none() {
-                    match tokio::time::timeout_at(deadline, rx.message()).await {
-                        Err(_) => break,
-                        Ok(Err(e)) => return Err(format!("stream: {e}")),
-                        Ok(Ok(None)) => return Err("stream closed".into()),
-                        Ok(Ok(Some(ScanResponse {
-                            kind: Some(scan_response::Kind::Prediction(p)),
-                        }))) if p.target_line as usize == line + 1 => {
-                            let us = t_line.elapsed().as_micros() as u64;
-                            if p.kind() == PredictionKind::Refined {
-                                refined = Some(us);
-                            } else {
-                                prov.get_or_insert(us);
-                            }
-                        }
-                        Ok(Ok(Some(_))) => {}
-                    }
-                }
-                {
-                    let mut t = tally.lock().await;
-                    t.lines += 1;
-                    if !last {
-                        if let (Some(us), Some(h)) = (prov, t.provisional.as_mut()) {
-                            let _ = h.record(us.max(1));
-                        }
-                        match refined {
-                            Some(us) => {
-                                if let Some(h) = t.refined.as_mut() {
-                                    let _ = h.record(us.max(1));
-                                }
-                            }
-                            None => t.missed += 1,
-                        }
-                    }
-                }
-                let next = t_line + Duration::from_secs_f64(cfg.line_period_s);
-                tokio::time::sleep_until(tokio::time::Instant::from_std(next.min(end))).await;
-            }
-            Ok(())
+        if let Err(e) = scan_image(&mut session, &g, &cfg, end, &tally, &mut noisy).await {
+            tally.lock().await.error(e.to_string());
         }
-        .await;
-        if let Err(e) = result {
-            tally.lock().await.error(e);
-        }
-        let _ = client
-            .close_session(CloseSessionRequest {
-                session_id: created.session_id,
-                token: created.token,
-            })
-            .await;
+        // Closing is a courtesy (the server evicts idle sessions); a failure is not counted.
+        let _ = session.close().await;
     }
+}
+
+/// Streams one image's lines, one every `line_period_s`, until the image or the time is up.
+async fn scan_image(
+    session: &mut LearnerSession,
+    g: &Grid,
+    cfg: &LoadConfig,
+    end: Instant,
+    tally: &Mutex<Tally>,
+    noisy: &mut impl FnMut(usize) -> Vec<f64>,
+) -> Result<(), ClientError> {
+    let budget = cfg.line_period_s / 2.0;
+    session.open().await?;
+    for line in 0..g.height {
+        let t_line = Instant::now();
+        if t_line >= end {
+            break;
+        }
+        session
+            .send_line(scan_line(line as u32, noisy(line), budget))
+            .await?;
+        // The last line has no next line to predict.
+        let last = line + 1 == g.height;
+        let answers = if last {
+            Default::default()
+        } else {
+            let deadline = t_line + Duration::from_secs_f64(budget);
+            session.answers(line as u32 + 1, t_line, deadline).await?
+        };
+        let mut t = tally.lock().await;
+        t.lines += 1;
+        if !last {
+            let us = |d: Duration| (d.as_micros() as u64).max(1);
+            if let (Some(p), Some(h)) = (&answers.provisional, t.provisional.as_mut()) {
+                let _ = h.record(us(p.after));
+            }
+            match &answers.refined {
+                Some(r) => {
+                    if let Some(h) = t.refined.as_mut() {
+                        let _ = h.record(us(r.after));
+                    }
+                }
+                None => t.missed += 1,
+            }
+            if let Some(e) = &answers.rejected {
+                t.error(format!("line {} rejected: {}", e.line_index, e.message));
+            }
+        }
+        drop(t);
+        let next = t_line + Duration::from_secs_f64(cfg.line_period_s);
+        tokio::time::sleep_until(tokio::time::Instant::from_std(next.min(end))).await;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
-    use super::check_loopback;
+    use super::*;
 
     #[test]
     fn only_loopback_without_the_flag() {
@@ -346,5 +345,24 @@ mod tests {
         assert!(check_loopback("http://10.0.0.2:50051", false).is_err());
         assert!(check_loopback("http://example.org:50051", false).is_err());
         assert!(check_loopback("http://10.0.0.2:50051", true).is_ok());
+    }
+
+    #[test]
+    fn a_source_without_a_learner_method_or_no_microscope_is_refused() {
+        let no_learner = LoadConfig {
+            method: Source::Previous,
+            ..Default::default()
+        };
+        assert!(matches!(
+            no_learner.check(),
+            Err(LoadError::NotALearnerMethod(Source::Previous))
+        ));
+        let none = LoadConfig {
+            microscopes: 0,
+            ..Default::default()
+        };
+        let e = none.check().unwrap_err();
+        assert!(e.to_string().contains("microscopes"), "{e}");
+        assert!(LoadConfig::default().check().is_ok());
     }
 }

@@ -1,24 +1,25 @@
-//! The `sqdm-client` binary: simulated SQDM scans against the learner, sweeps, a load test.
+//! The `sqdm-client` binary: simulated SQDM scans against the learner, sweeps, a load test, the
+//! paper's reproduction. Arguments and printing only: the work is in the library.
 // `!(x > 0.0)` rejects NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use std::collections::BTreeMap;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Deserialize;
-use sqdm_client::esc::EscConfig;
-use sqdm_client::image::{Series, save_log_plot};
-use sqdm_client::learner::{LearnerOptions, Source};
+use sqdm_client::error::write_json;
+use sqdm_client::learner::{KernelForm, LearnerClient};
 use sqdm_client::load::{LoadConfig, check_loopback};
-use sqdm_client::plant::{Dip, PlantConfig};
-use sqdm_client::run::{Job, connect, run_job, start_local_learner, write_outputs};
+use sqdm_client::plant::Dip;
+use sqdm_client::reproduce::ReproduceConfig;
+use sqdm_client::run::{Job, Settings, jobs_or_cores, local_learner, run_job, write_outputs};
 use sqdm_client::scan::ScanConfig;
-use sqdm_client::surface::{Surface, SurfaceConfig, SurfaceKind};
+use sqdm_client::source::Source;
+use sqdm_client::surface::SurfaceKind;
+use sqdm_client::sweep::SweepConfig;
+use sqdm_learner::server::RunningServer;
 
 #[derive(Parser)]
 #[command(
@@ -62,8 +63,8 @@ struct ReproduceArgs {
     /// Learner scans at once (default 1: they compete for the cores they are timed on).
     #[arg(long)]
     learner_jobs: Option<usize>,
-    /// Only the plans of these surfaces (r1, r2), comma separated.
-    #[arg(long, value_delimiter = ',', value_parser = parse_surface)]
+    /// Only the plans of these surfaces, comma separated.
+    #[arg(long, value_enum, value_delimiter = ',')]
     only: Vec<SurfaceKind>,
     /// Keep the other surfaces' results already in --out (a reproduction run in parts).
     #[arg(long)]
@@ -102,22 +103,24 @@ struct Common {
     /// Sleep so simulated time tracks wall-clock time.
     #[arg(long)]
     real_time: bool,
+    /// The learner's kernel form (overrides the config's `learner.kernel`).
+    #[arg(long, value_enum)]
+    kernel: Option<KernelForm>,
 }
 
 #[derive(Args)]
 struct ScanArgs {
-    /// Surface: r1, r2 or random.
-    #[arg(long, default_value = "r1", value_parser = parse_surface)]
+    /// Surface.
+    #[arg(long, value_enum, default_value = "r1")]
     surface: SurfaceKind,
     /// Dip: minus (V-) or plus (V+).
-    #[arg(long, default_value = "plus", value_parser = parse_dip)]
+    #[arg(long, value_enum, default_value = "plus")]
     dip: Dip,
     /// Total scan time of the image, s.
     #[arg(long, default_value_t = 1200.0)]
     scan_time: f64,
-    /// Feedforward: none, previous, linear, fitc, ssgpr, exact, sod-sw, sod-evolving,
-    /// sod-clustered, kronecker.
-    #[arg(long, default_value = "fitc")]
+    /// Feedforward source.
+    #[arg(long, value_enum, default_value = "fitc")]
     ff: Source,
     /// Output directory.
     #[arg(long, default_value = "scan-out")]
@@ -131,15 +134,16 @@ struct SweepArgs {
     /// Feedforward sources, comma separated.
     #[arg(
         long,
+        value_enum,
         value_delimiter = ',',
         default_value = "none,previous,linear,fitc"
     )]
     methods: Vec<Source>,
     /// Surfaces, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "r1", value_parser = parse_surface)]
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "r1")]
     surfaces: Vec<SurfaceKind>,
     /// Dips, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "plus,minus", value_parser = parse_dip)]
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "plus,minus")]
     dips: Vec<Dip>,
     /// Scan times, s, comma separated.
     #[arg(
@@ -179,8 +183,8 @@ struct LoadArgs {
     #[arg(long, default_value_t = 32)]
     pixels: usize,
     /// Learner method.
-    #[arg(long, default_value = "fitc")]
-    method: String,
+    #[arg(long, value_enum, default_value = "fitc")]
+    method: Source,
     /// Seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -189,41 +193,12 @@ struct LoadArgs {
     out: Option<PathBuf>,
 }
 
-fn parse_surface(s: &str) -> Result<SurfaceKind, String> {
-    match s {
-        "r1" => Ok(SurfaceKind::R1),
-        "r2" => Ok(SurfaceKind::R2),
-        "random" => Ok(SurfaceKind::Random),
-        _ => Err(format!("unknown surface `{s}` (r1, r2, random)")),
-    }
-}
-
-fn parse_dip(s: &str) -> Result<Dip, String> {
-    match s {
-        "minus" | "v-" | "V-" | "vminus" => Ok(Dip::Minus),
-        "plus" | "v+" | "V+" | "vplus" => Ok(Dip::Plus),
-        _ => Err(format!("unknown dip `{s}` (minus, plus)")),
-    }
-}
-
-#[derive(Deserialize, Default)]
-#[serde(default, deny_unknown_fields)]
-struct Overrides {
-    plant: PlantConfig,
-    esc: EscConfig,
-    scan: ScanConfig,
-    surface: SurfaceConfig,
-    learner: LearnerOptions,
-}
-
 impl Common {
-    fn overrides(&self) -> anyhow::Result<Overrides> {
+    /// The `--config` file's settings with the flags applied over them.
+    fn settings(&self) -> anyhow::Result<Settings> {
         let mut o = match &self.config {
-            Some(p) => serde_json::from_str(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("parsing {}", p.display()))?,
-            None => Overrides::default(),
+            Some(p) => Settings::read(p)?,
+            None => Settings::default(),
         };
         if let Some(n) = self.samples_per_period {
             o.esc.samples_per_period = n;
@@ -235,6 +210,9 @@ impl Common {
             o.surface.pixels_x = self.pixels;
             o.surface.pixels_y = self.pixels;
         }
+        if self.kernel.is_some() {
+            o.learner.kernel = self.kernel;
+        }
         o.scan.seed = self.seed;
         o.scan.real_time |= self.real_time;
         if self.config.is_none() {
@@ -242,32 +220,20 @@ impl Common {
         }
         Ok(o)
     }
-
-    fn surface(&self, o: &Overrides, kind: SurfaceKind) -> anyhow::Result<Surface> {
-        let cfg = SurfaceConfig {
-            kind,
-            ..o.surface.clone()
-        };
-        Ok(Surface::build(&cfg, &o.plant)?)
-    }
 }
 
 /// The learner the sources talk to: a URL, or one started here (kept alive by the guard).
 async fn learner(
     server: &Option<String>,
     needed: bool,
-) -> anyhow::Result<(
-    Option<sqdm_learner::proto::learner_client::LearnerClient<tonic::transport::Channel>>,
-    Option<sqdm_learner::server::RunningServer>,
-)> {
+) -> anyhow::Result<(Option<LearnerClient>, Option<RunningServer>)> {
     if !needed {
         return Ok((None, None));
     }
     match server {
-        Some(url) => Ok((Some(connect(url).await?), None)),
+        Some(url) => Ok((Some(sqdm_learner::client::connect(url).await?), None)),
         None => {
-            let s = start_local_learner().await?;
-            let c = connect(&format!("http://{}", s.grpc_addr)).await?;
+            let (s, c) = local_learner().await?;
             eprintln!(
                 "learner started in-process: gRPC {} HTTP http://{}",
                 s.grpc_addr, s.http_addr
@@ -275,6 +241,14 @@ async fn learner(
             Ok((Some(c), Some(s)))
         }
     }
+}
+
+fn bar(len: usize, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
 }
 
 #[tokio::main]
@@ -295,34 +269,24 @@ async fn main() -> anyhow::Result<()> {
 }
 
 async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
-    use sqdm_client::reproduce::{ReproduceConfig, render, run};
+    use sqdm_client::reproduce::{markdown, render, run};
     if a.render_only {
-        let s = render(&a.out, a.threshold)?;
-        print!("{}", sqdm_client::reproduce::markdown(&s));
+        print!("{}", markdown(&render(&a.out, a.threshold)?));
         return Ok(());
     }
     let mut cfg = match (&a.config, a.reduced) {
-        (Some(p), _) => serde_json::from_str(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )
-        .with_context(|| format!("parsing {}", p.display()))?,
+        (Some(p), _) => sqdm_client::error::read_json(p)?,
         (None, true) => ReproduceConfig::reduced(),
         (None, false) => ReproduceConfig::full(),
     };
-    if let Some(j) = a.jobs {
-        cfg.jobs = j;
-    }
-    if let Some(j) = a.learner_jobs {
-        cfg.learner_jobs = j;
-    }
-    if let Some(t) = a.threshold {
-        cfg.nmse_threshold = t;
-    }
+    cfg.jobs = a.jobs.unwrap_or(cfg.jobs);
+    cfg.learner_jobs = a.learner_jobs.unwrap_or(cfg.learner_jobs);
+    cfg.nmse_threshold = a.threshold.unwrap_or(cfg.nmse_threshold);
     if !a.only.is_empty() {
         cfg.plans.retain(|p| a.only.contains(&p.surface));
     }
     let s = run(&cfg, &a.out, a.raw.as_deref(), a.merge).await?;
-    print!("{}", sqdm_client::reproduce::markdown(&s));
+    print!("{}", markdown(&s));
     println!(
         "wrote {}/figures and {}/results in {:.0} s",
         a.out.display(),
@@ -333,24 +297,23 @@ async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
 }
 
 async fn scan(a: ScanArgs) -> anyhow::Result<()> {
-    let o = a.common.overrides()?;
-    let surface = Arc::new(a.common.surface(&o, a.surface)?);
+    let o = a.common.settings()?;
+    let surface = Arc::new(o.surface(a.surface)?);
     let (client, guard) = learner(&a.common.server, a.ff.method().is_some()).await?;
     let job = Job {
         dip: a.dip,
         source: a.ff,
-        plant: o.plant.clone(),
-        esc: o.esc.clone(),
+        plant: o.plant,
+        esc: o.esc,
         scan: ScanConfig {
             scan_time_s: a.scan_time,
-            ..o.scan.clone()
+            ..o.scan
         },
-        learner: o.learner.clone(),
+        learner: o.learner,
     };
-    let bar = ProgressBar::new(surface.grid.height as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} lines {elapsed_precise}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = bar(
+        surface.grid.height,
+        "{msg} [{bar:40}] {pos}/{len} lines {elapsed_precise}",
     );
     bar.set_message(format!("{} {} {}", surface.name, a.dip.tag(), a.ff));
     let b = bar.clone();
@@ -360,7 +323,10 @@ async fn scan(a: ScanArgs) -> anyhow::Result<()> {
     .await?;
     bar.finish();
     write_outputs(&a.out, &surface, &report, &outcome)?;
-    surface.save_json(&a.out.join("surface.json"))?;
+    let path = a.out.join("surface.json");
+    surface
+        .save_json(&path)
+        .with_context(|| format!("writing {}", path.display()))?;
     match (&report.aborted, report.mse_mv2) {
         (Some(ab), _) => println!(
             "ABORTED at line {} pixel {} (t = {:.1} s, |error| = {:.1} mV)",
@@ -396,138 +362,26 @@ async fn scan(a: ScanArgs) -> anyhow::Result<()> {
 }
 
 async fn sweep(a: SweepArgs) -> anyhow::Result<()> {
-    let o = a.common.overrides()?;
-    std::fs::create_dir_all(&a.out)?;
-    let needs = a.methods.iter().any(|m| m.method().is_some());
-    let (client, guard) = learner(&a.common.server, needs).await?;
-    let mut surfaces = BTreeMap::new();
-    for &k in &a.surfaces {
-        surfaces.insert(format!("{k:?}"), Arc::new(a.common.surface(&o, k)?));
-    }
-    let jobs = a
-        .jobs
-        .unwrap_or_else(|| {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        })
-        .max(1);
-    let sem = Arc::new(tokio::sync::Semaphore::new(jobs));
-    let total = surfaces.len() * a.dips.len() * a.methods.len() * a.times.len();
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template("sweep [{bar:40}] {pos}/{len} scans {elapsed_precise} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let cfg = SweepConfig {
+        methods: a.methods,
+        surfaces: a.surfaces,
+        dips: a.dips,
+        times_s: a.times,
+        jobs: jobs_or_cores(a.jobs),
+        settings: a.common.settings()?,
+    };
+    let (client, guard) = learner(&a.common.server, cfg.needs_learner()).await?;
+    let bar = bar(
+        cfg.len(),
+        "sweep [{bar:40}] {pos}/{len} scans {elapsed_precise} {msg}",
     );
-    let mut tasks = Vec::new();
-    for s in surfaces.values() {
-        for &dip in &a.dips {
-            for &m in &a.methods {
-                for &t in &a.times {
-                    let (s, sem, client, bar) =
-                        (s.clone(), sem.clone(), client.clone(), bar.clone());
-                    let job = Job {
-                        dip,
-                        source: m,
-                        plant: o.plant.clone(),
-                        esc: o.esc.clone(),
-                        scan: ScanConfig {
-                            scan_time_s: t,
-                            ..o.scan.clone()
-                        },
-                        learner: o.learner.clone(),
-                    };
-                    let out = a.out.join(format!("{}-{}-{}-{}", s.name, dip.tag(), m, t));
-                    tasks.push(tokio::spawn(async move {
-                        let _permit = sem.acquire_owned().await?;
-                        let r = run_job(
-                            s.clone(),
-                            job,
-                            client.filter(|_| m.method().is_some()),
-                            |_, _| {},
-                        )
-                        .await;
-                        bar.inc(1);
-                        let (report, outcome) = r?;
-                        write_outputs(&out, &s, &report, &outcome)?;
-                        anyhow::Ok(report)
-                    }));
-                }
-            }
-        }
-    }
-    let mut reports = Vec::new();
-    for t in tasks {
-        match t.await? {
-            Ok(r) => reports.push(r),
-            Err(e) => eprintln!("a scan failed: {e:#}"),
-        }
-    }
+    let b = bar.clone();
+    let done = sqdm_client::sweep::run(&cfg, client, &a.out, move || b.inc(1)).await?;
     bar.finish();
-    let mut f = std::io::BufWriter::new(std::fs::File::create(a.out.join("sweep.csv"))?);
-    writeln!(
-        f,
-        "surface,dip,method,scan_time_s,completed,abort_line,abort_pixel,mse_mv2,nmse,mean_compute_s,budget_s"
-    )?;
-    reports.sort_by(|x, y| {
-        (&x.surface, x.dip.tag(), &x.method)
-            .cmp(&(&y.surface, y.dip.tag(), &y.method))
-            .then(x.scan.scan_time_s.total_cmp(&y.scan.scan_time_s))
-    });
-    for r in &reports {
-        let o = |v: Option<f64>| v.map(|v| format!("{v:.6e}")).unwrap_or_default();
-        writeln!(
-            f,
-            "{},{},{},{},{},{},{},{},{},{},{}",
-            r.surface,
-            r.dip.tag(),
-            r.method,
-            r.scan.scan_time_s,
-            r.completed,
-            r.aborted
-                .as_ref()
-                .map(|a| a.line.to_string())
-                .unwrap_or_default(),
-            r.aborted
-                .as_ref()
-                .map(|a| a.pixel.to_string())
-                .unwrap_or_default(),
-            o(r.mse_mv2),
-            o(r.nmse),
-            o(r.learner_summary.as_ref().map(|s| s.mean_compute_s)),
-            r.timing.backward_s,
-        )?;
+    for e in &done.failures {
+        eprintln!("a scan failed: {e}");
     }
-    f.flush()?;
-    for s in surfaces.values() {
-        for &dip in &a.dips {
-            let series: Vec<Series> = a
-                .methods
-                .iter()
-                .map(|m| Series {
-                    name: m.name().to_string(),
-                    points: reports
-                        .iter()
-                        .filter(|r| r.surface == s.name && r.dip == dip && r.method == m.name())
-                        .map(|r| (r.scan.scan_time_s / 60.0, r.mse_mv2))
-                        .collect(),
-                })
-                .collect();
-            let name = match dip {
-                Dip::Minus => "V-",
-                Dip::Plus => "V+",
-            };
-            let path = a.out.join(format!("mse-{}-{}.png", s.name, dip.tag()));
-            save_log_plot(
-                &path,
-                &format!("{} {name}: MSE against scan time", s.name),
-                "scan time (min)",
-                "MSE (mV^2), log scale; missing = aborted",
-                &series,
-            )?;
-        }
-    }
-    print_sweep(&reports);
+    print!("{}", sqdm_client::sweep::table::lines(&done.reports));
     println!("wrote {}", a.out.display());
     if let Some(g) = guard {
         g.shutdown().await;
@@ -535,44 +389,23 @@ async fn sweep(a: SweepArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn print_sweep(reports: &[sqdm_client::report::Report]) {
-    for r in reports {
-        println!(
-            "{:<10} {:<7} {:<13} T={:>7.0} s  {}",
-            r.surface,
-            r.dip.tag(),
-            r.method,
-            r.scan.scan_time_s,
-            match (&r.aborted, r.mse_mv2) {
-                (Some(a), _) => format!("aborted at line {} pixel {}", a.line, a.pixel),
-                (None, Some(m)) => format!("MSE {m:.4} mV^2  nMSE {:.2e}", r.nmse.unwrap_or(0.0)),
-                _ => "incomplete".into(),
-            }
-        );
-    }
-}
-
 async fn load(a: LoadArgs) -> anyhow::Result<()> {
     if let Some(url) = &a.server {
-        check_loopback(url, a.allow_remote).map_err(anyhow::Error::msg)?;
+        check_loopback(url, a.allow_remote)?;
     }
-    if a.microscopes == 0 || !(a.duration > 0.0) || !(a.line_period > 0.0) {
-        bail!("--microscopes, --duration and --line-period must be > 0");
-    }
-    let (client, guard) = learner(&a.server, true).await?;
-    let client = client.context("no learner")?;
     let cfg = LoadConfig {
         microscopes: a.microscopes,
         duration_s: a.duration,
         line_period_s: a.line_period,
         pixels: a.pixels,
-        method: a.method.clone(),
+        method: a.method,
         seed: a.seed,
         ..Default::default()
     };
-    let r = sqdm_client::load::run(client, cfg)
-        .await
-        .map_err(anyhow::Error::msg)?;
+    cfg.check()?;
+    let (client, guard) = learner(&a.server, true).await?;
+    let client = client.context("no learner")?;
+    let r = sqdm_client::load::run(client, cfg).await?;
     println!(
         "{} microscopes, {:.1} s: {} lines ({:.2} lines/s), provisional p50/p99/max {:.1}/{:.1}/{:.1} ms, refined {:.1}/{:.1}/{:.1} ms, deadlines missed {}, errors {}",
         r.config.microscopes,
@@ -600,7 +433,81 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn write_json(p: &Path, v: &impl serde::Serialize) -> anyhow::Result<()> {
-    std::fs::write(p, serde_json::to_vec_pretty(v)?)?;
-    Ok(())
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Cmd {
+        Cli::try_parse_from(std::iter::once("sqdm-client").chain(args.iter().copied()))
+            .unwrap_or_else(|e| panic!("{args:?}: {e}"))
+            .cmd
+    }
+
+    #[test]
+    fn the_spellings_readme_and_the_scripts_use_still_parse() {
+        let Cmd::Scan(a) = parse(&["scan", "--ff", "fitc", "--surface", "r1", "--dip", "plus"])
+        else {
+            panic!("not a scan")
+        };
+        assert_eq!(
+            (a.ff, a.surface, a.dip),
+            (Source::Fitc, SurfaceKind::R1, Dip::Plus)
+        );
+        for (spelling, dip) in [
+            ("minus", Dip::Minus),
+            ("v-", Dip::Minus),
+            ("V-", Dip::Minus),
+            ("vminus", Dip::Minus),
+            ("v+", Dip::Plus),
+            ("V+", Dip::Plus),
+            ("vplus", Dip::Plus),
+        ] {
+            let Cmd::Scan(a) = parse(&["scan", "--dip", spelling, "--ff", "sod-sw"]) else {
+                panic!("not a scan")
+            };
+            assert_eq!((a.dip, a.ff), (dip, Source::SodSw), "{spelling}");
+        }
+        let Cmd::Sweep(a) = parse(&[
+            "sweep",
+            "--methods",
+            "none,previous,linear,fitc,sod-evolving",
+            "--surfaces",
+            "r1,r2,random",
+            "--kernel",
+            "iso",
+        ]) else {
+            panic!("not a sweep")
+        };
+        assert_eq!(a.methods.len(), 5);
+        assert_eq!(
+            a.surfaces,
+            [SurfaceKind::R1, SurfaceKind::R2, SurfaceKind::Random]
+        );
+        assert_eq!(a.dips, [Dip::Plus, Dip::Minus]);
+        assert_eq!(a.common.kernel, Some(KernelForm::Isotropic));
+        let Cmd::Reproduce(a) = parse(&["reproduce", "--only", "r2", "--merge"]) else {
+            panic!("not reproduce")
+        };
+        assert_eq!(a.only, [SurfaceKind::R2]);
+        let Cmd::Load(a) = parse(&["load", "--method", "ssgpr"]) else {
+            panic!("not load")
+        };
+        assert_eq!(a.method, Source::Ssgpr);
+    }
+
+    #[test]
+    fn a_misspelt_choice_is_refused_with_the_choices() {
+        for args in [
+            &["scan", "--ff", "fitcc"][..],
+            &["scan", "--dip", "up"],
+            &["scan", "--surface", "r3"],
+            &["sweep", "--kernel", "rbf"],
+        ] {
+            let e = Cli::try_parse_from(std::iter::once("sqdm-client").chain(args.iter().copied()))
+                .err()
+                .unwrap_or_else(|| panic!("{args:?} parsed"))
+                .to_string();
+            assert!(e.contains("possible values"), "{args:?}: {e}");
+        }
+    }
 }

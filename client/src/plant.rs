@@ -7,12 +7,16 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 /// Which of the spectrum's two dips a scan tracks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+/// On the command line `minus`/`plus`, also spelled `v-`, `V-`, `vminus` (and so for plus).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
+#[value(rename_all = "kebab-case")]
 pub enum Dip {
     /// The dip at negative bias, V-(r).
+    #[value(alias = "v-", alias = "V-", alias = "vminus")]
     Minus,
     /// The dip at positive bias, V+(r).
+    #[value(alias = "v+", alias = "V+", alias = "vplus")]
     Plus,
 }
 
@@ -22,6 +26,14 @@ impl Dip {
         match self {
             Dip::Minus => "vminus",
             Dip::Plus => "vplus",
+        }
+    }
+
+    /// The paper's name, for titles and tables ("V-", "V+").
+    pub fn label(self) -> &'static str {
+        match self {
+            Dip::Minus => "V-",
+            Dip::Plus => "V+",
         }
     }
 }

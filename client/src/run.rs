@@ -1,21 +1,21 @@
-//! Running scans end to end: connecting to (or starting) a learner, running a scan off the async
-//! runtime, writing images and reports.
+//! Running scans end to end: starting a learner in this process, running a scan off the async
+//! runtime, writing its images and report.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::server::{RunningServer, ServeConfig};
-use tonic::transport::Channel;
 
+use crate::error::{RunError, create_dir, read_json};
 use crate::esc::EscConfig;
 use crate::image::{ColourMap, save_map};
-use crate::learner::{LearnerOptions, Source};
+use crate::learner::{LearnerClient, LearnerOptions};
 use crate::plant::{Dip, PlantConfig};
 use crate::report::Report;
 use crate::scan::{ScanConfig, ScanOutcome, run_scan};
-use crate::surface::Surface;
+use crate::source::Source;
+use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
 
 /// Everything one scan needs besides the surface.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -34,8 +34,42 @@ pub struct Job {
     pub learner: LearnerOptions,
 }
 
+/// Every setting of a scan besides the surface's kind, the dip, the source and the scan time:
+/// what a `--config` JSON file of `scan` and `sweep` overrides (missing fields keep their
+/// defaults; unknown ones and bad values are errors naming the field).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    /// Plant.
+    pub plant: PlantConfig,
+    /// ESC.
+    pub esc: EscConfig,
+    /// Scan.
+    pub scan: ScanConfig,
+    /// Surface (its `kind` is chosen per scan).
+    pub surface: SurfaceConfig,
+    /// Learner session options.
+    pub learner: LearnerOptions,
+}
+
+impl Settings {
+    /// Reads a JSON file of settings.
+    pub fn read(path: &Path) -> Result<Self, RunError> {
+        read_json(path)
+    }
+
+    /// The surface of `kind` with these settings.
+    pub fn surface(&self, kind: SurfaceKind) -> Result<Surface, RunError> {
+        let cfg = SurfaceConfig {
+            kind,
+            ..self.surface.clone()
+        };
+        Ok(Surface::build(&cfg, &self.plant)?)
+    }
+}
+
 /// Starts a learner inside this process on loopback port 0 (gRPC and HTTP).
-pub async fn start_local_learner() -> anyhow::Result<RunningServer> {
+pub async fn start_local_learner() -> Result<RunningServer, RunError> {
     let cfg = ServeConfig {
         grpc_addr: ([127, 0, 0, 1], 0).into(),
         http_addr: ([127, 0, 0, 1], 0).into(),
@@ -44,23 +78,20 @@ pub async fn start_local_learner() -> anyhow::Result<RunningServer> {
     Ok(sqdm_learner::server::start(cfg).await?)
 }
 
-/// Connects a gRPC client to `url` (e.g. `http://127.0.0.1:50051`).
-pub async fn connect(url: &str) -> anyhow::Result<LearnerClient<Channel>> {
-    let ch = tonic::transport::Endpoint::from_shared(url.to_string())?
-        .connect()
-        .await?;
-    Ok(LearnerClient::new(ch)
-        .max_decoding_message_size(64 << 20)
-        .max_encoding_message_size(64 << 20))
+/// A learner started in this process and a client of it.
+pub async fn local_learner() -> Result<(RunningServer, LearnerClient), RunError> {
+    let server = start_local_learner().await?;
+    let client = sqdm_learner::client::connect(&format!("http://{}", server.grpc_addr)).await?;
+    Ok((server, client))
 }
 
 /// Runs `job` on `surface` on a blocking thread; `progress(done, total)` per line.
 pub async fn run_job(
     surface: Arc<Surface>,
     job: Job,
-    learner: Option<LearnerClient<Channel>>,
+    learner: Option<LearnerClient>,
     mut progress: impl FnMut(usize, usize) + Send + 'static,
-) -> anyhow::Result<(Report, ScanOutcome)> {
+) -> Result<(Report, ScanOutcome), RunError> {
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
         let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
@@ -83,7 +114,7 @@ pub async fn run_job(
         let report = Report::new(
             &surface,
             job.dip,
-            job.source.name(),
+            &job.source.to_string(),
             &outcome,
             &job.plant,
             &job.esc,
@@ -94,83 +125,96 @@ pub async fn run_job(
     .await?
 }
 
-/// Writes `reference.png`, `measured.png`, `error.png`, `report.json` and `lines.csv` to `dir`.
-pub fn write_outputs(
-    dir: &Path,
+/// Where [`save_maps`] writes the reference, the measured map and its error.
+pub struct MapFiles<'a> {
+    /// The reference V(r).
+    pub reference: &'a Path,
+    /// What the scan measured (grey where it did not get to).
+    pub measured: &'a Path,
+    /// Measured minus reference, mV.
+    pub error: &'a Path,
+}
+
+/// Saves the reference, measured and error maps of a scan of `surface`; `what` ends the titles
+/// of the last two (the method, and the scan time where it matters).
+pub fn save_maps(
+    files: &MapFiles<'_>,
     surface: &Surface,
-    report: &Report,
+    dip: Dip,
     outcome: &ScanOutcome,
-) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir)?;
+    what: &str,
+) -> Result<(), RunError> {
     let (w, h) = (surface.grid.width, surface.grid.height);
-    let reference = surface.reference(report.dip);
+    let reference: Vec<Option<f64>> = surface.reference(dip).iter().map(|&v| Some(v)).collect();
     let mut measured = vec![None; w * h];
     for (y, line) in outcome.measured.iter().enumerate() {
         for (x, v) in line.iter().enumerate() {
             measured[y * w + x] = Some(*v);
         }
     }
-    let dip = match report.dip {
-        Dip::Minus => "V-",
-        Dip::Plus => "V+",
-    };
-    let refv: Vec<Option<f64>> = reference.iter().map(|&v| Some(v)).collect();
-    save_map(
-        &dir.join("reference.png"),
-        &format!("{} {dip} reference", surface.name),
-        &refv,
-        w,
-        h,
-        ColourMap::Viridis,
-        "V",
-        1.0,
-    )?;
-    save_map(
-        &dir.join("measured.png"),
-        &format!("{dip} measured, {}", report.method),
-        &measured,
-        w,
-        h,
-        ColourMap::Viridis,
-        "V",
-        1.0,
-    )?;
-    let err: Vec<Option<f64>> = measured
+    let error: Vec<Option<f64>> = measured
         .iter()
-        .zip(reference)
-        .map(|(m, r)| m.map(|m| m - r))
+        .zip(&reference)
+        .map(|(m, r)| m.zip(*r).map(|(m, r)| m - r))
         .collect();
-    save_map(
-        &dir.join("error.png"),
-        &format!("{dip} error, {}", report.method),
-        &err,
-        w,
-        h,
-        ColourMap::Diverging,
-        "mV",
-        1e3,
-    )?;
-    report.write(dir)?;
+    let d = dip.label();
+    let maps = [
+        (
+            files.reference,
+            format!("{} {d} reference", surface.name),
+            &reference,
+            ColourMap::Viridis,
+            "V",
+            1.0,
+        ),
+        (
+            files.measured,
+            format!("{d} measured, {what}"),
+            &measured,
+            ColourMap::Viridis,
+            "V",
+            1.0,
+        ),
+        (
+            files.error,
+            format!("{d} error, {what}"),
+            &error,
+            ColourMap::Diverging,
+            "mV",
+            1e3,
+        ),
+    ];
+    for (path, title, values, cmap, unit, scale) in maps {
+        save_map(path, &title, values, w, h, cmap, unit, scale).map_err(RunError::io(path))?;
+    }
     Ok(())
 }
 
-/// Metadata key a Kubernetes/Envoy deployment hashes to keep all calls of a session on one
-/// replica (deploy/README.md). The session id is not known before CreateSession, so the client
-/// picks a random key per session and sends it on every call of that session; the server adopts
-/// it as the session id.
-pub const AFFINITY_HEADER: &str = "x-sqdm-session-id";
-
-/// A fresh random affinity key (128-bit hex).
-pub fn affinity_key() -> String {
-    format!("{:032x}", rand::random::<u128>())
+/// Writes `reference.png`, `measured.png`, `error.png`, `report.json` and `lines.csv` to `dir`.
+pub fn write_outputs(
+    dir: &Path,
+    surface: &Surface,
+    report: &Report,
+    outcome: &ScanOutcome,
+) -> Result<(), RunError> {
+    create_dir(dir)?;
+    let files = MapFiles {
+        reference: &dir.join("reference.png"),
+        measured: &dir.join("measured.png"),
+        error: &dir.join("error.png"),
+    };
+    save_maps(&files, surface, report.dip, outcome, &report.method)?;
+    report.write(dir).map_err(RunError::io(dir))
 }
 
-/// Wraps `msg` in a request carrying the session's affinity key.
-pub fn with_affinity<T>(msg: T, key: &str) -> tonic::Request<T> {
-    let mut req = tonic::Request::new(msg);
-    // A hex string is always valid ASCII metadata.
-    if let Ok(v) = tonic::metadata::MetadataValue::try_from(key) {
-        req.metadata_mut().insert(AFFINITY_HEADER, v);
-    }
-    req
+/// `n`, or the number of cores when absent; at least 1.
+pub fn jobs_or_cores(n: Option<usize>) -> usize {
+    n.unwrap_or_else(cores).max(1)
+}
+
+/// Cores available to this process.
+pub fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
 }

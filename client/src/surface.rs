@@ -55,8 +55,9 @@ pub enum SurfaceError {
 }
 
 /// Which surface.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
+#[value(rename_all = "kebab-case")]
 pub enum SurfaceKind {
     /// One PTCDA molecule, 63 x 63 (the paper's R1).
     #[default]
@@ -512,6 +513,31 @@ impl Surface {
     /// Largest |V(x, y+1) - V(x, y)| of `dip`'s reference, V.
     pub fn max_line_step(&self, dip: Dip) -> f64 {
         max_line_step(self.reference(dip), self.grid.width, self.grid.height)
+    }
+
+    /// Lines `first .. first + count` as a surface of their own (named `r2-lines20-79`): a band
+    /// of the same image, to bound the cost of learner scans on large surfaces.
+    pub fn band(&self, first: usize, count: usize) -> Result<Surface, SurfaceError> {
+        let (w, h) = (self.grid.width, self.grid.height);
+        if count < 2 || first + count > h {
+            return Err(SurfaceError::Config(format!(
+                "band {first}+{count} does not fit in {h} lines"
+            )));
+        }
+        let cut = |v: &[f64]| v[first * w..(first + count) * w].to_vec();
+        let mut grid = self.grid;
+        grid.height = count;
+        grid.origin_y_nm += first as f64 * grid.pitch_y_nm;
+        Ok(Surface {
+            name: format!("{}-lines{first}-{}", self.name, first + count - 1),
+            grid,
+            config: self.config.clone(),
+            scale: self.scale,
+            centre_minus: cut(&self.centre_minus),
+            centre_plus: cut(&self.centre_plus),
+            reference_minus: cut(&self.reference_minus),
+            reference_plus: cut(&self.reference_plus),
+        })
     }
 
     /// Writes the surface as JSON.

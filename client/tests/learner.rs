@@ -5,10 +5,11 @@ use std::sync::Arc;
 
 use sqdm_client::esc::EscConfig;
 use sqdm_client::feedforward::FfKind;
-use sqdm_client::learner::Source;
+use sqdm_client::learner::LearnerClient;
 use sqdm_client::plant::{Dip, PlantConfig};
-use sqdm_client::run::{Job, connect, run_job, start_local_learner, write_outputs};
+use sqdm_client::run::{Job, local_learner, run_job, write_outputs};
 use sqdm_client::scan::ScanConfig;
+use sqdm_client::source::Source;
 use sqdm_client::surface::{Surface, SurfaceConfig, SurfaceKind};
 
 fn small_r1() -> Surface {
@@ -29,15 +30,8 @@ fn full_r1() -> Surface {
 }
 
 /// A learner in this process and a client of it.
-async fn learner() -> (
-    sqdm_learner::server::RunningServer,
-    sqdm_learner::proto::learner_client::LearnerClient<tonic::transport::Channel>,
-) {
-    let server = start_local_learner().await.unwrap();
-    let client = connect(&format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
-    (server, client)
+async fn learner() -> (sqdm_learner::server::RunningServer, LearnerClient) {
+    local_learner().await.unwrap()
 }
 
 /// Scans `s` at total time `t` with previous-line and with FITC feedforward; both must complete
@@ -45,7 +39,7 @@ async fn learner() -> (
 async fn fitc_beats_previous_line(
     s: &Arc<Surface>,
     t: f64,
-    client: sqdm_learner::proto::learner_client::LearnerClient<tonic::transport::Channel>,
+    client: LearnerClient,
 ) -> (sqdm_client::report::Report, sqdm_client::scan::ScanOutcome) {
     let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
         .await

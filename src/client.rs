@@ -1,0 +1,503 @@
+//! A typed async client of one learner session: create it, open its Scan stream, send lines and
+//! wait for their predictions until a deadline.
+//!
+//! The simulation (`sqdm-client`'s learner feedforward), the load test and the tests all speak
+//! this sequence; it is written here once, over the generated [`LearnerClient`]. Every call of a
+//! session carries its affinity key in [`AFFINITY_HEADER`] (the server adopts it as the session
+//! id, so a deployment can route the id alone to the session's replica); CreateSession carries
+//! the API key, when one is given, as `authorization: Bearer <key>`.
+
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::MetadataValue;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::proto::learner_client::LearnerClient;
+use crate::proto::{self, PredictionKind, scan_request, scan_response};
+use crate::service::AFFINITY_HEADER;
+
+/// Largest gRPC message either way (an R2-size line with its variance is far below it).
+const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Requests queued on a Scan stream before `send_line` waits (one line is in flight at a time
+/// in the simulation; the tests send a few ahead).
+const STREAM_QUEUE: usize = 16;
+
+/// What a learner call or stream failed with.
+#[derive(Debug, Error)]
+pub enum ClientError {
+    /// The URL is not a gRPC endpoint.
+    #[error("learner URL {url:?}: {source}")]
+    Url {
+        /// The URL given.
+        url: String,
+        /// Why tonic refused it.
+        source: tonic::transport::Error,
+    },
+    /// No connection could be made.
+    #[error("connecting to the learner at {url}: {source}")]
+    Connect {
+        /// The URL given.
+        url: String,
+        /// The transport's error.
+        source: tonic::transport::Error,
+    },
+    /// The API key cannot be sent as gRPC metadata (it must be visible ASCII).
+    #[error("the API key is not valid gRPC metadata (visible ASCII only)")]
+    ApiKey,
+    /// The affinity key cannot be sent as gRPC metadata.
+    #[error("the affinity key {0:?} is not valid gRPC metadata")]
+    AffinityKey(String),
+    /// A call was refused or failed.
+    #[error("{call}: {status}")]
+    Status {
+        /// The RPC (or stream step) that failed.
+        call: &'static str,
+        /// The server's or the transport's status (boxed: it is large).
+        status: Box<tonic::Status>,
+    },
+    /// The stream's first response was not `opened`.
+    #[error("expected ScanOpened as the first response of the stream, got {0}")]
+    NotOpened(String),
+    /// The server ended the Scan stream without a status.
+    #[error("the server closed the scan stream")]
+    StreamClosed,
+    /// A stream call before `open` (or after `close`).
+    #[error("the scan stream is not open: call `open` first")]
+    NotOpen,
+    /// The server rejected the line (or built no model for it); the stream stays open.
+    #[error("line {line_index} rejected (code {code}): {message}")]
+    LineRejected {
+        /// The offending line.
+        line_index: u32,
+        /// A google.rpc.Code value.
+        code: u32,
+        /// The server's message (it names the field).
+        message: String,
+    },
+}
+
+impl ClientError {
+    fn status(call: &'static str) -> impl FnOnce(tonic::Status) -> ClientError {
+        move |s| ClientError::Status {
+            call,
+            status: Box::new(s),
+        }
+    }
+}
+
+/// Connects a gRPC client to `url` (e.g. `http://127.0.0.1:50051`), with message limits large
+/// enough for any grid the server accepts.
+pub async fn connect(url: &str) -> Result<LearnerClient<Channel>, ClientError> {
+    let endpoint = Endpoint::from_shared(url.to_string()).map_err(|source| ClientError::Url {
+        url: url.to_string(),
+        source,
+    })?;
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|source| ClientError::Connect {
+            url: url.to_string(),
+            source,
+        })?;
+    Ok(LearnerClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// A fresh random affinity key (128-bit hex: valid as a session id and as metadata).
+pub fn affinity_key() -> String {
+    format!("{:032x}", rand::random::<u128>())
+}
+
+/// How a session is created besides its config.
+#[derive(Clone, Debug, Default)]
+pub struct CreateOptions {
+    /// Sent as `authorization: Bearer <key>` on CreateSession (servers started with API keys
+    /// need it; session calls do not, the token is the capability).
+    pub api_key: Option<String>,
+    /// The affinity key (and so the session id); `None` = a fresh random one.
+    pub affinity_key: Option<String>,
+}
+
+/// One response of a Scan stream after `opened`.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ScanEvent {
+    /// A provisional or refined prediction.
+    Prediction(proto::LinePrediction),
+    /// A rejected line (or no model for it).
+    Error(proto::ScanError),
+    /// The grid's last line was stored.
+    LastLine(proto::LastLineStored),
+}
+
+/// A prediction and when it arrived, measured from the moment its line was sent.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Timed {
+    /// From sending the line to receiving this.
+    pub after: Duration,
+    /// The prediction.
+    pub prediction: proto::LinePrediction,
+}
+
+/// What the server answered about one line before the deadline.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LineAnswers {
+    /// The provisional prediction of the next line, if it came in time.
+    pub provisional: Option<Timed>,
+    /// The refined prediction, if it came in time (waiting stops at it).
+    pub refined: Option<Timed>,
+    /// The line was rejected (waiting stops at it: no prediction will follow).
+    pub rejected: Option<proto::ScanError>,
+}
+
+impl LineAnswers {
+    /// The best prediction: the refined one, else the provisional one.
+    pub fn best(&self) -> Option<&Timed> {
+        self.refined.as_ref().or(self.provisional.as_ref())
+    }
+}
+
+struct ScanStream {
+    tx: mpsc::Sender<proto::ScanRequest>,
+    rx: tonic::Streaming<proto::ScanResponse>,
+}
+
+/// One session on a learner: created (or attached to), then its Scan stream opened, lines sent,
+/// predictions awaited with a deadline, and closed.
+pub struct LearnerSession {
+    client: LearnerClient<Channel>,
+    affinity: String,
+    session_id: String,
+    token: String,
+    stream: Option<ScanStream>,
+    opened: Option<proto::ScanOpened>,
+}
+
+impl std::fmt::Debug for LearnerSession {
+    // The token is the session's capability: never printed.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LearnerSession")
+            .field("session_id", &self.session_id)
+            .field("open", &self.stream.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
+fn with_metadata<T>(
+    msg: T,
+    affinity: &str,
+    api_key: Option<&str>,
+) -> Result<tonic::Request<T>, ClientError> {
+    let mut req = tonic::Request::new(msg);
+    let v = MetadataValue::try_from(affinity)
+        .map_err(|_| ClientError::AffinityKey(affinity.to_string()))?;
+    req.metadata_mut().insert(AFFINITY_HEADER, v);
+    if let Some(key) = api_key {
+        let v =
+            MetadataValue::try_from(format!("Bearer {key}")).map_err(|_| ClientError::ApiKey)?;
+        req.metadata_mut().insert("authorization", v);
+    }
+    Ok(req)
+}
+
+impl LearnerSession {
+    /// Creates a session with `config` under a fresh affinity key and no API key.
+    pub async fn create(
+        client: LearnerClient<Channel>,
+        config: proto::SessionConfig,
+    ) -> Result<Self, ClientError> {
+        Self::create_with(client, config, &CreateOptions::default()).await
+    }
+
+    /// Creates a session with `config` and `options`.
+    pub async fn create_with(
+        mut client: LearnerClient<Channel>,
+        config: proto::SessionConfig,
+        options: &CreateOptions,
+    ) -> Result<Self, ClientError> {
+        let affinity = options.affinity_key.clone().unwrap_or_else(affinity_key);
+        let req = with_metadata(
+            proto::CreateSessionRequest {
+                config: Some(config),
+            },
+            &affinity,
+            options.api_key.as_deref(),
+        )?;
+        let created = client
+            .create_session(req)
+            .await
+            .map_err(ClientError::status("CreateSession"))?
+            .into_inner();
+        Ok(Self::attach(
+            client,
+            created.session_id,
+            created.token,
+            affinity,
+        ))
+    }
+
+    /// An existing session (e.g. to resume a scan after a reconnect); `affinity` is the key it
+    /// was created with (its id, when the server adopted it).
+    pub fn attach(
+        client: LearnerClient<Channel>,
+        session_id: String,
+        token: String,
+        affinity: String,
+    ) -> Self {
+        Self {
+            client,
+            affinity,
+            session_id,
+            token,
+            stream: None,
+            opened: None,
+        }
+    }
+
+    /// The session id.
+    pub fn id(&self) -> &str {
+        &self.session_id
+    }
+
+    /// The session's token (its capability: keep it out of logs).
+    pub fn token(&self) -> &str {
+        &self.token
+    }
+
+    /// What the last `open` reported (lines the session holds: where a resumed scan goes on).
+    pub fn opened(&self) -> Option<&proto::ScanOpened> {
+        self.opened.as_ref()
+    }
+
+    /// Opens the Scan stream (a stream already open is dropped first, ending it) and waits for
+    /// `opened`, which says how many lines the session holds already.
+    pub async fn open(&mut self) -> Result<proto::ScanOpened, ClientError> {
+        self.stream = None;
+        let (tx, rx) = mpsc::channel(STREAM_QUEUE);
+        let open = proto::ScanRequest {
+            kind: Some(scan_request::Kind::Open(proto::OpenScan {
+                session_id: self.session_id.clone(),
+                token: self.token.clone(),
+            })),
+        };
+        // The receiver is alive (it is ours until `scan` takes it): this cannot fail.
+        tx.send(open).await.map_err(|_| ClientError::StreamClosed)?;
+        let req = with_metadata(ReceiverStream::new(rx), &self.affinity, None)?;
+        let mut rx = self
+            .client
+            .scan(req)
+            .await
+            .map_err(ClientError::status("Scan"))?
+            .into_inner();
+        let first = rx
+            .message()
+            .await
+            .map_err(ClientError::status("Scan open"))?;
+        match first {
+            Some(proto::ScanResponse {
+                kind: Some(scan_response::Kind::Opened(o)),
+            }) => {
+                self.stream = Some(ScanStream { tx, rx });
+                self.opened = Some(o.clone());
+                Ok(o)
+            }
+            None => Err(ClientError::StreamClosed),
+            Some(other) => Err(ClientError::NotOpened(format!("{other:?}"))),
+        }
+    }
+
+    /// Sends one line on the open stream.
+    pub async fn send_line(&mut self, line: proto::ScanLine) -> Result<(), ClientError> {
+        let s = self.stream.as_mut().ok_or(ClientError::NotOpen)?;
+        s.tx.send(proto::ScanRequest {
+            kind: Some(scan_request::Kind::Line(line)),
+        })
+        .await
+        .map_err(|_| ClientError::StreamClosed)
+    }
+
+    /// The next response of the stream, or `None` once `deadline` has passed. A stream that
+    /// ends is [`ClientError::StreamClosed`], or the status it ended with.
+    pub async fn next_event(
+        &mut self,
+        deadline: Instant,
+    ) -> Result<Option<ScanEvent>, ClientError> {
+        let s = self.stream.as_mut().ok_or(ClientError::NotOpen)?;
+        let deadline = tokio::time::Instant::from_std(deadline);
+        loop {
+            let msg = match tokio::time::timeout_at(deadline, s.rx.message()).await {
+                Err(_) => return Ok(None),
+                Ok(m) => m.map_err(ClientError::status("Scan"))?,
+            };
+            let kind = msg.ok_or(ClientError::StreamClosed)?.kind;
+            return Ok(Some(match kind {
+                Some(scan_response::Kind::Prediction(p)) => ScanEvent::Prediction(p),
+                Some(scan_response::Kind::Error(e)) => ScanEvent::Error(e),
+                Some(scan_response::Kind::LastLine(l)) => ScanEvent::LastLine(l),
+                // A second `opened` or an empty response carries nothing for us.
+                Some(scan_response::Kind::Opened(_)) | None => continue,
+            }));
+        }
+    }
+
+    /// The next prediction of line `target_line` (provisional or refined), or `None` once
+    /// `deadline` has passed. Late answers about other lines are skipped; a rejection of the
+    /// line that predicts `target_line` is [`ClientError::LineRejected`].
+    pub async fn next_prediction(
+        &mut self,
+        target_line: u32,
+        deadline: Instant,
+    ) -> Result<Option<proto::LinePrediction>, ClientError> {
+        while let Some(event) = self.next_event(deadline).await? {
+            match event {
+                ScanEvent::Prediction(p) if p.target_line == target_line => return Ok(Some(p)),
+                ScanEvent::Error(e) if e.line_index + 1 == target_line => {
+                    return Err(ClientError::LineRejected {
+                        line_index: e.line_index,
+                        code: e.code,
+                        message: e.message,
+                    });
+                }
+                _ => {}
+            }
+        }
+        Ok(None)
+    }
+
+    /// Waits for the predictions of `target_line` until `deadline`: the provisional one, then
+    /// the refined one (it ends the wait), each timed from `sent`. A rejection of the line ends
+    /// the wait too and is reported in [`LineAnswers::rejected`], not as an error.
+    pub async fn answers(
+        &mut self,
+        target_line: u32,
+        sent: Instant,
+        deadline: Instant,
+    ) -> Result<LineAnswers, ClientError> {
+        let mut a = LineAnswers::default();
+        loop {
+            let p = match self.next_prediction(target_line, deadline).await {
+                Ok(Some(p)) => p,
+                Ok(None) => break,
+                Err(ClientError::LineRejected {
+                    line_index,
+                    code,
+                    message,
+                }) => {
+                    a.rejected = Some(proto::ScanError {
+                        code,
+                        message,
+                        line_index,
+                    });
+                    break;
+                }
+                Err(e) => return Err(e),
+            };
+            let timed = Timed {
+                after: sent.elapsed(),
+                prediction: p,
+            };
+            if timed.prediction.kind() == PredictionKind::Refined {
+                a.refined = Some(timed);
+                break;
+            }
+            a.provisional = Some(timed);
+        }
+        Ok(a)
+    }
+
+    /// Sends `line` with its budget and waits for the next line's predictions until the budget
+    /// has passed (wall clock, from just before sending): the simulation's step.
+    pub async fn line_with_deadline(
+        &mut self,
+        line: proto::ScanLine,
+    ) -> Result<LineAnswers, ClientError> {
+        let sent = Instant::now();
+        let deadline = sent + Duration::from_secs_f64(line.budget_seconds.max(0.0));
+        let target = line.line_index + 1;
+        self.send_line(line).await?;
+        self.answers(target, sent, deadline).await
+    }
+
+    /// GetSession.
+    pub async fn info(&mut self) -> Result<proto::SessionInfo, ClientError> {
+        let req = with_metadata(
+            proto::GetSessionRequest {
+                session_id: self.session_id.clone(),
+                token: self.token.clone(),
+            },
+            &self.affinity,
+            None,
+        )?;
+        Ok(self
+            .client
+            .get_session(req)
+            .await
+            .map_err(ClientError::status("GetSession"))?
+            .into_inner())
+    }
+
+    /// Ends the stream (if open) and closes the session on the server.
+    pub async fn close(mut self) -> Result<(), ClientError> {
+        self.stream = None;
+        let req = with_metadata(
+            proto::CloseSessionRequest {
+                session_id: std::mem::take(&mut self.session_id),
+                token: std::mem::take(&mut self.token),
+            },
+            &self.affinity,
+            None,
+        )?;
+        self.client
+            .close_session(req)
+            .await
+            .map_err(ClientError::status("CloseSession"))?;
+        Ok(())
+    }
+}
+
+/// `line_index` with `values` and a budget, every pixel valid.
+pub fn scan_line(line_index: u32, values: Vec<f64>, budget_seconds: f64) -> proto::ScanLine {
+    proto::ScanLine {
+        line_index,
+        values,
+        valid: vec![],
+        budget_seconds,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_carry_the_affinity_key_and_the_api_key_as_bearer() {
+        let r = with_metadata((), "0123456789abcdef0123", Some("k3y")).unwrap();
+        assert_eq!(
+            r.metadata().get(AFFINITY_HEADER).unwrap(),
+            "0123456789abcdef0123"
+        );
+        assert_eq!(r.metadata().get("authorization").unwrap(), "Bearer k3y");
+        let r = with_metadata((), &affinity_key(), None).unwrap();
+        assert!(r.metadata().get("authorization").is_none());
+        crate::service::check_requested_id(
+            r.metadata().get(AFFINITY_HEADER).unwrap().to_str().unwrap(),
+        )
+        .expect("a random affinity key is a valid session id");
+    }
+
+    #[test]
+    fn a_key_that_is_not_metadata_is_an_error_not_a_panic() {
+        assert!(matches!(
+            with_metadata((), "ok-key-0123456789", Some("bad\nkey")),
+            Err(ClientError::ApiKey)
+        ));
+        assert!(matches!(
+            with_metadata((), "bad\u{7f}", None),
+            Err(ClientError::AffinityKey(_))
+        ));
+    }
+}

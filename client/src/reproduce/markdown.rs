@@ -27,6 +27,7 @@ pub fn markdown(sum: &Summary) -> String {
     ));
     s.push_str("| surface | dip | method | shortest time (min) | MSE (mV²) | nMSE | median compute / line, wall (s) | median CPU / line (s) | backward scan (s) | share (wall) | completed at (min) |\n");
     s.push_str("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n");
+    let dash = |v: Option<String>| v.unwrap_or_else(|| "-".into());
     for r in &sum.table {
         let share = r
             .median_compute_s
@@ -39,22 +40,12 @@ pub fn markdown(sum: &Summary) -> String {
             r.surface,
             r.dip.label(),
             r.method,
-            r.shortest_s.map(minutes).unwrap_or_else(|| "-".into()),
-            r.mse_mv2
-                .map(|v| format!("{v:.3}"))
-                .unwrap_or_else(|| "-".into()),
-            r.nmse
-                .map(|v| format!("{v:.2e}"))
-                .unwrap_or_else(|| "-".into()),
-            r.median_compute_s
-                .map(|v| format!("{v:.3}"))
-                .unwrap_or_else(|| "-".into()),
-            r.median_cpu_s
-                .map(|v| format!("{v:.3}"))
-                .unwrap_or_else(|| "-".into()),
-            r.budget_s
-                .map(|v| format!("{v:.2}"))
-                .unwrap_or_else(|| "-".into()),
+            dash(r.shortest_s.map(minutes)),
+            dash(r.mse_mv2.map(|v| format!("{v:.3}"))),
+            dash(r.nmse.map(|v| format!("{v:.2e}"))),
+            dash(r.median_compute_s.map(|v| format!("{v:.3}"))),
+            dash(r.median_cpu_s.map(|v| format!("{v:.3}"))),
+            dash(r.budget_s.map(|v| format!("{v:.2}"))),
             share,
             if done.is_empty() {
                 "none".into()

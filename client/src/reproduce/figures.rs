@@ -4,8 +4,7 @@
 use std::path::Path;
 
 use super::config::PAPER_METHODS;
-use super::markdown::minutes;
-use super::table::Summary;
+use super::table::{Summary, minutes};
 use crate::error::RunError;
 use crate::image::{Series, save_log_plot};
 use crate::plant::Dip;

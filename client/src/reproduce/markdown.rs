@@ -1,18 +1,8 @@
 //! The Markdown tables of `results/table.md`: the shortest good scan time per method, the MSE
 //! grid per surface and dip, FITC's compute times, and the runs the results come from.
 
-use super::table::Summary;
+use super::table::{Summary, minutes};
 use crate::plant::Dip;
-
-/// A scan time in minutes as the tables print it (`20`, `7.5`).
-pub fn minutes(s: f64) -> String {
-    let m = s / 60.0;
-    if (m - m.round()).abs() < 1e-9 {
-        format!("{}", m.round())
-    } else {
-        format!("{m:.1}")
-    }
-}
 
 /// The Markdown tables: the shortest good scan time per method, the MSE grid, the compute times.
 pub fn markdown(sum: &Summary) -> String {

@@ -12,14 +12,15 @@ use tokio::sync::{RwLock, Semaphore};
 
 use super::config::{ReproduceConfig, SurfacePlan};
 use super::figures::{save_example_maps, write_plots};
-use super::markdown::{markdown, minutes};
-use super::table::{CompTime, Part, ScanRow, Summary, build_table, sort_rows, write_results};
+use super::markdown::markdown;
+use super::table::{
+    CompTime, Done, Part, ScanRow, Summary, build_table, minutes, sort_rows, write_results,
+};
 use crate::error::{RunError, create_dir, read_json};
 use crate::learner::LearnerClient;
 use crate::plant::Dip;
-use crate::report::Report;
 use crate::run::{Job, cores, local_learner, run_job, write_outputs};
-use crate::scan::{ScanConfig, ScanOutcome};
+use crate::scan::ScanConfig;
 use crate::source::Source;
 use crate::surface::{Surface, SurfaceConfig};
 
@@ -39,20 +40,6 @@ pub fn process_cpu_s() -> Option<f64> {
     // SAFETY: clock_gettime only writes the timespec we pass, which lives on this stack.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
     (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
-}
-
-/// One finished scan with what was measured around it.
-pub(super) struct Done {
-    pub(super) report: Report,
-    pub(super) outcome: ScanOutcome,
-    pub(super) wall_s: f64,
-    /// Process CPU time spent from the end of line L-1 to the end of line L: the learner's work
-    /// on the prediction of line L plus the simulation of line L (measured beside).
-    pub(super) cpu_per_line: Vec<(usize, f64)>,
-    /// The full image's scan time (a band scans its share of it), s.
-    pub(super) nominal_s: f64,
-    /// Load average before and after.
-    pub(super) load: [Option<[f64; 3]>; 2],
 }
 
 /// One scan, with the process CPU time at the end of each line. The CPU split is only the

@@ -7,12 +7,39 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::config::{PAPER_METHODS, ReproduceConfig};
-use super::markdown::minutes;
-use super::run::Done;
 use crate::error::{RunError, write_json};
 use crate::feedforward::FfKind;
 use crate::plant::Dip;
+use crate::report::Report;
+use crate::scan::ScanOutcome;
 use crate::source::Source;
+
+/// One finished scan with what was measured around it.
+pub struct Done {
+    /// Its report.
+    pub report: Report,
+    /// What it measured.
+    pub outcome: ScanOutcome,
+    /// Wall-clock time of the scan, s.
+    pub wall_s: f64,
+    /// Process CPU time spent from the end of line L-1 to the end of line L: the learner's work
+    /// on the prediction of line L plus the simulation of line L (measured beside).
+    pub cpu_per_line: Vec<(usize, f64)>,
+    /// The full image's scan time (a band scans its share of it), s.
+    pub nominal_s: f64,
+    /// Load average before and after.
+    pub load: [Option<[f64; 3]>; 2],
+}
+
+/// A scan time in minutes as the tables print it (`20`, `7.5`).
+pub fn minutes(s: f64) -> String {
+    let m = s / 60.0;
+    if (m - m.round()).abs() < 1e-9 {
+        format!("{}", m.round())
+    } else {
+        format!("{m:.1}")
+    }
+}
 
 /// One scan of the sweep, without its per-line record.
 #[derive(Clone, Debug, Serialize, Deserialize)]

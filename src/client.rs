@@ -355,7 +355,7 @@ impl LearnerSession {
         while let Some(event) = self.next_event(deadline).await? {
             match event {
                 ScanEvent::Prediction(p) if p.target_line == target_line => return Ok(Some(p)),
-                ScanEvent::Error(e) if e.line_index + 1 == target_line => {
+                ScanEvent::Error(e) if target_line.checked_sub(1) == Some(e.line_index) => {
                     return Err(ClientError::LineRejected {
                         line_index: e.line_index,
                         code: e.code,

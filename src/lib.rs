@@ -23,6 +23,7 @@
 #![warn(missing_docs)]
 
 pub mod auth;
+pub mod client;
 pub use sqdm_gp as gp;
 pub mod grpc;
 pub mod gsf;

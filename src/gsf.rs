@@ -60,7 +60,8 @@ pub struct GsfField {
 }
 
 impl GsfField {
-    /// A map in volts over a grid of `pitch_nm` pixels, its corner at `offset_nm` (x, y).
+    /// A map in volts over a grid of `pitch_nm` pixels, the field's corner at `offset_nm` (x, y;
+    /// half a pixel before the first pixel's centre).
     pub fn volts(
         title: &str,
         width: usize,
@@ -115,11 +116,8 @@ impl GsfField {
     }
 
     /// Writes the file.
-    pub fn write(&self, path: &Path) -> Result<(), GsfError> {
-        std::fs::write(path, self.to_bytes()).map_err(|source| GsfError::Io {
-            path: path.to_owned(),
-            source,
-        })
+    pub fn write(&self, path: &Path) -> std::io::Result<()> {
+        std::fs::write(path, self.to_bytes())
     }
 
     /// Reads a file (any GSF writer's: header keys in any order, unknown keys ignored).

@@ -65,6 +65,8 @@ pub struct Prediction {
     pub kind: Option<FfKind>,
     /// The learner's timing for this line, if a learner made it.
     pub learner: Option<LearnerLineStats>,
+    /// The learner's predictive standard deviation per pixel (latent), V, if a learner made it.
+    pub std: Option<Vec<f64>>,
 }
 
 /// A source of `V_FF` for the next line.
@@ -106,6 +108,7 @@ impl Feedforward for EscOnly {
             values: last.first().map(|&v0| vec![v0; last.len()]),
             kind: Some(FfKind::Constant),
             learner: None,
+            std: None,
         })
     }
 }
@@ -127,6 +130,7 @@ impl Feedforward for PreviousLine {
             values: measured.last().cloned(),
             kind: Some(FfKind::Previous),
             learner: None,
+            std: None,
         })
     }
 }
@@ -153,6 +157,7 @@ impl Feedforward for LinearExtrapolation {
             values: Some(a.iter().zip(b).map(|(a, b)| 2.0 * a - b).collect()),
             kind: Some(FfKind::Linear),
             learner: None,
+            std: None,
         })
     }
 }

@@ -286,6 +286,7 @@ impl Feedforward for LearnerFeedforward {
                 values: None,
                 kind: Some(FfKind::Fallback),
                 learner: Some(stats),
+                std: None,
             });
         };
         let p = &best.prediction;
@@ -304,6 +305,8 @@ impl Feedforward for LearnerFeedforward {
             values: Some(p.mean.clone()),
             kind: Some(kind),
             learner: Some(stats),
+            std: (p.variance.len() == p.mean.len())
+                .then(|| p.variance.iter().map(|v| v.max(0.0).sqrt()).collect()),
         })
     }
 

@@ -18,6 +18,7 @@ use sqdm_client::run::{Job, Settings, jobs_or_cores, local_learner, run_job, wri
 use sqdm_client::scan::ScanConfig;
 use sqdm_client::source::Source;
 use sqdm_client::surface::SurfaceKind;
+use sqdm_client::surface_file::MapFile;
 use sqdm_client::sweep::SweepConfig;
 use sqdm_learner::server::RunningServer;
 
@@ -94,6 +95,14 @@ struct Common {
     /// Pixels per line and lines (overrides the surface's default size).
     #[arg(long)]
     pixels: Option<usize>,
+    /// Scan a surface given as a file instead of `--surface`: `plus=PATH`, `minus=PATH` or
+    /// `potential=PATH` (a bare PATH is a V+ map), `.gsf`, `.npy` or CSV, in volts; repeat for
+    /// both dips. One dip's map moves the other with it; a potential map gives both.
+    #[arg(long = "surface-file", value_name = "[KIND=]PATH")]
+    surface_files: Vec<MapFile>,
+    /// Pixel pitch, nm (both axes): the surface's, or a surface file's (.npy and CSV need it).
+    #[arg(long)]
+    pitch_nm: Option<f64>,
     /// Seed of the measurement noise, the random surface and the learner.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -209,6 +218,12 @@ impl Common {
         if self.pixels.is_some() {
             o.surface.pixels_x = self.pixels;
             o.surface.pixels_y = self.pixels;
+        }
+        if !self.surface_files.is_empty() {
+            o.surface.maps = self.surface_files.clone();
+        }
+        if self.pitch_nm.is_some() {
+            o.surface.pitch_nm = self.pitch_nm;
         }
         if self.kernel.is_some() {
             o.learner.kernel = self.kernel;

@@ -7,8 +7,11 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 use sqdm_learner::server::{RunningServer, ServeConfig};
 
+use sqdm_learner::gsf::GsfField;
+
 use crate::error::{RunError, create_dir, read_json};
 use crate::esc::EscConfig;
+use crate::feedforward::FfKind;
 use crate::image::{ColourMap, save_map};
 use crate::learner::{LearnerClient, LearnerOptions};
 use crate::plant::{Dip, PlantConfig};
@@ -190,7 +193,8 @@ pub fn save_maps(
     Ok(())
 }
 
-/// Writes `reference.png`, `measured.png`, `error.png`, `report.json` and `lines.csv` to `dir`.
+/// Writes `reference.png`, `measured.png`, `error.png`, the `.gsf` maps ([`save_gsf`]),
+/// `report.json` and `lines.csv` to `dir`.
 pub fn write_outputs(
     dir: &Path,
     surface: &Surface,
@@ -204,7 +208,91 @@ pub fn write_outputs(
         error: &dir.join("error.png"),
     };
     save_maps(&files, surface, report.dip, outcome, &report.method)?;
+    save_gsf(dir, surface, report.dip, outcome, &report.method)?;
     report.write(dir).map_err(RunError::io(dir))
+}
+
+/// The scan as Gwyddion Simple Field files, for SPM software: `reference`, `measured`, `error`,
+/// `feedforward` (the `V_FF` each line was scanned with) and, where a learner predicted lines,
+/// `predicted-mean` and `predicted-std` (latent). Rows not scanned (an aborted scan), and rows
+/// of the prediction maps no learner predicted, are NaN.
+pub fn save_gsf(
+    dir: &Path,
+    surface: &Surface,
+    dip: Dip,
+    outcome: &ScanOutcome,
+    what: &str,
+) -> Result<(), RunError> {
+    let g = &surface.grid;
+    let (w, h) = (g.width, g.height);
+    let rows = |lines: &mut dyn Iterator<Item = Option<&Vec<f64>>>| -> Vec<f64> {
+        let mut v = vec![f64::NAN; w * h];
+        for (y, line) in lines.take(h).enumerate() {
+            if let Some(line) = line.filter(|l| l.len() == w) {
+                v[y * w..(y + 1) * w].copy_from_slice(line);
+            }
+        }
+        v
+    };
+    let reference = surface.reference(dip).to_vec();
+    let measured = rows(&mut outcome.measured.iter().map(Some));
+    let error = measured
+        .iter()
+        .zip(&reference)
+        .map(|(m, r)| m - r)
+        .collect();
+    let learned = |k: usize| {
+        outcome
+            .lines
+            .get(k)
+            .is_some_and(|l| matches!(l.ff_kind, FfKind::Provisional | FfKind::Refined))
+    };
+    let mean =
+        rows(&mut (outcome.feedforward.iter().enumerate()).map(|(k, l)| learned(k).then_some(l)));
+    let std = rows(&mut outcome.predicted_std.iter().map(Option::as_ref));
+    let d = dip.label();
+    let mut maps = vec![
+        (
+            "reference",
+            format!("{} {d} reference", surface.name),
+            reference,
+        ),
+        ("measured", format!("{d} measured, {what}"), measured),
+        (
+            "error",
+            format!("{d} error (measured - reference), {what}"),
+            error,
+        ),
+        (
+            "feedforward",
+            format!("{d} feedforward, {what}"),
+            rows(&mut outcome.feedforward.iter().map(Some)),
+        ),
+    ];
+    if std.iter().any(|v| v.is_finite()) {
+        maps.push(("predicted-mean", format!("{d} learner mean, {what}"), mean));
+        maps.push((
+            "predicted-std",
+            format!("{d} learner std (latent), {what}"),
+            std,
+        ));
+    }
+    for (name, title, data) in maps {
+        let path = dir.join(format!("{name}.gsf"));
+        GsfField::volts(
+            &title,
+            w,
+            data,
+            (g.pitch_x_nm, g.pitch_y_nm),
+            (
+                g.origin_x_nm - g.pitch_x_nm / 2.0,
+                g.origin_y_nm - g.pitch_y_nm / 2.0,
+            ),
+        )
+        .write(&path)
+        .map_err(RunError::io(&path))?;
+    }
+    Ok(())
 }
 
 /// `n`, or the number of cores when absent; at least 1.

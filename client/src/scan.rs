@@ -124,6 +124,13 @@ pub struct ScanOutcome {
     pub lines: Vec<LineRecord>,
     /// The timing used.
     pub timing: Timing,
+    /// `V_FF` each measured line was scanned with, V.
+    #[serde(default)]
+    pub feedforward: Vec<Vec<f64>>,
+    /// The learner's predictive standard deviation for each measured line, V, where the line was
+    /// scanned with a learner's prediction.
+    #[serde(default)]
+    pub predicted_std: Vec<Option<Vec<f64>>>,
 }
 
 /// A scan could not run (distinct from an abort, which is a result).
@@ -176,8 +183,11 @@ pub fn run_scan(
     let mut vff = vec![reference[0] + cfg.start_offset_v; w];
     let mut kind = FfKind::Constant;
     let mut learner: Option<LearnerLineStats> = None;
+    let mut feedforward = Vec::with_capacity(h);
+    let mut predicted_std = Vec::with_capacity(h);
 
     'scan: for line in 0..h {
+        let mut std = None;
         if line > 0 {
             let pred = ff.predict_next(&measured, timing.backward_s)?;
             learner = pred.learner;
@@ -185,6 +195,9 @@ pub fn run_scan(
                 Some(v) if v.len() == w && v.iter().all(|x| x.is_finite()) => {
                     vff = v;
                     kind = pred.kind.unwrap_or(FfKind::Previous);
+                    std = pred
+                        .std
+                        .filter(|s| s.len() == w && s.iter().all(|x| x.is_finite()));
                 }
                 _ => {
                     vff = measured[line - 1].clone();
@@ -258,6 +271,8 @@ pub fn run_scan(
             learner: learner.take(),
         });
         measured.push(values);
+        feedforward.push(vff.clone());
+        predicted_std.push(std);
         progress(line + 1, h);
     }
     ff.finish();
@@ -266,6 +281,8 @@ pub fn run_scan(
         aborted,
         lines,
         timing,
+        feedforward,
+        predicted_std,
     })
 }
 

@@ -18,9 +18,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use sqdm_learner::gsf::{GsfError, GsfField};
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::{Grid, Surface, SurfaceConfig};
+use sqdm_learner::gsf::{GsfError, GsfField};
 
 /// What a map file holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

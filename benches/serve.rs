@@ -25,7 +25,9 @@ use sqdm_learner::gp::model;
 use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, ServeConfig};
-use sqdm_learner::session::{LineOutcome, Session, SessionDefaults, SessionSpec};
+use sqdm_learner::session::{
+    LineInput, LineOutcome, Session, SessionConfig, SessionDefaults, SessionSpec,
+};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -148,7 +150,8 @@ fn main() {
     });
 
     let defaults = SessionDefaults::default();
-    let spec = SessionSpec::from_proto(Some(&config()), &defaults).unwrap();
+    let cfg = SessionConfig::try_from(&config()).unwrap();
+    let spec = SessionSpec::new(Some(&cfg), &defaults).unwrap();
     let mut session = Session::new(spec.clone()).unwrap();
     let checked = spec.model_spec().check().unwrap();
 
@@ -164,7 +167,9 @@ fn main() {
 
         // Through the state machine (also gives the hyperparameters the session used).
         let t0 = Instant::now();
-        let checked_line = session.validate_line(&l, &defaults).unwrap();
+        let checked_line = session
+            .validate_line(LineInput::from(l.clone()), &defaults)
+            .unwrap();
         let out = session.accept_line(checked_line, Instant::now());
         let d_session = t0.elapsed();
         let LineOutcome::Predicted(p_session) = out else {

@@ -10,8 +10,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::Criterion;
-use sqdm_learner::proto;
-use sqdm_learner::session::ScanLine;
+use sqdm_learner::session::{ScanLine, SessionConfig};
 use sqdm_learner::store::{DiskStore, MemoryStore, Store};
 
 fn line(k: u32) -> ScanLine {
@@ -31,7 +30,7 @@ fn main() {
     let _ = std::fs::remove_dir_all(&dir);
     let disk = DiskStore::open(&dir).expect("store opens");
     let mem = MemoryStore::new();
-    let cfg = proto::SessionConfig::default();
+    let cfg = SessionConfig::default();
     let mut c = Criterion::default()
         .configure_from_args()
         .sample_size(30)

@@ -1,23 +1,94 @@
-//! The gRPC face of the [`Service`]: request decoding, the Scan stream driver, status mapping.
-//! GP work runs on blocking threads (`spawn_blocking` for the provisional prediction, the fit
-//! pool for fits), never on the runtime's threads.
+//! The gRPC face of the [`Service`]: request decoding (via [`crate::proto::convert`]), the
+//! Scan stream driver, and the only place [`StreamEvent`]s become `ScanResponse`s and
+//! [`ServiceError`]s become `Status`es. GP work runs on blocking threads (the service's
+//! `spawn_blocking` for the provisional prediction, the fit pool for fits), never here.
 
 use std::pin::Pin;
+use std::sync::Arc;
 use std::time::Instant;
 
 use tokio::sync::{mpsc, watch};
-use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
-
-use std::sync::Arc;
 
 use crate::auth::{Guard, SecurityConfig};
 use crate::proto::learner_server::Learner;
 use crate::proto::{self, scan_request, scan_response};
-use crate::service::{Service, ServiceError};
-use crate::session::LineOutcome;
+use crate::service::{AFFINITY_HEADER, Service, ServiceError, Slot, StreamEvent, Subscriber};
+use crate::session::{LineInput, SessionConfig, SessionError};
+
+/// The gRPC status code of a service error.
+pub fn code(e: &ServiceError) -> tonic::Code {
+    match e {
+        ServiceError::InvalidArgument(_) => tonic::Code::InvalidArgument,
+        ServiceError::NotFound(_) => tonic::Code::NotFound,
+        ServiceError::PermissionDenied(_) => tonic::Code::PermissionDenied,
+        ServiceError::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
+        ServiceError::AlreadyExists(_) => tonic::Code::AlreadyExists,
+        ServiceError::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
+        ServiceError::Unavailable(_) => tonic::Code::Unavailable,
+        ServiceError::Internal(_) => tonic::Code::Internal,
+    }
+}
+
+/// Longest status message sent. Messages quote client input (an id, a label); unbounded they
+/// would make a `grpc-message` header larger than clients accept (h2 resets the stream).
+pub const MAX_MESSAGE_CHARS: usize = 512;
+
+impl From<ServiceError> for Status {
+    fn from(e: ServiceError) -> Self {
+        let mut m = e.to_string();
+        if let Some((cut, _)) = m.char_indices().nth(MAX_MESSAGE_CHARS) {
+            m.truncate(cut);
+            m.push_str("...");
+        }
+        Status::new(code(&e), m)
+    }
+}
+
+/// One stream event as the Scan stream's item: a response, or the status the stream ends with.
+pub fn scan_item(event: StreamEvent) -> Result<proto::ScanResponse, Status> {
+    let kind = match event {
+        StreamEvent::Opened(o) => scan_response::Kind::Opened(proto::ScanOpened {
+            session_id: o.session_id,
+            lines_received: o.lines_received,
+            last_line_index: o.last_line_index,
+        }),
+        StreamEvent::Provisional(p) | StreamEvent::Refined(p) => {
+            scan_response::Kind::Prediction(p.into())
+        }
+        StreamEvent::LastLine {
+            line_index,
+            lines_received,
+            model_version,
+        } => scan_response::Kind::LastLine(proto::LastLineStored {
+            line_index,
+            lines_received,
+            model_version,
+        }),
+        StreamEvent::LineError { line_index, error } => {
+            scan_response::Kind::Error(proto::ScanError {
+                code: code(&error) as u32,
+                message: error.to_string(),
+                line_index,
+            })
+        }
+        StreamEvent::End(e) => return Err(e.into()),
+    };
+    Ok(proto::ScanResponse { kind: Some(kind) })
+}
+
+/// A client's config in domain types; an unknown enum value is INVALID_ARGUMENT, counted.
+fn decode_config(
+    svc: &Service,
+    cfg: Option<&proto::SessionConfig>,
+) -> Result<Option<SessionConfig>, ServiceError> {
+    cfg.map(SessionConfig::try_from)
+        .transpose()
+        .map_err(|e: SessionError| svc.count(e.into()))
+}
 
 /// Responses buffered per stream. Provisional predictions wait for room (backpressure on the
 /// client's own stream); refined ones are dropped when it is full.
@@ -80,33 +151,33 @@ impl Learner for LearnerService {
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
         let who = self.guard.check_metadata(request.metadata())?;
         self.guard.key_request(who).map_err(|s| self.limited(s))?;
-        let requested = match request.metadata().get(crate::service::AFFINITY_HEADER) {
+        let requested = match request.metadata().get(AFFINITY_HEADER) {
             None => None,
             Some(v) => Some(v.to_str().map(str::to_owned).map_err(|_| {
                 let e = ServiceError::InvalidArgument(format!(
-                    "metadata {} must be ASCII",
-                    crate::service::AFFINITY_HEADER
+                    "metadata {AFFINITY_HEADER} must be ASCII"
                 ));
                 Status::from(self.svc.count(e))
             })?),
         };
         let req = request.into_inner();
         let svc = &self.svc;
-        let (session_id, (token, config)) = self
+        let (session_id, created) = self
             .guard
             .create_within_quota(
                 who,
                 |id| svc.get(id).is_some(),
                 || {
-                    svc.create(req.config.as_ref(), requested.as_deref())
-                        .map(|(id, tok, cfg)| (id, (tok, cfg)))
+                    let cfg = decode_config(svc, req.config.as_ref())?;
+                    svc.create(cfg.as_ref(), requested.as_deref())
+                        .map(|c| (c.session_id.clone(), c))
                 },
             )
             .map_err(|s| self.limited(s))??;
         Ok(Response::new(proto::CreateSessionResponse {
             session_id,
-            token,
-            config: Some(config),
+            token: created.token,
+            config: Some((&created.spec).into()),
         }))
     }
 
@@ -125,7 +196,9 @@ impl Learner for LearnerService {
             tx,
         };
         tokio::spawn(driver.run(inbound));
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+        Ok(Response::new(Box::pin(
+            ReceiverStream::new(rx).map(scan_item),
+        )))
     }
 
     async fn predict(
@@ -135,8 +208,17 @@ impl Learner for LearnerService {
         let req = request.into_inner();
         self.session_call(&req.session_id, &req.token)?;
         let svc = self.svc.clone();
-        let resp = blocking(move || svc.predict(&req.session_id, &req.token, &req.points)).await?;
-        Ok(Response::new(resp))
+        let p = blocking(move || {
+            let points: Vec<(f64, f64)> = req.points.iter().map(|p| (p.x, p.y)).collect();
+            svc.predict(&req.session_id, &req.token, &points)
+        })
+        .await?;
+        Ok(Response::new(proto::PredictResponse {
+            mean: p.mean,
+            variance: p.variance,
+            noise_variance: p.noise_variance,
+            model_version: p.model_version,
+        }))
     }
 
     async fn get_session(
@@ -145,7 +227,8 @@ impl Learner for LearnerService {
     ) -> Result<Response<proto::SessionInfo>, Status> {
         let req = request.into_inner();
         self.session_call(&req.session_id, &req.token)?;
-        Ok(Response::new(self.svc.info(&req.session_id, &req.token)?))
+        let info = self.svc.info(&req.session_id, &req.token)?;
+        Ok(Response::new((&info).into()))
     }
 
     async fn list_sessions(
@@ -155,7 +238,7 @@ impl Learner for LearnerService {
         let who = self.guard.check_metadata(request.metadata())?;
         self.guard.key_request(who).map_err(|s| self.limited(s))?;
         Ok(Response::new(proto::ListSessionsResponse {
-            sessions: self.svc.list(),
+            sessions: self.svc.infos().iter().map(Into::into).collect(),
         }))
     }
 
@@ -175,11 +258,7 @@ struct ScanDriver {
     guard: Arc<Guard>,
     svc: Service,
     shutdown: watch::Receiver<bool>,
-    tx: mpsc::Sender<Result<proto::ScanResponse, Status>>,
-}
-
-fn response(kind: scan_response::Kind) -> Result<proto::ScanResponse, Status> {
-    Ok(proto::ScanResponse { kind: Some(kind) })
+    tx: Subscriber,
 }
 
 impl ScanDriver {
@@ -198,7 +277,13 @@ impl ScanDriver {
     }
 
     async fn fail(&self, e: ServiceError) {
-        let _ = self.tx.send(Err(Status::from(e))).await;
+        let _ = self.tx.send(StreamEvent::End(e)).await;
+    }
+
+    /// Over the rate a request is refused with RESOURCE_EXHAUSTED, as the guard said.
+    fn rate_limited(&self, s: &Status) -> ServiceError {
+        self.svc.metrics().error("rate_limited");
+        ServiceError::ResourceExhausted(s.message().to_string())
     }
 
     async fn run(mut self, mut inbound: Streaming<proto::ScanRequest>) {
@@ -218,24 +303,18 @@ impl ScanDriver {
             Ok(s) => s,
             Err(e) => return self.fail(e).await,
         };
-        if let Err(s) = self.guard.session_request(&slot.id) {
-            self.svc.metrics().error("rate_limited");
-            let _ = self.tx.send(Err(s)).await;
-            return;
+        if let Err(s) = self.guard.session_request(slot.id()) {
+            let e = self.rate_limited(&s);
+            return self.fail(e).await;
         }
-        let span = tracing::info_span!("scan", session = %slot.id);
+        let span = tracing::info_span!("scan", session = %slot.id());
         async move {
             let opened = match self.svc.attach(&slot, self.tx.clone()) {
                 Ok(o) => o,
                 Err(e) => return self.fail(e).await,
             };
             tracing::debug!("stream opened");
-            let msg = response(scan_response::Kind::Opened(proto::ScanOpened {
-                session_id: slot.id.clone(),
-                lines_received: opened.lines_received,
-                last_line_index: opened.last_line_index,
-            }));
-            if self.tx.send(msg).await.is_err() {
+            if self.tx.send(StreamEvent::Opened(opened)).await.is_err() {
                 return;
             }
             while let Some(req) = self.next(&mut inbound).await {
@@ -250,15 +329,14 @@ impl ScanDriver {
                         break;
                     }
                     None => {
-                        let e = self.svc.count(ServiceError::InvalidArgument(
+                        let error = self.svc.count(ServiceError::InvalidArgument(
                             "request.kind is empty: send `line`".into(),
                         ));
-                        let msg = response(scan_response::Kind::Error(proto::ScanError {
-                            code: e.code() as u32,
-                            message: e.to_string(),
+                        let event = StreamEvent::LineError {
                             line_index: 0,
-                        }));
-                        if self.tx.send(msg).await.is_err() {
+                            error,
+                        };
+                        if self.tx.send(event).await.is_err() {
                             break;
                         }
                         continue;
@@ -276,89 +354,18 @@ impl ScanDriver {
     }
 
     /// Handles one line; `false` ends the stream.
-    async fn line(
-        &mut self,
-        slot: &std::sync::Arc<crate::service::Slot>,
-        line: proto::ScanLine,
-    ) -> bool {
+    async fn line(&mut self, slot: &Arc<Slot>, line: proto::ScanLine) -> bool {
         let arrived = Instant::now();
-        let index = line.line_index;
         // Over the rate a line is refused like a bad line: not stored, the stream carries on.
-        if let Err(s) = self.guard.session_request(&slot.id) {
-            self.svc.metrics().error("rate_limited");
-            let msg = response(scan_response::Kind::Error(proto::ScanError {
-                code: s.code() as u32,
-                message: s.message().to_string(),
-                line_index: index,
-            }));
-            return self.tx.send(msg).await.is_ok();
+        if let Err(s) = self.guard.session_request(slot.id()) {
+            let event = StreamEvent::LineError {
+                line_index: line.line_index,
+                error: self.rate_limited(&s),
+            };
+            return self.tx.send(event).await.is_ok();
         }
-        // A line the session will most likely condition on by reusing its factorisation (under
-        // a millisecond at R2 size) runs here: the hop to a blocking thread and back would cost
-        // a third as much again. Anything that may need a full conditioning (O(n m^2), ~10 ms at
-        // R2) goes to the blocking pool, off the runtime's threads.
-        let outcome = if self.svc.expects_cheap_line(slot) {
-            self.svc.receive_line(slot, &line, arrived)
-        } else {
-            let svc = self.svc.clone();
-            let s = slot.clone();
-            match tokio::task::spawn_blocking(move || svc.receive_line(&s, &line, arrived)).await {
-                Ok(o) => o,
-                Err(e) => Err(ServiceError::Internal(format!("worker failed: {e}"))),
-            }
-        };
-        let msg = match outcome {
-            Ok(LineOutcome::Predicted(p)) => {
-                response(scan_response::Kind::Prediction(p.to_proto()))
-            }
-            Ok(LineOutcome::EndOfGrid {
-                lines_received,
-                model_version,
-            }) => response(scan_response::Kind::LastLine(proto::LastLineStored {
-                line_index: index,
-                lines_received,
-                model_version,
-            })),
-            Ok(LineOutcome::NoData(why)) => {
-                response(scan_response::Kind::Error(proto::ScanError {
-                    code: tonic::Code::FailedPrecondition as u32,
-                    message: why,
-                    line_index: index,
-                }))
-            }
-            Ok(LineOutcome::NoModel(why)) => {
-                response(scan_response::Kind::Error(proto::ScanError {
-                    code: tonic::Code::Internal as u32,
-                    message: why,
-                    line_index: index,
-                }))
-            }
-            Err(e @ ServiceError::NotFound(_)) => {
-                self.fail(e).await;
-                return false;
-            }
-            Err(e) => response(scan_response::Kind::Error(proto::ScanError {
-                code: e.code() as u32,
-                message: e.to_string(),
-                line_index: index,
-            })),
-        };
-        let predicted = matches!(
-            msg,
-            Ok(proto::ScanResponse {
-                kind: Some(scan_response::Kind::Prediction(_))
-            })
-        );
-        if self.tx.send(msg).await.is_err() {
-            return false;
-        }
-        if predicted {
-            let m = self.svc.metrics();
-            m.provisional.increment(1);
-            m.provisional_latency
-                .record(arrived.elapsed().as_secs_f64());
-            self.svc.schedule_fit(slot);
-        }
-        true
+        self.svc
+            .stream_line(slot, LineInput::from(line), arrived, &self.tx)
+            .await
     }
 }

@@ -11,7 +11,9 @@ use axum::response::{IntoResponse, Json, Response};
 use axum::routing::get;
 use serde::Serialize;
 
-use crate::service::{Service, SlotState};
+use crate::gp::model::Method;
+use crate::service::Service;
+use crate::session::{Dip, FitSummary, SessionInfo, SessionState, epoch_seconds};
 
 /// What the handlers share.
 #[derive(Debug, Clone)]
@@ -69,7 +71,22 @@ pub struct FitView {
     pub failure: String,
 }
 
-/// A session, as JSON (no token, no data).
+impl From<&FitSummary> for FitView {
+    fn from(f: &FitSummary) -> Self {
+        Self {
+            hyperparameters: f.hyperparameters.iter().cloned().collect(),
+            nlml: f.finite_nlml(),
+            evaluations: f.evaluations,
+            fit_seconds: f.fit_seconds,
+            deadline_hit: f.deadline_hit,
+            converged: f.converged,
+            failure: f.failure.clone(),
+        }
+    }
+}
+
+/// A session, as JSON (no token, no data). The enum names are the API's (`METHOD_FITC`), so a
+/// person reads the same words in both views.
 #[derive(Debug, Serialize)]
 pub struct SessionView {
     /// Id.
@@ -77,11 +94,11 @@ pub struct SessionView {
     /// Free-form label.
     pub label: String,
     /// e.g. "METHOD_FITC".
-    pub method: String,
+    pub method: &'static str,
     /// e.g. "DIP_V_MINUS".
-    pub dip: String,
+    pub dip: &'static str,
     /// e.g. "SESSION_STATE_ACTIVE".
-    pub state: String,
+    pub state: &'static str,
     /// Pixels per line.
     pub pixels_per_line: u32,
     /// Lines of the grid.
@@ -106,42 +123,58 @@ pub struct SessionView {
     pub updated_at: f64,
 }
 
-fn view(id: &str, st: &SlotState) -> SessionView {
-    let s = &st.session;
-    let info = s.info(id, st.fit_running);
-    let name = |v: Option<&str>| v.unwrap_or("UNKNOWN").to_string();
-    let f = s.last_fit();
-    SessionView {
-        session_id: id.to_string(),
-        label: s.spec().label.clone(),
-        method: crate::session::method_to_proto(s.spec().method)
-            .as_str_name()
-            .to_string(),
-        dip: s.spec().dip.as_str_name().to_string(),
-        state: name(
-            crate::proto::SessionState::try_from(info.state)
-                .ok()
-                .map(|v| v.as_str_name()),
-        ),
-        pixels_per_line: s.spec().grid.pixels_per_line,
-        lines: s.spec().grid.lines,
-        lines_received: info.lines_received,
-        last_line_index: i64::from(info.last_line_index),
-        active_lines: s.model_lines(),
-        active_points: info.active_points,
-        model_version: s.model_version(),
-        fitting: st.fit_running,
-        last_fit: FitView {
-            hyperparameters: f.hyperparameters.iter().cloned().collect(),
-            nlml: f.nlml.is_finite().then_some(f.nlml),
-            evaluations: f.evaluations,
-            fit_seconds: f.fit_seconds,
-            deadline_hit: f.deadline_hit,
-            converged: f.converged,
-            failure: f.failure.clone(),
-        },
-        created_at: info.created_at,
-        updated_at: info.updated_at,
+/// The API's name of a GP method.
+pub fn method_name(m: Method) -> &'static str {
+    match m {
+        Method::Fitc => "METHOD_FITC",
+        Method::Ssgpr => "METHOD_SSGPR",
+        Method::Exact => "METHOD_EXACT",
+        Method::SodSlidingWindow => "METHOD_SOD_SLIDING_WINDOW",
+        Method::SodEvolving => "METHOD_SOD_EVOLVING",
+        Method::SodClustered => "METHOD_SOD_CLUSTERED",
+        Method::Kronecker => "METHOD_KRONECKER",
+    }
+}
+
+/// The API's name of a dip.
+pub fn dip_name(d: Dip) -> &'static str {
+    match d {
+        Dip::Unspecified => "DIP_UNSPECIFIED",
+        Dip::VMinus => "DIP_V_MINUS",
+        Dip::VPlus => "DIP_V_PLUS",
+    }
+}
+
+/// The API's name of a session state.
+pub fn state_name(s: SessionState) -> &'static str {
+    match s {
+        SessionState::Waiting => "SESSION_STATE_WAITING",
+        SessionState::Active => "SESSION_STATE_ACTIVE",
+        SessionState::Fitting => "SESSION_STATE_FITTING",
+        SessionState::Complete => "SESSION_STATE_COMPLETE",
+    }
+}
+
+impl From<&SessionInfo> for SessionView {
+    fn from(i: &SessionInfo) -> Self {
+        Self {
+            session_id: i.session_id.clone(),
+            label: i.spec.label.clone(),
+            method: method_name(i.spec.method),
+            dip: dip_name(i.spec.dip),
+            state: state_name(i.state),
+            pixels_per_line: i.spec.grid.pixels_per_line,
+            lines: i.spec.grid.lines,
+            lines_received: i.lines_received,
+            last_line_index: i.last_line.map_or(-1, i64::from),
+            active_lines: i.model_lines.clone(),
+            active_points: i.active_points,
+            model_version: i.model_version,
+            fitting: i.fitting,
+            last_fit: (&i.last_fit).into(),
+            created_at: epoch_seconds(i.created_at),
+            updated_at: epoch_seconds(i.updated_at),
+        }
     }
 }
 
@@ -154,18 +187,12 @@ fn not_found(id: &str) -> Response {
 }
 
 async fn list(State(s): State<HttpState>) -> Json<Vec<SessionView>> {
-    Json(s.svc.each(view))
+    Json(s.svc.infos().iter().map(SessionView::from).collect())
 }
 
 async fn one(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
-    match s.svc.get(&id) {
-        Some(slot) => {
-            let st = slot.lock();
-            if st.closed {
-                return not_found(&id);
-            }
-            Json(view(&id, &st)).into_response()
-        }
+    match s.svc.get(&id).and_then(|slot| slot.info()) {
+        Some(info) => Json(SessionView::from(&info)).into_response(),
         None => not_found(&id),
     }
 }
@@ -174,15 +201,44 @@ async fn image(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
     let Some(slot) = s.svc.get(&id) else {
         return not_found(&id);
     };
-    let png = tokio::task::spawn_blocking(move || {
-        let st = slot.lock();
-        (!st.closed).then(|| crate::image::render(&st.session))
-    })
-    .await;
+    let png = tokio::task::spawn_blocking(move || slot.read(crate::image::render)).await;
     match png {
         Ok(Some(Ok(bytes))) => ([(header::CONTENT_TYPE, "image/png")], bytes).into_response(),
-        Ok(Some(Err(e))) => (StatusCode::UNPROCESSABLE_ENTITY, e).into_response(),
+        Ok(Some(Err(e))) => (StatusCode::UNPROCESSABLE_ENTITY, e.to_string()).into_response(),
         Ok(None) => not_found(&id),
         Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto;
+
+    /// The JSON view spells every enum as the gRPC API does.
+    #[test]
+    fn view_names_are_the_api_enum_names() {
+        for m in [
+            Method::Fitc,
+            Method::Ssgpr,
+            Method::Exact,
+            Method::SodSlidingWindow,
+            Method::SodEvolving,
+            Method::SodClustered,
+            Method::Kronecker,
+        ] {
+            assert_eq!(method_name(m), proto::Method::from(m).as_str_name());
+        }
+        for d in [Dip::Unspecified, Dip::VMinus, Dip::VPlus] {
+            assert_eq!(dip_name(d), proto::Dip::from(d).as_str_name());
+        }
+        for st in [
+            SessionState::Waiting,
+            SessionState::Active,
+            SessionState::Fitting,
+            SessionState::Complete,
+        ] {
+            assert_eq!(state_name(st), proto::SessionState::from(st).as_str_name());
+        }
     }
 }

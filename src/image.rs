@@ -4,7 +4,25 @@
 //! the white gap left of the colour bar; the bar on the right runs from the minimum (bottom) to the
 //! maximum (top).
 
+use thiserror::Error;
+
 use crate::session::Session;
+
+/// Why a scan could not be drawn.
+#[derive(Debug, Error)]
+pub enum ImageError {
+    /// The grid is empty or larger than [`MAX_SIDE`] on a side.
+    #[error("grid {pixels_per_line} x {lines} is outside 1..={MAX_SIDE} for an image")]
+    Size {
+        /// Pixels per line.
+        pixels_per_line: u32,
+        /// Lines.
+        lines: u32,
+    },
+    /// The PNG encoder failed.
+    #[error("{0}")]
+    Encode(#[from] png::EncodingError),
+}
 
 /// Colour-bar width and the gap before it, image pixels.
 const BAR: u32 = 12;
@@ -60,12 +78,13 @@ pub fn layout(pixels_per_line: u32, lines: u32) -> (u32, u32, u32) {
 }
 
 /// Renders `rows` (one per grid line) as PNG bytes.
-pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, String> {
+pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, ImageError> {
     let lines = rows.len() as u32;
     if pixels_per_line == 0 || lines == 0 || pixels_per_line > MAX_SIDE || lines > MAX_SIDE {
-        return Err(format!(
-            "grid {pixels_per_line} x {lines} is outside 1..={MAX_SIDE} for an image"
-        ));
+        return Err(ImageError::Size {
+            pixels_per_line,
+            lines,
+        });
     }
     let (w, h, cell) = layout(pixels_per_line, lines);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -139,14 +158,14 @@ pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, String
         let mut enc = png::Encoder::new(&mut out, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().map_err(|e| e.to_string())?;
-        wr.write_image_data(&px).map_err(|e| e.to_string())?;
+        let mut wr = enc.write_header()?;
+        wr.write_image_data(&px)?;
     }
     Ok(out)
 }
 
 /// The session's image: received lines, the latest prediction of the next line in its row.
-pub fn render(session: &Session) -> Result<Vec<u8>, String> {
+pub fn render(session: &Session) -> Result<Vec<u8>, ImageError> {
     let g = session.spec().grid;
     let mut rows = vec![Row::Unscanned; g.lines as usize];
     for (&k, l) in session.lines() {
@@ -213,6 +232,13 @@ mod tests {
 
     #[test]
     fn too_large_grids_are_refused() {
-        assert!(render_rows(MAX_SIDE + 1, &[Row::Unscanned]).is_err());
+        let e = render_rows(MAX_SIDE + 1, &[Row::Unscanned]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "grid {} x 1 is outside 1..={MAX_SIDE} for an image",
+                MAX_SIDE + 1
+            )
+        );
     }
 }

@@ -27,18 +27,9 @@ pub mod grpc;
 pub mod http;
 pub mod image;
 pub mod metrics;
+pub mod proto;
 pub mod server;
 pub mod service;
 pub mod session;
 pub mod store;
 pub mod tls;
-
-/// Generated protobuf and gRPC code for `sqdm.learner.v1`.
-#[allow(missing_docs, clippy::all)]
-pub mod proto {
-    tonic::include_proto!("sqdm.learner.v1");
-
-    /// The encoded file descriptor set, for gRPC server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] =
-        tonic::include_file_descriptor_set!("sqdm_learner_descriptor");
-}

@@ -2,24 +2,41 @@
 //! before it acknowledges the line (the provisional prediction is the acknowledgement), saves the
 //! config at creation and the latest hyperparameters (with FITC inducing inputs) after each fit,
 //! and loads every session at start. [`MemoryStore`] is lost with the process; [`DiskStore`]
-//! (redb, `--data-dir`) survives a crash.
+//! (redb, `--data-dir`) survives a crash. Its records are prost messages ([`record`]); files of
+//! the first format are migrated when opened ([`legacy`]).
 
 pub mod disk;
+mod legacy;
+mod record;
 pub use disk::DiskStore;
 
 use std::collections::HashMap;
+use std::path::PathBuf;
 use std::sync::Mutex;
 
 use thiserror::Error;
 
 use crate::gp::model::Hyperparameters;
-use crate::proto;
-use crate::session::ScanLine;
+use crate::session::{ScanLine, SessionConfig};
 
 /// A store operation failed.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
-#[error("store: {0}")]
-pub struct StoreError(pub String);
+pub enum StoreError {
+    /// No session of that id is stored.
+    #[error("store: no session {0}")]
+    NoSession(String),
+    /// The in-memory store's lock was poisoned by a panic.
+    #[error("store: poisoned")]
+    Poisoned,
+    /// The store file could not be opened, read or written: which file, and why.
+    #[error("store: {}: {message}", path.display())]
+    File {
+        /// The file (or data directory).
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
 
 /// What a model save records besides the hyperparameters, so a restored session carries on
 /// where it stopped.
@@ -39,7 +56,7 @@ pub struct StoredSession {
     /// The secret (a disk store should keep it readable by the server's user only).
     pub token: String,
     /// The config with every default filled in.
-    pub config: proto::SessionConfig,
+    pub config: SessionConfig,
     /// Lines in commit order (a rescan appears again; the last one wins).
     pub lines: Vec<ScanLine>,
     /// The latest fitted hyperparameters, if any.
@@ -69,26 +86,17 @@ impl std::fmt::Debug for StoredSession {
 /// blocking threads, never while holding the registry lock.
 pub trait Store: Send + Sync + std::fmt::Debug + 'static {
     /// Records a new session.
-    fn create(
-        &self,
-        id: &str,
-        token: &str,
-        config: &proto::SessionConfig,
-    ) -> Result<(), StoreError>;
+    fn create(&self, id: &str, token: &str, config: &SessionConfig) -> Result<(), StoreError>;
     /// Durably appends a line; when it returns `Ok` the line survives a crash.
     fn commit_line(&self, id: &str, line: &ScanLine) -> Result<(), StoreError>;
-    /// Replaces the session's latest hyperparameters (and inducing inputs).
-    fn save_model(&self, id: &str, hyp: &Hyperparameters) -> Result<(), StoreError>;
-    /// [`Self::save_model`] with the model version and point anchor (kept by [`DiskStore`]).
-    fn save_model_state(
+    /// Replaces the session's latest hyperparameters (and inducing inputs), with the model
+    /// version and point anchor they belong to.
+    fn save_model(
         &self,
         id: &str,
         hyp: &Hyperparameters,
         state: ModelState,
-    ) -> Result<(), StoreError> {
-        let _ = state;
-        self.save_model(id, hyp)
-    }
+    ) -> Result<(), StoreError>;
     /// Forgets a session.
     fn remove(&self, id: &str) -> Result<(), StoreError>;
     /// Every stored session, for the server's start.
@@ -98,7 +106,14 @@ pub trait Store: Send + Sync + std::fmt::Debug + 'static {
 /// Sessions in memory: lost with the process.
 #[derive(Debug, Default)]
 pub struct MemoryStore {
-    sessions: Mutex<HashMap<String, StoredSession>>,
+    sessions: Mutex<HashMap<String, Entry>>,
+}
+
+/// A session in memory, and the lines it held at the last model save.
+#[derive(Debug, Clone)]
+struct Entry {
+    session: StoredSession,
+    lines_at_save: usize,
 }
 
 impl MemoryStore {
@@ -107,66 +122,72 @@ impl MemoryStore {
         Self::default()
     }
 
-    fn with<T>(&self, id: &str, f: impl FnOnce(&mut StoredSession) -> T) -> Result<T, StoreError> {
-        let mut map = self
-            .sessions
-            .lock()
-            .map_err(|_| StoreError("poisoned".into()))?;
+    fn with<T>(&self, id: &str, f: impl FnOnce(&mut Entry) -> T) -> Result<T, StoreError> {
+        let mut map = self.sessions.lock().map_err(|_| StoreError::Poisoned)?;
         map.get_mut(id)
             .map(f)
-            .ok_or_else(|| StoreError(format!("no session {id}")))
+            .ok_or_else(|| StoreError::NoSession(id.to_string()))
     }
 }
 
 impl Store for MemoryStore {
-    fn create(
-        &self,
-        id: &str,
-        token: &str,
-        config: &proto::SessionConfig,
-    ) -> Result<(), StoreError> {
-        let mut map = self
-            .sessions
-            .lock()
-            .map_err(|_| StoreError("poisoned".into()))?;
+    fn create(&self, id: &str, token: &str, config: &SessionConfig) -> Result<(), StoreError> {
+        let mut map = self.sessions.lock().map_err(|_| StoreError::Poisoned)?;
+        let session = StoredSession {
+            id: id.to_string(),
+            token: token.to_string(),
+            config: config.clone(),
+            lines: Vec::new(),
+            hyperparameters: None,
+            model_version: 0,
+            points_anchor: None,
+        };
         map.insert(
             id.to_string(),
-            StoredSession {
-                id: id.to_string(),
-                token: token.to_string(),
-                config: config.clone(),
-                lines: Vec::new(),
-                hyperparameters: None,
-                model_version: 0,
-                points_anchor: None,
+            Entry {
+                session,
+                lines_at_save: 0,
             },
         );
         Ok(())
     }
 
     fn commit_line(&self, id: &str, line: &ScanLine) -> Result<(), StoreError> {
-        self.with(id, |s| s.lines.push(line.clone()))
+        self.with(id, |e| e.session.lines.push(line.clone()))
     }
 
-    fn save_model(&self, id: &str, hyp: &Hyperparameters) -> Result<(), StoreError> {
-        self.with(id, |s| s.hyperparameters = Some(hyp.clone()))
+    fn save_model(
+        &self,
+        id: &str,
+        hyp: &Hyperparameters,
+        state: ModelState,
+    ) -> Result<(), StoreError> {
+        self.with(id, |e| {
+            e.session.hyperparameters = Some(hyp.clone());
+            e.session.model_version = state.version;
+            e.session.points_anchor = state.points_anchor;
+            e.lines_at_save = e.session.lines.len();
+        })
     }
 
     fn remove(&self, id: &str) -> Result<(), StoreError> {
-        let mut map = self
-            .sessions
-            .lock()
-            .map_err(|_| StoreError("poisoned".into()))?;
+        let mut map = self.sessions.lock().map_err(|_| StoreError::Poisoned)?;
         map.remove(id);
         Ok(())
     }
 
     fn load_all(&self) -> Result<Vec<StoredSession>, StoreError> {
-        let map = self
-            .sessions
-            .lock()
-            .map_err(|_| StoreError("poisoned".into()))?;
-        Ok(map.values().cloned().collect())
+        let map = self.sessions.lock().map_err(|_| StoreError::Poisoned)?;
+        // As the disk store reports it: each line committed since the save built at most one
+        // model; before any save, one per line.
+        Ok(map
+            .values()
+            .map(|e| {
+                let mut s = e.session.clone();
+                s.model_version += (s.lines.len() - e.lines_at_save) as u64;
+                s
+            })
+            .collect())
     }
 }
 
@@ -178,8 +199,7 @@ mod tests {
     #[test]
     fn memory_store_keeps_lines_in_commit_order() {
         let s = MemoryStore::new();
-        s.create("a", "t", &proto::SessionConfig::default())
-            .unwrap();
+        s.create("a", "t", &SessionConfig::default()).unwrap();
         let line = |k| ScanLine {
             index: k,
             values: vec![k as f64],

@@ -443,7 +443,8 @@ async fn a_corrupt_or_foreign_store_file_is_refused_naming_the_file() {
     {
         let store = sqdm_learner::store::DiskStore::open(&dir).unwrap();
         use sqdm_learner::store::Store;
-        store.create("s", "t", &config()).unwrap();
+        let cfg = sqdm_learner::session::SessionConfig::try_from(&config()).unwrap();
+        store.create("s", "t", &cfg).unwrap();
     }
     let mut bytes = std::fs::read(&file).unwrap();
     let n = bytes.len();

@@ -1,7 +1,10 @@
-//! The one error type of the service layer. Every variant maps to one gRPC status code, and its
-//! message names the offending field, so a client can fix its request without reading our logs.
+//! The one error type of the service layer. Every variant is one status a transport reports (the
+//! gRPC adapter maps each to one status code), and its message names the offending field, so a
+//! client can fix its request without reading our logs.
 
 use thiserror::Error;
+
+use crate::session::SessionError;
 
 /// What a request can fail with.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
@@ -46,33 +49,22 @@ impl ServiceError {
             Self::Internal(_) => "internal",
         }
     }
+}
 
-    /// The gRPC status code.
-    pub fn code(&self) -> tonic::Code {
-        match self {
-            Self::InvalidArgument(_) => tonic::Code::InvalidArgument,
-            Self::NotFound(_) => tonic::Code::NotFound,
-            Self::PermissionDenied(_) => tonic::Code::PermissionDenied,
-            Self::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
-            Self::AlreadyExists(_) => tonic::Code::AlreadyExists,
-            Self::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
-            Self::Unavailable(_) => tonic::Code::Unavailable,
-            Self::Internal(_) => tonic::Code::Internal,
+impl From<SessionError> for ServiceError {
+    /// A bad field is the client's to fix; asking before the first model is a matter of state;
+    /// anything the GP did is ours.
+    fn from(e: SessionError) -> Self {
+        match e {
+            SessionError::Invalid(m) => Self::InvalidArgument(m),
+            SessionError::NoModel => Self::FailedPrecondition(e.to_string()),
+            other => Self::Internal(other.to_string()),
         }
     }
 }
 
-/// Longest status message sent. Messages quote client input (an id, a label); unbounded they
-/// would make a `grpc-message` header larger than clients accept (h2 resets the stream).
-pub const MAX_MESSAGE_CHARS: usize = 512;
-
-impl From<ServiceError> for tonic::Status {
-    fn from(e: ServiceError) -> Self {
-        let mut m = e.to_string();
-        if let Some((cut, _)) = m.char_indices().nth(MAX_MESSAGE_CHARS) {
-            m.truncate(cut);
-            m.push_str("...");
-        }
-        tonic::Status::new(e.code(), m)
+impl From<crate::store::StoreError> for ServiceError {
+    fn from(e: crate::store::StoreError) -> Self {
+        Self::Internal(e.to_string())
     }
 }

@@ -1,34 +1,31 @@
-//! The thin async layer around [`Session`]: the registry of live sessions, authorisation, limits,
-//! fit scheduling and idle eviction. Transport-agnostic: `grpc.rs` and `http.rs` call it.
+//! The layer around [`Session`] that knows about many sessions and about time: the registry of
+//! live sessions, authorisation, limits, the stream of each session's events and the fit
+//! scheduling behind it ([`stream`]), idle eviction. Transport-agnostic: it speaks domain types
+//! and [`StreamEvent`]s; the gRPC and HTTP adapters encode them.
 //!
 //! Locks: the registry `Mutex<HashMap>` is held only to look up, insert or remove (never across
 //! an `.await`, never while taking a session's lock); a session's own lock is held while a line
 //! is validated, committed and conditioned on (milliseconds, on a blocking thread) and while a
 //! finished fit is applied, never during the fit itself.
-//!
-//! Fits: at most one per session runs or is queued; a line that arrives meanwhile only sets a
-//! pending marker, and when the fit ends the next one starts on the newest data (coalescing: no
-//! queue of stale fits). Fits run on the [`pool::FitPool`], warm-started from the session's last
-//! solution, with the newest line's deadline (its arrival + its budget).
 
 mod error;
 pub mod pool;
+mod slot;
+pub mod stream;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use rand::Rng;
-use subtle::ConstantTimeEq;
-use tokio::sync::mpsc;
-use tonic::Status;
 
 pub use error::ServiceError;
+pub use slot::Slot;
+pub use stream::{Opened, StreamEvent, Subscriber};
 
 use crate::metrics::Metrics;
-use crate::proto;
-use crate::session::{LineOutcome, Session, SessionDefaults, SessionSpec};
-use crate::store::Store;
+use crate::session::{Session, SessionConfig, SessionDefaults, SessionInfo, SessionSpec};
+use crate::store::{ModelState, Store};
 
 /// Server limits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -72,61 +69,6 @@ impl Default for ServiceConfig {
             fit_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             session_ttl: Duration::from_secs(3600),
         }
-    }
-}
-
-/// Where a session's stream responses go.
-pub type Subscriber = mpsc::Sender<Result<proto::ScanResponse, Status>>;
-
-/// The mutable part of a live session.
-#[derive(Debug)]
-pub struct SlotState {
-    /// The learner.
-    pub session: Session,
-    /// Closed or evicted: every later use is NOT_FOUND.
-    pub closed: bool,
-    /// A fit is queued or running.
-    pub fit_running: bool,
-    /// A line arrived during the fit: fit again when it ends.
-    pub fit_pending: bool,
-    /// The stream that gets refined predictions (the latest `open` wins).
-    pub subscriber: Option<Subscriber>,
-}
-
-/// One live session in the registry. Its `Debug` leaves the token out.
-pub struct Slot {
-    /// Session id (128-bit hex).
-    pub id: String,
-    token: String,
-    state: Mutex<SlotState>,
-    last_used: Mutex<tokio::time::Instant>,
-}
-
-impl std::fmt::Debug for Slot {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Slot")
-            .field("id", &self.id)
-            .field("token", &"<redacted>")
-            .finish_non_exhaustive()
-    }
-}
-
-impl Slot {
-    /// Locks the session state (a poisoned lock is recovered: the state is plain data).
-    pub fn lock(&self) -> MutexGuard<'_, SlotState> {
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn touch(&self) {
-        *self.last_used.lock().unwrap_or_else(|e| e.into_inner()) = tokio::time::Instant::now();
-    }
-
-    fn idle_since(&self) -> tokio::time::Instant {
-        *self.last_used.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn token_matches(&self, token: &str) -> bool {
-        self.token.as_bytes().ct_eq(token.as_bytes()).into()
     }
 }
 
@@ -175,13 +117,36 @@ pub fn check_requested_id(id: &str) -> Result<(), ServiceError> {
     }
 }
 
-/// What `open` on a stream reports back.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Opened {
-    /// Lines the session holds.
-    pub lines_received: u32,
-    /// Highest line index received, -1 if none.
-    pub last_line_index: i32,
+/// A new session.
+#[derive(Debug, Clone)]
+pub struct Created {
+    /// Its id.
+    pub session_id: String,
+    /// The secret every later call presents.
+    pub token: String,
+    /// The config with every default filled in.
+    pub spec: SessionSpec,
+}
+
+/// Predictions at a client's points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointPrediction {
+    /// Mean per point, volts.
+    pub mean: Vec<f64>,
+    /// Latent variance per point, V^2.
+    pub variance: Vec<f64>,
+    /// sigma_n^2.
+    pub noise_variance: f64,
+    /// The model that made them.
+    pub model_version: u64,
+}
+
+/// Why a slot could not be inserted.
+enum InsertError {
+    /// The registry holds `max` sessions.
+    Full,
+    /// The id is taken.
+    Taken,
 }
 
 impl Service {
@@ -205,13 +170,8 @@ impl Service {
     }
 
     fn load(&self) -> Result<(), ServiceError> {
-        let stored = self
-            .inner
-            .store
-            .load_all()
-            .map_err(|e| ServiceError::Internal(e.to_string()))?;
-        for s in stored {
-            let spec = SessionSpec::from_proto(Some(&s.config), &self.inner.cfg.defaults)?;
+        for s in self.inner.store.load_all()? {
+            let spec = SessionSpec::new(Some(&s.config), &self.inner.cfg.defaults)?;
             let mut session = Session::restore(spec, s.lines, s.hyperparameters)?;
             if let Err(why) = session.resume(s.model_version, s.points_anchor) {
                 tracing::warn!(session = %s.id, "restored without a model: {why}");
@@ -230,25 +190,14 @@ impl Service {
         token: String,
         session: Session,
         max: Option<usize>,
-    ) -> Result<Arc<Slot>, bool> {
-        let slot = Arc::new(Slot {
-            id: id.clone(),
-            token,
-            state: Mutex::new(SlotState {
-                session,
-                closed: false,
-                fit_running: false,
-                fit_pending: false,
-                subscriber: None,
-            }),
-            last_used: Mutex::new(tokio::time::Instant::now()),
-        });
+    ) -> Result<Arc<Slot>, InsertError> {
+        let slot = Arc::new(Slot::new(id.clone(), token, session));
         let mut reg = self.registry();
         if max.is_some_and(|m| reg.len() >= m) {
-            return Err(true);
+            return Err(InsertError::Full);
         }
         if reg.contains_key(&id) {
-            return Err(false);
+            return Err(InsertError::Taken);
         }
         reg.insert(id, slot.clone());
         self.inner.metrics.sessions.set(reg.len() as f64);
@@ -278,46 +227,48 @@ impl Service {
         e
     }
 
-    /// Creates a session: `(id, token, config with defaults filled in)`.
+    /// Creates a session.
     ///
     /// `requested_id` (the client's affinity key, see [`check_requested_id`]) becomes the session
     /// id if given, so that the id alone routes to the session's replica; else a random one.
     pub fn create(
         &self,
-        cfg: Option<&proto::SessionConfig>,
+        cfg: Option<&SessionConfig>,
         requested_id: Option<&str>,
-    ) -> Result<(String, String, proto::SessionConfig), ServiceError> {
+    ) -> Result<Created, ServiceError> {
         if let Some(id) = requested_id {
             check_requested_id(id).map_err(|e| self.count(e))?;
         }
         let spec =
-            SessionSpec::from_proto(cfg, &self.inner.cfg.defaults).map_err(|e| self.count(e))?;
-        let filled = spec.to_proto();
-        let session = Session::new(spec).map_err(|e| self.count(e))?;
+            SessionSpec::new(cfg, &self.inner.cfg.defaults).map_err(|e| self.count(e.into()))?;
+        let session = Session::new(spec.clone()).map_err(|e| self.count(e.into()))?;
         let id = requested_id.map_or_else(random_hex::<16>, str::to_owned);
         let token = random_hex::<32>();
         let max = self.inner.cfg.limits.max_sessions;
         // Check and insert under one registry lock, so concurrent creates cannot overshoot.
         self.insert(id.clone(), token.clone(), session, Some(max))
-            .map_err(|full| {
-                self.count(if full {
-                    ServiceError::ResourceExhausted(format!(
+            .map_err(|why| {
+                self.count(match why {
+                    InsertError::Full => ServiceError::ResourceExhausted(format!(
                         "the server holds its maximum of {max} sessions; close one first"
-                    ))
-                } else {
-                    ServiceError::AlreadyExists(format!(
+                    )),
+                    InsertError::Taken => ServiceError::AlreadyExists(format!(
                         "session_id {id:?} (metadata {AFFINITY_HEADER}) is taken; pick another key"
-                    ))
+                    )),
                 })
             })?;
-        if let Err(e) = self.inner.store.create(&id, &token, &filled) {
+        if let Err(e) = self.inner.store.create(&id, &token, &spec.to_config()) {
             if let Some(slot) = self.get(&id) {
                 self.remove(&slot);
             }
-            return Err(self.count(ServiceError::Internal(e.to_string())));
+            return Err(self.count(e.into()));
         }
         tracing::info!(session = %id, "session created");
-        Ok((id, token, filled))
+        Ok(Created {
+            session_id: id,
+            token,
+            spec,
+        })
     }
 
     /// Looks a session up by id without checking a token (the HTTP views).
@@ -341,190 +292,26 @@ impl Service {
         Ok(slot)
     }
 
-    /// Binds a stream to a session: refined predictions go to `tx` from now on.
-    pub fn attach(&self, slot: &Slot, tx: Subscriber) -> Result<Opened, ServiceError> {
-        let mut st = slot.lock();
-        if st.closed {
-            return Err(self.count(closed(&slot.id)));
-        }
-        st.subscriber = Some(tx);
-        Ok(Opened {
-            lines_received: st.session.lines().len() as u32,
-            last_line_index: st
-                .session
-                .lines()
-                .keys()
-                .next_back()
-                .map_or(-1, |&k| k as i32),
-        })
-    }
-
-    /// Whether the session's next line will most likely be cheap to take: its last one reused
-    /// the previous factorisation (a full window sliding at unchanged hyperparameters). A guess:
-    /// a lost pixel or a refit in between makes the next one a full conditioning after all.
-    pub fn expects_cheap_line(&self, slot: &Slot) -> bool {
-        slot.lock().session.last_conditioning_reused() == Some(true)
-    }
-
-    /// Unbinds `tx` if it is still the session's stream.
-    pub fn detach(&self, slot: &Slot, tx: &Subscriber) {
-        let mut st = slot.lock();
-        if st.subscriber.as_ref().is_some_and(|s| s.same_channel(tx)) {
-            st.subscriber = None;
-        }
-    }
-
-    /// Validates a line, commits it to the store, conditions the model on it and predicts the
-    /// next line. Blocking (the GP runs here): call from a blocking thread.
-    pub fn receive_line(
-        &self,
-        slot: &Slot,
-        line: &proto::ScanLine,
-        arrived: Instant,
-    ) -> Result<LineOutcome, ServiceError> {
-        slot.touch();
-        let mut st = slot.lock();
-        if st.closed {
-            return Err(self.count(closed(&slot.id)));
-        }
-        let line = st
-            .session
-            .validate_line(line, &self.inner.cfg.defaults)
-            .map_err(|e| self.count(e))?;
-        self.inner
-            .store
-            .commit_line(&slot.id, &line)
-            .map_err(|e| self.count(ServiceError::Internal(e.to_string())))?;
-        self.inner.metrics.lines.increment(1);
-        let shape = |s: &Session| {
-            s.hyperparameters()
-                .map(|h| h.points.as_ref().map(|p| p.nrows()))
-        };
-        let before = shape(&st.session);
-        let out = st.session.accept_line(line, arrived);
-        if let Some(reused) = st.session.last_conditioning_reused() {
-            self.inner.metrics.conditioning(reused);
-        }
-        // The first model, or a re-placed point set: save it, so a restart conditions on exactly
-        // these hyperparameters (plain slides are replayed from the anchor).
-        if shape(&st.session).is_some() && shape(&st.session) != before {
-            self.save_model(slot, &st.session);
-        }
-        match &out {
-            LineOutcome::NoModel(why) => {
-                self.inner.metrics.error("model_failed");
-                tracing::warn!(session = %slot.id, "no model: {why}");
-            }
-            LineOutcome::NoData(why) => {
-                self.inner.metrics.error("no_data");
-                tracing::info!(session = %slot.id, "no model yet: {why}");
-            }
-            _ => {}
-        }
-        Ok(out)
-    }
-
     fn save_model(&self, slot: &Slot, session: &Session) {
         let Some(h) = session.hyperparameters() else {
             return;
         };
-        let state = crate::store::ModelState {
+        let state = ModelState {
             version: session.model_version(),
             points_anchor: session.points_anchor(),
         };
-        if let Err(e) = self.inner.store.save_model_state(&slot.id, h, state) {
-            tracing::warn!(session = %slot.id, "saving the model failed: {e}");
+        if let Err(e) = self.inner.store.save_model(slot.id(), h, state) {
+            tracing::warn!(session = %slot.id(), "saving the model failed: {e}");
         }
     }
 
-    /// Starts a fit of the session's newest data, or marks one pending if a fit is running.
-    pub fn schedule_fit(&self, slot: &Arc<Slot>) {
-        let mut st = slot.lock();
-        if st.closed || !st.session.spec().optimize {
-            return;
-        }
-        if st.fit_running {
-            st.fit_pending = true;
-            return;
-        }
-        if self.submit_fit(slot, &st) {
-            st.fit_running = true;
-            self.inner.metrics.pending_fits.increment(1.0);
-        }
-    }
-
-    fn submit_fit(&self, slot: &Arc<Slot>, st: &SlotState) -> bool {
-        let Some(job) = st.session.fit_job() else {
-            return false;
-        };
-        let svc = self.clone();
-        let slot = slot.clone();
-        self.inner.pool.submit(move || {
-            let t0 = Instant::now();
-            let result = job.run();
-            svc.finish_fit(&slot, job, result, t0.elapsed());
-        })
-    }
-
-    fn finish_fit(
-        &self,
-        slot: &Arc<Slot>,
-        job: crate::session::FitJob,
-        result: Result<
-            (
-                Box<dyn crate::gp::model::Posterior>,
-                crate::gp::model::FitReport,
-            ),
-            crate::gp::GpError,
-        >,
-        took: Duration,
-    ) {
-        let mut st = slot.lock();
-        if st.closed {
-            return;
-        }
-        let stale = st.session.is_stale(&job);
-        let outcome = match (&result, stale) {
-            (Err(e), _) => {
-                tracing::warn!(session = %slot.id, "fit failed: {e}");
-                "failed"
-            }
-            (Ok(_), true) => "stale",
-            (Ok(_), false) => "ok",
-        };
-        self.inner.metrics.fit(outcome, took);
-        let refined = st.session.apply_fit(&job, result);
-        if outcome != "failed" {
-            self.save_model(slot, &st.session);
-        }
-        if st.fit_pending {
-            st.fit_pending = false;
-            if self.submit_fit(slot, &st) {
-                return;
-            }
-        }
-        st.fit_running = false;
-        self.inner.metrics.pending_fits.decrement(1.0);
-        if let (Some(pred), Some(tx)) = (refined, &st.subscriber) {
-            let msg = proto::ScanResponse {
-                kind: Some(proto::scan_response::Kind::Prediction(pred.to_proto())),
-            };
-            // Never block a fit worker on a slow client: a full stream drops the refined
-            // prediction (the provisional one stands).
-            match tx.try_send(Ok(msg)) {
-                Ok(()) => self.inner.metrics.refined.increment(1),
-                Err(_) => self.inner.metrics.error("refined_dropped"),
-            }
-        }
-    }
-
-    /// Predicts at `points` from the session's current model. Blocking.
+    /// Predicts at `points` (x, y in nm) from the session's current model. Blocking.
     pub fn predict(
         &self,
         id: &str,
         token: &str,
-        points: &[proto::Point],
-    ) -> Result<proto::PredictResponse, ServiceError> {
+        points: &[(f64, f64)],
+    ) -> Result<PointPrediction, ServiceError> {
         let slot = self.authorize(id, token)?;
         let max = self.inner.cfg.limits.max_points;
         if points.len() > max {
@@ -535,7 +322,7 @@ impl Service {
         }
         if let Some(i) = points
             .iter()
-            .position(|p| !(p.x.is_finite() && p.y.is_finite()))
+            .position(|p| !(p.0.is_finite() && p.1.is_finite()))
         {
             return Err(self.count(ServiceError::InvalidArgument(format!(
                 "points[{i}] is not finite"
@@ -546,17 +333,16 @@ impl Service {
             if st.closed {
                 return Err(self.count(closed(id)));
             }
-            let post = st.session.posterior().ok_or_else(|| {
-                self.count(ServiceError::FailedPrecondition(
-                    "the session has no model yet: send a line first".into(),
-                ))
-            })?;
+            let post = st
+                .session
+                .posterior()
+                .ok_or_else(|| self.count(crate::session::SessionError::NoModel.into()))?;
             (post, st.session.model_version())
         };
         // Predict outside the session lock: the posterior is immutable and shared.
-        let pts: Vec<(f64, f64)> = points.iter().map(|p| (p.x, p.y)).collect();
-        let p = crate::session::predict_with(post.as_ref(), &pts).map_err(|e| self.count(e))?;
-        Ok(proto::PredictResponse {
+        let p = crate::session::predict_with(post.as_ref(), points)
+            .map_err(|e| self.count(e.into()))?;
+        Ok(PointPrediction {
             mean: p.mean,
             variance: p.var,
             noise_variance: p.noise_var,
@@ -565,43 +351,17 @@ impl Service {
     }
 
     /// The session's info (token checked).
-    pub fn info(&self, id: &str, token: &str) -> Result<proto::SessionInfo, ServiceError> {
+    pub fn info(&self, id: &str, token: &str) -> Result<SessionInfo, ServiceError> {
         let slot = self.authorize(id, token)?;
-        let st = slot.lock();
-        if st.closed {
-            return Err(self.count(closed(id)));
-        }
-        Ok(st.session.info(id, st.fit_running))
+        slot.info().ok_or_else(|| self.count(closed(id)))
     }
 
-    /// Runs `f` on every live session (id, state), sorted by creation time then id.
-    pub fn each<T>(&self, mut f: impl FnMut(&str, &SlotState) -> T) -> Vec<T> {
-        let mut slots: Vec<Arc<Slot>> = self.registry().values().cloned().collect();
-        slots.sort_by_key(|s| (s.lock().session.created_at(), s.id.clone()));
-        slots
-            .iter()
-            .filter_map(|s| {
-                let st = s.lock();
-                (!st.closed).then(|| f(&s.id, &st))
-            })
-            .collect()
-    }
-
-    /// Summaries of all live sessions.
-    pub fn list(&self) -> Vec<proto::SessionSummary> {
-        self.each(|id, st| {
-            let s = &st.session;
-            proto::SessionSummary {
-                session_id: id.to_string(),
-                label: s.spec().label.clone(),
-                method: crate::session::method_to_proto(s.spec().method) as i32,
-                dip: s.spec().dip as i32,
-                state: s.state(st.fit_running) as i32,
-                lines_received: s.lines().len() as u32,
-                lines: s.spec().grid.lines,
-                model_version: s.model_version(),
-            }
-        })
+    /// Every live session's info, sorted by creation time then id.
+    pub fn infos(&self) -> Vec<SessionInfo> {
+        let slots: Vec<Arc<Slot>> = self.registry().values().cloned().collect();
+        let mut v: Vec<SessionInfo> = slots.iter().filter_map(|s| s.info()).collect();
+        v.sort_by(|a, b| (a.created_at, &a.session_id).cmp(&(b.created_at, &b.session_id)));
+        v
     }
 
     /// Closes a session (token checked).
@@ -615,7 +375,7 @@ impl Service {
     fn remove(&self, slot: &Slot) {
         {
             let mut reg = self.registry();
-            reg.remove(&slot.id);
+            reg.remove(slot.id());
             self.inner.metrics.sessions.set(reg.len() as f64);
         }
         let mut st = slot.lock();
@@ -627,8 +387,8 @@ impl Service {
         st.fit_pending = false;
         st.subscriber = None;
         drop(st);
-        if let Err(e) = self.inner.store.remove(&slot.id) {
-            tracing::warn!(session = %slot.id, "removing from the store failed: {e}");
+        if let Err(e) = self.inner.store.remove(slot.id()) {
+            tracing::warn!(session = %slot.id(), "removing from the store failed: {e}");
         }
     }
 
@@ -642,7 +402,7 @@ impl Service {
             .cloned()
             .collect();
         for s in &idle {
-            tracing::info!(session = %s.id, "session evicted after {ttl:?} idle");
+            tracing::info!(session = %s.id(), "session evicted after {ttl:?} idle");
             self.remove(s);
         }
         idle.len()
@@ -683,12 +443,18 @@ pub async fn evict_idle_sessions(svc: Service, mut shutdown: tokio::sync::watch:
 
 #[cfg(test)]
 mod tests {
+    use std::time::Instant;
+
+    use tokio::sync::mpsc;
+
     use super::*;
+    use crate::gp::model::Method;
+    use crate::session::{Grid, LineInput, LineOutcome, PredictionKind, SessionState};
     use crate::store::MemoryStore;
 
-    fn config(ppl: u32, lines: u32) -> proto::SessionConfig {
-        proto::SessionConfig {
-            grid: Some(proto::GridGeometry {
+    fn config(ppl: u32, lines: u32) -> SessionConfig {
+        SessionConfig {
+            grid: Some(Grid {
                 pixels_per_line: ppl,
                 lines,
                 pitch_x: 1.0,
@@ -716,8 +482,16 @@ mod tests {
     #[test]
     fn ids_and_tokens_are_random_hex_of_the_right_length() {
         let svc = service(4, Duration::from_secs(60));
-        let (id1, tok1, _) = svc.create(Some(&config(4, 4)), None).unwrap();
-        let (id2, tok2, _) = svc.create(Some(&config(4, 4)), None).unwrap();
+        let Created {
+            session_id: id1,
+            token: tok1,
+            ..
+        } = svc.create(Some(&config(4, 4)), None).unwrap();
+        let Created {
+            session_id: id2,
+            token: tok2,
+            ..
+        } = svc.create(Some(&config(4, 4)), None).unwrap();
         assert_eq!(id1.len(), 32);
         assert_eq!(tok1.len(), 64);
         assert!(
@@ -732,8 +506,12 @@ mod tests {
     #[test]
     fn tokens_limits_and_close() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, filled) = svc.create(Some(&config(4, 4)), None).unwrap();
-        assert_eq!(filled.active_lines, 4);
+        let Created {
+            session_id: id,
+            token: tok,
+            spec,
+        } = svc.create(Some(&config(4, 4)), None).unwrap();
+        assert_eq!(spec.active_lines, 4);
         svc.create(Some(&config(4, 4)), None).unwrap();
         assert!(matches!(
             svc.create(Some(&config(4, 4)), None),
@@ -748,15 +526,15 @@ mod tests {
             Err(ServiceError::NotFound(_))
         ));
         let info = svc.info(&id, &tok).unwrap();
-        assert_eq!(info.state, proto::SessionState::Waiting as i32);
-        assert_eq!(info.last_line_index, -1);
-        assert_eq!(svc.list().len(), 2);
+        assert_eq!(info.state, SessionState::Waiting);
+        assert_eq!(info.last_line, None);
+        assert_eq!(svc.infos().len(), 2);
         svc.close(&id, &tok).unwrap();
         assert!(matches!(
             svc.info(&id, &tok),
             Err(ServiceError::NotFound(_))
         ));
-        assert_eq!(svc.list().len(), 1);
+        assert_eq!(svc.infos().len(), 1);
         // The freed place can be taken again.
         svc.create(Some(&config(4, 4)), None).unwrap();
         let text = svc.metrics().render();
@@ -774,15 +552,19 @@ mod tests {
     #[test]
     fn a_bad_line_leaves_the_session_untouched() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&config(4, 4)), None).unwrap();
+        let Created {
+            session_id: id,
+            token: tok,
+            ..
+        } = svc.create(Some(&config(4, 4)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
-        let bad = proto::ScanLine {
-            line_index: 0,
+        let bad = LineInput {
+            index: 0,
             values: vec![0.0; 3],
             ..Default::default()
         };
-        let e = svc.receive_line(&slot, &bad, Instant::now()).unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        let e = svc.receive_line(&slot, bad, Instant::now()).unwrap_err();
+        assert!(matches!(e, ServiceError::InvalidArgument(_)), "{e:?}");
         assert!(
             e.to_string().starts_with("line.values has 3 entries"),
             "{e}"
@@ -794,8 +576,12 @@ mod tests {
     fn idle_sessions_are_evicted_after_the_ttl() {
         let svc = service(4, Duration::from_secs(1));
         let t0 = tokio::time::Instant::now();
-        let (idle, _, _) = svc.create(Some(&config(4, 4)), None).unwrap();
-        let (busy, busy_tok, _) = svc.create(Some(&config(4, 4)), None).unwrap();
+        let idle = svc.create(Some(&config(4, 4)), None).unwrap().session_id;
+        let Created {
+            session_id: busy,
+            token: busy_tok,
+            ..
+        } = svc.create(Some(&config(4, 4)), None).unwrap();
         std::thread::sleep(Duration::from_millis(60));
         svc.authorize(&busy, &busy_tok).unwrap();
         assert_eq!(svc.evict_idle(t0 + Duration::from_millis(900)), 0);
@@ -811,18 +597,18 @@ mod tests {
         assert!(svc.is_empty());
     }
 
-    fn exact_config(ppl: u32, lines: u32, optimize: bool) -> proto::SessionConfig {
-        proto::SessionConfig {
-            method: proto::Method::Exact as i32,
+    fn exact_config(ppl: u32, lines: u32, optimize: bool) -> SessionConfig {
+        SessionConfig {
+            method: Some(Method::Exact),
             optimize: Some(optimize),
             max_evaluations: 10,
             ..config(ppl, lines)
         }
     }
 
-    fn smooth_line(k: u32, ppl: u32) -> proto::ScanLine {
-        proto::ScanLine {
-            line_index: k,
+    fn smooth_line(k: u32, ppl: u32) -> LineInput {
+        LineInput {
+            index: k,
             values: (0..ppl)
                 .map(|i| (0.4 * f64::from(i)).sin() + 0.3 * (0.5 * f64::from(k)).cos())
                 .collect(),
@@ -831,12 +617,15 @@ mod tests {
         }
     }
 
-    fn refined(rx: &mut mpsc::Receiver<Result<proto::ScanResponse, Status>>) -> Vec<u32> {
+    fn refined(rx: &mut mpsc::Receiver<StreamEvent>) -> Vec<u32> {
         let mut v = Vec::new();
-        while let Ok(Ok(r)) = rx.try_recv() {
-            if let Some(proto::scan_response::Kind::Prediction(p)) = r.kind {
-                assert_eq!(p.kind, proto::PredictionKind::Refined as i32);
-                v.push(p.source_line);
+        while let Ok(e) = rx.try_recv() {
+            match e {
+                StreamEvent::Refined(p) => {
+                    assert_eq!(p.kind, PredictionKind::Refined);
+                    v.push(p.source_line);
+                }
+                other => panic!("only refined predictions come from fits, got {other:?}"),
             }
         }
         v
@@ -853,7 +642,11 @@ mod tests {
     #[test]
     fn lines_during_a_fit_coalesce_into_one_fit_of_the_newest_data() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let Created {
+            session_id: id,
+            token: tok,
+            ..
+        } = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
         let (tx, mut rx) = mpsc::channel(16);
         svc.attach(&slot, tx).unwrap();
@@ -869,7 +662,7 @@ mod tests {
         }
         for k in 0..3 {
             let out = svc
-                .receive_line(&slot, &smooth_line(k, 6), Instant::now())
+                .receive_line(&slot, smooth_line(k, 6), Instant::now())
                 .unwrap();
             assert!(matches!(out, LineOutcome::Predicted(_)), "{out:?}");
             svc.schedule_fit(&slot);
@@ -899,13 +692,17 @@ mod tests {
     #[test]
     fn without_optimize_only_provisional_predictions_are_made() {
         let svc = service(2, Duration::from_secs(60));
-        let (id, tok, _) = svc.create(Some(&exact_config(6, 8, false)), None).unwrap();
+        let Created {
+            session_id: id,
+            token: tok,
+            ..
+        } = svc.create(Some(&exact_config(6, 8, false)), None).unwrap();
         let slot = svc.authorize(&id, &tok).unwrap();
         let (tx, mut rx) = mpsc::channel(16);
         svc.attach(&slot, tx).unwrap();
         for k in 0..3 {
             let out = svc
-                .receive_line(&slot, &smooth_line(k, 6), Instant::now())
+                .receive_line(&slot, smooth_line(k, 6), Instant::now())
                 .unwrap();
             let LineOutcome::Predicted(p) = out else {
                 panic!("{out:?}")
@@ -917,9 +714,7 @@ mod tests {
         std::thread::sleep(Duration::from_millis(50));
         assert!(refined(&mut rx).is_empty());
         // Predict uses the current model, at most max_points points.
-        let p = svc
-            .predict(&id, &tok, &[proto::Point { x: 1.0, y: 2.0 }])
-            .unwrap();
+        let p = svc.predict(&id, &tok, &[(1.0, 2.0)]).unwrap();
         assert_eq!(p.model_version, 3);
         assert!((p.mean[0] - smooth_line(2, 6).values[1]).abs() < 0.2);
     }

@@ -7,32 +7,34 @@
 //! (milliseconds on an SSD; a scan line arrives every few seconds).
 //!
 //! Tables: `meta` (the format tag, so a foreign redb file is refused), `sessions` (id -> token +
-//! prost-encoded config), `lines` ((id, seq) -> line, seq counts commits so rescans keep their
-//! order), `models` (id -> latest hyperparameters + model version + inducing-input anchor).
-//! Values use a small fixed little-endian encoding (below): exact for every f64.
+//! config), `lines` ((id, seq) -> line, seq counts commits so rescans keep their order), `models`
+//! (id -> latest hyperparameters + model version + inducing-input anchor). Values are the prost
+//! messages of [`super::record`]: exact for every f64. A file of the first format
+//! (`sqdm-learner-store/1`, a fixed little-endian encoding) is migrated when opened, in one
+//! durable transaction: a crash during the migration leaves the old file as it was.
 //!
 //! The file holds session tokens, so it is created mode 0600 in a directory created 0700.
 
 use std::fs::{File, OpenOptions};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
-use faer::Mat;
 use prost::Message;
 use redb::{Database, ReadableTable, ReadableTableMetadata, TableDefinition};
 
+use super::legacy::{self, FORMAT_V1};
+use super::record::{LineRecord, ModelRecord, SessionRecord, encode};
 use super::{ModelState, Store, StoreError, StoredSession};
 use crate::gp::model::Hyperparameters;
 use crate::proto;
-use crate::session::ScanLine;
+use crate::session::{ScanLine, SessionConfig};
 
 const META: TableDefinition<&str, &str> = TableDefinition::new("meta");
 const SESSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("sessions");
 const LINES: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("lines");
 const MODELS: TableDefinition<&str, &[u8]> = TableDefinition::new("models");
 
-/// The value of `meta["format"]`; bump when the encoding changes.
-const FORMAT: &str = "sqdm-learner-store/1";
+/// The value of `meta["format"]`; bump when the encoding changes (and migrate the old one).
+const FORMAT: &str = "sqdm-learner-store/2";
 
 /// The store's file name inside the data directory.
 pub const FILE_NAME: &str = "sessions.redb";
@@ -52,7 +54,10 @@ impl std::fmt::Debug for DiskStore {
 }
 
 fn err(path: &Path, what: impl std::fmt::Display) -> StoreError {
-    StoreError(format!("{}: {what}", path.display()))
+    StoreError::File {
+        path: path.to_path_buf(),
+        message: what.to_string(),
+    }
 }
 
 impl DiskStore {
@@ -129,7 +134,12 @@ impl DiskStore {
         drop(rtx);
         match tag {
             Some(t) if t == FORMAT => Ok(()),
-            Some(t) => Err(self.e(format!("store format {t:?}, this server reads {FORMAT:?}"))),
+            Some(t) if t == FORMAT_V1 => self
+                .write(migrate_v1)
+                .map_err(|e| self.e(format!("migrating from {FORMAT_V1:?}: {e}"))),
+            Some(t) => Err(self.e(format!(
+                "store format {t:?}, this server reads {FORMAT:?} and {FORMAT_V1:?}"
+            ))),
             None => {
                 let has_tables = {
                     let rtx = self.db.begin_read().map_err(|e| self.e(e))?;
@@ -232,16 +242,66 @@ fn last_seq(
         .map_or(0, |(k, _)| k.value().1))
 }
 
+/// Rewrites every record of a v1 store as a prost record and tags the file v2.
+fn migrate_v1(w: &redb::WriteTransaction) -> Result<(), Failure> {
+    let bad = |what: String| Failure(what);
+    let mut sessions = w.open_table(SESSIONS)?;
+    let rows: Vec<(String, Vec<u8>)> = sessions
+        .iter()?
+        .map(|r| r.map(|(k, v)| (k.value().to_string(), v.value().to_vec())))
+        .collect::<Result<_, _>>()?;
+    for (id, v) in rows {
+        let (token, config) =
+            legacy::decode_session(&v).ok_or_else(|| bad(format!("session {id}: token")))?;
+        let config = proto::SessionConfig::decode(config)
+            .map_err(|e| bad(format!("session {id}: config: {e}")))?;
+        let rec = SessionRecord {
+            token,
+            config: Some(config),
+        };
+        sessions.insert(id.as_str(), encode(&rec).as_slice())?;
+    }
+    let mut lines = w.open_table(LINES)?;
+    let rows: Vec<((String, u64), Vec<u8>)> = lines
+        .iter()?
+        .map(|r| {
+            r.map(|(k, v)| {
+                let (id, seq) = k.value();
+                ((id.to_string(), seq), v.value().to_vec())
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    for ((id, seq), v) in rows {
+        let line =
+            legacy::decode_line(&v).ok_or_else(|| bad(format!("session {id}: line {seq}")))?;
+        lines.insert(
+            (id.as_str(), seq),
+            encode(&LineRecord::from(&line)).as_slice(),
+        )?;
+    }
+    let mut models = w.open_table(MODELS)?;
+    let rows: Vec<(String, Vec<u8>)> = models
+        .iter()?
+        .map(|r| r.map(|(k, v)| (k.value().to_string(), v.value().to_vec())))
+        .collect::<Result<_, _>>()?;
+    for (id, v) in rows {
+        let (h, st, seq) =
+            legacy::decode_model(&v).ok_or_else(|| bad(format!("session {id}: the model")))?;
+        models.insert(
+            id.as_str(),
+            encode(&ModelRecord::new(&h, st, seq)).as_slice(),
+        )?;
+    }
+    w.open_table(META)?.insert("format", FORMAT)?;
+    Ok(())
+}
+
 impl Store for DiskStore {
-    fn create(
-        &self,
-        id: &str,
-        token: &str,
-        config: &proto::SessionConfig,
-    ) -> Result<(), StoreError> {
-        let mut v = Vec::new();
-        put_bytes(&mut v, token.as_bytes());
-        v.extend(config.encode_to_vec());
+    fn create(&self, id: &str, token: &str, config: &SessionConfig) -> Result<(), StoreError> {
+        let v = encode(&SessionRecord {
+            token: token.to_string(),
+            config: Some(config.into()),
+        });
         self.write(|w| {
             w.open_table(SESSIONS)?.insert(id, v.as_slice())?;
             Ok(())
@@ -249,7 +309,7 @@ impl Store for DiskStore {
     }
 
     fn commit_line(&self, id: &str, line: &ScanLine) -> Result<(), StoreError> {
-        let v = encode_line(line);
+        let v = encode(&LineRecord::from(line));
         self.write(|w| {
             if w.open_table(SESSIONS)?.get(id)?.is_none() {
                 return Err(Failure(format!("no session {id}")));
@@ -261,18 +321,7 @@ impl Store for DiskStore {
         })
     }
 
-    fn save_model(&self, id: &str, hyp: &Hyperparameters) -> Result<(), StoreError> {
-        self.save_model_state(
-            id,
-            hyp,
-            ModelState {
-                version: 0,
-                points_anchor: None,
-            },
-        )
-    }
-
-    fn save_model_state(
+    fn save_model(
         &self,
         id: &str,
         hyp: &Hyperparameters,
@@ -283,7 +332,7 @@ impl Store for DiskStore {
                 return Err(Failure(format!("no session {id}")));
             }
             let seq = last_seq(&w.open_table(LINES)?, id)?;
-            let v = encode_model(hyp, state, seq);
+            let v = encode(&ModelRecord::new(hyp, state, seq));
             w.open_table(MODELS)?.insert(id, v.as_slice())?;
             Ok(())
         })
@@ -310,24 +359,27 @@ impl Store for DiskStore {
                 let (k, v) = row?;
                 let id = k.value().to_string();
                 let bad = |what: &str| Failure(format!("session {id}: {what}"));
-                let mut rd = Reader(v.value());
-                let token = String::from_utf8(rd.bytes().ok_or_else(|| bad("token"))?.to_vec())
-                    .map_err(|_| bad("token is not UTF-8"))?;
+                let rec =
+                    SessionRecord::decode(v.value()).map_err(|e| bad(&format!("record: {e}")))?;
+                let config = rec.config.as_ref().ok_or_else(|| bad("no config"))?;
                 let config =
-                    proto::SessionConfig::decode(rd.0).map_err(|e| bad(&format!("config: {e}")))?;
+                    SessionConfig::try_from(config).map_err(|e| bad(&format!("config: {e}")))?;
                 let mut lines = Vec::new();
                 let mut last = 0;
                 for row in lines_t.range((id.as_str(), 0)..=(id.as_str(), u64::MAX))? {
                     let (k, v) = row?;
                     last = k.value().1;
-                    lines.push(decode_line(v.value()).ok_or_else(|| bad("a line"))?);
+                    let line = LineRecord::decode(v.value()).map_err(|_| bad("a line"))?;
+                    lines.push(ScanLine::from(line));
                 }
                 let (hyperparameters, model_version, points_anchor) =
                     match models.get(id.as_str())? {
                         None => (None, lines.len() as u64, None),
                         Some(v) => {
-                            let (h, st, seq) =
-                                decode_model(v.value()).ok_or_else(|| bad("the model"))?;
+                            let (h, st, seq) = ModelRecord::decode(v.value())
+                                .ok()
+                                .and_then(ModelRecord::into_model)
+                                .ok_or_else(|| bad("the model"))?;
                             // Each line committed after the save built at most one model.
                             (
                                 Some(h),
@@ -338,7 +390,7 @@ impl Store for DiskStore {
                     };
                 out.push(StoredSession {
                     id,
-                    token,
+                    token: rec.token,
                     config,
                     lines,
                     hyperparameters,
@@ -352,157 +404,12 @@ impl Store for DiskStore {
     }
 }
 
-// --- encoding: little-endian, length-prefixed; decoders return None on any malformation ---
-
-fn put_u32(v: &mut Vec<u8>, x: u32) {
-    v.extend(x.to_le_bytes());
-}
-fn put_u64(v: &mut Vec<u8>, x: u64) {
-    v.extend(x.to_le_bytes());
-}
-fn put_f64(v: &mut Vec<u8>, x: f64) {
-    v.extend(x.to_bits().to_le_bytes());
-}
-fn put_bytes(v: &mut Vec<u8>, b: &[u8]) {
-    put_u32(v, b.len() as u32);
-    v.extend(b);
-}
-
-struct Reader<'a>(&'a [u8]);
-
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
-        if self.0.len() < n {
-            return None;
-        }
-        let (a, b) = self.0.split_at(n);
-        self.0 = b;
-        Some(a)
-    }
-    fn u32(&mut self) -> Option<u32> {
-        Some(u32::from_le_bytes(self.take(4)?.try_into().ok()?))
-    }
-    fn u64(&mut self) -> Option<u64> {
-        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
-    }
-    fn f64(&mut self) -> Option<f64> {
-        Some(f64::from_bits(self.u64()?))
-    }
-    fn bytes(&mut self) -> Option<&'a [u8]> {
-        let n = self.u32()? as usize;
-        self.take(n)
-    }
-    /// A count of items of `size` bytes each, checked against what is left (no huge allocation
-    /// from a damaged length).
-    fn count(&mut self, size: usize) -> Option<usize> {
-        let n = self.u32()? as usize;
-        (n.checked_mul(size)? <= self.0.len()).then_some(n)
-    }
-}
-
-fn encode_line(l: &ScanLine) -> Vec<u8> {
-    let mut v = Vec::with_capacity(20 + 9 * l.values.len());
-    put_u32(&mut v, l.index);
-    put_u64(&mut v, l.budget.as_nanos().min(u128::from(u64::MAX)) as u64);
-    put_u32(&mut v, l.values.len() as u32);
-    for &x in &l.values {
-        put_f64(&mut v, x);
-    }
-    put_u32(&mut v, l.valid.len() as u32);
-    v.extend(l.valid.iter().map(|&b| u8::from(b)));
-    v
-}
-
-fn decode_line(b: &[u8]) -> Option<ScanLine> {
-    let mut r = Reader(b);
-    let index = r.u32()?;
-    let budget = Duration::from_nanos(r.u64()?);
-    let n = r.count(8)?;
-    let values = (0..n).map(|_| r.f64()).collect::<Option<Vec<_>>>()?;
-    let m = r.count(1)?;
-    let valid = r.take(m)?.iter().map(|&b| b != 0).collect();
-    r.0.is_empty().then_some(ScanLine {
-        index,
-        values,
-        valid,
-        budget,
-    })
-}
-
-fn encode_model(h: &Hyperparameters, st: ModelState, line_seq: u64) -> Vec<u8> {
-    let mut v = Vec::new();
-    put_u64(&mut v, st.version);
-    put_u64(&mut v, line_seq);
-    put_u64(&mut v, st.points_anchor.map_or(u64::MAX, u64::from));
-    put_u32(&mut v, h.log_ell.len() as u32);
-    for &x in &h.log_ell {
-        put_f64(&mut v, x);
-    }
-    put_f64(&mut v, h.log_sf);
-    put_f64(&mut v, h.log_sn);
-    put_f64(&mut v, h.mean);
-    match &h.points {
-        None => put_u32(&mut v, u32::MAX),
-        Some(p) => {
-            put_u32(&mut v, p.nrows() as u32);
-            put_u32(&mut v, p.ncols() as u32);
-            for i in 0..p.nrows() {
-                for j in 0..p.ncols() {
-                    put_f64(&mut v, p[(i, j)]);
-                }
-            }
-        }
-    }
-    v
-}
-
-fn decode_model(b: &[u8]) -> Option<(Hyperparameters, ModelState, u64)> {
-    let mut r = Reader(b);
-    let version = r.u64()?;
-    let seq = r.u64()?;
-    let anchor = r.u64()?;
-    let points_anchor = if anchor == u64::MAX {
-        None
-    } else {
-        Some(u32::try_from(anchor).ok()?)
-    };
-    let n = r.count(8)?;
-    let log_ell = (0..n).map(|_| r.f64()).collect::<Option<Vec<_>>>()?;
-    let log_sf = r.f64()?;
-    let log_sn = r.f64()?;
-    let mean = r.f64()?;
-    let rows = r.u32()?;
-    let points = if rows == u32::MAX {
-        None
-    } else {
-        let rows = rows as usize;
-        let cols = r.u32()? as usize;
-        if rows.checked_mul(cols)?.checked_mul(8)? != r.0.len() {
-            return None;
-        }
-        let vals = (0..rows * cols)
-            .map(|_| r.f64())
-            .collect::<Option<Vec<_>>>()?;
-        Some(Mat::from_fn(rows, cols, |i, j| vals[i * cols + j]))
-    };
-    r.0.is_empty().then_some((
-        Hyperparameters {
-            log_ell,
-            log_sf,
-            log_sn,
-            mean,
-            points,
-        },
-        ModelState {
-            version,
-            points_anchor,
-        },
-        seq,
-    ))
-}
-
 #[cfg(test)]
 mod tests {
+    use std::time::Duration;
+
+    use faer::Mat;
+
     use super::*;
 
     fn tmp(name: &str) -> PathBuf {
@@ -523,7 +430,7 @@ mod tests {
     #[test]
     fn lines_and_models_survive_a_reopen_bit_for_bit() {
         let dir = tmp("reopen");
-        let cfg = proto::SessionConfig {
+        let cfg = SessionConfig {
             label: "scan 7".into(),
             seed: 42,
             ..Default::default()
@@ -541,7 +448,7 @@ mod tests {
             s.create("b", "tok-b", &cfg).unwrap();
             s.commit_line("a", &line(0, 0.1)).unwrap();
             s.commit_line("a", &line(1, 0.2)).unwrap();
-            s.save_model_state(
+            s.save_model(
                 "a",
                 &hyp,
                 ModelState {
@@ -556,7 +463,7 @@ mod tests {
             // Two opens of one store: the second is refused, naming the file.
             let e = DiskStore::open(&dir).unwrap_err();
             assert!(
-                e.0.contains(FILE_NAME) && e.0.contains("already open"),
+                e.to_string().contains(FILE_NAME) && e.to_string().contains("already open"),
                 "{e}"
             );
         }
@@ -597,8 +504,8 @@ mod tests {
         junk.extend((0..8192u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8));
         std::fs::write(&path, &junk).unwrap();
         let e = DiskStore::open(&dir).unwrap_err();
-        assert!(e.0.contains(path.to_str().unwrap()), "{e}");
-        assert!(e.0.contains("corrupt or another format"), "{e}");
+        assert!(e.to_string().contains(path.to_str().unwrap()), "{e}");
+        assert!(e.to_string().contains("corrupt or another format"), "{e}");
 
         // A valid redb database of someone else.
         std::fs::remove_file(&path).unwrap();
@@ -612,17 +519,138 @@ mod tests {
             w.commit().unwrap();
         }
         let e = DiskStore::open(&dir).unwrap_err();
-        assert!(e.0.contains("another program"), "{e}");
+        assert!(e.to_string().contains("another program"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
     fn damaged_records_are_errors_not_panics() {
-        assert!(decode_line(&[1, 2, 3]).is_none());
-        let mut b = encode_line(&line(2, 1.0));
-        assert_eq!(decode_line(&b), Some(line(2, 1.0)));
-        b[12] = 0xff; // the value count
-        assert!(decode_line(&b).is_none());
-        assert!(decode_model(&[0; 30]).is_none());
+        assert!(LineRecord::decode(&[0xff, 0xff, 0xff][..]).is_err());
+        let b = encode(&LineRecord::from(&line(2, 1.0)));
+        assert_eq!(
+            LineRecord::decode(b.as_slice()).map(ScanLine::from),
+            Ok(line(2, 1.0))
+        );
+        assert!(LineRecord::decode(&b[..b.len() - 3]).is_err());
+        // A point matrix whose shape does not match its values.
+        let mut m = ModelRecord::new(
+            &Hyperparameters {
+                log_ell: vec![0.0],
+                log_sf: 0.0,
+                log_sn: -1.0,
+                mean: 0.0,
+                points: Some(Mat::from_fn(2, 2, |i, j| (i + j) as f64)),
+            },
+            ModelState::default(),
+            0,
+        );
+        m.points.as_mut().unwrap().rows = 3;
+        assert!(m.into_model().is_none());
+    }
+
+    /// What `tests/fixtures/store-v1-sessions.redb.gz` holds. It was written by the v1 store
+    /// (commit ae1c4af's parent) with: session `fixture-session-0001` (token
+    /// `token-of-the-fixture-session`, the filled-in FITC config of an 8 x 6 grid at pitch
+    /// 1 x 2 nm from (10, -5), seed 7, a label) with lines 0, 1 (pixel 3 invalid), a model
+    /// saved at version 3, anchor 0, then line 0 again 0.5 V higher; session
+    /// `fixture-session-0002` (token `token-two`, same config) with line 2 and no model.
+    fn fixture_line(k: u32, shift: f64) -> ScanLine {
+        ScanLine {
+            index: k,
+            values: (0..8)
+                .map(|i| (0.5 * f64::from(i)).sin() + 0.2 * f64::from(k) + shift)
+                .collect(),
+            valid: (0..8).map(|i| i != 3 || k != 1).collect(),
+            budget: Duration::from_nanos(1_234_567_891),
+        }
+    }
+
+    fn open_fixture(dir: &Path) {
+        use std::io::Read;
+        let gz = std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/store-v1-sessions.redb.gz"
+        ))
+        .unwrap();
+        let mut bytes = Vec::new();
+        flate2::read::GzDecoder::new(gz.as_slice())
+            .read_to_end(&mut bytes)
+            .unwrap();
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join(FILE_NAME), bytes).unwrap();
+    }
+
+    #[test]
+    fn a_store_of_the_first_format_is_migrated_when_opened_and_reads_the_same() {
+        let dir = tmp("v1");
+        open_fixture(&dir);
+        let check = |s: &DiskStore| {
+            let mut all = s.load_all().unwrap();
+            all.sort_by(|x, y| x.id.cmp(&y.id));
+            assert_eq!(all.len(), 2);
+            let a = &all[0];
+            assert_eq!(
+                (a.id.as_str(), a.token.as_str()),
+                ("fixture-session-0001", "token-of-the-fixture-session")
+            );
+            let spec = crate::session::SessionSpec::new(
+                Some(&a.config),
+                &crate::session::SessionDefaults::default(),
+            )
+            .unwrap();
+            assert_eq!(spec.grid.pixels_per_line, 8);
+            assert_eq!((spec.grid.pitch_y, spec.grid.origin_x), (2.0, 10.0));
+            assert_eq!(spec.seed, 7);
+            assert_eq!(spec.active_lines, 5);
+            assert_eq!(spec.label, "fixture written by the store-v1 format");
+            assert_eq!(
+                a.lines,
+                vec![
+                    fixture_line(0, 0.0),
+                    fixture_line(1, 0.0),
+                    fixture_line(0, 0.5)
+                ]
+            );
+            let h = a.hyperparameters.as_ref().unwrap();
+            assert_eq!(h.log_ell, vec![0.7]);
+            assert_eq!((h.log_sf, h.log_sn, h.mean), (-0.25, -3.0, 0.125));
+            let p = h.points.as_ref().unwrap();
+            assert_eq!((p.nrows(), p.ncols()), (5, 2));
+            for i in 0..5 {
+                for j in 0..2 {
+                    let want = 10.0 + i as f64 * 1.5 + j as f64 * (-5.0 + 0.5 * i as f64);
+                    assert_eq!(p[(i, j)], want);
+                }
+            }
+            // Saved at version 3 after 2 lines; 1 line since.
+            assert_eq!(a.model_version, 4);
+            assert_eq!(a.points_anchor, Some(0));
+            let b = &all[1];
+            assert_eq!(b.token, "token-two");
+            assert_eq!(b.lines, vec![fixture_line(2, 0.0)]);
+            assert_eq!((b.hyperparameters.as_ref(), b.model_version), (None, 1));
+        };
+        {
+            let s = DiskStore::open(&dir).unwrap();
+            check(&s);
+            // The migrated store takes new records in the new format.
+            s.commit_line("fixture-session-0002", &fixture_line(3, 0.0))
+                .unwrap();
+        }
+        let s = DiskStore::open(&dir).unwrap();
+        {
+            let r = s.db.begin_read().unwrap();
+            let meta = r.open_table(META).unwrap();
+            assert_eq!(meta.get("format").unwrap().unwrap().value(), FORMAT);
+        }
+        let b = s
+            .load_all()
+            .unwrap()
+            .into_iter()
+            .find(|x| x.id == "fixture-session-0002")
+            .unwrap();
+        assert_eq!(b.lines, vec![fixture_line(2, 0.0), fixture_line(3, 0.0)]);
+        drop(s);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1,0 +1,419 @@
+//! Wire <-> domain: `TryFrom` for what a client sends (an unknown enum value is an error naming
+//! the field), `From` for what the server sends. NaN never leaves the server: an NLML that could
+//! not be evaluated is sent as 0 (the failure text says why).
+
+use crate::gp::model::{KernelForm, Method};
+use crate::gp::prior::Prior;
+use crate::session::{
+    Dip, FitSummary, Grid, InitialHyperparameters, LineInput, LinePrediction, PredictionKind,
+    PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
+    epoch_seconds,
+};
+
+fn invalid(msg: String) -> SessionError {
+    SessionError::Invalid(msg)
+}
+
+fn method_from_proto(v: i32) -> Result<Option<Method>, SessionError> {
+    use super::Method as P;
+    Ok(Some(match P::try_from(v) {
+        Ok(P::Unspecified) => return Ok(None),
+        Ok(P::Fitc) => Method::Fitc,
+        Ok(P::Ssgpr) => Method::Ssgpr,
+        Ok(P::Exact) => Method::Exact,
+        Ok(P::SodSlidingWindow) => Method::SodSlidingWindow,
+        Ok(P::SodEvolving) => Method::SodEvolving,
+        Ok(P::SodClustered) => Method::SodClustered,
+        Ok(P::Kronecker) => Method::Kronecker,
+        Err(_) => return Err(invalid(format!("config.method {v} is not a known Method"))),
+    }))
+}
+
+impl From<Method> for super::Method {
+    fn from(m: Method) -> Self {
+        match m {
+            Method::Fitc => Self::Fitc,
+            Method::Ssgpr => Self::Ssgpr,
+            Method::Exact => Self::Exact,
+            Method::SodSlidingWindow => Self::SodSlidingWindow,
+            Method::SodEvolving => Self::SodEvolving,
+            Method::SodClustered => Self::SodClustered,
+            Method::Kronecker => Self::Kronecker,
+        }
+    }
+}
+
+impl From<Dip> for super::Dip {
+    fn from(d: Dip) -> Self {
+        match d {
+            Dip::Unspecified => Self::Unspecified,
+            Dip::VMinus => Self::VMinus,
+            Dip::VPlus => Self::VPlus,
+        }
+    }
+}
+
+impl From<SessionState> for super::SessionState {
+    fn from(s: SessionState) -> Self {
+        match s {
+            SessionState::Waiting => Self::Waiting,
+            SessionState::Active => Self::Active,
+            SessionState::Fitting => Self::Fitting,
+            SessionState::Complete => Self::Complete,
+        }
+    }
+}
+
+impl From<PredictionKind> for super::PredictionKind {
+    fn from(k: PredictionKind) -> Self {
+        match k {
+            PredictionKind::Provisional => Self::Provisional,
+            PredictionKind::Refined => Self::Refined,
+        }
+    }
+}
+
+impl TryFrom<&super::SessionConfig> for SessionConfig {
+    type Error = SessionError;
+
+    /// Decodes the enums (an unknown value names its field); every other check is
+    /// [`SessionSpec::new`]'s.
+    fn try_from(c: &super::SessionConfig) -> Result<Self, SessionError> {
+        let dip = match super::Dip::try_from(c.dip) {
+            Ok(super::Dip::Unspecified) => Dip::Unspecified,
+            Ok(super::Dip::VMinus) => Dip::VMinus,
+            Ok(super::Dip::VPlus) => Dip::VPlus,
+            Err(_) => return Err(invalid(format!("config.dip {} is not a known Dip", c.dip))),
+        };
+        let method = method_from_proto(c.method)?;
+        let kernel = match super::KernelForm::try_from(c.kernel) {
+            Ok(super::KernelForm::Unspecified) => None,
+            Ok(super::KernelForm::Isotropic) => Some(KernelForm::Isotropic),
+            Ok(super::KernelForm::Ard) => Some(KernelForm::Ard),
+            Err(_) => {
+                return Err(invalid(format!(
+                    "config.kernel {} is not a known KernelForm",
+                    c.kernel
+                )));
+            }
+        };
+        Ok(Self {
+            grid: c.grid.as_ref().map(|g| Grid {
+                pixels_per_line: g.pixels_per_line,
+                lines: g.lines,
+                pitch_x: g.pitch_x,
+                pitch_y: g.pitch_y,
+                origin_x: g.origin_x,
+                origin_y: g.origin_y,
+            }),
+            dip,
+            method,
+            kernel,
+            active_lines: c.active_lines,
+            inducing_ratio: c.inducing_ratio,
+            initial: c.initial.as_ref().map(|h| InitialHyperparameters {
+                length_scales: h.length_scales.clone(),
+                signal_std: h.signal_std,
+                noise_std: h.noise_std,
+                mean: h.mean,
+            }),
+            priors: c
+                .priors
+                .iter()
+                .map(|p| PriorConfig {
+                    parameter: p.parameter.clone(),
+                    prior: p.kind.as_ref().map(|k| match *k {
+                        super::prior::Kind::Gaussian(g) => Prior::Gaussian {
+                            mean: g.mean,
+                            std: g.std,
+                        },
+                        super::prior::Kind::Clamped(v) => Prior::Clamped(v),
+                    }),
+                })
+                .collect(),
+            inducing_inputs: c.inducing_inputs.iter().map(|p| (p.x, p.y)).collect(),
+            optimize: c.optimize,
+            max_evaluations: c.max_evaluations,
+            seed: c.seed,
+            sod: c.sod.as_ref().map(|s| SodConfig {
+                error_threshold: s.error_threshold,
+                std_threshold: s.std_threshold,
+                clusters: s.clusters,
+                active_size: s.active_size,
+            }),
+            label: c.label.clone(),
+        })
+    }
+}
+
+impl From<&SessionConfig> for super::SessionConfig {
+    fn from(c: &SessionConfig) -> Self {
+        Self {
+            grid: c.grid.map(|g| super::GridGeometry {
+                pixels_per_line: g.pixels_per_line,
+                lines: g.lines,
+                pitch_x: g.pitch_x,
+                pitch_y: g.pitch_y,
+                origin_x: g.origin_x,
+                origin_y: g.origin_y,
+            }),
+            dip: super::Dip::from(c.dip) as i32,
+            method: c.method.map_or(0, |m| super::Method::from(m) as i32),
+            kernel: match c.kernel {
+                None => super::KernelForm::Unspecified,
+                Some(KernelForm::Isotropic) => super::KernelForm::Isotropic,
+                Some(KernelForm::Ard) => super::KernelForm::Ard,
+            } as i32,
+            active_lines: c.active_lines,
+            inducing_ratio: c.inducing_ratio,
+            initial: c.initial.as_ref().map(|h| super::Hyperparameters {
+                length_scales: h.length_scales.clone(),
+                signal_std: h.signal_std,
+                noise_std: h.noise_std,
+                mean: h.mean,
+            }),
+            priors: c
+                .priors
+                .iter()
+                .map(|p| super::Prior {
+                    parameter: p.parameter.clone(),
+                    kind: p.prior.map(|p| match p {
+                        Prior::Gaussian { mean, std } => {
+                            super::prior::Kind::Gaussian(super::GaussianPrior { mean, std })
+                        }
+                        Prior::Clamped(v) => super::prior::Kind::Clamped(v),
+                    }),
+                })
+                .collect(),
+            inducing_inputs: c
+                .inducing_inputs
+                .iter()
+                .map(|&(x, y)| super::Point { x, y })
+                .collect(),
+            optimize: c.optimize,
+            max_evaluations: c.max_evaluations,
+            seed: c.seed,
+            sod: c.sod.map(|s| super::SodOptions {
+                error_threshold: s.error_threshold,
+                std_threshold: s.std_threshold,
+                clusters: s.clusters,
+                active_size: s.active_size,
+            }),
+            label: c.label.clone(),
+        }
+    }
+}
+
+impl From<&SessionSpec> for super::SessionConfig {
+    /// The config as the client sees it, every default filled in.
+    fn from(s: &SessionSpec) -> Self {
+        Self::from(&s.to_config())
+    }
+}
+
+impl From<super::ScanLine> for LineInput {
+    fn from(l: super::ScanLine) -> Self {
+        Self {
+            index: l.line_index,
+            values: l.values,
+            valid: l.valid,
+            budget_seconds: l.budget_seconds,
+        }
+    }
+}
+
+impl From<&LineInput> for super::ScanLine {
+    fn from(l: &LineInput) -> Self {
+        Self {
+            line_index: l.index,
+            values: l.values.clone(),
+            valid: l.valid.clone(),
+            budget_seconds: l.budget_seconds,
+        }
+    }
+}
+
+impl From<&FitSummary> for super::FitSummary {
+    fn from(f: &FitSummary) -> Self {
+        Self {
+            hyperparameters: f
+                .hyperparameters
+                .iter()
+                .map(|(name, value)| super::NamedValue {
+                    name: name.clone(),
+                    value: *value,
+                })
+                .collect(),
+            nlml: f.finite_nlml().unwrap_or(0.0),
+            evaluations: f.evaluations,
+            fit_seconds: f.fit_seconds,
+            deadline_hit: f.deadline_hit,
+            converged: f.converged,
+            failure: f.failure.clone(),
+        }
+    }
+}
+
+impl From<&LinePrediction> for super::LinePrediction {
+    fn from(p: &LinePrediction) -> Self {
+        Self {
+            target_line: p.target_line,
+            source_line: p.source_line,
+            kind: super::PredictionKind::from(p.kind) as i32,
+            mean: p.mean.clone(),
+            variance: p.variance.clone(),
+            noise_variance: p.noise_variance,
+            model_version: p.model_version,
+            points_used: p.points_used,
+            fit: Some((&p.fit).into()),
+        }
+    }
+}
+
+impl From<LinePrediction> for super::LinePrediction {
+    /// Moves the per-pixel vectors instead of copying them.
+    fn from(p: LinePrediction) -> Self {
+        Self {
+            target_line: p.target_line,
+            source_line: p.source_line,
+            kind: super::PredictionKind::from(p.kind) as i32,
+            fit: Some((&p.fit).into()),
+            mean: p.mean,
+            variance: p.variance,
+            noise_variance: p.noise_variance,
+            model_version: p.model_version,
+            points_used: p.points_used,
+        }
+    }
+}
+
+impl From<&SessionInfo> for super::SessionInfo {
+    fn from(i: &SessionInfo) -> Self {
+        Self {
+            session_id: i.session_id.clone(),
+            config: Some((&i.spec).into()),
+            state: super::SessionState::from(i.state) as i32,
+            lines_received: i.lines_received,
+            last_line_index: i.last_line.map_or(-1, |v| v as i32),
+            model_version: i.model_version,
+            last_fit: Some((&i.last_fit).into()),
+            inducing_inputs: i
+                .inducing_inputs
+                .iter()
+                .map(|&(x, y)| super::Point { x, y })
+                .collect(),
+            created_at: epoch_seconds(i.created_at),
+            updated_at: epoch_seconds(i.updated_at),
+            active_points: i.active_points,
+            active_first_line: i.model_lines.first().map_or(-1, |&l| l as i32),
+            active_last_line: i.model_lines.last().map_or(-1, |&l| l as i32),
+        }
+    }
+}
+
+impl From<&SessionInfo> for super::SessionSummary {
+    fn from(i: &SessionInfo) -> Self {
+        Self {
+            session_id: i.session_id.clone(),
+            label: i.spec.label.clone(),
+            method: super::Method::from(i.spec.method) as i32,
+            dip: super::Dip::from(i.spec.dip) as i32,
+            state: super::SessionState::from(i.state) as i32,
+            lines_received: i.lines_received,
+            lines: i.spec.grid.lines,
+            model_version: i.model_version,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto;
+    use crate::session::SessionDefaults;
+
+    fn config() -> proto::SessionConfig {
+        proto::SessionConfig {
+            grid: Some(proto::GridGeometry {
+                pixels_per_line: 8,
+                lines: 6,
+                pitch_x: 1.0,
+                pitch_y: 2.0,
+                origin_x: 10.0,
+                origin_y: -5.0,
+            }),
+            ..Default::default()
+        }
+    }
+
+    fn spec(c: &proto::SessionConfig) -> Result<SessionSpec, SessionError> {
+        SessionSpec::new(
+            Some(&SessionConfig::try_from(c)?),
+            &SessionDefaults::default(),
+        )
+    }
+
+    #[test]
+    fn a_filled_config_round_trips_through_the_wire() {
+        let mut c = config();
+        c.priors = vec![proto::Prior {
+            parameter: "log_sn".into(),
+            kind: Some(proto::prior::Kind::Gaussian(proto::GaussianPrior {
+                mean: -3.0,
+                std: 1.0,
+            })),
+        }];
+        c.inducing_inputs = vec![proto::Point { x: 1.0, y: 2.0 }];
+        c.dip = proto::Dip::VPlus as i32;
+        c.label = "V- of molecule A".into();
+        let s = spec(&c).unwrap();
+        let back = proto::SessionConfig::from(&s);
+        assert_eq!(back.method, proto::Method::Fitc as i32);
+        assert_eq!(back.kernel, proto::KernelForm::Isotropic as i32);
+        assert_eq!(back.active_lines, 5);
+        assert_eq!(back.optimize, Some(true));
+        assert_eq!(back.dip, proto::Dip::VPlus as i32);
+        let again = spec(&back).unwrap();
+        assert_eq!(again, s);
+        assert_eq!(proto::SessionConfig::from(&again), back);
+    }
+
+    #[test]
+    fn unknown_enum_values_name_the_field() {
+        let msg = |c: &proto::SessionConfig| match SessionConfig::try_from(c) {
+            Err(SessionError::Invalid(m)) => m,
+            other => panic!("expected an invalid config, got {other:?}"),
+        };
+        let mut c = config();
+        c.method = 42;
+        assert_eq!(msg(&c), "config.method 42 is not a known Method");
+        let mut c = config();
+        c.dip = 9;
+        assert_eq!(msg(&c), "config.dip 9 is not a known Dip");
+        let mut c = config();
+        c.kernel = -1;
+        assert_eq!(msg(&c), "config.kernel -1 is not a known KernelForm");
+        // A prior without a kind reaches the session, which names it.
+        let mut c = config();
+        c.priors = vec![proto::Prior {
+            parameter: "log_sf".into(),
+            kind: None,
+        }];
+        assert_eq!(
+            spec(&c).unwrap_err().to_string(),
+            "config.priors[0] needs `gaussian` or `clamped`"
+        );
+    }
+
+    #[test]
+    fn a_nan_nlml_is_sent_as_zero() {
+        let f = FitSummary {
+            nlml: f64::NAN,
+            failure: "fit failed: no step".into(),
+            ..FitSummary::default()
+        };
+        let p = proto::FitSummary::from(&f);
+        assert_eq!(p.nlml, 0.0);
+        assert_eq!(p.failure, f.failure);
+    }
+}

@@ -1,0 +1,94 @@
+//! One live session in the registry: the learner behind its lock, with the service's own marks
+//! (closed, fit running or pending, the stream that gets refined predictions). The state is
+//! private to the service; views read it through [`Slot::info`] and [`Slot::read`].
+
+use std::sync::{Mutex, MutexGuard};
+
+use subtle::ConstantTimeEq;
+
+use super::stream::Subscriber;
+use crate::session::{Session, SessionInfo};
+
+/// The mutable part of a live session.
+#[derive(Debug)]
+pub(super) struct SlotState {
+    /// The learner.
+    pub(super) session: Session,
+    /// Closed or evicted: every later use is NOT_FOUND.
+    pub(super) closed: bool,
+    /// A fit is queued or running.
+    pub(super) fit_running: bool,
+    /// A line arrived during the fit: fit again when it ends.
+    pub(super) fit_pending: bool,
+    /// The stream that gets refined predictions (the latest `open` wins).
+    pub(super) subscriber: Option<Subscriber>,
+}
+
+/// One live session in the registry. Its `Debug` leaves the token out.
+pub struct Slot {
+    id: String,
+    token: String,
+    state: Mutex<SlotState>,
+    last_used: Mutex<tokio::time::Instant>,
+}
+
+impl std::fmt::Debug for Slot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Slot")
+            .field("id", &self.id)
+            .field("token", &"<redacted>")
+            .finish_non_exhaustive()
+    }
+}
+
+impl Slot {
+    pub(super) fn new(id: String, token: String, session: Session) -> Self {
+        Self {
+            id,
+            token,
+            state: Mutex::new(SlotState {
+                session,
+                closed: false,
+                fit_running: false,
+                fit_pending: false,
+                subscriber: None,
+            }),
+            last_used: Mutex::new(tokio::time::Instant::now()),
+        }
+    }
+
+    /// Session id (128-bit hex, or the client's affinity key).
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// Locks the session state (a poisoned lock is recovered: the state is plain data).
+    pub(super) fn lock(&self) -> MutexGuard<'_, SlotState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// What a client sees of the session; `None` once it is closed.
+    pub fn info(&self) -> Option<SessionInfo> {
+        let st = self.lock();
+        (!st.closed).then(|| st.session.info(&self.id, st.fit_running))
+    }
+
+    /// Runs `f` on the session under its lock (keep it short: a line waits meanwhile); `None`
+    /// once the session is closed.
+    pub fn read<T>(&self, f: impl FnOnce(&Session) -> T) -> Option<T> {
+        let st = self.lock();
+        (!st.closed).then(|| f(&st.session))
+    }
+
+    pub(super) fn touch(&self) {
+        *self.last_used.lock().unwrap_or_else(|e| e.into_inner()) = tokio::time::Instant::now();
+    }
+
+    pub(super) fn idle_since(&self) -> tokio::time::Instant {
+        *self.last_used.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub(super) fn token_matches(&self, token: &str) -> bool {
+        self.token.as_bytes().ct_eq(token.as_bytes()).into()
+    }
+}

@@ -1,0 +1,292 @@
+//! A session's stream of events, and the fit scheduling it drives.
+//!
+//! A transport opens a stream with [`Service::attach`] (the latest stream wins), hands each line
+//! to [`Service::stream_line`] and forwards the [`StreamEvent`]s from its channel in order; the
+//! gRPC adapter turns them into `ScanResponse`s. The service decides when a fit runs.
+//!
+//! Ordering guarantees, per stream (the channel is FIFO, so "sent before" is "received before"):
+//! - Each line gets exactly one event (provisional prediction, last-line acknowledgement or line
+//!   error), in the order the lines were handed in: `stream_line` is awaited line by line, and it
+//!   waits for room in the channel (backpressure on the client's own stream).
+//! - A refined prediction never overtakes its provisional one: the fit that refines line k is
+//!   scheduled only after line k's provisional prediction is in the channel, and a fit whose
+//!   data moved on meanwhile (a newer line arrived) sends nothing (it is stale; only its warm
+//!   start is kept). Caveat: when a fit ends with another pending, the follow-up job is made from
+//!   the session's newest data, which may include a line whose provisional prediction is still
+//!   waiting for room in a full channel; its refined prediction would then need a whole fit to
+//!   finish first (milliseconds at least) to overtake it.
+//! - A refined prediction is dropped, never waited for, when the channel is full: a fit worker
+//!   never blocks on a slow client, and the provisional prediction stands.
+//!
+//! Fits: at most one per session runs or is queued; a line that arrives meanwhile only sets a
+//! pending marker, and when the fit ends the next one starts on the newest data (coalescing: no
+//! queue of stale fits). Fits run on the [`super::pool::FitPool`], warm-started from the
+//! session's last solution, with the newest line's deadline (its arrival + its budget).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+
+use super::slot::{Slot, SlotState};
+use super::{Service, ServiceError, closed};
+use crate::session::{
+    FitJob, FitOutcome, FitResult, LineInput, LineOutcome, LinePrediction, Session,
+};
+
+/// What a session's stream carries, in order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StreamEvent {
+    /// The stream is bound to the session.
+    Opened(Opened),
+    /// A line's provisional prediction of the next line.
+    Provisional(LinePrediction),
+    /// A fit's refined prediction of the next line.
+    Refined(LinePrediction),
+    /// The grid's last line is stored: there is no next line to predict.
+    LastLine {
+        /// The line.
+        line_index: u32,
+        /// Distinct lines held.
+        lines_received: u32,
+        /// The model version after the line.
+        model_version: u64,
+    },
+    /// A line was refused or gave no prediction; the stream carries on.
+    LineError {
+        /// The line (0 when the request named none).
+        line_index: u32,
+        /// Why.
+        error: ServiceError,
+    },
+    /// The stream ends with this error.
+    End(ServiceError),
+}
+
+/// Where a session's stream events go.
+pub type Subscriber = mpsc::Sender<StreamEvent>;
+
+/// What `open` on a stream reports back.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Opened {
+    /// The session id.
+    pub session_id: String,
+    /// Lines the session holds.
+    pub lines_received: u32,
+    /// Highest line index received, -1 if none.
+    pub last_line_index: i32,
+}
+
+impl Service {
+    /// Binds a stream to a session: refined predictions go to `tx` from now on.
+    pub fn attach(&self, slot: &Slot, tx: Subscriber) -> Result<Opened, ServiceError> {
+        let mut st = slot.lock();
+        if st.closed {
+            return Err(self.count(closed(slot.id())));
+        }
+        st.subscriber = Some(tx);
+        Ok(Opened {
+            session_id: slot.id().to_string(),
+            lines_received: st.session.lines().len() as u32,
+            last_line_index: st
+                .session
+                .lines()
+                .keys()
+                .next_back()
+                .map_or(-1, |&k| k as i32),
+        })
+    }
+
+    /// Unbinds `tx` if it is still the session's stream.
+    pub fn detach(&self, slot: &Slot, tx: &Subscriber) {
+        let mut st = slot.lock();
+        if st.subscriber.as_ref().is_some_and(|s| s.same_channel(tx)) {
+            st.subscriber = None;
+        }
+    }
+
+    /// Whether the session's next line will most likely be cheap to take: its last one reused
+    /// the previous factorisation (a full window sliding at unchanged hyperparameters). A guess:
+    /// a lost pixel or a refit in between makes the next one a full conditioning after all.
+    fn expects_cheap_line(&self, slot: &Slot) -> bool {
+        slot.lock().session.last_conditioning_reused() == Some(true)
+    }
+
+    /// Handles one line of a stream: [`Self::receive_line`], its event to `tx` (waiting for
+    /// room), then the fit it calls for. Returns `false` when the stream should end (the session
+    /// is gone or the stream closed).
+    pub async fn stream_line(
+        &self,
+        slot: &Arc<Slot>,
+        line: LineInput,
+        arrived: Instant,
+        tx: &Subscriber,
+    ) -> bool {
+        let index = line.index;
+        // A line the session will most likely condition on by reusing its factorisation (under
+        // a millisecond at R2 size) runs here: the hop to a blocking thread and back would cost
+        // a third as much again. Anything that may need a full conditioning (O(n m^2), ~10 ms at
+        // R2) goes to the blocking pool, off the runtime's threads.
+        let outcome = if self.expects_cheap_line(slot) {
+            self.receive_line(slot, line, arrived)
+        } else {
+            let svc = self.clone();
+            let s = slot.clone();
+            match tokio::task::spawn_blocking(move || svc.receive_line(&s, line, arrived)).await {
+                Ok(o) => o,
+                Err(e) => Err(ServiceError::Internal(format!("worker failed: {e}"))),
+            }
+        };
+        let event = match outcome {
+            Ok(LineOutcome::Predicted(p)) => StreamEvent::Provisional(p),
+            Ok(LineOutcome::EndOfGrid {
+                lines_received,
+                model_version,
+            }) => StreamEvent::LastLine {
+                line_index: index,
+                lines_received,
+                model_version,
+            },
+            Ok(LineOutcome::NoData(why)) => StreamEvent::LineError {
+                line_index: index,
+                error: ServiceError::FailedPrecondition(why),
+            },
+            Ok(LineOutcome::NoModel(why)) => StreamEvent::LineError {
+                line_index: index,
+                error: ServiceError::Internal(why),
+            },
+            Err(e @ ServiceError::NotFound(_)) => {
+                let _ = tx.send(StreamEvent::End(e)).await;
+                return false;
+            }
+            Err(error) => StreamEvent::LineError {
+                line_index: index,
+                error,
+            },
+        };
+        let predicted = matches!(event, StreamEvent::Provisional(_));
+        if tx.send(event).await.is_err() {
+            return false;
+        }
+        if predicted {
+            let m = self.metrics();
+            m.provisional.increment(1);
+            m.provisional_latency
+                .record(arrived.elapsed().as_secs_f64());
+            // Only now: the refined prediction must not overtake the provisional one.
+            self.schedule_fit(slot);
+        }
+        true
+    }
+
+    /// Validates a line, commits it to the store, conditions the model on it and predicts the
+    /// next line. Blocking (the GP runs here): call from a blocking thread. Schedules no fit
+    /// (that is [`Self::stream_line`]'s, after the provisional prediction is sent).
+    pub fn receive_line(
+        &self,
+        slot: &Slot,
+        line: LineInput,
+        arrived: Instant,
+    ) -> Result<LineOutcome, ServiceError> {
+        slot.touch();
+        let mut st = slot.lock();
+        if st.closed {
+            return Err(self.count(closed(slot.id())));
+        }
+        let line = st
+            .session
+            .validate_line(line, &self.inner.cfg.defaults)
+            .map_err(|e| self.count(e.into()))?;
+        self.inner
+            .store
+            .commit_line(slot.id(), &line)
+            .map_err(|e| self.count(e.into()))?;
+        self.inner.metrics.lines.increment(1);
+        let shape = |s: &Session| {
+            s.hyperparameters()
+                .map(|h| h.points.as_ref().map(|p| p.nrows()))
+        };
+        let before = shape(&st.session);
+        let out = st.session.accept_line(line, arrived);
+        if let Some(reused) = st.session.last_conditioning_reused() {
+            self.inner.metrics.conditioning(reused);
+        }
+        // The first model, or a re-placed point set: save it, so a restart conditions on exactly
+        // these hyperparameters (plain slides are replayed from the anchor).
+        if shape(&st.session).is_some() && shape(&st.session) != before {
+            self.save_model(slot, &st.session);
+        }
+        match &out {
+            LineOutcome::NoModel(why) => {
+                self.inner.metrics.error("model_failed");
+                tracing::warn!(session = %slot.id(), "no model: {why}");
+            }
+            LineOutcome::NoData(why) => {
+                self.inner.metrics.error("no_data");
+                tracing::info!(session = %slot.id(), "no model yet: {why}");
+            }
+            _ => {}
+        }
+        Ok(out)
+    }
+
+    /// Starts a fit of the session's newest data, or marks one pending if a fit is running.
+    pub(super) fn schedule_fit(&self, slot: &Arc<Slot>) {
+        let mut st = slot.lock();
+        if st.closed || !st.session.spec().optimize {
+            return;
+        }
+        if st.fit_running {
+            st.fit_pending = true;
+            return;
+        }
+        if self.submit_fit(slot, &st) {
+            st.fit_running = true;
+            self.inner.metrics.pending_fits.increment(1.0);
+        }
+    }
+
+    fn submit_fit(&self, slot: &Arc<Slot>, st: &SlotState) -> bool {
+        let Some(job) = st.session.fit_job() else {
+            return false;
+        };
+        let svc = self.clone();
+        let slot = slot.clone();
+        self.inner.pool.submit(move || {
+            let t0 = Instant::now();
+            let result = job.run();
+            svc.finish_fit(&slot, job, result, t0.elapsed());
+        })
+    }
+
+    fn finish_fit(&self, slot: &Arc<Slot>, job: FitJob, result: FitResult, took: Duration) {
+        let mut st = slot.lock();
+        if st.closed {
+            return;
+        }
+        let outcome = st.session.apply_fit(&job, result);
+        if let FitOutcome::Failed(e) = &outcome {
+            tracing::warn!(session = %slot.id(), "fit failed: {e}");
+        }
+        self.inner.metrics.fit(outcome.label(), took);
+        if !matches!(outcome, FitOutcome::Failed(_)) {
+            self.save_model(slot, &st.session);
+        }
+        if st.fit_pending {
+            st.fit_pending = false;
+            if self.submit_fit(slot, &st) {
+                return;
+            }
+        }
+        st.fit_running = false;
+        self.inner.metrics.pending_fits.decrement(1.0);
+        if let (FitOutcome::Fitted(Some(pred)), Some(tx)) = (outcome, &st.subscriber) {
+            // Never block a fit worker on a slow client: a full stream drops the refined
+            // prediction (the provisional one stands).
+            match tx.try_send(StreamEvent::Refined(pred)) {
+                Ok(()) => self.inner.metrics.refined.increment(1),
+                Err(_) => self.inner.metrics.error("refined_dropped"),
+            }
+        }
+    }
+}

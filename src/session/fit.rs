@@ -1,0 +1,137 @@
+//! Hyperparameter fits: the job copied out of a session (so the fit runs without its lock) and
+//! applying the result when it comes back.
+
+use std::sync::Arc;
+use std::time::SystemTime;
+
+use super::machine::Session;
+use super::outcome::{FitOutcome, FitSummary, PredictionKind};
+use crate::gp::GpError;
+use crate::gp::model::{
+    self, CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, Posterior,
+};
+use crate::gp::sod;
+
+/// A finished fit: the fitted posterior and its report, or why it failed.
+pub type FitResult = Result<(Box<dyn Posterior>, FitReport), GpError>;
+
+/// Everything a hyperparameter fit needs, copied out of the session so the fit runs without its
+/// lock.
+#[derive(Debug, Clone)]
+pub struct FitJob {
+    /// The model spec.
+    pub spec: CheckedSpec,
+    /// The active set at the time the job was made.
+    pub data: Dataset,
+    /// Warm start.
+    pub init: Hyperparameters,
+    /// Evaluations and deadline.
+    pub budget: FitBudget,
+    /// `Session::data_version` the job saw; a newer one at the end means the data moved on.
+    pub data_version: u64,
+    /// The active-set line the job's inducing inputs were placed for.
+    pub points_anchor: Option<u32>,
+    /// The training-set size the job's point count was chosen for.
+    pub points_n: usize,
+    /// `data` is already the active set (the evolving GP's): fit on all of it instead of
+    /// letting the method select from it again.
+    pub preselected: bool,
+}
+
+impl FitJob {
+    /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
+    pub fn run(&self) -> FitResult {
+        if self.preselected {
+            let (post, report) =
+                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &self.budget)?;
+            return Ok((Box::new(post), report));
+        }
+        model::fit(&self.spec, &self.data, &self.init, &self.budget)
+    }
+}
+
+impl Session {
+    /// A fit of the current active set, warm-started from the current hyperparameters. `None` if
+    /// the session does not optimise or has no model yet.
+    pub fn fit_job(&self) -> Option<FitJob> {
+        if !self.spec.optimize {
+            return None;
+        }
+        let init = self.hyp.clone()?;
+        let data = self.training_dataset()?;
+        Some(FitJob {
+            spec: self.checked.clone(),
+            data,
+            init,
+            budget: FitBudget {
+                max_evals: self.spec.max_evaluations as usize,
+                deadline: self.newest_deadline,
+            },
+            data_version: self.data_version,
+            points_anchor: self.points_anchor,
+            points_n: self.points_n,
+            preselected: self.evolving.is_some(),
+        })
+    }
+
+    /// Whether lines arrived since `job` was made.
+    pub fn is_stale(&self, job: &FitJob) -> bool {
+        job.data_version != self.data_version
+    }
+
+    /// Applies a finished fit. On success the fitted hyperparameters become the warm start; if
+    /// the data did not move on meanwhile they also become the model and the refined prediction
+    /// of the next line comes back in [`FitOutcome::Fitted`]. On failure the previous model stays
+    /// and `last_fit.failure` says why.
+    pub fn apply_fit(&mut self, job: &FitJob, result: FitResult) -> FitOutcome {
+        self.updated_at = SystemTime::now();
+        let (post, report) = match result {
+            Ok(ok) => ok,
+            Err(e) => {
+                self.last_fit.failure = format!("fit failed: {e}");
+                return FitOutcome::Failed(e);
+            }
+        };
+        let stale = self.is_stale(job);
+        let mut summary = FitSummary::from_report(&report);
+        let Some(newest) = self.newest else {
+            // A job is only made once a line arrived; nothing to apply it to otherwise.
+            return FitOutcome::Fitted(None);
+        };
+        let target = newest + 1;
+        if stale {
+            // Newer lines are waiting for the coalesced fit: keep only the warm start. Its point
+            // set was placed for the job's active set, so the next conditioning slides it from
+            // the job's anchor.
+            self.hyp = Some(report.hyperparameters);
+            self.points_anchor = job.points_anchor;
+            self.points_n = job.points_n;
+            self.last_fit = summary;
+            return FitOutcome::Stale;
+        }
+        if target >= self.spec.grid.lines {
+            self.hyp = Some(report.hyperparameters);
+            self.posterior = Some(Arc::from(post));
+            self.model_version += 1;
+            self.last_fit = summary;
+            return FitOutcome::Fitted(None);
+        }
+        match self.predict_line(post.as_ref(), target) {
+            Ok(p) => {
+                self.hyp = Some(report.hyperparameters);
+                let post: Arc<dyn Posterior> = Arc::from(post);
+                self.posterior = Some(post.clone());
+                self.model_version += 1;
+                self.last_fit = summary;
+                let pred = self.make_prediction(PredictionKind::Refined, newest, p, &*post);
+                self.last_prediction = Some(pred.clone());
+                FitOutcome::Fitted(Some(pred))
+            }
+            Err(e) => {
+                summary.failure = format!("fitted model failed to predict line {target}: {e}");
+                self.last_fit.failure = summary.failure;
+                FitOutcome::Fitted(None)
+            }
+        }
+    }
+}

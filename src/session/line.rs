@@ -1,0 +1,89 @@
+//! Scan lines: as a client sent them ([`LineInput`]) and as the session keeps them
+//! ([`ScanLine`], checked against the grid).
+
+use std::time::Duration;
+
+use super::error::{SessionError, invalid};
+use super::spec::{Grid, SessionDefaults};
+
+/// Longest fit budget a line may ask for, seconds (a day).
+const MAX_BUDGET_SECONDS: f64 = 86_400.0;
+
+/// A forward-scan line as a transport decoded it, unchecked.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LineInput {
+    /// Line index in the grid.
+    pub index: u32,
+    /// One value per pixel.
+    pub values: Vec<f64>,
+    /// One flag per pixel, or empty (all valid).
+    pub valid: Vec<bool>,
+    /// Fit budget, seconds; 0 = the server's default.
+    pub budget_seconds: f64,
+}
+
+/// One received forward-scan line, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanLine {
+    /// Line index in the grid.
+    pub index: u32,
+    /// One value per pixel, finite.
+    pub values: Vec<f64>,
+    /// One flag per pixel.
+    pub valid: Vec<bool>,
+    /// Fit budget (the backward-scan time).
+    pub budget: Duration,
+}
+
+/// Checks a line against the grid. Errors name the field and, for a bad value, the pixel.
+pub fn check_line(
+    grid: &Grid,
+    line: LineInput,
+    defaults: &SessionDefaults,
+) -> Result<ScanLine, SessionError> {
+    if line.index >= grid.lines {
+        return Err(invalid(format!(
+            "line.line_index must be < config.grid.lines ({}), got {}",
+            grid.lines, line.index
+        )));
+    }
+    let n = grid.pixels_per_line as usize;
+    if line.values.len() != n {
+        return Err(invalid(format!(
+            "line.values has {} entries, expected {n}",
+            line.values.len()
+        )));
+    }
+    if let Some(i) = line.values.iter().position(|v| !v.is_finite()) {
+        return Err(invalid(format!(
+            "line.values[{i}] is {}, values must be finite",
+            line.values[i]
+        )));
+    }
+    let valid = if line.valid.is_empty() {
+        vec![true; n]
+    } else if line.valid.len() == n {
+        line.valid
+    } else {
+        return Err(invalid(format!(
+            "line.valid has {} entries, expected 0 (all valid) or {n}",
+            line.valid.len()
+        )));
+    };
+    let budget = if line.budget_seconds == 0.0 {
+        defaults.budget
+    } else if line.budget_seconds > 0.0 && line.budget_seconds <= MAX_BUDGET_SECONDS {
+        Duration::from_secs_f64(line.budget_seconds)
+    } else {
+        return Err(invalid(format!(
+            "line.budget_seconds must be in [0, 86400], got {}",
+            line.budget_seconds
+        )));
+    };
+    Ok(ScanLine {
+        index: line.index,
+        values: line.values,
+        valid,
+        budget,
+    })
+}

@@ -1,0 +1,588 @@
+//! The state machine: one scan's learner with its lines, active set, hyperparameters and
+//! posterior. Lines in, predictions out; no async, no I/O, so every rule is unit-tested without
+//! a network.
+//!
+//! Pixel `(i, line)` sits at `(origin_x + i * pitch_x, origin_y + line * pitch_y)`. The active set
+//! is the `active_lines` received lines with the highest indices not above the line received last
+//! (the paper's "last five scanned lines"); invalid pixels (ESC lost the dip) are left out.
+//!
+//! The evolving GP (`Method::SodEvolving`) is the exception: its active set lives for the whole
+//! scan (see `super::evolving` and [`Session::accept_line`]).
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Instant, SystemTime};
+
+use faer::Mat;
+
+use super::error::SessionError;
+use super::evolving::EvolvingState;
+use super::line::{LineInput, ScanLine, check_line};
+use super::outcome::{
+    FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
+};
+use super::spec::{SessionDefaults, SessionSpec};
+use crate::gp::GpError;
+use crate::gp::model::{self, CheckedSpec, Dataset, Hyperparameters, Method, Posterior};
+
+/// A model conditioned on the active set, with what it was built from.
+pub(super) struct Conditioned {
+    pub(super) posterior: Box<dyn Posterior>,
+    /// It reused the previous model's factorisation.
+    pub(super) reused: bool,
+    pub(super) hyperparameters: Hyperparameters,
+    /// The active-set line its point set was placed for.
+    pub(super) anchor: u32,
+    /// The training points its point count was chosen for.
+    pub(super) points_n: usize,
+}
+
+/// One scan's learner.
+#[derive(Debug)]
+pub struct Session {
+    pub(super) spec: SessionSpec,
+    pub(super) checked: CheckedSpec,
+    pub(super) lines: BTreeMap<u32, ScanLine>,
+    /// Index of the line received last (not necessarily the highest).
+    pub(super) newest: Option<u32>,
+    /// When the newest line arrived and its budget: the fit deadline.
+    pub(super) newest_deadline: Option<Instant>,
+    pub(super) hyp: Option<Hyperparameters>,
+    /// Lowest line of the active set the learned point set (FITC inducing inputs) was placed for.
+    pub(super) points_anchor: Option<u32>,
+    /// Training points the current point set's size was chosen for.
+    pub(super) points_n: usize,
+    pub(super) posterior: Option<Arc<dyn Posterior>>,
+    /// `Some` once a `SodEvolving` session has data.
+    pub(super) evolving: Option<EvolvingState>,
+    pub(super) model_version: u64,
+    pub(super) data_version: u64,
+    pub(super) last_fit: FitSummary,
+    pub(super) last_prediction: Option<LinePrediction>,
+    /// Whether the last line's conditioning reused the previous factorisation (`None`: it
+    /// failed).
+    pub(super) last_conditioning_reused: Option<bool>,
+    /// Why replaying the stored lines failed at a restart (evolving GP), for `resume`.
+    pub(super) replay_failure: Option<SessionError>,
+    pub(super) created_at: SystemTime,
+    pub(super) updated_at: SystemTime,
+}
+
+fn finite_prediction(p: &model::Predictive) -> bool {
+    p.noise_var.is_finite()
+        && p.mean.iter().all(|v| v.is_finite())
+        && p.var.iter().all(|v| v.is_finite())
+}
+
+impl Session {
+    /// A fresh session.
+    pub fn new(spec: SessionSpec) -> Result<Self, SessionError> {
+        let checked = spec.checked()?;
+        let now = SystemTime::now();
+        Ok(Self {
+            spec,
+            checked,
+            lines: BTreeMap::new(),
+            newest: None,
+            newest_deadline: None,
+            hyp: None,
+            points_anchor: None,
+            points_n: 0,
+            posterior: None,
+            evolving: None,
+            model_version: 0,
+            data_version: 0,
+            last_fit: FitSummary::default(),
+            last_prediction: None,
+            last_conditioning_reused: None,
+            replay_failure: None,
+            created_at: now,
+            updated_at: now,
+        })
+    }
+
+    /// The validated config.
+    pub fn spec(&self) -> &SessionSpec {
+        &self.spec
+    }
+
+    /// The lines received, by index.
+    pub fn lines(&self) -> &BTreeMap<u32, ScanLine> {
+        &self.lines
+    }
+
+    /// Index of the line received last.
+    pub fn newest_line(&self) -> Option<u32> {
+        self.newest
+    }
+
+    /// Increases with every model built.
+    pub fn model_version(&self) -> u64 {
+        self.model_version
+    }
+
+    /// Summary of the last fit.
+    pub fn last_fit(&self) -> &FitSummary {
+        &self.last_fit
+    }
+
+    /// The current hyperparameters.
+    pub fn hyperparameters(&self) -> Option<&Hyperparameters> {
+        self.hyp.as_ref()
+    }
+
+    /// The current posterior.
+    pub fn posterior(&self) -> Option<Arc<dyn Posterior>> {
+        self.posterior.clone()
+    }
+
+    /// The most recent prediction of any kind (for the image).
+    pub fn last_prediction(&self) -> Option<&LinePrediction> {
+        self.last_prediction.as_ref()
+    }
+
+    /// Whether the last accepted line was conditioned on by reusing the previous model's
+    /// factorisation (`Some(false)`: afresh; `None`: conditioning failed).
+    pub fn last_conditioning_reused(&self) -> Option<bool> {
+        self.last_conditioning_reused
+    }
+
+    /// Creation time.
+    pub fn created_at(&self) -> SystemTime {
+        self.created_at
+    }
+
+    /// Time of the last change.
+    pub fn updated_at(&self) -> SystemTime {
+        self.updated_at
+    }
+
+    /// Waiting, active or complete.
+    pub fn phase(&self) -> Phase {
+        if self.lines.is_empty() {
+            Phase::Waiting
+        } else if self.lines.len() as u32 == self.spec.grid.lines {
+            Phase::Complete
+        } else {
+            Phase::Active
+        }
+    }
+
+    /// Checks a line against the grid. Errors name the field and, for a bad value, the pixel.
+    pub fn validate_line(
+        &self,
+        line: LineInput,
+        defaults: &SessionDefaults,
+    ) -> Result<ScanLine, SessionError> {
+        check_line(&self.spec.grid, line, defaults)
+    }
+
+    /// The lines of the active set, ascending.
+    pub fn active_lines(&self) -> Vec<u32> {
+        let Some(newest) = self.newest else {
+            return Vec::new();
+        };
+        let mut v: Vec<u32> = self
+            .lines
+            .range(..=newest)
+            .rev()
+            .take(self.spec.active_lines as usize)
+            .map(|(&k, _)| k)
+            .collect();
+        v.reverse();
+        v
+    }
+
+    /// The training data: the valid pixels of the active set. `None` if there is none.
+    pub fn active_dataset(&self) -> Option<Dataset> {
+        let g = &self.spec.grid;
+        let mut xs = Vec::new();
+        let mut ys = Vec::new();
+        for k in self.active_lines() {
+            let line = &self.lines[&k];
+            for (i, (&v, &ok)) in line.values.iter().zip(&line.valid).enumerate() {
+                if ok {
+                    xs.push(g.position(i as u32, k));
+                    ys.push(v);
+                }
+            }
+        }
+        if ys.is_empty() {
+            return None;
+        }
+        let x = Mat::from_fn(xs.len(), 2, |i, j| if j == 0 { xs[i].0 } else { xs[i].1 });
+        Dataset::new(x, ys).ok()
+    }
+
+    /// The hyperparameters to condition the active set on: the session's current ones (warm
+    /// start), or a data-driven guess overridden by the user's `initial`. The learned point set
+    /// follows the active set: when the method would now place a different number of points it is
+    /// re-initialised; FITC inducing inputs (positions) slide in y with the active window, so the
+    /// learned layout carries over from line to line.
+    pub(super) fn hyperparameters_for(
+        &self,
+        data: &Dataset,
+    ) -> Result<(Hyperparameters, u32), GpError> {
+        let anchor = self.active_lines().first().copied().unwrap_or(0);
+        let fresh = || model::initial_hyperparameters(&self.checked, data);
+        let Some(cur) = &self.hyp else {
+            let mut h = fresh()?;
+            if let Some(init) = &self.spec.initial {
+                h.log_ell = init.length_scales.iter().map(|l| l.ln()).collect();
+                h.log_sf = init.signal_std.ln();
+                h.log_sn = init.noise_std.ln();
+                h.mean = init.mean;
+            }
+            return Ok((h, anchor));
+        };
+        let mut h = cur.clone();
+        if cur.points.is_some() {
+            // The method's point count depends on n only: ask it (SSGPR's initialisation is a
+            // best-of-several search, too dear for every line) only when n changed.
+            let m_cur = cur.points.as_ref().map_or(0, |p| p.nrows());
+            let replace = if self.points_n == data.len() {
+                None
+            } else {
+                let init = fresh()?;
+                let m_new = init.points.as_ref().map_or(0, |p| p.nrows());
+                (m_new != m_cur).then_some(init.points)
+            };
+            if let Some(points) = replace {
+                h.points = points;
+            } else if self.spec.method == Method::Fitc {
+                let shift = (f64::from(anchor) - f64::from(self.points_anchor.unwrap_or(anchor)))
+                    * self.spec.grid.pitch_y;
+                if shift != 0.0
+                    && let Some(p) = &mut h.points
+                {
+                    for i in 0..p.nrows() {
+                        p[(i, 1)] += shift;
+                    }
+                }
+            }
+        }
+        Ok((h, anchor))
+    }
+
+    pub(super) fn predict_line(
+        &self,
+        post: &dyn Posterior,
+        target: u32,
+    ) -> Result<model::Predictive, SessionError> {
+        let xs = self.spec.grid.line_inputs(target);
+        let p = post.predict(xs.as_ref())?;
+        if p.mean.len() != self.spec.grid.pixels_per_line as usize
+            || p.var.len() != p.mean.len()
+            || !finite_prediction(&p)
+        {
+            return Err(SessionError::NonFinite);
+        }
+        Ok(p)
+    }
+
+    /// Conditions the active set at the hyperparameters for it. The window slid by a line at
+    /// unchanged hyperparameters: FITC reuses the previous factorisation (O(n m) instead of
+    /// O(n m^2)).
+    fn condition_active_set(&self) -> Result<Conditioned, SessionError> {
+        let data = self.active_dataset().ok_or(SessionError::NoValidPixel)?;
+        let (h, anchor) = self.hyperparameters_for(&data)?;
+        let (posterior, reused) =
+            model::condition_reusing(self.posterior.as_deref(), &self.checked, &data, &h)?;
+        Ok(Conditioned {
+            posterior,
+            reused,
+            hyperparameters: h,
+            anchor,
+            points_n: data.len(),
+        })
+    }
+
+    /// Makes `c` the session's model (a new version). Before the first fit its hyperparameters
+    /// are what `last_fit` reports; after one, `clear_failure` clears the last failure.
+    fn install(&mut self, c: Conditioned, clear_failure: bool) {
+        if self.last_fit.hyperparameters.is_empty() {
+            self.last_fit = FitSummary {
+                hyperparameters: c.hyperparameters.named(),
+                nlml: c.posterior.nlml(),
+                ..FitSummary::default()
+            };
+        } else if clear_failure {
+            self.last_fit.failure.clear();
+        }
+        self.hyp = Some(c.hyperparameters);
+        self.points_anchor = Some(c.anchor);
+        self.points_n = c.points_n;
+        self.posterior = Some(Arc::from(c.posterior));
+        self.model_version += 1;
+    }
+
+    /// Takes a validated line (already committed to the store): the active set moves, the current
+    /// hyperparameters are conditioned on it and the next line is predicted. If the GP fails the
+    /// previous model stays in use (and predicts), and `fit.failure` says why.
+    ///
+    /// Evolving GP: instead of taking the last lines, the line's valid pixels are offered in
+    /// pixel order to the scan-long active set (see [`Self::evolve`]), and the provisional
+    /// prediction is the exact GP on that set.
+    pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
+        let index = line.index;
+        self.newest_deadline = Some(arrived + line.budget);
+        let rescan = self.lines.insert(index, line).is_some();
+        self.newest = Some(index);
+        self.data_version += 1;
+        self.updated_at = SystemTime::now();
+
+        let target = index + 1;
+        self.last_conditioning_reused = None;
+        let built = if self.spec.method == Method::SodEvolving {
+            self.evolve(index, rescan)
+        } else {
+            self.condition_active_set()
+        };
+        let failure = match built {
+            Ok(c) => {
+                self.last_conditioning_reused = Some(c.reused);
+                self.install(c, true);
+                None
+            }
+            Err(e) => Some(e),
+        };
+        if let Some(e) = &failure {
+            self.last_fit.failure = format!("conditioning on line {index} failed: {e}");
+        }
+        if target >= self.spec.grid.lines {
+            return LineOutcome::EndOfGrid {
+                lines_received: self.lines.len() as u32,
+                model_version: self.model_version,
+            };
+        }
+        let Some(post) = self.posterior.clone() else {
+            let why = self.last_fit.failure.clone();
+            return if self.active_dataset().is_none() {
+                LineOutcome::NoData(why)
+            } else {
+                LineOutcome::NoModel(why)
+            };
+        };
+        match self.predict_line(post.as_ref(), target) {
+            Ok(p) => {
+                let pred = self.make_prediction(PredictionKind::Provisional, index, p, &*post);
+                self.last_prediction = Some(pred.clone());
+                LineOutcome::Predicted(pred)
+            }
+            Err(e) => {
+                self.last_fit.failure = format!("predicting line {target} failed: {e}");
+                LineOutcome::NoModel(self.last_fit.failure.clone())
+            }
+        }
+    }
+
+    /// Lines the current training points come from, ascending: the evolving GP's set (which can
+    /// reach far below the newest line), or the active lines.
+    pub fn model_lines(&self) -> Vec<u32> {
+        match &self.evolving {
+            Some(ev) => ev.lines(),
+            None => self.active_lines(),
+        }
+    }
+
+    /// Training points of the current model: the evolving GP's set size, or what the posterior
+    /// uses; 0 before a model.
+    pub fn model_points(&self) -> usize {
+        match &self.evolving {
+            Some(ev) => ev.set.len(),
+            None => self.posterior.as_ref().map_or(0, |p| p.points_used()),
+        }
+    }
+
+    /// The training data of the next fit: the evolving GP's set (oldest first) or the valid
+    /// pixels of the active lines.
+    pub fn training_dataset(&self) -> Option<Dataset> {
+        match &self.evolving {
+            Some(ev) if !ev.set.is_empty() => ev.set.active().ok(),
+            Some(_) => None,
+            None => self.active_dataset(),
+        }
+    }
+
+    pub(super) fn make_prediction(
+        &self,
+        kind: PredictionKind,
+        source: u32,
+        p: model::Predictive,
+        post: &dyn Posterior,
+    ) -> LinePrediction {
+        LinePrediction {
+            target_line: source + 1,
+            source_line: source,
+            kind,
+            mean: p.mean,
+            variance: p.var,
+            noise_variance: p.noise_var,
+            model_version: self.model_version,
+            points_used: post.points_used() as u32,
+            fit: self.last_fit.clone(),
+        }
+    }
+
+    /// Predicts at arbitrary points from the current model.
+    pub fn predict_points(&self, points: &[(f64, f64)]) -> Result<model::Predictive, SessionError> {
+        let post = self.posterior.clone().ok_or(SessionError::NoModel)?;
+        predict_with(post.as_ref(), points)
+    }
+
+    /// Restores a session from the store: its lines (in commit order) and latest
+    /// hyperparameters. The posterior is rebuilt by [`Self::resume`].
+    ///
+    /// The evolving GP's active set is not stored: it is rebuilt deterministically by replaying
+    /// the lines in commit order through `evolve` (rescans included) under the stored
+    /// hyperparameters, so the same store always gives the same set. It equals the set before
+    /// the restart when the hyperparameters did not change during the scan (`optimize` false);
+    /// after refits it can differ, since the original set judged early lines under earlier
+    /// hyperparameters, which the store does not keep. Cost: one offer per stored valid pixel,
+    /// O(n_I^2) per admission.
+    pub fn restore(
+        spec: SessionSpec,
+        lines: Vec<ScanLine>,
+        hyp: Option<Hyperparameters>,
+    ) -> Result<Self, SessionError> {
+        let mut s = Self::new(spec)?;
+        if let Some(h) = &hyp {
+            s.last_fit.hyperparameters = h.named();
+        }
+        s.hyp = hyp;
+        for l in lines {
+            let index = l.index;
+            let rescan = s.lines.insert(index, l).is_some();
+            s.newest = Some(index);
+            s.data_version += 1;
+            if s.spec.method == Method::SodEvolving {
+                match s.evolve(index, rescan) {
+                    // As in accept_line: the first model's guess becomes the hyperparameters.
+                    Ok(c) => {
+                        s.hyp.get_or_insert(c.hyperparameters);
+                    }
+                    Err(e) => {
+                        let e = SessionError::Replay {
+                            line: index,
+                            source: Box::new(e),
+                        };
+                        s.last_fit.failure = e.to_string();
+                        s.replay_failure = Some(e);
+                    }
+                }
+            }
+        }
+        s.points_anchor = s.active_lines().first().copied();
+        Ok(s)
+    }
+
+    /// The active-set line the learned point set was placed for (saved with the model, so a
+    /// restored FITC session slides its inducing inputs exactly as an uninterrupted one).
+    pub fn points_anchor(&self) -> Option<u32> {
+        self.points_anchor
+    }
+
+    /// After [`Self::restore`]: takes the stored model version and point anchor and conditions
+    /// the active set at the stored hyperparameters (or the initial ones if none were saved) at
+    /// once, so a restarted server predicts before the next line arrives. The new model's version
+    /// is above `version`, which bounds every version the session had before the restart.
+    pub fn resume(&mut self, version: u64, points_anchor: Option<u32>) -> Result<(), SessionError> {
+        self.model_version = self.model_version.max(version);
+        if self.hyp.is_some() && points_anchor.is_some() {
+            self.points_anchor = points_anchor;
+        }
+        let c = if let Some(ev) = &self.evolving {
+            // Already replayed by restore: the set's GP is the model.
+            let Some(p) = ev.set.posterior() else {
+                return match self.replay_failure.clone() {
+                    None => Ok(()),
+                    Some(e) => Err(e),
+                };
+            };
+            Conditioned {
+                posterior: Box::new(p.clone()),
+                reused: false,
+                hyperparameters: ev.set.hyperparameters().clone(),
+                anchor: self.active_lines().first().copied().unwrap_or(0),
+                points_n: ev.set.len(),
+            }
+        } else {
+            let Some(data) = self.active_dataset() else {
+                return Ok(());
+            };
+            let (h, anchor) = self.hyperparameters_for(&data)?;
+            Conditioned {
+                posterior: model::condition(&self.checked, &data, &h)?,
+                reused: false,
+                hyperparameters: h,
+                anchor,
+                points_n: data.len(),
+            }
+        };
+        self.install(c, false);
+        Ok(())
+    }
+
+    /// What a client sees of the session (no token, no data). `fitting`: a fit is queued or
+    /// running (the service knows, the session does not).
+    pub fn info(&self, id: &str, fitting: bool) -> SessionInfo {
+        SessionInfo {
+            session_id: id.to_string(),
+            spec: self.spec.clone(),
+            state: self.state(fitting),
+            fitting,
+            lines_received: self.lines.len() as u32,
+            last_line: self.newest,
+            model_version: self.model_version,
+            last_fit: self.last_fit.clone(),
+            inducing_inputs: self
+                .hyp
+                .as_ref()
+                .and_then(|h| h.points.as_ref())
+                .map(|p| {
+                    (0..p.nrows())
+                        .map(|i| (p[(i, 0)], if p.ncols() > 1 { p[(i, 1)] } else { 0.0 }))
+                        .collect()
+                })
+                .unwrap_or_default(),
+            created_at: self.created_at,
+            updated_at: self.updated_at,
+            active_points: self.model_points() as u32,
+            model_lines: self.model_lines(),
+        }
+    }
+
+    /// The state a client sees.
+    pub fn state(&self, fitting: bool) -> SessionState {
+        match self.phase() {
+            Phase::Waiting => SessionState::Waiting,
+            _ if fitting => SessionState::Fitting,
+            Phase::Active => SessionState::Active,
+            Phase::Complete => SessionState::Complete,
+        }
+    }
+}
+
+/// Predicts at `points` with `post`, refusing non-finite output.
+pub fn predict_with(
+    post: &dyn Posterior,
+    points: &[(f64, f64)],
+) -> Result<model::Predictive, SessionError> {
+    if points.is_empty() {
+        return Ok(model::Predictive {
+            mean: Vec::new(),
+            var: Vec::new(),
+            noise_var: (2.0 * post.hyperparameters().log_sn).exp(),
+        });
+    }
+    let xs = Mat::from_fn(points.len(), 2, |i, j| {
+        if j == 0 { points[i].0 } else { points[i].1 }
+    });
+    let p = post
+        .predict(xs.as_ref())
+        .map_err(SessionError::Prediction)?;
+    if !finite_prediction(&p) {
+        return Err(SessionError::NonFinite);
+    }
+    Ok(p)
+}

@@ -1,0 +1,37 @@
+//! One scan's learner as a plain state machine: validated config, the lines received, the active
+//! set, the current hyperparameters and posterior. Lines in, predictions out; no async, no I/O,
+//! no transport types, so every rule here is unit-tested without a network. A transport decodes
+//! its messages into the domain types here ([`SessionConfig`], [`LineInput`]) at its own edge.
+//!
+//! Parts, bottom up:
+//! - [`error`]: [`SessionError`], what a config, a line or the GP can fail with.
+//! - [`spec`]: the config as asked for ([`SessionConfig`]) and as run ([`SessionSpec`]).
+//! - [`line`]: line checks ([`LineInput`] -> [`ScanLine`]).
+//! - [`outcome`]: predictions, fit summaries, line and fit outcomes, the [`SessionInfo`] view.
+//! - `evolving`: the evolving GP's scan-long active set.
+//! - [`fit`]: the fit job copied out of a session and applying its result.
+//! - [`machine`]: the [`Session`] itself.
+
+pub mod error;
+mod evolving;
+pub mod fit;
+pub mod line;
+pub mod machine;
+pub mod outcome;
+pub mod spec;
+
+pub use error::SessionError;
+pub use fit::{FitJob, FitResult};
+pub use line::{LineInput, ScanLine, check_line};
+pub use machine::{Session, predict_with};
+pub use outcome::{
+    FitOutcome, FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo,
+    SessionState, epoch_seconds,
+};
+pub use spec::{
+    Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
+    SessionConfig, SessionDefaults, SessionSpec, SodConfig,
+};
+
+#[cfg(test)]
+mod tests;

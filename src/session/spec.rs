@@ -1,0 +1,477 @@
+//! A session's config: what a client asks for ([`SessionConfig`], zeros meaning "default") and
+//! what the session runs with ([`SessionSpec`], every default filled in and every field checked).
+//! Domain types only; a transport decodes its messages into [`SessionConfig`] at its edge.
+
+use std::time::Duration;
+
+use faer::Mat;
+
+use super::error::{SessionError, invalid};
+use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
+use crate::gp::prior::{ParamRef, Prior, Priors};
+
+/// Upper bound on `pixels_per_line` and on `lines`: keeps one session's memory and its image
+/// bounded whatever a client asks for.
+pub const MAX_GRID_SIDE: u32 = 65_536;
+/// Upper bound on the label length, bytes.
+pub const MAX_LABEL_BYTES: usize = 256;
+
+/// Server-side defaults a config's zero fields fall back to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SessionDefaults {
+    /// CG function evaluations per fit.
+    pub max_evaluations: u32,
+    /// Fit budget of a line whose `budget_seconds` is 0.
+    pub budget: Duration,
+}
+
+impl Default for SessionDefaults {
+    fn default() -> Self {
+        Self {
+            max_evaluations: 100,
+            // R1's backward-scan time (63 lines in 20 min), the paper's smaller setting.
+            budget: Duration::from_secs_f64(9.5),
+        }
+    }
+}
+
+/// The raster geometry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grid {
+    /// Pixels per line (x).
+    pub pixels_per_line: u32,
+    /// Lines (y).
+    pub lines: u32,
+    /// nm between pixels.
+    pub pitch_x: f64,
+    /// nm between lines.
+    pub pitch_y: f64,
+    /// Position of pixel 0 of line 0, nm.
+    pub origin_x: f64,
+    /// Position of pixel 0 of line 0, nm.
+    pub origin_y: f64,
+}
+
+impl Grid {
+    /// Position of pixel `i` of line `line`, nm.
+    pub fn position(&self, i: u32, line: u32) -> (f64, f64) {
+        (
+            self.origin_x + f64::from(i) * self.pitch_x,
+            self.origin_y + f64::from(line) * self.pitch_y,
+        )
+    }
+
+    /// The inputs of one whole line, `pixels_per_line x 2`.
+    pub fn line_inputs(&self, line: u32) -> Mat<f64> {
+        Mat::from_fn(self.pixels_per_line as usize, 2, |i, j| {
+            let (x, y) = self.position(i as u32, line);
+            if j == 0 { x } else { y }
+        })
+    }
+}
+
+/// Which conductance dip the controller tracks (kept for the views; the learner does not care).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Dip {
+    /// Not given.
+    #[default]
+    Unspecified,
+    /// The dip at negative bias.
+    VMinus,
+    /// The dip at positive bias.
+    VPlus,
+}
+
+/// User-given starting hyperparameters, physical units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InitialHyperparameters {
+    /// One (isotropic) or two (ARD, x then y) length-scales, nm.
+    pub length_scales: Vec<f64>,
+    /// sigma_f, volts.
+    pub signal_std: f64,
+    /// sigma_n, volts.
+    pub noise_std: f64,
+    /// Constant mean, volts.
+    pub mean: f64,
+}
+
+/// A prior as the client asked for it: a parameter name and, if given, the prior.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PriorConfig {
+    /// `log_ell`, `log_ell_x`, `log_ell_y`, `log_sf`, `log_sn` or `mean`.
+    pub parameter: String,
+    /// `None`: the client gave neither a Gaussian nor a clamp (an error).
+    pub prior: Option<Prior>,
+}
+
+/// Subset-of-data options as asked for; zeros take the defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SodConfig {
+    /// Error threshold, volts.
+    pub error_threshold: f64,
+    /// Predictive-std threshold, volts.
+    pub std_threshold: f64,
+    /// Clusters of the clustered SoD.
+    pub clusters: u32,
+    /// Capacity of the evolving active set; 0 = `active_lines x pixels_per_line`.
+    pub active_size: u32,
+}
+
+/// A client's session config in domain types, as a transport decoded it. Zero and `None`
+/// fields take the defaults; [`SessionSpec::new`] checks every field.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SessionConfig {
+    /// Raster; required.
+    pub grid: Option<Grid>,
+    /// Which dip.
+    pub dip: Dip,
+    /// `None`: FITC.
+    pub method: Option<Method>,
+    /// `None`: the method's default.
+    pub kernel: Option<KernelForm>,
+    /// 0: 5 for FITC and SSGPR, else 2 (capped by the grid).
+    pub active_lines: u32,
+    /// 0: 1/3.
+    pub inducing_ratio: f64,
+    /// `None`: data-driven.
+    pub initial: Option<InitialHyperparameters>,
+    /// Priors by parameter name.
+    pub priors: Vec<PriorConfig>,
+    /// Fixed FITC inducing inputs (nm); empty = learned.
+    pub inducing_inputs: Vec<(f64, f64)>,
+    /// `None`: retrain after each line.
+    pub optimize: Option<bool>,
+    /// 0: the server's default.
+    pub max_evaluations: u32,
+    /// Seeds random choices.
+    pub seed: u64,
+    /// Subset-of-data options.
+    pub sod: Option<SodConfig>,
+    /// Free-form label.
+    pub label: String,
+}
+
+/// A prior on a named parameter (the name kept to echo the config back).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedPrior {
+    /// The name the client used.
+    pub name: String,
+    /// The parameter it names.
+    pub param: ParamRef,
+    /// The prior.
+    pub prior: Prior,
+}
+
+/// A session's config with every default filled in and every field checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSpec {
+    /// Raster.
+    pub grid: Grid,
+    /// Which dip.
+    pub dip: Dip,
+    /// The GP approximation.
+    pub method: Method,
+    /// Isotropic or ARD.
+    pub kernel: KernelForm,
+    /// Lines in the active set.
+    pub active_lines: u32,
+    /// Inducing inputs or spectral points per training point.
+    pub inducing_ratio: f64,
+    /// Starting hyperparameters; `None` = data-driven.
+    pub initial: Option<InitialHyperparameters>,
+    /// Priors, with the names the client used.
+    pub priors: Vec<NamedPrior>,
+    /// Fixed FITC inducing inputs (nm); empty = learned.
+    pub inducing_inputs: Vec<(f64, f64)>,
+    /// Retrain after each line.
+    pub optimize: bool,
+    /// CG evaluations per fit.
+    pub max_evaluations: u32,
+    /// Seeds random choices.
+    pub seed: u64,
+    /// Subset-of-data options.
+    pub sod: SodSpec,
+    /// Free-form label.
+    pub label: String,
+}
+
+pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
+    if v > 0.0 && v.is_finite() {
+        Ok(v)
+    } else {
+        Err(invalid(format!("{field} must be > 0 and finite, got {v}")))
+    }
+}
+
+fn finite(field: &str, v: f64) -> Result<f64, SessionError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(invalid(format!("{field} must be finite, got {v}")))
+    }
+}
+
+fn param_ref(name: &str, kernel: KernelForm, field: &str) -> Result<ParamRef, SessionError> {
+    Ok(match name {
+        "log_ell" => ParamRef::LogEll(None),
+        "log_ell_x" | "log_ell_y" if kernel == KernelForm::Isotropic => {
+            return Err(invalid(format!(
+                "{field} \"{name}\" needs KERNEL_FORM_ARD; the isotropic kernel has only \"log_ell\""
+            )));
+        }
+        "log_ell_x" => ParamRef::LogEll(Some(0)),
+        "log_ell_y" => ParamRef::LogEll(Some(1)),
+        "log_sf" => ParamRef::LogSf,
+        "log_sn" => ParamRef::LogSn,
+        "mean" => ParamRef::Mean,
+        other => {
+            return Err(invalid(format!(
+                "{field} \"{other}\" is not one of log_ell, log_ell_x, log_ell_y, log_sf, log_sn, mean"
+            )));
+        }
+    })
+}
+
+fn check_grid(g: &Grid) -> Result<Grid, SessionError> {
+    for (name, v) in [("pixels_per_line", g.pixels_per_line), ("lines", g.lines)] {
+        if !(2..=MAX_GRID_SIDE).contains(&v) {
+            return Err(invalid(format!(
+                "config.grid.{name} must be in [2, {MAX_GRID_SIDE}], got {v}"
+            )));
+        }
+    }
+    Ok(Grid {
+        pixels_per_line: g.pixels_per_line,
+        lines: g.lines,
+        pitch_x: positive_finite("config.grid.pitch_x", g.pitch_x)?,
+        pitch_y: positive_finite("config.grid.pitch_y", g.pitch_y)?,
+        origin_x: finite("config.grid.origin_x", g.origin_x)?,
+        origin_y: finite("config.grid.origin_y", g.origin_y)?,
+    })
+}
+
+fn check_initial(
+    h: &InitialHyperparameters,
+    kernel: KernelForm,
+) -> Result<InitialHyperparameters, SessionError> {
+    let want = if kernel == KernelForm::Isotropic {
+        1
+    } else {
+        2
+    };
+    if h.length_scales.len() != want {
+        return Err(invalid(format!(
+            "config.initial.length_scales has {} entries, expected {want} for the {} kernel",
+            h.length_scales.len(),
+            if want == 1 { "isotropic" } else { "ARD" }
+        )));
+    }
+    for (k, &l) in h.length_scales.iter().enumerate() {
+        positive_finite(&format!("config.initial.length_scales[{k}]"), l)?;
+    }
+    Ok(InitialHyperparameters {
+        length_scales: h.length_scales.clone(),
+        signal_std: positive_finite("config.initial.signal_std", h.signal_std)?,
+        noise_std: positive_finite("config.initial.noise_std", h.noise_std)?,
+        mean: finite("config.initial.mean", h.mean)?,
+    })
+}
+
+fn check_priors(
+    priors: &[PriorConfig],
+    kernel: KernelForm,
+) -> Result<Vec<NamedPrior>, SessionError> {
+    let mut out = Vec::with_capacity(priors.len());
+    for (k, p) in priors.iter().enumerate() {
+        let field = format!("config.priors[{k}].parameter");
+        let param = param_ref(&p.parameter, kernel, &field)?;
+        let prior = match p.prior {
+            None => {
+                return Err(invalid(format!(
+                    "config.priors[{k}] needs `gaussian` or `clamped`"
+                )));
+            }
+            Some(Prior::Gaussian { mean, std }) => Prior::Gaussian {
+                mean: finite(&format!("config.priors[{k}].gaussian.mean"), mean)?,
+                std: positive_finite(&format!("config.priors[{k}].gaussian.std"), std)?,
+            },
+            Some(Prior::Clamped(v)) => {
+                Prior::Clamped(finite(&format!("config.priors[{k}].clamped"), v)?)
+            }
+        };
+        out.push(NamedPrior {
+            name: p.parameter.clone(),
+            param,
+            prior,
+        });
+    }
+    Ok(out)
+}
+
+fn check_sod(s: Option<&SodConfig>) -> Result<SodSpec, SessionError> {
+    let d = SodSpec::default();
+    let Some(s) = s else {
+        return Ok(d);
+    };
+    Ok(SodSpec {
+        error_threshold: if s.error_threshold == 0.0 {
+            d.error_threshold
+        } else {
+            positive_finite("config.sod.error_threshold", s.error_threshold)?
+        },
+        std_threshold: if s.std_threshold == 0.0 {
+            d.std_threshold
+        } else {
+            positive_finite("config.sod.std_threshold", s.std_threshold)?
+        },
+        clusters: if s.clusters == 0 {
+            d.clusters
+        } else {
+            s.clusters as usize
+        },
+        active_size: s.active_size as usize,
+    })
+}
+
+impl SessionSpec {
+    /// Validates a client's config and fills in every default. Errors name the field.
+    pub fn new(
+        cfg: Option<&SessionConfig>,
+        defaults: &SessionDefaults,
+    ) -> Result<Self, SessionError> {
+        let cfg = cfg.ok_or_else(|| invalid("config is required"))?;
+        let grid = check_grid(
+            cfg.grid
+                .as_ref()
+                .ok_or_else(|| invalid("config.grid is required"))?,
+        )?;
+        let method = cfg.method.unwrap_or(Method::Fitc);
+        let kernel = cfg.kernel.unwrap_or(ModelSpec::new(method).kernel);
+        let active_lines = match cfg.active_lines {
+            0 if matches!(method, Method::Fitc | Method::Ssgpr) => 5,
+            0 => 2,
+            n => n,
+        }
+        .min(grid.lines);
+        if cfg.active_lines > grid.lines {
+            return Err(invalid(format!(
+                "config.active_lines must be <= config.grid.lines ({}), got {}",
+                grid.lines, cfg.active_lines
+            )));
+        }
+        let inducing_ratio = if cfg.inducing_ratio == 0.0 {
+            1.0 / 3.0
+        } else if cfg.inducing_ratio > 0.0 && cfg.inducing_ratio <= 1.0 {
+            cfg.inducing_ratio
+        } else {
+            return Err(invalid(format!(
+                "config.inducing_ratio must be in (0, 1], got {}",
+                cfg.inducing_ratio
+            )));
+        };
+        let initial = match &cfg.initial {
+            None => None,
+            Some(h) => Some(check_initial(h, kernel)?),
+        };
+        let priors = check_priors(&cfg.priors, kernel)?;
+        if !cfg.inducing_inputs.is_empty() && method != Method::Fitc {
+            return Err(invalid(
+                "config.inducing_inputs are only used by METHOD_FITC",
+            ));
+        }
+        let mut inducing_inputs = Vec::with_capacity(cfg.inducing_inputs.len());
+        for (k, &(x, y)) in cfg.inducing_inputs.iter().enumerate() {
+            inducing_inputs.push((
+                finite(&format!("config.inducing_inputs[{k}].x"), x)?,
+                finite(&format!("config.inducing_inputs[{k}].y"), y)?,
+            ));
+        }
+        let sod = check_sod(cfg.sod.as_ref())?;
+        if cfg.label.len() > MAX_LABEL_BYTES {
+            return Err(invalid(format!(
+                "config.label has {} bytes, at most {MAX_LABEL_BYTES} allowed",
+                cfg.label.len()
+            )));
+        }
+        let spec = Self {
+            grid,
+            dip: cfg.dip,
+            method,
+            kernel,
+            active_lines,
+            inducing_ratio,
+            initial,
+            priors,
+            inducing_inputs,
+            optimize: cfg.optimize.unwrap_or(true),
+            max_evaluations: if cfg.max_evaluations == 0 {
+                defaults.max_evaluations
+            } else {
+                cfg.max_evaluations
+            },
+            seed: cfg.seed,
+            sod,
+            label: cfg.label.clone(),
+        };
+        // The GP's own validation catches what the field checks above do not know about.
+        spec.checked()?;
+        Ok(spec)
+    }
+
+    /// The GP model spec (unchecked).
+    pub fn model_spec(&self) -> ModelSpec {
+        let mut s = ModelSpec::new(self.method);
+        s.kernel = self.kernel;
+        s.inducing_ratio = self.inducing_ratio;
+        s.fixed_inducing = (!self.inducing_inputs.is_empty()).then(|| {
+            Mat::from_fn(self.inducing_inputs.len(), 2, |i, j| {
+                let (x, y) = self.inducing_inputs[i];
+                if j == 0 { x } else { y }
+            })
+        });
+        s.priors = Priors(self.priors.iter().map(|p| (p.param, p.prior)).collect());
+        s.seed = self.seed;
+        s.sod = self.sod;
+        s
+    }
+
+    /// The GP model spec, checked; its error names the config.
+    pub fn checked(&self) -> Result<CheckedSpec, SessionError> {
+        self.model_spec()
+            .check()
+            .map_err(|e| invalid(format!("config: {e}")))
+    }
+
+    /// The config as the client sees it: every default filled in (what a transport echoes
+    /// back, and what the store keeps).
+    pub fn to_config(&self) -> SessionConfig {
+        SessionConfig {
+            grid: Some(self.grid),
+            dip: self.dip,
+            method: Some(self.method),
+            kernel: Some(self.kernel),
+            active_lines: self.active_lines,
+            inducing_ratio: self.inducing_ratio,
+            initial: self.initial.clone(),
+            priors: self
+                .priors
+                .iter()
+                .map(|p| PriorConfig {
+                    parameter: p.name.clone(),
+                    prior: Some(p.prior),
+                })
+                .collect(),
+            inducing_inputs: self.inducing_inputs.clone(),
+            optimize: Some(self.optimize),
+            max_evaluations: self.max_evaluations,
+            seed: self.seed,
+            sod: Some(SodConfig {
+                error_threshold: self.sod.error_threshold,
+                std_threshold: self.sod.std_threshold,
+                clusters: self.sod.clusters as u32,
+                active_size: self.sod.active_size as u32,
+            }),
+            label: self.label.clone(),
+        }
+    }
+}

@@ -1,0 +1,620 @@
+//! The session's rules, without a network.
+
+use std::time::Instant;
+
+use super::*;
+use crate::gp::GpError;
+use crate::gp::model::{self, KernelForm, Method};
+use crate::gp::prior::Prior;
+
+pub(crate) fn config(ppl: u32, lines: u32) -> SessionConfig {
+    SessionConfig {
+        grid: Some(Grid {
+            pixels_per_line: ppl,
+            lines,
+            pitch_x: 1.0,
+            pitch_y: 2.0,
+            origin_x: 10.0,
+            origin_y: -5.0,
+        }),
+        ..Default::default()
+    }
+}
+
+fn spec(cfg: &SessionConfig) -> Result<SessionSpec, SessionError> {
+    SessionSpec::new(Some(cfg), &SessionDefaults::default())
+}
+
+fn err_msg(r: Result<SessionSpec, SessionError>) -> String {
+    match r {
+        Err(SessionError::Invalid(m)) => m,
+        other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+    }
+}
+
+#[test]
+fn defaults_follow_the_method() {
+    let s = spec(&config(8, 6)).unwrap();
+    assert_eq!(s.method, Method::Fitc);
+    assert_eq!(s.kernel, KernelForm::Isotropic);
+    assert_eq!(s.active_lines, 5);
+    assert!((s.inducing_ratio - 1.0 / 3.0).abs() < 1e-15);
+    assert!(s.optimize);
+    assert_eq!(
+        s.max_evaluations,
+        SessionDefaults::default().max_evaluations
+    );
+
+    let mut c = config(8, 6);
+    c.method = Some(Method::Exact);
+    let s = spec(&c).unwrap();
+    assert_eq!(s.kernel, KernelForm::Ard);
+    assert_eq!(s.active_lines, 2);
+
+    let mut c = config(8, 3);
+    c.method = Some(Method::Ssgpr);
+    c.optimize = Some(false);
+    c.max_evaluations = 7;
+    let s = spec(&c).unwrap();
+    assert_eq!(s.kernel, KernelForm::Isotropic);
+    // The default of 5 is capped by a 3-line grid.
+    assert_eq!(s.active_lines, 3);
+    assert!(!s.optimize);
+    assert_eq!(s.max_evaluations, 7);
+}
+
+#[test]
+fn filled_config_round_trips() {
+    let mut c = config(8, 6);
+    c.priors = vec![PriorConfig {
+        parameter: "log_sn".into(),
+        prior: Some(Prior::Gaussian {
+            mean: -3.0,
+            std: 1.0,
+        }),
+    }];
+    c.label = "V- of molecule A".into();
+    let s = spec(&c).unwrap();
+    let back = s.to_config();
+    assert_eq!(back.method, Some(Method::Fitc));
+    assert_eq!(back.active_lines, 5);
+    assert_eq!(back.optimize, Some(true));
+    let again = spec(&back).unwrap();
+    assert_eq!(again, s);
+    assert_eq!(again.to_config(), back);
+}
+
+#[test]
+fn bad_configs_name_the_field() {
+    assert_eq!(
+        err_msg(SessionSpec::new(None, &SessionDefaults::default())),
+        "config is required"
+    );
+    let mut c = config(8, 6);
+    c.grid.as_mut().unwrap().pitch_x = -1.0;
+    assert_eq!(
+        err_msg(spec(&c)),
+        "config.grid.pitch_x must be > 0 and finite, got -1"
+    );
+    let mut c = config(8, 6);
+    c.grid.as_mut().unwrap().pitch_y = f64::NAN;
+    assert!(err_msg(spec(&c)).starts_with("config.grid.pitch_y"));
+    let mut c = config(1, 6);
+    c.grid.as_mut().unwrap().pixels_per_line = 1;
+    assert!(err_msg(spec(&c)).starts_with("config.grid.pixels_per_line"));
+    let mut c = config(8, 6);
+    c.grid = None;
+    assert_eq!(err_msg(spec(&c)), "config.grid is required");
+    let mut c = config(8, 6);
+    c.inducing_ratio = 1.5;
+    assert!(err_msg(spec(&c)).starts_with("config.inducing_ratio"));
+    let mut c = config(8, 6);
+    c.active_lines = 7;
+    assert!(err_msg(spec(&c)).starts_with("config.active_lines"));
+    let mut c = config(8, 6);
+    c.initial = Some(InitialHyperparameters {
+        length_scales: vec![1.0, 2.0],
+        signal_std: 1.0,
+        noise_std: 0.1,
+        mean: 0.0,
+    });
+    assert!(err_msg(spec(&c)).starts_with("config.initial.length_scales has 2 entries"));
+    let mut c = config(8, 6);
+    c.initial = Some(InitialHyperparameters {
+        length_scales: vec![1.0],
+        signal_std: 0.0,
+        noise_std: 0.1,
+        mean: 0.0,
+    });
+    assert!(err_msg(spec(&c)).starts_with("config.initial.signal_std"));
+    let mut c = config(8, 6);
+    c.priors = vec![PriorConfig {
+        parameter: "log_ell_x".into(),
+        prior: Some(Prior::Clamped(1.0)),
+    }];
+    assert!(err_msg(spec(&c)).starts_with("config.priors[0].parameter"));
+    let mut c = config(8, 6);
+    c.priors = vec![PriorConfig {
+        parameter: "log_sf".into(),
+        prior: Some(Prior::Gaussian {
+            mean: 0.0,
+            std: -1.0,
+        }),
+    }];
+    assert!(err_msg(spec(&c)).starts_with("config.priors[0].gaussian.std"));
+    let mut c = config(8, 6);
+    c.method = Some(Method::Exact);
+    c.inducing_inputs = vec![(0.0, 0.0)];
+    assert!(err_msg(spec(&c)).starts_with("config.inducing_inputs"));
+    let mut c = config(8, 6);
+    c.label = "x".repeat(MAX_LABEL_BYTES + 1);
+    assert!(err_msg(spec(&c)).starts_with("config.label"));
+}
+
+fn session(ppl: u32, lines: u32) -> Session {
+    Session::new(spec(&config(ppl, lines)).unwrap()).unwrap()
+}
+
+fn line(index: u32, values: Vec<f64>) -> LineInput {
+    LineInput {
+        index,
+        values,
+        valid: Vec::new(),
+        budget_seconds: 0.0,
+    }
+}
+
+fn line_err(s: &Session, l: LineInput) -> String {
+    match s.validate_line(l, &SessionDefaults::default()) {
+        Err(SessionError::Invalid(m)) => m,
+        other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+    }
+}
+
+#[test]
+fn bad_lines_name_the_field() {
+    let s = session(4, 3);
+    assert_eq!(
+        line_err(&s, line(0, vec![0.0; 3])),
+        "line.values has 3 entries, expected 4"
+    );
+    assert_eq!(
+        line_err(&s, line(0, vec![0.0, 1.0, f64::NAN, 0.0])),
+        "line.values[2] is NaN, values must be finite"
+    );
+    assert!(
+        line_err(&s, line(0, vec![0.0, f64::INFINITY, 0.0, 0.0])).starts_with("line.values[1]")
+    );
+    assert!(line_err(&s, line(3, vec![0.0; 4])).starts_with("line.line_index must be < "));
+    let mut l = line(0, vec![0.0; 4]);
+    l.valid = vec![true; 2];
+    assert_eq!(
+        line_err(&s, l),
+        "line.valid has 2 entries, expected 0 (all valid) or 4"
+    );
+    let mut l = line(0, vec![0.0; 4]);
+    l.budget_seconds = -1.0;
+    assert!(line_err(&s, l).starts_with("line.budget_seconds"));
+    let ok = s
+        .validate_line(line(2, vec![1.0; 4]), &SessionDefaults::default())
+        .unwrap();
+    assert_eq!(ok.valid, vec![true; 4]);
+    assert_eq!(ok.budget, SessionDefaults::default().budget);
+}
+
+fn accept(s: &mut Session, index: u32, values: Vec<f64>, valid: Vec<bool>) -> LineOutcome {
+    let mut l = line(index, values);
+    l.valid = valid;
+    let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+    s.accept_line(l, Instant::now())
+}
+
+#[test]
+fn active_set_is_the_last_lines_by_index_without_invalid_pixels() {
+    let mut s = session(4, 10);
+    for k in [0, 1, 2, 3, 4, 5, 6] {
+        accept(&mut s, k, vec![k as f64; 4], Vec::new());
+    }
+    assert_eq!(s.active_lines(), vec![2, 3, 4, 5, 6]);
+    // A rescan of line 3 replaces it and makes it the newest: the active set ends there.
+    accept(&mut s, 3, vec![30.0; 4], vec![true, false, true, false]);
+    assert_eq!(s.lines().len(), 7);
+    assert_eq!(s.active_lines(), vec![0, 1, 2, 3]);
+    let d = s.active_dataset().unwrap();
+    assert_eq!(d.len(), 3 * 4 + 2);
+    // Positions follow the grid: pixel 2 of line 3 at (10 + 2*1, -5 + 3*2).
+    let row = (0..d.len())
+        .find(|&r| d.y[r] == 30.0 && d.x[(r, 0)] == 12.0)
+        .unwrap();
+    assert_eq!(d.x[(row, 1)], 1.0);
+    assert!(!(0..d.len()).any(|r| d.y[r] == 30.0 && d.x[(r, 0)] == 11.0));
+}
+
+#[test]
+fn last_line_of_the_grid_predicts_nothing() {
+    let mut s = session(4, 3);
+    let out = accept(&mut s, 2, vec![1.0; 4], Vec::new());
+    assert_eq!(
+        out,
+        LineOutcome::EndOfGrid {
+            lines_received: 1,
+            model_version: 1
+        }
+    );
+    assert_eq!(s.phase(), Phase::Active);
+}
+
+#[test]
+fn all_invalid_line_gives_no_model_and_keeps_the_session() {
+    let mut s = session(4, 3);
+    match accept(&mut s, 0, vec![1.0; 4], vec![false; 4]) {
+        LineOutcome::NoData(why) => assert!(why.contains("no valid pixel"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(s.model_version(), 0);
+    assert!(s.fit_job().is_none());
+    assert!(matches!(
+        s.predict_points(&[(0.0, 0.0)]),
+        Err(SessionError::NoModel)
+    ));
+}
+
+/// The refined prediction a fit gave.
+fn refined(out: FitOutcome) -> LinePrediction {
+    match out {
+        FitOutcome::Fitted(Some(p)) => p,
+        other => panic!("expected a refined prediction, got {other:?}"),
+    }
+}
+
+fn wave(k: u32, n: u32) -> Vec<f64> {
+    (0..n)
+        .map(|i| (0.5 * f64::from(i)).sin() + 0.2 * f64::from(k))
+        .collect()
+}
+
+#[test]
+fn a_fit_refines_the_next_line_with_a_higher_version() {
+    let mut c = config(8, 6);
+    c.max_evaluations = 15;
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    let LineOutcome::Predicted(p0) = accept(&mut s, 0, wave(0, 8), Vec::new()) else {
+        panic!()
+    };
+    assert_eq!(
+        (p0.source_line, p0.target_line, p0.model_version),
+        (0, 1, 1)
+    );
+    let LineOutcome::Predicted(p1) = accept(&mut s, 1, wave(1, 8), Vec::new()) else {
+        panic!()
+    };
+    assert_eq!(p1.model_version, 2);
+    let job = s.fit_job().unwrap();
+    assert_eq!(job.data.len(), 16);
+    let r = job.run();
+    let refined = refined(s.apply_fit(&job, r));
+    assert_eq!(refined.kind, PredictionKind::Refined);
+    assert_eq!((refined.source_line, refined.target_line), (1, 2));
+    assert_eq!(refined.model_version, 3);
+    assert!(refined.fit.evaluations > 0);
+    assert_ne!(refined.fit.hyperparameters, p1.fit.hyperparameters);
+    assert!(s.last_fit().failure.is_empty());
+}
+
+/// The provisional path reuses the previous factorisation once the window is full, and its
+/// predictions are those of conditioning the active set afresh; a lost pixel, a fit that
+/// moved the hyperparameters or a rescan falls back to conditioning afresh.
+#[test]
+fn a_full_sliding_window_reuses_the_factorisation_and_predicts_the_same() {
+    let (ppl, lines) = (12, 30);
+    let mut s = session(ppl, lines);
+    let fresh_prediction = |s: &Session, target: u32| {
+        let data = s.active_dataset().unwrap();
+        let post = model::condition(&s.checked, &data, s.hyperparameters().unwrap()).unwrap();
+        post.predict(s.spec.grid.line_inputs(target).as_ref())
+            .unwrap()
+    };
+    let mut reused = Vec::new();
+    for k in 0..9 {
+        let LineOutcome::Predicted(p) = accept(&mut s, k, wave(k, ppl), Vec::new()) else {
+            panic!("line {k}")
+        };
+        reused.push(s.last_conditioning_reused().unwrap());
+        let want = fresh_prediction(&s, k + 1);
+        for (i, (a, b)) in p.mean.iter().zip(&want.mean).enumerate() {
+            assert!((a - b).abs() < 1e-9, "line {k} pixel {i}: mean {a} vs {b}");
+        }
+        for (a, b) in p.variance.iter().zip(&want.var) {
+            assert!((a - b).abs() < 1e-9, "line {k}: var {a} vs {b}");
+        }
+    }
+    // Lines 0-4 fill the 5-line window (n changes, the inducing inputs are re-placed).
+    assert_eq!(
+        reused,
+        [false, false, false, false, false, true, true, true, true]
+    );
+    // A lost pixel changes the geometry.
+    let mut valid = vec![true; ppl as usize];
+    valid[3] = false;
+    accept(&mut s, 9, wave(9, ppl), valid);
+    assert_eq!(s.last_conditioning_reused(), Some(false));
+    accept(&mut s, 10, wave(10, ppl), Vec::new());
+    assert_eq!(
+        s.last_conditioning_reused(),
+        Some(false),
+        "line 9 is still active"
+    );
+    // A fit that moves the hyperparameters.
+    for k in 11..16 {
+        accept(&mut s, k, wave(k, ppl), Vec::new());
+    }
+    assert_eq!(s.last_conditioning_reused(), Some(true));
+    let job = s.fit_job().unwrap();
+    let r = job.run();
+    refined(s.apply_fit(&job, r));
+    accept(&mut s, 16, wave(16, ppl), Vec::new());
+    assert_eq!(
+        s.last_conditioning_reused(),
+        Some(true),
+        "the fitted model's factorisation moves with the window"
+    );
+    let mut h = s.hyperparameters().unwrap().clone();
+    h.log_ell[0] += 0.1;
+    s.hyp = Some(h);
+    accept(&mut s, 17, wave(17, ppl), Vec::new());
+    assert_eq!(s.last_conditioning_reused(), Some(false));
+    // A rescan of an older line.
+    accept(&mut s, 17, wave(17, ppl), Vec::new());
+    assert_eq!(
+        s.last_conditioning_reused(),
+        Some(true),
+        "same window, same geometry"
+    );
+    accept(&mut s, 12, wave(12, ppl), Vec::new());
+    assert_eq!(s.last_conditioning_reused(), Some(false));
+}
+
+#[test]
+fn a_stale_fit_only_moves_the_warm_start() {
+    let mut s = session(8, 6);
+    accept(&mut s, 0, wave(0, 8), Vec::new());
+    accept(&mut s, 1, wave(1, 8), Vec::new());
+    let job = s.fit_job().unwrap();
+    accept(&mut s, 2, wave(2, 8), Vec::new());
+    assert!(s.is_stale(&job));
+    let v = s.model_version();
+    let r = job.run().unwrap();
+    let fitted = r.1.hyperparameters.log_ell.clone();
+    assert_eq!(s.apply_fit(&job, Ok(r)), FitOutcome::Stale);
+    assert_eq!(s.model_version(), v);
+    assert_eq!(s.hyperparameters().unwrap().log_ell, fitted);
+    // The next fit starts from there on the newest data.
+    let next = s.fit_job().unwrap();
+    assert_eq!(next.init.log_ell, fitted);
+    assert_eq!(next.data.len(), 24);
+}
+
+#[test]
+fn fitc_inducing_inputs_slide_with_the_active_window() {
+    let mut c = config(9, 8);
+    c.active_lines = 2;
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    accept(&mut s, 0, wave(0, 9), Vec::new());
+    accept(&mut s, 1, wave(1, 9), Vec::new());
+    let z1 = s.hyperparameters().unwrap().points.clone().unwrap();
+    accept(&mut s, 2, wave(2, 9), Vec::new());
+    let z2 = s.hyperparameters().unwrap().points.clone().unwrap();
+    assert_eq!(z1.nrows(), z2.nrows());
+    for i in 0..z1.nrows() {
+        assert_eq!(z2[(i, 0)], z1[(i, 0)]);
+        // One line further, pitch_y = 2 nm.
+        assert!((z2[(i, 1)] - z1[(i, 1)] - 2.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn a_failed_fit_keeps_the_model() {
+    let mut s = session(8, 6);
+    accept(&mut s, 0, wave(0, 8), Vec::new());
+    let job = s.fit_job().unwrap();
+    let v = s.model_version();
+    let h = s.hyperparameters().cloned();
+    let out = s.apply_fit(&job, Err(GpError::FitFailed("no step".into())));
+    assert!(matches!(out, FitOutcome::Failed(_)), "{out:?}");
+    assert_eq!(s.model_version(), v);
+    assert_eq!(s.hyperparameters().cloned(), h);
+    assert!(s.last_fit().failure.contains("no step"));
+    assert!(s.posterior().is_some());
+}
+
+/// An evolving-GP session on a `ppl x lines` grid (pitch 1 nm x 2 nm) with fixed starting
+/// hyperparameters, so which points carry information is known.
+fn evolving(ppl: u32, lines: u32, threshold: f64, optimize: bool) -> Session {
+    let mut c = config(ppl, lines);
+    c.method = Some(Method::SodEvolving);
+    c.optimize = Some(optimize);
+    c.max_evaluations = 10;
+    c.initial = Some(InitialHyperparameters {
+        length_scales: vec![2.0, 200.0],
+        signal_std: 1.0,
+        noise_std: 1e-3,
+        mean: 0.0,
+    });
+    c.sod = Some(SodConfig {
+        error_threshold: threshold,
+        std_threshold: threshold,
+        ..Default::default()
+    });
+    Session::new(spec(&c).unwrap()).unwrap()
+}
+
+/// A surface constant in y over lines `< 10`, another one from line 10 on.
+fn shifted(k: u32, n: u32) -> Vec<f64> {
+    (0..n)
+        .map(|i| {
+            let x = f64::from(i);
+            if k < 10 {
+                (0.5 * x).sin()
+            } else {
+                (0.5 * x).cos() + 1.0
+            }
+        })
+        .collect()
+}
+
+fn predicted(out: LineOutcome) -> LinePrediction {
+    match out {
+        LineOutcome::Predicted(p) => p,
+        other => panic!("expected a prediction, got {other:?}"),
+    }
+}
+
+/// Points of the evolving set from line `k`.
+fn points_from(s: &Session, k: u32) -> usize {
+    let ev = s.evolving.as_ref().unwrap();
+    ev.origin.values().filter(|o| o.0 == k).count()
+}
+
+#[test]
+fn evolving_set_keeps_old_informative_lines_and_skips_redundant_ones() {
+    let mut s = evolving(8, 20, 0.02, false);
+    for k in 0..10 {
+        let p = predicted(accept(&mut s, k, shifted(k, 8), Vec::new()));
+        // The provisional prediction is the GP on the evolving set.
+        assert_eq!(p.points_used as usize, s.model_points());
+        assert_eq!(s.training_dataset().unwrap().len(), s.model_points());
+    }
+    // 80 points offered, capacity 16 (two lines): the repeats of the surface stayed out, so
+    // the whole first line, older than the last two (8, 9), is still in the set.
+    let lines = s.model_lines();
+    assert_eq!(points_from(&s, 0), 8, "{lines:?}");
+    assert!(s.model_points() < 16, "{lines:?}");
+    assert!((4..=8).all(|k| points_from(&s, k) == 0), "{lines:?}");
+
+    // A new surface from line 10: its points carry information, enter and evict the oldest;
+    // its own repeats stay out again.
+    for k in 10..14 {
+        let p = predicted(accept(&mut s, k, shifted(k, 8), Vec::new()));
+        assert_eq!(p.points_used as usize, s.model_points());
+    }
+    let lines = s.model_lines();
+    assert_eq!(s.model_points(), 16, "{lines:?}");
+    assert!((0..10).all(|k| points_from(&s, k) == 0), "{lines:?}");
+    assert_eq!(lines.first(), Some(&10), "{lines:?}");
+    assert!(points_from(&s, 10) + points_from(&s, 11) >= 12, "{lines:?}");
+    // A sliding window would hold 12 and 13 only.
+    assert_eq!(s.active_lines(), vec![12, 13]);
+    let info = s.info("id", false);
+    assert_eq!(info.active_points, 16);
+    assert_eq!(info.model_lines, lines);
+}
+
+#[test]
+fn evolving_first_line_is_admitted_whole_then_judged() {
+    // Thresholds no point exceeds: only the unjudged first line is in the set.
+    let mut s = evolving(8, 6, 10.0, false);
+    let info = s.info("id", false);
+    assert_eq!(info.active_points, 0);
+    assert!(info.model_lines.is_empty());
+    let p = predicted(accept(
+        &mut s,
+        0,
+        wave(0, 8),
+        vec![false; 8]
+            .into_iter()
+            .enumerate()
+            .map(|(i, _)| i != 3)
+            .collect(),
+    ));
+    assert_eq!(p.points_used, 7);
+    let p = predicted(accept(&mut s, 1, wave(1, 8), Vec::new()));
+    assert_eq!(p.points_used, 7);
+    assert_eq!(s.model_lines(), vec![0]);
+}
+
+#[test]
+fn evolving_fit_runs_on_the_set_and_refines_with_it() {
+    let mut s = evolving(8, 20, 0.02, true);
+    for k in 0..8 {
+        accept(&mut s, k, shifted(k, 8), Vec::new());
+    }
+    let job = s.fit_job().unwrap();
+    assert!(job.preselected);
+    assert_eq!(job.data.len(), s.model_points());
+    assert!(s.model_lines().iter().any(|&l| l < 6));
+    let refined = refined(s.apply_fit(&job, job.run()));
+    assert_eq!(refined.points_used as usize, s.model_points());
+    assert!(refined.fit.evaluations > 0);
+    // The next line is judged under the fitted hyperparameters.
+    let fitted = s.hyperparameters().cloned().unwrap();
+    accept(&mut s, 8, shifted(8, 8), Vec::new());
+    assert_eq!(s.hyperparameters(), Some(&fitted));
+    let ev = s.evolving.as_ref().unwrap();
+    assert_eq!(ev.set.hyperparameters(), &fitted);
+}
+
+#[test]
+fn evolving_rescan_replaces_the_old_points_of_the_line() {
+    let mut s = evolving(8, 20, 0.02, false);
+    for k in 0..4 {
+        accept(&mut s, k, shifted(k, 8), Vec::new());
+    }
+    assert!(s.model_lines().contains(&0));
+    // Line 0 again, 5 V higher: its old points leave, the new ones are news and enter.
+    let new: Vec<f64> = shifted(0, 8).iter().map(|v| v + 5.0).collect();
+    accept(&mut s, 0, new.clone(), Vec::new());
+    let d = s.training_dataset().unwrap();
+    let y0 = s.spec().grid.position(0, 0).1;
+    let on_line0: Vec<f64> = (0..d.len())
+        .filter(|&r| d.x[(r, 1)] == y0)
+        .map(|r| d.y[r])
+        .collect();
+    assert!(!on_line0.is_empty());
+    assert!(on_line0.iter().all(|v| new.contains(v)), "{on_line0:?}");
+    // The rescanned points are the newest: last in the set.
+    assert_eq!(d.x[(d.len() - 1, 1)], y0);
+    assert_eq!(s.model_points(), d.len());
+}
+
+#[test]
+fn evolving_restore_replays_to_the_same_set_and_predictions() {
+    let mut a = evolving(8, 20, 0.02, false);
+    let mut stored = Vec::new();
+    for (k, values) in (0..13)
+        .map(|k| (k, shifted(k, 8)))
+        .chain([(5, shifted(12, 8)), (13, shifted(13, 8))])
+    {
+        let mut l = line(k, values);
+        l.valid = (0..8).map(|i| (i + k) % 5 != 0).collect();
+        let l = a.validate_line(l, &SessionDefaults::default()).unwrap();
+        stored.push(l.clone());
+        a.accept_line(l, Instant::now());
+    }
+    let mut b = Session::restore(a.spec().clone(), stored, a.hyperparameters().cloned()).unwrap();
+    b.resume(a.model_version(), a.points_anchor()).unwrap();
+    assert!(b.model_version() > a.model_version());
+    assert_eq!(b.model_lines(), a.model_lines());
+    assert_eq!(b.model_points(), a.model_points());
+    // Old lines survive, so the replay is more than the last two lines.
+    assert!(b.model_lines().len() > 2, "{:?}", b.model_lines());
+    let pts: Vec<(f64, f64)> = (0..8)
+        .flat_map(|i| [14, 3].map(|k| a.spec().grid.position(i, k)))
+        .collect();
+    let (pa, pb) = (
+        a.predict_points(&pts).unwrap(),
+        b.predict_points(&pts).unwrap(),
+    );
+    for i in 0..pts.len() {
+        assert!((pa.mean[i] - pb.mean[i]).abs() < 1e-9);
+        assert!((pa.var[i] - pb.var[i]).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn grid_positions() {
+    let g = spec(&config(3, 4)).unwrap().grid;
+    assert_eq!(g.position(2, 3), (12.0, 1.0));
+    let m = g.line_inputs(1);
+    assert_eq!((m.nrows(), m.ncols()), (3, 2));
+    assert_eq!((m[(1, 0)], m[(1, 1)]), (11.0, -3.0));
+}

@@ -80,12 +80,33 @@ pub struct SecurityConfig {
     pub key_rate: Option<RateLimit>,
 }
 
+/// Why an API key file could not be used. Names the file, never shows its content.
+#[derive(Debug, thiserror::Error)]
+pub enum KeyFileError {
+    /// The file could not be read.
+    #[error("cannot read API key file {}: {cause}", path.display())]
+    Read {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why (in the message, so not a `source`: the chain would print it twice).
+        cause: std::io::Error,
+    },
+    /// The file holds no key.
+    #[error("API key file {} holds no key", path.display())]
+    Empty {
+        /// The file.
+        path: std::path::PathBuf,
+    },
+}
+
 impl SecurityConfig {
     /// Reads API keys, one per line (blank lines and `#` comments skipped), from a file. The
     /// error names the file but never shows its content.
-    pub fn read_key_file(path: &std::path::Path) -> Result<Vec<Secret>, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read API key file {}: {e}", path.display()))?;
+    pub fn read_key_file(path: &std::path::Path) -> Result<Vec<Secret>, KeyFileError> {
+        let text = std::fs::read_to_string(path).map_err(|cause| KeyFileError::Read {
+            path: path.to_path_buf(),
+            cause,
+        })?;
         let keys: Vec<Secret> = text
             .lines()
             .map(str::trim)
@@ -93,7 +114,9 @@ impl SecurityConfig {
             .map(Secret::new)
             .collect();
         if keys.is_empty() {
-            return Err(format!("API key file {} holds no key", path.display()));
+            return Err(KeyFileError::Empty {
+                path: path.to_path_buf(),
+            });
         }
         Ok(keys)
     }

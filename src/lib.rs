@@ -2,23 +2,33 @@
 //! line, so the 2DOF controller's feedforward can be a Gaussian-process prediction.
 //!
 //! # Layout
+//! Floors, bottom up; each module uses only the floors below it (no circles).
 //! - [`gp`]: pure maths. Kernels, exact GP, FITC, SSGPR, Kronecker, subset-of-data policies, the
 //!   CG optimiser. Matrices in, results out: no async, no I/O.
-//! - [`proto`]: the generated gRPC types of `proto/sqdm/learner/v1/learner.proto`.
-//! - [`session`]: one scan's learner as a plain state machine (config validation, lines, active
-//!   set, provisional and refined predictions). No async, no I/O.
-//! - [`service`]: the session registry, tokens, limits, fit scheduling on a pool of worker
-//!   threads (one fit per session, coalesced), idle eviction. Transport-agnostic.
+//! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
+//!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),
+//!   `outcome` (predictions, line and fit outcomes, the `SessionInfo` view), `evolving` (the
+//!   evolving GP's scan-long set), `fit` (the fit job and applying it), `machine` (the
+//!   `Session`). No async, no I/O, no proto.
+//! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
+//!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
+//!   adapter and the disk store).
 //! - [`store`]: persistence behind the `Store` trait (commit a line before acknowledging it):
-//!   in memory, or on disk (redb, `--data-dir`) so sessions survive a crash.
-//! - [`auth`]: API keys, sessions per key, rate limits, the redacting `Secret`.
-//! - [`tls`]: rustls on the gRPC listener from PEM files.
-//! - [`grpc`]: the `Learner` gRPC service and the Scan stream driver.
-//! - [`http`]: axum routes: `/healthz`, `/readyz`, `/metrics`, JSON and PNG session views.
+//!   in memory, or on disk (redb, `--data-dir`, prost records; first-format files migrated at
+//!   open) so sessions survive a crash.
 //! - [`metrics`]: the server's own (non-global) Prometheus recorder and its metrics.
+//! - [`service`]: the session registry, tokens, limits, each session's stream of
+//!   `StreamEvent`s and the fit scheduling behind it (a pool of worker threads, one fit per
+//!   session, coalesced; ordering guarantees in `service::stream`), idle eviction. Domain types
+//!   in and out; no tonic, no proto.
 //! - [`image`]: the PNG rendering of a scan so far with the predicted next line.
+//! - Adapters: [`grpc`] (the `Learner` gRPC service, the Scan stream driver; the only place
+//!   `StreamEvent`s become `ScanResponse`s and errors become `Status`es), [`http`] (axum:
+//!   `/healthz`, `/readyz`, `/metrics`, JSON and PNG session views serialised from domain
+//!   types), [`auth`] (API keys, sessions per key, rate limits, the redacting `Secret`), [`tls`]
+//!   (rustls on the gRPC listener from PEM files).
 //! - [`server`]: `start(ServeConfig)` assembles gRPC (+ health, reflection) and HTTP; graceful
-//!   shutdown.
+//!   shutdown. `main.rs`: the `sqdm-learner serve` binary.
 #![warn(missing_docs)]
 
 pub mod auth;

@@ -132,7 +132,7 @@ fn security(args: &ServeArgs) -> anyhow::Result<SecurityConfig> {
         api_keys.push(Secret::new(k.expose().trim()));
     }
     if let Some(p) = &args.api_key_file {
-        api_keys.extend(SecurityConfig::read_key_file(p).map_err(anyhow::Error::msg)?);
+        api_keys.extend(SecurityConfig::read_key_file(p)?);
     }
     Ok(SecurityConfig {
         api_keys,
@@ -174,7 +174,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     cfg.security = security(&args)?;
     if let (Some(c), Some(k)) = (&args.tls_cert, &args.tls_key) {
-        cfg.tls = Some(TlsIdentity::from_files(c, k).map_err(anyhow::Error::msg)?);
+        cfg.tls = Some(TlsIdentity::from_files(c, k)?);
     }
     if let Some(dir) = &args.data_dir {
         let store =

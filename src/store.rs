@@ -217,4 +217,41 @@ mod tests {
         s.remove("a").unwrap();
         assert!(s.load_all().unwrap().is_empty());
     }
+
+    /// The memory store keeps what the disk store keeps of a model (one `save_model` for both).
+    #[test]
+    fn memory_store_keeps_the_model_state_like_the_disk_store() {
+        let s = MemoryStore::new();
+        s.create("a", "t", &SessionConfig::default()).unwrap();
+        let line = |k| ScanLine {
+            index: k,
+            values: vec![1.0],
+            valid: vec![true],
+            budget: Duration::from_secs(1),
+        };
+        s.commit_line("a", &line(0)).unwrap();
+        s.commit_line("a", &line(1)).unwrap();
+        assert_eq!(s.load_all().unwrap()[0].model_version, 2);
+        let h = Hyperparameters {
+            log_ell: vec![0.5],
+            log_sf: 0.0,
+            log_sn: -2.0,
+            mean: 0.1,
+            points: None,
+        };
+        let state = ModelState {
+            version: 7,
+            points_anchor: Some(1),
+        };
+        s.save_model("a", &h, state).unwrap();
+        s.commit_line("a", &line(2)).unwrap();
+        let a = &s.load_all().unwrap()[0];
+        assert_eq!(a.hyperparameters.as_ref(), Some(&h));
+        // Saved at 7; one line since.
+        assert_eq!((a.model_version, a.points_anchor), (8, Some(1)));
+        assert!(matches!(
+            s.save_model("b", &h, state),
+            Err(StoreError::NoSession(_))
+        ));
+    }
 }

@@ -8,6 +8,29 @@ use tonic::transport::{Identity, ServerTlsConfig};
 
 use crate::auth::Secret;
 
+/// Why a TLS file could not be used. Names the file, never shows a key.
+#[derive(Debug, thiserror::Error)]
+pub enum TlsFileError {
+    /// The file could not be read.
+    #[error("cannot read TLS {what} {}: {cause}", path.display())]
+    Read {
+        /// "certificate" or "key".
+        what: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// Why (in the message, so not a `source`: the chain would print it twice).
+        cause: std::io::Error,
+    },
+    /// The file holds no PEM block.
+    #[error("TLS {what} {} is not PEM", path.display())]
+    NotPem {
+        /// "certificate" or "key".
+        what: &'static str,
+        /// The file.
+        path: PathBuf,
+    },
+}
+
 /// A certificate chain and its private key, PEM.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TlsIdentity {
@@ -21,12 +44,18 @@ pub struct TlsIdentity {
 
 impl TlsIdentity {
     /// Reads `cert` and `key`. Errors name the file (never the key's content).
-    pub fn from_files(cert: &Path, key: &Path) -> Result<Self, String> {
-        let read = |p: &Path, what: &str| {
-            let s = std::fs::read_to_string(p)
-                .map_err(|e| format!("cannot read TLS {what} {}: {e}", p.display()))?;
+    pub fn from_files(cert: &Path, key: &Path) -> Result<Self, TlsFileError> {
+        let read = |p: &Path, what: &'static str| {
+            let s = std::fs::read_to_string(p).map_err(|cause| TlsFileError::Read {
+                what,
+                path: p.to_path_buf(),
+                cause,
+            })?;
             if !s.contains("-----BEGIN ") {
-                return Err(format!("TLS {what} {} is not PEM", p.display()));
+                return Err(TlsFileError::NotPem {
+                    what,
+                    path: p.to_path_buf(),
+                });
             }
             Ok(s)
         };

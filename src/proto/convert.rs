@@ -254,24 +254,8 @@ impl From<&FitSummary> for super::FitSummary {
     }
 }
 
-impl From<&LinePrediction> for super::LinePrediction {
-    fn from(p: &LinePrediction) -> Self {
-        Self {
-            target_line: p.target_line,
-            source_line: p.source_line,
-            kind: super::PredictionKind::from(p.kind) as i32,
-            mean: p.mean.clone(),
-            variance: p.variance.clone(),
-            noise_variance: p.noise_variance,
-            model_version: p.model_version,
-            points_used: p.points_used,
-            fit: Some((&p.fit).into()),
-        }
-    }
-}
-
 impl From<LinePrediction> for super::LinePrediction {
-    /// Moves the per-pixel vectors instead of copying them.
+    /// Moves the per-pixel vectors (a prediction is sent once).
     fn from(p: LinePrediction) -> Self {
         Self {
             target_line: p.target_line,

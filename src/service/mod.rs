@@ -386,6 +386,7 @@ impl Service {
         st.fit_running = false;
         st.fit_pending = false;
         st.subscriber = None;
+        st.held_refined = None;
         drop(st);
         if let Err(e) = self.inner.store.remove(slot.id()) {
             tracing::warn!(session = %slot.id(), "removing from the store failed: {e}");
@@ -665,6 +666,8 @@ mod tests {
                 .receive_line(&slot, smooth_line(k, 6), Instant::now())
                 .unwrap();
             assert!(matches!(out, LineOutcome::Predicted(_)), "{out:?}");
+            // As `stream_line` does once the provisional prediction is on the stream.
+            svc.delivered(&slot);
             svc.schedule_fit(&slot);
             let st = slot.lock();
             assert!(st.fit_running);
@@ -717,6 +720,114 @@ mod tests {
         let p = svc.predict(&id, &tok, &[(1.0, 2.0)]).unwrap();
         assert_eq!(p.model_version, 3);
         assert!((p.mean[0] - smooth_line(2, 6).values[1]).abs() < 0.2);
+    }
+
+    /// The service schedules the fits of a stream itself, and each line's event comes before any
+    /// refined prediction of it: a bad line, a provisional prediction per good line, refined
+    /// ones after their provisional one, the last line's acknowledgement.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_stream_gets_one_event_per_line_and_refined_after_provisional() {
+        let svc = service(2, Duration::from_secs(60));
+        let Created {
+            session_id: id,
+            token: tok,
+            ..
+        } = svc.create(Some(&exact_config(6, 4, true)), None).unwrap();
+        let slot = svc.authorize(&id, &tok).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx.clone()).unwrap();
+        let bad = LineInput {
+            index: 1,
+            values: vec![0.0; 5],
+            ..Default::default()
+        };
+        assert!(svc.stream_line(&slot, bad, Instant::now(), &tx).await);
+        let mut events = Vec::new();
+        for k in 0..4 {
+            assert!(
+                svc.stream_line(&slot, smooth_line(k, 6), Instant::now(), &tx)
+                    .await
+            );
+            // Let the fit of line k finish before the next line, so it is not stale.
+            let t0 = Instant::now();
+            while slot.lock().fit_running {
+                assert!(t0.elapsed() < Duration::from_secs(20), "fit never finished");
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+            while let Ok(e) = rx.try_recv() {
+                events.push(e);
+            }
+        }
+        let names: Vec<String> = events
+            .iter()
+            .map(|e| match e {
+                StreamEvent::LineError { line_index, error } => {
+                    assert!(matches!(error, ServiceError::InvalidArgument(_)), "{error}");
+                    format!("error {line_index}")
+                }
+                StreamEvent::Provisional(p) => format!("provisional {}", p.source_line),
+                StreamEvent::Refined(p) => format!("refined {}", p.source_line),
+                StreamEvent::LastLine { line_index, .. } => format!("last {line_index}"),
+                other => panic!("unexpected {other:?}"),
+            })
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "error 1",
+                "provisional 0",
+                "refined 0",
+                "provisional 1",
+                "refined 1",
+                "provisional 2",
+                "refined 2",
+                "last 3"
+            ]
+        );
+        let text = svc.metrics().render();
+        assert!(text.contains("sqdm_fits_total{outcome=\"ok\"} 3"), "{text}");
+        assert!(
+            text.contains("sqdm_predictions_sent_total{kind=\"refined\"} 3"),
+            "{text}"
+        );
+    }
+
+    /// A coalesced fit that finishes before the newest line's event is on the stream holds its
+    /// refined prediction until that event is: it never overtakes the provisional one.
+    #[test]
+    fn a_refined_prediction_waits_for_its_lines_event() {
+        let svc = service(2, Duration::from_secs(60));
+        let Created {
+            session_id: id,
+            token: tok,
+            ..
+        } = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let slot = svc.authorize(&id, &tok).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx).unwrap();
+        svc.receive_line(&slot, smooth_line(0, 6), Instant::now())
+            .unwrap();
+        svc.delivered(&slot);
+        // Line 1 is taken, but its event is not on the stream yet when the fit of it ends.
+        svc.receive_line(&slot, smooth_line(1, 6), Instant::now())
+            .unwrap();
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        assert!(refined(&mut rx).is_empty(), "held back");
+        assert!(slot.lock().held_refined.is_some());
+        svc.delivered(&slot);
+        assert_eq!(refined(&mut rx), vec![1]);
+        // Held, then made stale by a newer line: dropped.
+        svc.receive_line(&slot, smooth_line(2, 6), Instant::now())
+            .unwrap();
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        assert!(slot.lock().held_refined.is_some());
+        svc.receive_line(&slot, smooth_line(3, 6), Instant::now())
+            .unwrap();
+        svc.delivered(&slot);
+        assert!(refined(&mut rx).is_empty());
+        assert!(slot.lock().held_refined.is_none());
     }
 
     #[tokio::test]

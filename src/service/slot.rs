@@ -7,7 +7,7 @@ use std::sync::{Mutex, MutexGuard};
 use subtle::ConstantTimeEq;
 
 use super::stream::Subscriber;
-use crate::session::{Session, SessionInfo};
+use crate::session::{LinePrediction, Session, SessionInfo};
 
 /// The mutable part of a live session.
 #[derive(Debug)]
@@ -22,6 +22,11 @@ pub(super) struct SlotState {
     pub(super) fit_pending: bool,
     /// The stream that gets refined predictions (the latest `open` wins).
     pub(super) subscriber: Option<Subscriber>,
+    /// The session's data version when the newest line's event was put on the stream.
+    pub(super) delivered_version: u64,
+    /// A refined prediction of data whose line's event is not on the stream yet, with that
+    /// data version: sent right after it (see `Service::delivered`).
+    pub(super) held_refined: Option<(u64, LinePrediction)>,
 }
 
 /// One live session in the registry. Its `Debug` leaves the token out.
@@ -47,11 +52,13 @@ impl Slot {
             id,
             token,
             state: Mutex::new(SlotState {
+                delivered_version: session.data_version(),
                 session,
                 closed: false,
                 fit_running: false,
                 fit_pending: false,
                 subscriber: None,
+                held_refined: None,
             }),
             last_used: Mutex::new(tokio::time::Instant::now()),
         }

@@ -8,13 +8,12 @@
 //! - Each line gets exactly one event (provisional prediction, last-line acknowledgement or line
 //!   error), in the order the lines were handed in: `stream_line` is awaited line by line, and it
 //!   waits for room in the channel (backpressure on the client's own stream).
-//! - A refined prediction never overtakes its provisional one: the fit that refines line k is
-//!   scheduled only after line k's provisional prediction is in the channel, and a fit whose
-//!   data moved on meanwhile (a newer line arrived) sends nothing (it is stale; only its warm
-//!   start is kept). Caveat: when a fit ends with another pending, the follow-up job is made from
-//!   the session's newest data, which may include a line whose provisional prediction is still
-//!   waiting for room in a full channel; its refined prediction would then need a whole fit to
-//!   finish first (milliseconds at least) to overtake it.
+//! - A refined prediction never overtakes its provisional one: a line schedules its fit only
+//!   after its own event is in the channel; a fit whose data moved on meanwhile (a newer line
+//!   arrived) sends nothing (it is stale; only its warm start is kept); and a coalesced follow-up
+//!   fit, whose job is made from the newest data when the previous fit ends, may finish while the
+//!   newest line's event still waits for room: its refined prediction is then held and sent
+//!   right after that event (`Service::delivered`).
 //! - A refined prediction is dropped, never waited for, when the channel is full: a fit worker
 //!   never blocks on a slow client, and the provisional prediction stands.
 //!
@@ -85,6 +84,8 @@ impl Service {
             return Err(self.count(closed(slot.id())));
         }
         st.subscriber = Some(tx);
+        // The lines so far had their events on earlier streams (or none, after a restart).
+        st.delivered_version = st.session.data_version();
         Ok(Opened {
             session_id: slot.id().to_string(),
             lines_received: st.session.lines().len() as u32,
@@ -168,6 +169,7 @@ impl Service {
         if tx.send(event).await.is_err() {
             return false;
         }
+        self.delivered(slot);
         if predicted {
             let m = self.metrics();
             m.provisional.increment(1);
@@ -230,6 +232,29 @@ impl Service {
         Ok(out)
     }
 
+    /// The newest line's event is on the stream: a refined prediction held back for it follows,
+    /// unless a newer line made it stale meanwhile.
+    pub(super) fn delivered(&self, slot: &Slot) {
+        let mut st = slot.lock();
+        st.delivered_version = st.session.data_version();
+        if let Some((version, pred)) = st.held_refined.take()
+            && version == st.delivered_version
+        {
+            self.send_refined(&st, pred);
+        }
+    }
+
+    /// Never blocks a fit worker on a slow client: a full stream drops the refined prediction
+    /// (the provisional one stands).
+    fn send_refined(&self, st: &SlotState, pred: LinePrediction) {
+        if let Some(tx) = &st.subscriber {
+            match tx.try_send(StreamEvent::Refined(pred)) {
+                Ok(()) => self.inner.metrics.refined.increment(1),
+                Err(_) => self.inner.metrics.error("refined_dropped"),
+            }
+        }
+    }
+
     /// Starts a fit of the session's newest data, or marks one pending if a fit is running.
     pub(super) fn schedule_fit(&self, slot: &Arc<Slot>) {
         let mut st = slot.lock();
@@ -280,12 +305,12 @@ impl Service {
         }
         st.fit_running = false;
         self.inner.metrics.pending_fits.decrement(1.0);
-        if let (FitOutcome::Fitted(Some(pred)), Some(tx)) = (outcome, &st.subscriber) {
-            // Never block a fit worker on a slow client: a full stream drops the refined
-            // prediction (the provisional one stands).
-            match tx.try_send(StreamEvent::Refined(pred)) {
-                Ok(()) => self.inner.metrics.refined.increment(1),
-                Err(_) => self.inner.metrics.error("refined_dropped"),
+        if let FitOutcome::Fitted(Some(pred)) = outcome {
+            if job.data_version > st.delivered_version {
+                // Its line's own event is still on its way: this follows it.
+                st.held_refined = Some((job.data_version, pred));
+            } else {
+                self.send_refined(&st, pred);
             }
         }
     }

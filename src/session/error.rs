@@ -1,5 +1,5 @@
 //! The session's own error: what a config, a line or the GP can fail with. The service maps it
-//! onto its status-like [`crate::service::ServiceError`]; the session knows nothing above it.
+//! onto its status-like `ServiceError`; the session knows nothing above it.
 
 use thiserror::Error;
 

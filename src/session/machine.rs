@@ -121,6 +121,11 @@ impl Session {
         self.model_version
     }
 
+    /// Increases with every line taken; a fit job made at one version is stale at another.
+    pub fn data_version(&self) -> u64 {
+        self.data_version
+    }
+
     /// Summary of the last fit.
     pub fn last_fit(&self) -> &FitSummary {
         &self.last_fit

@@ -1,6 +1,7 @@
 //! The HTTP side (axum, its own port): liveness, readiness, Prometheus metrics, and read-only
 //! JSON and PNG views of the sessions for a person watching a scan. No token is ever shown.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -13,7 +14,9 @@ use serde::Serialize;
 
 use crate::gp::model::Method;
 use crate::service::Service;
-use crate::session::{Dip, FitSummary, SessionInfo, SessionState, epoch_seconds};
+use crate::session::{
+    Dip, FitSummary, Policy, Predictor, SessionInfo, SessionState, epoch_seconds,
+};
 
 /// What the handlers share.
 #[derive(Debug, Clone)]
@@ -121,6 +124,14 @@ pub struct SessionView {
     pub created_at: f64,
     /// Seconds since the epoch.
     pub updated_at: f64,
+    /// e.g. "FEEDFORWARD_POLICY_SELECT".
+    pub feedforward: &'static str,
+    /// Which predictor made the last prediction ("gp", "previous_line", "linear").
+    pub last_predictor: Option<&'static str>,
+    /// Predictions served per predictor.
+    pub predictor_lines: BTreeMap<&'static str, u64>,
+    /// Each predictor's recent RMS one-line-ahead error, V.
+    pub predictor_rms_error: BTreeMap<&'static str, f64>,
 }
 
 /// The API's name of a GP method.
@@ -142,6 +153,14 @@ pub fn dip_name(d: Dip) -> &'static str {
         Dip::Unspecified => "DIP_UNSPECIFIED",
         Dip::VMinus => "DIP_V_MINUS",
         Dip::VPlus => "DIP_V_PLUS",
+    }
+}
+
+/// The API's name of a feedforward policy.
+pub fn feedforward_name(p: Policy) -> &'static str {
+    match p {
+        Policy::Gp => "FEEDFORWARD_POLICY_GP",
+        Policy::Select { .. } => "FEEDFORWARD_POLICY_SELECT",
     }
 }
 
@@ -174,6 +193,18 @@ impl From<&SessionInfo> for SessionView {
             last_fit: (&i.last_fit).into(),
             created_at: epoch_seconds(i.created_at),
             updated_at: epoch_seconds(i.updated_at),
+            feedforward: feedforward_name(i.spec.feedforward),
+            last_predictor: i.last_predictor.map(Predictor::name),
+            predictor_lines: i
+                .predictor_lines
+                .iter()
+                .map(|(p, n)| (p.name(), *n))
+                .collect(),
+            predictor_rms_error: i
+                .predictor_rms_error
+                .iter()
+                .map(|(p, e)| (p.name(), *e))
+                .collect(),
         }
     }
 }
@@ -239,6 +270,22 @@ mod tests {
             SessionState::Complete,
         ] {
             assert_eq!(state_name(st), proto::SessionState::from(st).as_str_name());
+        }
+        use crate::session::FeedforwardPolicy as F;
+        for (p, f) in [
+            (Policy::Gp, F::Gp),
+            (
+                Policy::Select {
+                    lines: 2,
+                    margin: 0.5,
+                },
+                F::Select,
+            ),
+        ] {
+            assert_eq!(
+                feedforward_name(p),
+                proto::FeedforwardPolicy::from(f).as_str_name()
+            );
         }
     }
 }

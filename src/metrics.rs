@@ -39,6 +39,9 @@ pub mod names {
     pub const SESSIONS: &str = "sqdm_sessions";
     /// Gauge: sessions with a fit queued or running.
     pub const PENDING_FITS: &str = "sqdm_pending_fits";
+    /// Counter: predictions sent, label `predictor` (gp, previous_line, linear): which
+    /// predictor the session's feedforward policy served.
+    pub const FEEDFORWARD_PREDICTOR: &str = "sqdm_feedforward_predictions_total";
 }
 
 /// The server's metrics.
@@ -116,6 +119,11 @@ impl Metrics {
     pub fn fit(&self, outcome: &'static str, took: Duration) {
         self.fit_duration.record(took.as_secs_f64());
         self.count(names::FITS, "outcome", outcome);
+    }
+
+    /// Counts one prediction sent whose mean `predictor` made.
+    pub fn predictor(&self, predictor: crate::session::Predictor) {
+        self.count(names::FEEDFORWARD_PREDICTOR, "predictor", predictor.name());
     }
 
     /// Counts one provisional conditioning.

@@ -593,6 +593,17 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         seed: rng.random(),
         sod: None,
         label: random_string(rng),
+        feedforward: rng.random_range(-1..4),
+        selection_lines: if small {
+            rng.random_range(0..70)
+        } else {
+            rng.random()
+        },
+        selection_margin: if small {
+            rng.random_range(-0.5..1.5)
+        } else {
+            wild(rng)
+        },
     }
 }
 

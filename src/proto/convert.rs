@@ -5,9 +5,9 @@
 use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
 use crate::session::{
-    Dip, FitSummary, Grid, InitialHyperparameters, LineInput, LinePrediction, PredictionKind,
-    PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
-    epoch_seconds,
+    Dip, FeedforwardPolicy, FitSummary, Grid, InitialHyperparameters, LineInput, LinePrediction,
+    PredictionKind, Predictor, PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec,
+    SessionState, SodConfig, epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -73,6 +73,35 @@ impl From<PredictionKind> for super::PredictionKind {
     }
 }
 
+impl From<FeedforwardPolicy> for super::FeedforwardPolicy {
+    fn from(f: FeedforwardPolicy) -> Self {
+        match f {
+            FeedforwardPolicy::Gp => Self::Gp,
+            FeedforwardPolicy::Select => Self::Select,
+        }
+    }
+}
+
+impl From<Predictor> for super::Predictor {
+    fn from(p: Predictor) -> Self {
+        match p {
+            Predictor::Gp => Self::Gp,
+            Predictor::PreviousLine => Self::PreviousLine,
+            Predictor::Linear => Self::Linear,
+        }
+    }
+}
+
+fn named<T>(values: &[(Predictor, T)], f: impl Fn(&T) -> f64) -> Vec<super::NamedValue> {
+    values
+        .iter()
+        .map(|(p, v)| super::NamedValue {
+            name: p.name().into(),
+            value: f(v),
+        })
+        .collect()
+}
+
 impl TryFrom<&super::SessionConfig> for SessionConfig {
     type Error = SessionError;
 
@@ -86,6 +115,17 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             Err(_) => return Err(invalid(format!("config.dip {} is not a known Dip", c.dip))),
         };
         let method = method_from_proto(c.method)?;
+        let feedforward = match super::FeedforwardPolicy::try_from(c.feedforward) {
+            Ok(super::FeedforwardPolicy::Unspecified) => None,
+            Ok(super::FeedforwardPolicy::Gp) => Some(FeedforwardPolicy::Gp),
+            Ok(super::FeedforwardPolicy::Select) => Some(FeedforwardPolicy::Select),
+            Err(_) => {
+                return Err(invalid(format!(
+                    "config.feedforward {} is not a known FeedforwardPolicy",
+                    c.feedforward
+                )));
+            }
+        };
         let kernel = match super::KernelForm::try_from(c.kernel) {
             Ok(super::KernelForm::Unspecified) => None,
             Ok(super::KernelForm::Isotropic) => Some(KernelForm::Isotropic),
@@ -142,6 +182,9 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
                 active_size: s.active_size,
             }),
             label: c.label.clone(),
+            feedforward,
+            selection_lines: c.selection_lines,
+            selection_margin: c.selection_margin,
         })
     }
 }
@@ -200,6 +243,11 @@ impl From<&SessionConfig> for super::SessionConfig {
                 active_size: s.active_size,
             }),
             label: c.label.clone(),
+            feedforward: c
+                .feedforward
+                .map_or(0, |f| super::FeedforwardPolicy::from(f) as i32),
+            selection_lines: c.selection_lines,
+            selection_margin: c.selection_margin,
         }
     }
 }
@@ -267,6 +315,7 @@ impl From<LinePrediction> for super::LinePrediction {
             noise_variance: p.noise_variance,
             model_version: p.model_version,
             points_used: p.points_used,
+            predictor: super::Predictor::from(p.predictor) as i32,
         }
     }
 }
@@ -291,6 +340,8 @@ impl From<&SessionInfo> for super::SessionInfo {
             active_points: i.active_points,
             active_first_line: i.model_lines.first().map_or(-1, |&l| l as i32),
             active_last_line: i.model_lines.last().map_or(-1, |&l| l as i32),
+            predictor_lines: named(&i.predictor_lines, |&n| n as f64),
+            predictor_rms_error: named(&i.predictor_rms_error, |&e| e),
         }
     }
 }
@@ -357,6 +408,9 @@ mod tests {
         assert_eq!(back.active_lines, 5);
         assert_eq!(back.optimize, Some(true));
         assert_eq!(back.dip, proto::Dip::VPlus as i32);
+        assert_eq!(back.feedforward, proto::FeedforwardPolicy::Select as i32);
+        assert_eq!(back.selection_lines, 2);
+        assert_eq!(back.selection_margin, 0.5);
         let again = spec(&back).unwrap();
         assert_eq!(again, s);
         assert_eq!(proto::SessionConfig::from(&again), back);
@@ -377,6 +431,21 @@ mod tests {
         let mut c = config();
         c.kernel = -1;
         assert_eq!(msg(&c), "config.kernel -1 is not a known KernelForm");
+        let mut c = config();
+        c.feedforward = 7;
+        assert_eq!(
+            msg(&c),
+            "config.feedforward 7 is not a known FeedforwardPolicy"
+        );
+        // The paper's policy goes through the wire both ways.
+        let mut c = config();
+        c.feedforward = proto::FeedforwardPolicy::Gp as i32;
+        let s = spec(&c).unwrap();
+        assert_eq!(s.feedforward, crate::session::Policy::Gp);
+        assert_eq!(
+            proto::SessionConfig::from(&s).feedforward,
+            proto::FeedforwardPolicy::Gp as i32
+        );
         // A prior without a kind reaches the session, which names it.
         let mut c = config();
         c.priors = vec![proto::Prior {

@@ -790,6 +790,29 @@ mod tests {
             text.contains("sqdm_predictions_sent_total{kind=\"refined\"} 3"),
             "{text}"
         );
+        // Every prediction sent, provisional and refined, is counted under the predictor that
+        // made its mean.
+        let predictors: Vec<_> = events
+            .iter()
+            .filter_map(|e| match e {
+                StreamEvent::Provisional(p) | StreamEvent::Refined(p) => Some(p.predictor),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(predictors.len(), 6);
+        let counted: f64 = text
+            .lines()
+            .filter(|l| l.starts_with("sqdm_feedforward_predictions_total{"))
+            .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+            .sum();
+        assert_eq!(counted, 6.0, "{text}");
+        for p in predictors {
+            let label = format!(
+                "sqdm_feedforward_predictions_total{{predictor=\"{}\"}}",
+                p.name()
+            );
+            assert!(text.contains(&label), "{label} in {text}");
+        }
     }
 
     /// A coalesced fit that finishes before the newest line's event is on the stream holds its

@@ -165,14 +165,18 @@ impl Service {
                 error,
             },
         };
-        let predicted = matches!(event, StreamEvent::Provisional(_));
+        let predicted = match &event {
+            StreamEvent::Provisional(p) => Some(p.predictor),
+            _ => None,
+        };
         if tx.send(event).await.is_err() {
             return false;
         }
         self.delivered(slot);
-        if predicted {
+        if let Some(predictor) = predicted {
             let m = self.metrics();
             m.provisional.increment(1);
+            m.predictor(predictor);
             m.provisional_latency
                 .record(arrived.elapsed().as_secs_f64());
             // Only now: the refined prediction must not overtake the provisional one.
@@ -248,8 +252,12 @@ impl Service {
     /// (the provisional one stands).
     fn send_refined(&self, st: &SlotState, pred: LinePrediction) {
         if let Some(tx) = &st.subscriber {
+            let predictor = pred.predictor;
             match tx.try_send(StreamEvent::Refined(pred)) {
-                Ok(()) => self.inner.metrics.refined.increment(1),
+                Ok(()) => {
+                    self.inner.metrics.refined.increment(1);
+                    self.inner.metrics.predictor(predictor);
+                }
                 Err(_) => self.inner.metrics.error("refined_dropped"),
             }
         }

@@ -17,6 +17,7 @@ use faer::Mat;
 
 use super::error::SessionError;
 use super::evolving::EvolvingState;
+use super::forecast::Selector;
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{
     FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
@@ -66,6 +67,8 @@ pub struct Session {
     pub(super) replay_failure: Option<SessionError>,
     pub(super) created_at: SystemTime,
     pub(super) updated_at: SystemTime,
+    /// The feedforward policy's one-line-ahead scores (not persisted: a restart scores afresh).
+    pub(super) selector: Selector,
 }
 
 fn finite_prediction(p: &model::Predictive) -> bool {
@@ -79,6 +82,7 @@ impl Session {
     pub fn new(spec: SessionSpec) -> Result<Self, SessionError> {
         let checked = spec.checked()?;
         let now = SystemTime::now();
+        let selector = Selector::new(spec.feedforward);
         Ok(Self {
             spec,
             checked,
@@ -98,6 +102,7 @@ impl Session {
             replay_failure: None,
             created_at: now,
             updated_at: now,
+            selector,
         })
     }
 
@@ -330,6 +335,7 @@ impl Session {
     /// prediction is the exact GP on that set.
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
+        self.selector.observe(index, &line.values, &line.valid);
         self.newest_deadline = Some(arrived + line.budget);
         let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
@@ -409,18 +415,27 @@ impl Session {
         }
     }
 
+    /// The prediction of line `source + 1`: the feedforward policy chooses its mean from the
+    /// GP's `p` and the measured lines `source` and `source - 1`.
     pub(super) fn make_prediction(
-        &self,
+        &mut self,
         kind: PredictionKind,
         source: u32,
         p: model::Predictive,
         post: &dyn Posterior,
     ) -> LinePrediction {
+        let line = |k: Option<u32>| {
+            k.and_then(|k| self.lines.get(&k))
+                .map(|l| l.values.as_slice())
+        };
+        let (previous, before) = (line(Some(source)), line(source.checked_sub(1)));
+        let (mean, predictor) = self.selector.choose(source + 1, p.mean, previous, before);
         LinePrediction {
             target_line: source + 1,
             source_line: source,
             kind,
-            mean: p.mean,
+            predictor,
+            mean,
             variance: p.var,
             noise_variance: p.noise_var,
             model_version: self.model_version,
@@ -531,6 +546,7 @@ impl Session {
     /// What a client sees of the session (no token, no data). `fitting`: a fit is queued or
     /// running (the service knows, the session does not).
     pub fn info(&self, id: &str, fitting: bool) -> SessionInfo {
+        let (predictor_lines, predictor_rms_error) = self.selector.view();
         SessionInfo {
             session_id: id.to_string(),
             spec: self.spec.clone(),
@@ -554,6 +570,9 @@ impl Session {
             updated_at: self.updated_at,
             active_points: self.model_points() as u32,
             model_lines: self.model_lines(),
+            last_predictor: self.last_prediction.as_ref().map(|p| p.predictor),
+            predictor_lines,
+            predictor_rms_error,
         }
     }
 

@@ -9,12 +9,15 @@
 //! - [`line`]: line checks ([`LineInput`] -> [`ScanLine`]).
 //! - [`outcome`]: predictions, fit summaries, line and fit outcomes, the [`SessionInfo`] view.
 //! - `evolving`: the evolving GP's scan-long active set.
+//! - [`forecast`]: the feedforward policy: per line the GP, the previous line or linear
+//!   extrapolation, by their one-line-ahead errors on the lines measured.
 //! - [`fit`]: the fit job copied out of a session and applying its result.
 //! - [`machine`]: the [`Session`] itself.
 
 pub mod error;
 mod evolving;
 pub mod fit;
+pub mod forecast;
 pub mod line;
 pub mod machine;
 pub mod outcome;
@@ -22,6 +25,7 @@ pub mod spec;
 
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
+pub use forecast::{FeedforwardPolicy, Policy, Predictor, Selector};
 pub use line::{LineInput, ScanLine, check_line};
 pub use machine::{Session, predict_with};
 pub use outcome::{

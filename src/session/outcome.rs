@@ -3,6 +3,7 @@
 
 use std::time::SystemTime;
 
+use super::forecast::Predictor;
 use super::spec::SessionSpec;
 use crate::gp::GpError;
 use crate::gp::model::FitReport;
@@ -75,6 +76,9 @@ pub struct LinePrediction {
     pub points_used: u32,
     /// The fit behind the hyperparameters.
     pub fit: FitSummary,
+    /// Which predictor made `mean` (the session's feedforward policy chose it; `variance` is
+    /// the GP's whichever it is).
+    pub predictor: Predictor,
 }
 
 /// What happened to a received line.
@@ -175,6 +179,13 @@ pub struct SessionInfo {
     pub active_points: u32,
     /// Lines the model's training points come from, ascending.
     pub model_lines: Vec<u32>,
+    /// Which predictor made the last prediction.
+    pub last_predictor: Option<Predictor>,
+    /// Predictions served per predictor, this scan (not kept across a restart).
+    pub predictor_lines: Vec<(Predictor, u64)>,
+    /// Each predictor's RMS one-line-ahead error over the last `selection_lines` lines measured,
+    /// V (what the select policy chooses by; kept under the GP policy too).
+    pub predictor_rms_error: Vec<(Predictor, f64)>,
 }
 
 /// Seconds since the epoch (0 before it).

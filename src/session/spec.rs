@@ -7,6 +7,10 @@ use std::time::Duration;
 use faer::Mat;
 
 use super::error::{SessionError, invalid};
+use super::forecast::{
+    DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, FeedforwardPolicy, MAX_SELECTION_LINES,
+    Policy,
+};
 use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
 
@@ -149,6 +153,13 @@ pub struct SessionConfig {
     pub sod: Option<SodConfig>,
     /// Free-form label.
     pub label: String,
+    /// `None`: [`FeedforwardPolicy::Select`].
+    pub feedforward: Option<FeedforwardPolicy>,
+    /// Select: lines the one-line-ahead error is averaged over; 0 = 2, at most 64.
+    pub selection_lines: u32,
+    /// Select: fraction of the previous line's recent error another predictor must beat; 0 =
+    /// 0.5, else in (0, 1].
+    pub selection_margin: f64,
 }
 
 /// A prior on a named parameter (the name kept to echo the config back).
@@ -193,6 +204,8 @@ pub struct SessionSpec {
     pub sod: SodSpec,
     /// Free-form label.
     pub label: String,
+    /// How the next line's feedforward is made.
+    pub feedforward: Policy,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -333,6 +346,33 @@ fn check_sod(s: Option<&SodConfig>) -> Result<SodSpec, SessionError> {
     })
 }
 
+/// The feedforward policy of a config; errors name the field.
+fn check_feedforward(cfg: &SessionConfig) -> Result<Policy, SessionError> {
+    if cfg.selection_lines > MAX_SELECTION_LINES {
+        return Err(invalid(format!(
+            "config.selection_lines must be <= {MAX_SELECTION_LINES}, got {}",
+            cfg.selection_lines
+        )));
+    }
+    let lines = match cfg.selection_lines {
+        0 => DEFAULT_SELECTION_LINES,
+        n => n,
+    };
+    let margin = match cfg.selection_margin {
+        0.0 => DEFAULT_SELECTION_MARGIN,
+        m if m > 0.0 && m <= 1.0 => m,
+        m => {
+            return Err(invalid(format!(
+                "config.selection_margin must be in (0, 1], got {m}"
+            )));
+        }
+    };
+    Ok(match cfg.feedforward {
+        None | Some(FeedforwardPolicy::Select) => Policy::Select { lines, margin },
+        Some(FeedforwardPolicy::Gp) => Policy::Gp,
+    })
+}
+
 impl SessionSpec {
     /// Validates a client's config and fills in every default. Errors name the field.
     pub fn new(
@@ -412,6 +452,7 @@ impl SessionSpec {
             seed: cfg.seed,
             sod,
             label: cfg.label.clone(),
+            feedforward: check_feedforward(cfg)?,
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
@@ -445,6 +486,10 @@ impl SessionSpec {
     /// The config as the client sees it: every default filled in (what a transport echoes
     /// back, and what the store keeps).
     pub fn to_config(&self) -> SessionConfig {
+        let (feedforward, selection_lines, selection_margin) = match self.feedforward {
+            Policy::Gp => (FeedforwardPolicy::Gp, 0, 0.0),
+            Policy::Select { lines, margin } => (FeedforwardPolicy::Select, lines, margin),
+        };
         SessionConfig {
             grid: Some(self.grid),
             dip: self.dip,
@@ -472,6 +517,9 @@ impl SessionSpec {
                 active_size: self.sod.active_size as u32,
             }),
             label: self.label.clone(),
+            feedforward: Some(feedforward),
+            selection_lines,
+            selection_margin,
         }
     }
 }

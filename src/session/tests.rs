@@ -267,6 +267,125 @@ fn refined(out: FitOutcome) -> LinePrediction {
     }
 }
 
+#[test]
+fn feedforward_options_default_to_select_and_bad_values_name_the_field() {
+    let s = spec(&config(8, 6)).unwrap();
+    assert_eq!(
+        s.feedforward,
+        Policy::Select {
+            lines: forecast::DEFAULT_SELECTION_LINES,
+            margin: forecast::DEFAULT_SELECTION_MARGIN,
+        }
+    );
+    let echoed = s.to_config();
+    assert_eq!(echoed.feedforward, Some(FeedforwardPolicy::Select));
+    assert_eq!(echoed.selection_lines, forecast::DEFAULT_SELECTION_LINES);
+    assert_eq!(echoed.selection_margin, forecast::DEFAULT_SELECTION_MARGIN);
+    assert_eq!(spec(&echoed).unwrap(), s);
+    let mut c = config(8, 6);
+    c.feedforward = Some(FeedforwardPolicy::Gp);
+    let gp = spec(&c).unwrap();
+    assert_eq!(gp.feedforward, Policy::Gp);
+    assert_eq!(spec(&gp.to_config()).unwrap(), gp);
+    c.feedforward = Some(FeedforwardPolicy::Select);
+    c.selection_lines = 5;
+    c.selection_margin = 1.0;
+    assert_eq!(
+        spec(&c).unwrap().feedforward,
+        Policy::Select {
+            lines: 5,
+            margin: 1.0
+        }
+    );
+    let mut c = config(8, 6);
+    c.selection_lines = forecast::MAX_SELECTION_LINES + 1;
+    assert_eq!(
+        err_msg(spec(&c)),
+        "config.selection_lines must be <= 64, got 65"
+    );
+    for m in [1.5, -0.5, f64::NAN, f64::INFINITY] {
+        let mut c = config(8, 6);
+        c.selection_margin = m;
+        assert!(
+            err_msg(spec(&c)).starts_with("config.selection_margin must be in (0, 1]"),
+            "{m}"
+        );
+    }
+}
+
+/// A surface that rises steeply for six lines and then stays flat: the GP extrapolates the
+/// rise past its end. Under the paper's policy every prediction is the GP's; under the
+/// default one, once the GP has mispredicted the measured lines more than the previous line,
+/// the previous line is served, and the served mean is exactly that predictor's line.
+#[test]
+fn select_serves_the_previous_line_once_the_gp_overshoots_and_says_so() {
+    let (ppl, n) = (8u32, 16u32);
+    let surface = |k: u32| -> Vec<f64> {
+        let level = 0.05 * f64::from(k.min(6));
+        (0..ppl).map(|i| level + 0.001 * f64::from(i)).collect()
+    };
+    let run = |policy: FeedforwardPolicy| {
+        let mut c = config(ppl, n);
+        c.feedforward = Some(policy);
+        c.max_evaluations = 10;
+        let mut s = Session::new(spec(&c).unwrap()).unwrap();
+        let mut out = Vec::new();
+        for k in 0..n - 1 {
+            if let LineOutcome::Predicted(p) = accept(&mut s, k, surface(k), Vec::new()) {
+                out.push(p);
+            }
+        }
+        (s, out)
+    };
+    let (gp_session, gp) = run(FeedforwardPolicy::Gp);
+    assert!(gp.iter().all(|p| p.predictor == Predictor::Gp));
+    let (sel_session, sel) = run(FeedforwardPolicy::Select);
+    // No score before line 1 is measured: the previous line.
+    assert_eq!(sel[0].predictor, Predictor::PreviousLine);
+    assert_eq!(sel[0].mean, surface(0));
+    for (p, g) in sel.iter().zip(&gp) {
+        // The variance is the GP's whichever predictor made the mean.
+        assert_eq!(p.variance, g.variance);
+        match p.predictor {
+            Predictor::Gp => assert_eq!(p.mean, g.mean),
+            Predictor::PreviousLine => assert_eq!(p.mean, surface(p.source_line)),
+            Predictor::Linear => {}
+        }
+    }
+    // Well after the rise ended the flat surface is predicted exactly by the previous line.
+    let last = sel.last().unwrap();
+    assert_ne!(last.predictor, Predictor::Gp, "{sel:?}");
+    let err = |p: &LinePrediction| {
+        let t = surface(p.target_line);
+        p.mean
+            .iter()
+            .zip(&t)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    // Over the lines after the rise, the served error is no worse than the GP's.
+    let tail = |v: &[LinePrediction]| v[7..].iter().map(err).sum::<f64>();
+    assert!(
+        tail(&sel) <= tail(&gp) + 1e-12,
+        "{} {}",
+        tail(&sel),
+        tail(&gp)
+    );
+    // The view reports the counts, the recent errors and the last predictor.
+    let info = sel_session.info("x", false);
+    assert!(
+        info.predictor_lines
+            .iter()
+            .any(|(p, _)| *p == Predictor::PreviousLine)
+    );
+    assert!(!info.predictor_rms_error.is_empty());
+    assert_eq!(info.last_predictor, Some(last.predictor));
+    assert_eq!(
+        gp_session.info("x", false).predictor_lines,
+        vec![(Predictor::Gp, gp.len() as u64)]
+    );
+}
+
 fn wave(k: u32, n: u32) -> Vec<f64> {
     (0..n)
         .map(|i| (0.5 * f64::from(i)).sin() + 0.2 * f64::from(k))
@@ -307,7 +426,10 @@ fn a_fit_refines_the_next_line_with_a_higher_version() {
 #[test]
 fn a_full_sliding_window_reuses_the_factorisation_and_predicts_the_same() {
     let (ppl, lines) = (12, 30);
-    let mut s = session(ppl, lines);
+    // The GP's own mean is compared: the paper's policy serves it unchanged.
+    let mut c = config(ppl, lines);
+    c.feedforward = Some(FeedforwardPolicy::Gp);
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
     let fresh_prediction = |s: &Session, target: u32| {
         let data = s.active_dataset().unwrap();
         let post = model::condition(&s.checked, &data, s.hyperparameters().unwrap()).unwrap();

@@ -1,0 +1,313 @@
+//! The feedforward policy: which predictor's line the microscope gets (issue 12).
+//!
+//! The GP is far more accurate than the previous line where it works, but at the shortest scan
+//! times it can extrapolate the ESC's lag and lose the dip where the instrument's previous-line
+//! feedforward still completes (`docs/feedforward-robustness.md`). The selector keeps, per target
+//! line, what each candidate (the GP's mean, the previous line, linear extrapolation) predicted;
+//! when the line is measured it scores each by its one-line-ahead RMS error against it, and the
+//! next line is served by the candidate with the smallest mean squared error over the last few
+//! lines. So the GP serves wherever it has recently been the best predictor, and the scan is never
+//! left with a GP that has been predicting worse than the previous line.
+//!
+//! Pure: no I/O, no clocks, no transport types; the session calls [`Selector::observe`] per
+//! measured line and [`Selector::choose`] per prediction. `proto::convert` maps the enums.
+
+use std::collections::BTreeMap;
+
+/// A candidate predictor of the next line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Predictor {
+    /// The GP's posterior mean.
+    Gp,
+    /// The last measured line.
+    PreviousLine,
+    /// `2 V(., y) - V(., y-1)`.
+    Linear,
+}
+
+impl Predictor {
+    /// Every candidate, in the order ties are broken (the GP first).
+    pub const ALL: [Predictor; 3] = [Predictor::Gp, Predictor::PreviousLine, Predictor::Linear];
+
+    /// Lower-case name for metrics labels and views.
+    pub fn name(self) -> &'static str {
+        match self {
+            Predictor::Gp => "gp",
+            Predictor::PreviousLine => "previous_line",
+            Predictor::Linear => "linear",
+        }
+    }
+}
+
+/// The feedforward policy a client asks for (the config's `feedforward`; `None` there means
+/// [`FeedforwardPolicy::Select`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeedforwardPolicy {
+    /// The GP's mean, always (the paper's method).
+    Gp,
+    /// Per line, the candidate with the smallest recent one-line-ahead error.
+    Select,
+}
+
+/// How a session makes its feedforward.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Policy {
+    /// The GP's mean, always (the paper's method).
+    Gp,
+    /// The candidate with the smallest recent one-line-ahead error.
+    Select {
+        /// Measured lines the error is averaged over (>= 1).
+        lines: u32,
+        /// Another predictor replaces the previous line only if its recent MSE is below this
+        /// fraction of the previous line's, in (0, 1].
+        margin: f64,
+    },
+}
+
+/// Default of `selection_margin`: the measured lines lag the surface (the ESC's time constant is
+/// several pixel dwells at short scan times), and a score against them flatters extrapolating
+/// predictors, so the previous line is left only for a predictor with half its recent MSE.
+pub const DEFAULT_SELECTION_MARGIN: f64 = 0.5;
+
+/// Default of `selection_lines`: two lines react within a line to a GP that starts to drift and
+/// still average out one unlucky line.
+pub const DEFAULT_SELECTION_LINES: u32 = 2;
+/// Largest `selection_lines` accepted.
+pub const MAX_SELECTION_LINES: u32 = 64;
+
+/// What the selector keeps between lines.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Selector {
+    policy: Policy,
+    /// Per target line: each candidate's prediction of it (the latest one made).
+    pending: BTreeMap<u32, Vec<(Predictor, Vec<f64>)>>,
+    /// Per candidate: (line, mean squared error) of its last scored lines, oldest first.
+    scores: BTreeMap<Predictor, Vec<(u32, f64)>>,
+    /// Predictions served per predictor.
+    served: BTreeMap<Predictor, u64>,
+}
+
+impl Selector {
+    /// A fresh selector.
+    pub fn new(policy: Policy) -> Self {
+        Self {
+            policy,
+            pending: BTreeMap::new(),
+            scores: BTreeMap::new(),
+            served: BTreeMap::new(),
+        }
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> Policy {
+        self.policy
+    }
+
+    fn window(&self) -> usize {
+        match self.policy {
+            Policy::Gp => DEFAULT_SELECTION_LINES as usize,
+            Policy::Select { lines, .. } => lines.max(1) as usize,
+        }
+    }
+
+    /// Line `index` was measured: scores every candidate's prediction of it over the valid
+    /// pixels (`valid` empty = all valid). Predictions of lines before it are dropped.
+    pub fn observe(&mut self, index: u32, values: &[f64], valid: &[bool]) {
+        let window = self.window();
+        if let Some(cands) = self.pending.remove(&index) {
+            for (p, pred) in cands {
+                let (mut s, mut n) = (0.0, 0usize);
+                for (i, (a, b)) in pred.iter().zip(values).enumerate() {
+                    if valid.get(i).copied().unwrap_or(true) && a.is_finite() && b.is_finite() {
+                        s += (a - b).powi(2);
+                        n += 1;
+                    }
+                }
+                if n == 0 {
+                    continue;
+                }
+                let v = self.scores.entry(p).or_default();
+                v.retain(|(l, _)| *l != index);
+                v.push((index, s / n as f64));
+                let excess = v.len().saturating_sub(window);
+                v.drain(..excess);
+            }
+        }
+        self.pending = self.pending.split_off(&(index + 1));
+    }
+
+    /// Mean squared one-line-ahead error of `p` over its scored window, V^2.
+    pub fn recent_mse(&self, p: Predictor) -> Option<f64> {
+        let v = self.scores.get(&p)?;
+        (!v.is_empty()).then(|| v.iter().map(|(_, e)| e).sum::<f64>() / v.len() as f64)
+    }
+
+    /// Predictions served per predictor.
+    pub fn served(&self) -> &BTreeMap<Predictor, u64> {
+        &self.served
+    }
+
+    /// The prediction of line `target`: `gp` is the GP's mean, `previous` the last measured line
+    /// (line `target - 1`), `before` the one before it. Records every available candidate for
+    /// scoring when `target` is measured and returns the chosen mean and its predictor.
+    ///
+    /// Select: the candidate with the smallest recent error among those scored on the same
+    /// lines as the GP; before any candidate has a score, the previous line (the instrument's own
+    /// choice) if there is one. Gp: always the GP.
+    pub fn choose(
+        &mut self,
+        target: u32,
+        gp: Vec<f64>,
+        previous: Option<&[f64]>,
+        before: Option<&[f64]>,
+    ) -> (Vec<f64>, Predictor) {
+        let mut cands: Vec<(Predictor, Vec<f64>)> = vec![(Predictor::Gp, gp)];
+        if let Some(prev) = previous.filter(|p| p.len() == cands[0].1.len()) {
+            cands.push((Predictor::PreviousLine, prev.to_vec()));
+            if let Some(b) = before.filter(|b| b.len() == prev.len()) {
+                cands.push((
+                    Predictor::Linear,
+                    prev.iter().zip(b).map(|(a, b)| 2.0 * a - b).collect(),
+                ));
+            }
+        }
+        let pick = match self.policy {
+            Policy::Gp => Predictor::Gp,
+            Policy::Select { margin, .. } => {
+                let scored: Vec<(Predictor, f64)> = cands
+                    .iter()
+                    .filter_map(|(p, _)| self.recent_mse(*p).map(|e| (*p, e)))
+                    .collect();
+                let prev = scored
+                    .iter()
+                    .find(|(p, _)| *p == Predictor::PreviousLine)
+                    .map(|(_, e)| *e);
+                let best = scored
+                    .iter()
+                    .filter(|(p, _)| *p != Predictor::PreviousLine)
+                    .min_by(|a, b| a.1.total_cmp(&b.1));
+                match (best, prev) {
+                    (Some((p, e)), Some(pe)) if *e < margin * pe => *p,
+                    (_, Some(_)) => Predictor::PreviousLine,
+                    (Some((p, _)), None) => *p,
+                    (None, None) if cands.len() > 1 => Predictor::PreviousLine,
+                    (None, None) => Predictor::Gp,
+                }
+            }
+        };
+        let chosen = cands
+            .iter()
+            .find(|(p, _)| *p == pick)
+            .map(|(_, v)| v.clone())
+            .unwrap_or_else(|| cands[0].1.clone());
+        *self.served.entry(pick).or_default() += 1;
+        self.pending.insert(target, cands);
+        (chosen, pick)
+    }
+}
+
+impl Selector {
+    /// Predictions served per predictor, and each predictor's RMS one-line-ahead error over its
+    /// scored window (V), for the session view.
+    pub fn view(&self) -> (Vec<(Predictor, u64)>, Vec<(Predictor, f64)>) {
+        (
+            self.served.iter().map(|(p, n)| (*p, *n)).collect(),
+            Predictor::ALL
+                .iter()
+                .filter_map(|p| self.recent_mse(*p).map(|e| (*p, e.sqrt())))
+                .collect(),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(v: f64, n: usize) -> Vec<f64> {
+        vec![v; n]
+    }
+
+    #[test]
+    fn the_gp_policy_always_serves_the_gp() {
+        let mut s = Selector::new(Policy::Gp);
+        for k in 1..5u32 {
+            let prev = line(k as f64, 3);
+            let (m, p) = s.choose(k + 1, line(100.0, 3), Some(&prev), None);
+            assert_eq!((m, p), (line(100.0, 3), Predictor::Gp));
+            s.observe(k + 1, &line(k as f64 + 1.0, 3), &[]);
+        }
+        // It still scores: the view shows how far the GP was off.
+        assert!(s.recent_mse(Predictor::Gp).unwrap() > 1e3);
+        assert_eq!(s.served()[&Predictor::Gp], 4);
+    }
+
+    #[test]
+    fn select_starts_with_the_previous_line_and_follows_the_best_recent_predictor() {
+        let mut s = Selector::new(Policy::Select {
+            lines: 2,
+            margin: 1.0,
+        });
+        // A surface rising by 1 a line; the GP predicts it exactly at first, then drifts away.
+        let truth = |k: u32| line(k as f64, 4);
+        let mut picks = Vec::new();
+        for k in 0..10u32 {
+            let target = k + 1;
+            let gp_off = if k < 5 { 0.0 } else { 3.0 };
+            let prev = truth(k);
+            let before = k.checked_sub(1).map(truth);
+            let gp: Vec<f64> = truth(target).iter().map(|v| v + gp_off).collect();
+            let (m, p) = s.choose(target, gp, Some(&prev), before.as_deref());
+            picks.push(p);
+            // The chosen mean is the chosen predictor's line.
+            match p {
+                Predictor::PreviousLine => assert_eq!(m, prev),
+                Predictor::Gp => assert_eq!(m[0], target as f64 + gp_off),
+                Predictor::Linear => {}
+            }
+            s.observe(target, &truth(target), &[]);
+        }
+        assert_eq!(picks[0], Predictor::PreviousLine, "no score yet");
+        // Line 1 scored: GP exact, previous off by 1 -> GP.
+        assert_eq!(picks[1], Predictor::Gp);
+        // Linear is exact on a ramp too; the GP wins ties.
+        assert_eq!(&picks[1..6], &[Predictor::Gp; 5]);
+        // The GP drifts at k = 5 (target 6, off by 3); scored at line 6, from k = 6 on linear
+        // (exact) is chosen over the GP.
+        assert_eq!(picks[6], Predictor::Linear);
+        assert_eq!(picks[9], Predictor::Linear);
+    }
+
+    #[test]
+    fn invalid_pixels_do_not_count_and_stale_predictions_are_dropped() {
+        let mut s = Selector::new(Policy::Select {
+            lines: 3,
+            margin: 1.0,
+        });
+        let prev = vec![0.0, 0.0];
+        s.choose(1, vec![0.0, 50.0], Some(&prev), None);
+        s.choose(2, vec![9.0, 9.0], Some(&prev), None);
+        // Pixel 1 invalid: the GP's 50 there is not held against it.
+        s.observe(1, &[0.0, 1.0], &[true, false]);
+        assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
+        assert_eq!(s.recent_mse(Predictor::PreviousLine), Some(0.0));
+        // Line 3 arrives before line 2 (a skipped line): line 2's predictions are gone.
+        s.observe(3, &[0.0, 0.0], &[]);
+        s.observe(2, &[0.0, 0.0], &[]);
+        assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
+    }
+
+    #[test]
+    fn the_window_forgets_old_lines() {
+        let mut s = Selector::new(Policy::Select {
+            lines: 1,
+            margin: 1.0,
+        });
+        let prev = vec![0.0];
+        s.choose(1, vec![10.0], Some(&prev), None);
+        s.observe(1, &[0.0], &[]);
+        s.choose(2, vec![0.0], Some(&prev), None);
+        s.observe(2, &[0.0], &[]);
+        assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
+    }
+}

@@ -12,6 +12,9 @@ pub enum FeedforwardError {
     /// The learner service failed.
     #[error("learner: {0}")]
     Learner(String),
+    /// The source was built for another surface or grid.
+    #[error("feedforward config: {0}")]
+    Config(String),
 }
 
 /// Which prediction a line was scanned with.
@@ -30,6 +33,8 @@ pub enum FfKind {
     Refined,
     /// The learner gave nothing in time: previous line.
     Fallback,
+    /// The true next line (the `oracle` source: the limit of any line-wise feedforward).
+    Oracle,
 }
 
 /// What the learner did for one line, measured in wall-clock time.
@@ -54,6 +59,10 @@ pub struct LearnerLineStats {
     pub points_used: u32,
     /// The model's hyperparameters by name (physical units: nm, V).
     pub hyperparameters: Vec<(String, f64)>,
+    /// Which predictor the server says made the prediction's mean (`gp`, `previous_line`,
+    /// `linear`).
+    #[serde(default)]
+    pub predictor: Option<String>,
 }
 
 /// A prediction of the next line.

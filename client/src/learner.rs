@@ -60,6 +60,27 @@ impl<'de> Deserialize<'de> for KernelForm {
     }
 }
 
+/// The session's feedforward policy, as the client asks for it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+#[value(rename_all = "kebab-case")]
+pub enum FeedforwardPolicy {
+    /// The GP's mean (the paper's method).
+    Gp,
+    /// Per line the GP, the previous line or linear extrapolation, by recent one-line-ahead
+    /// error (the server's default).
+    Select,
+}
+
+impl FeedforwardPolicy {
+    fn to_proto(self) -> proto::FeedforwardPolicy {
+        match self {
+            FeedforwardPolicy::Gp => proto::FeedforwardPolicy::Gp,
+            FeedforwardPolicy::Select => proto::FeedforwardPolicy::Select,
+        }
+    }
+}
+
 /// Session options the client sends to the learner (0 / absent = the server's defaults, except
 /// the noise prior, which the client sets from the plant by default).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -87,6 +108,13 @@ pub struct LearnerOptions {
     pub noise_prior_dip_widths: Option<(f64, f64)>,
     /// Further priors, sent as they are (GPML's: on the log hyperparameters or the mean).
     pub priors: Vec<PriorOption>,
+    /// The session's feedforward policy: "gp" (the GP's mean: the paper), "select", or absent =
+    /// the source's own (`gp` for the method sources, the server's default for `robust`).
+    pub feedforward: Option<FeedforwardPolicy>,
+    /// Lines the selection's error is averaged over; 0 = the server's default.
+    pub selection_lines: u32,
+    /// Fraction of the previous line's recent MSE another predictor must beat; 0 = default.
+    pub selection_margin: f64,
 }
 
 impl Default for LearnerOptions {
@@ -99,6 +127,9 @@ impl Default for LearnerOptions {
             noise_prior: None,
             noise_prior_dip_widths: Some((0.05, 0.02)),
             priors: Vec::new(),
+            feedforward: None,
+            selection_lines: 0,
+            selection_margin: 0.0,
         }
     }
 }
@@ -133,6 +164,12 @@ impl LearnerOptions {
         c.active_lines = self.active_lines;
         c.inducing_ratio = self.inducing_ratio;
         c.max_evaluations = self.max_evaluations;
+        c.feedforward = self.feedforward.map_or(
+            proto::FeedforwardPolicy::Unspecified,
+            FeedforwardPolicy::to_proto,
+        ) as i32;
+        c.selection_lines = self.selection_lines;
+        c.selection_margin = self.selection_margin;
         if let Some((sn, std)) = self.noise_prior_for(dip_width_v) {
             c.priors.push(proto::Prior {
                 parameter: "log_sn".into(),
@@ -291,6 +328,15 @@ impl Feedforward for LearnerFeedforward {
         };
         let p = &best.prediction;
         stats.model_version = p.model_version;
+        stats.predictor = Some(
+            match p.predictor() {
+                proto::Predictor::Gp => "gp",
+                proto::Predictor::PreviousLine => "previous_line",
+                proto::Predictor::Linear => "linear",
+                proto::Predictor::Unspecified => "unspecified",
+            }
+            .to_string(),
+        );
         stats.points_used = p.points_used;
         if let Some(fit) = &p.fit {
             stats.fit_seconds = Some(fit.fit_seconds);
@@ -370,6 +416,22 @@ mod tests {
         let o: LearnerOptions =
             serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
         assert_eq!(o.noise_prior_dip_widths, None);
+    }
+
+    #[test]
+    fn the_feedforward_policy_is_sent_only_when_set() {
+        let mut c = SessionConfig::default();
+        LearnerOptions::default().apply(&mut c, 0.02);
+        assert_eq!(c.feedforward, proto::FeedforwardPolicy::Unspecified as i32);
+        let o: LearnerOptions = serde_json::from_str(
+            r#"{"feedforward": "select", "selection_lines": 3, "selection_margin": 0.8}"#,
+        )
+        .unwrap();
+        o.apply(&mut c, 0.02);
+        assert_eq!(c.feedforward, proto::FeedforwardPolicy::Select as i32);
+        assert_eq!((c.selection_lines, c.selection_margin), (3, 0.8));
+        let e = serde_json::from_str::<LearnerOptions>(r#"{"feedforward": "best"}"#).unwrap_err();
+        assert!(e.to_string().contains("gp"), "{e}");
     }
 
     #[test]

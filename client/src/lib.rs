@@ -6,22 +6,25 @@
 //!   electrostatics; [`image`]: PNG maps and plots.
 //! - [`feedforward`]: where `V_FF` comes from (none, previous line, linear); [`learner`]: the
 //!   learner service as a source (over `sqdm_learner::client::LearnerSession`); [`source`]: the
-//!   list of every source and how each is built.
+//!   list of every source and how each is built; [`oracle`]: the true next line (the limit).
 //! - [`scan`]: one simulated 2DOF scan; [`report`]: its MSE and per-line record.
 //! - [`run`]: a scan end to end (settings, a learner in this process, images and report);
 //!   [`error`]: what running can fail with.
 //! - [`sweep`]: MSE against scan time over sources, surfaces and dips; [`reproduce`]: the paper's
-//!   experiments; [`load`]: N simulated microscopes against one learner.
+//!   experiments; [`family`]: the family benchmark against previous line and the oracle;
+//!   [`load`]: N simulated microscopes against one learner.
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how the configs reject NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod error;
 pub mod esc;
+pub mod family;
 pub mod feedforward;
 pub mod image;
 pub mod learner;
 pub mod load;
+pub mod oracle;
 pub mod plant;
 pub mod report;
 pub mod reproduce;

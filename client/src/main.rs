@@ -10,6 +10,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use sqdm_client::error::write_json;
+use sqdm_client::family::{self, FamilyArgs};
 use sqdm_client::learner::{KernelForm, LearnerClient};
 use sqdm_client::load::{LoadConfig, check_loopback};
 use sqdm_client::plant::Dip;
@@ -42,6 +43,9 @@ enum Cmd {
     Load(LoadArgs),
     /// The paper's experiments: figures, CSV and the Markdown table under --out.
     Reproduce(ReproduceArgs),
+    /// The family benchmark: seeded surfaces x dips x scan times x sources, against previous
+    /// line and the oracle (issue 12).
+    Family(FamilyArgs),
 }
 
 #[derive(Args)]
@@ -280,7 +284,41 @@ async fn main() -> anyhow::Result<()> {
         Cmd::Sweep(a) => sweep(a).await,
         Cmd::Load(a) => load(a).await,
         Cmd::Reproduce(a) => reproduce(a).await,
+        Cmd::Family(a) => family(a).await,
     }
+}
+
+async fn family(a: FamilyArgs) -> anyhow::Result<()> {
+    if let Some(csv) = &a.summarise {
+        let s = family::resummarise(&a, csv)?;
+        print!("{}\n{}", family::markdown(&s), family::case_table(&s));
+        return Ok(());
+    }
+    let (client, guard) = learner(&a.server, family::needs_learner(&a)).await?;
+    let bar = bar(
+        family::len(&a),
+        "family [{bar:40}] {pos}/{len} scans {elapsed_precise} eta {eta} {msg}",
+    );
+    let b = bar.clone();
+    let done = family::run(&a, client, move || b.inc(1)).await?;
+    bar.finish();
+    for e in &done.failures {
+        eprintln!("a scan failed: {e}");
+    }
+    let s = &done.summary;
+    print!("{}\n{}", family::markdown(s), family::case_table(s));
+    println!(
+        "{} scans in {:.0} s ({} skipped at the time bound, {} failed); wrote {}",
+        done.rows.len(),
+        done.elapsed_s,
+        done.skipped,
+        done.failures.len(),
+        a.out.display()
+    );
+    if let Some(g) = guard {
+        g.shutdown().await;
+    }
+    Ok(())
 }
 
 async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
@@ -508,6 +546,24 @@ mod tests {
             panic!("not load")
         };
         assert_eq!(a.method, Source::Ssgpr);
+        let Cmd::Family(a) = parse(&[
+            "family",
+            "--seeds",
+            "201-203",
+            "--sources",
+            "previous,robust,oracle",
+            "--dips",
+            "v+",
+        ]) else {
+            panic!("not family")
+        };
+        assert_eq!(a.seeds.0, [201, 202, 203]);
+        assert_eq!(
+            a.sources,
+            [Source::Previous, Source::Robust, Source::Oracle]
+        );
+        assert_eq!(a.dips, [Dip::Plus]);
+        assert_eq!(a.surfaces, [SurfaceKind::Random]);
     }
 
     #[test]

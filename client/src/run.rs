@@ -98,13 +98,16 @@ pub async fn run_job(
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
         let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
-        let mut ff = job.source.build(
-            learner.map(|c| (c, handle)),
-            &job.learner,
-            &job.plant,
-            job.scan.seed,
-            label,
-        )?;
+        let mut ff: Box<dyn crate::feedforward::Feedforward> = match job.source {
+            Source::Oracle => Box::new(crate::oracle::Oracle::new(&surface, job.dip)),
+            _ => job.source.build(
+                learner.map(|c| (c, handle)),
+                &job.learner,
+                &job.plant,
+                job.scan.seed,
+                label,
+            )?,
+        };
         let outcome = run_scan(
             &surface,
             job.dip,

@@ -11,7 +11,7 @@ use tokio::runtime::Handle;
 use crate::feedforward::{
     EscOnly, Feedforward, FeedforwardError, LinearExtrapolation, PreviousLine,
 };
-use crate::learner::{LearnerClient, LearnerFeedforward, LearnerOptions};
+use crate::learner::{FeedforwardPolicy, LearnerClient, LearnerFeedforward, LearnerOptions};
 use crate::plant::PlantConfig;
 
 /// A feedforward source.
@@ -39,6 +39,11 @@ pub enum Source {
     SodClustered,
     /// Kronecker method.
     Kronecker,
+    /// The true next line (needs the surface: built by `run::run_job`, or `oracle::Oracle::new`).
+    Oracle,
+    /// FITC with the server's default feedforward policy (per-line selection between the GP
+    /// and simple predictors, issue 12); the method sources above keep the paper's GP-only one.
+    Robust,
 }
 
 impl Source {
@@ -50,8 +55,8 @@ impl Source {
     /// The learner's method, for the sources the learner computes.
     pub fn method(self) -> Option<proto::Method> {
         Some(match self {
-            Source::None | Source::Previous | Source::Linear => return None,
-            Source::Fitc => proto::Method::Fitc,
+            Source::None | Source::Previous | Source::Linear | Source::Oracle => return None,
+            Source::Fitc | Source::Robust => proto::Method::Fitc,
             Source::Ssgpr => proto::Method::Ssgpr,
             Source::Exact => proto::Method::Exact,
             Source::SodSw => proto::Method::SodSlidingWindow,
@@ -59,6 +64,17 @@ impl Source {
             Source::SodClustered => proto::Method::SodClustered,
             Source::Kronecker => proto::Method::Kronecker,
         })
+    }
+
+    /// The session options this source sends: the paper's methods ask for the GP-only policy
+    /// unless `options` names one (so the reproduction is the paper's); `robust` leaves it to
+    /// the server's default.
+    pub fn learner_options(self, options: &LearnerOptions) -> LearnerOptions {
+        let mut o = options.clone();
+        if self != Source::Robust && o.feedforward.is_none() {
+            o.feedforward = Some(FeedforwardPolicy::Gp);
+        }
+        o
     }
 
     /// The feedforward; learner sources need `learner` (a connected client and a runtime handle).
@@ -75,6 +91,11 @@ impl Source {
             (Source::None, None) => return Ok(Box::new(EscOnly)),
             (Source::Previous, None) => return Ok(Box::new(PreviousLine)),
             (Source::Linear, None) => return Ok(Box::new(LinearExtrapolation)),
+            (Source::Oracle, None) => {
+                return Err(FeedforwardError::Config(
+                    "oracle needs the surface: use run::run_job or oracle::Oracle::new".into(),
+                ));
+            }
             (s, None) => {
                 return Err(FeedforwardError::Learner(format!(
                     "{s} is neither a learner method nor built here"
@@ -84,7 +105,7 @@ impl Source {
         let (client, handle) =
             learner.ok_or_else(|| FeedforwardError::Learner(format!("{self} needs a learner")))?;
         let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
-        f.options = options.clone();
+        f.options = self.learner_options(options);
         f.dip_width_v = plant.dip_width_v;
         Ok(Box::new(f))
     }
@@ -123,9 +144,35 @@ mod tests {
                 "sod-sw",
                 "sod-evolving",
                 "sod-clustered",
-                "kronecker"
+                "kronecker",
+                "oracle",
+                "robust"
             ]
         );
+    }
+
+    #[test]
+    fn the_paper_methods_send_the_gp_policy_and_robust_the_servers_default() {
+        let d = LearnerOptions::default();
+        for &s in Source::all() {
+            let want = match (s, s.method()) {
+                (Source::Robust, _) => None,
+                (_, Some(_)) => Some(FeedforwardPolicy::Gp),
+                (_, None) => continue,
+            };
+            assert_eq!(s.learner_options(&d).feedforward, want, "{s}");
+        }
+        let asked = LearnerOptions {
+            feedforward: Some(FeedforwardPolicy::Select),
+            ..Default::default()
+        };
+        assert_eq!(
+            Source::Fitc.learner_options(&asked).feedforward,
+            Some(FeedforwardPolicy::Select)
+        );
+        assert_eq!(Source::Robust.method(), Some(proto::Method::Fitc));
+        let oracle = Source::Oracle.build(None, &d, &PlantConfig::default(), 1, "t".into());
+        assert!(matches!(oracle, Err(FeedforwardError::Config(_))));
     }
 
     #[test]

@@ -1,0 +1,1023 @@
+//! The family benchmark (issue 12): many seeded surfaces, both dips, a scan-time ladder and any
+//! set of feedforward sources, summarised as "how short a scan does each source allow, against the
+//! instrument's previous-line feedforward and against the oracle".
+//!
+//! Per case (surface, seed, dip) and source: the shortest scan time that completes, and the
+//! shortest that completes with normalised MSE below a threshold. Per source: how often those are
+//! no later than the baseline's (previous line), their geometric-mean speed-up over the baseline
+//! and ratio to the oracle, and the MSE ratio to the baseline wherever both complete. The summary
+//! is a pure function of the rows ([`summarise`]), so it is tested on hand-made rows and can be
+//! re-rendered from a CSV ([`rows_from_csv`]).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{RunError, create_dir};
+use crate::image::{Series, save_log_plot};
+use crate::learner::LearnerClient;
+use crate::plant::Dip;
+use crate::report::Report;
+use crate::run::{Job, Settings, run_job};
+use crate::scan::ScanConfig;
+use crate::source::Source;
+use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
+
+/// `sqdm-client family`: the benchmark in one command.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FamilyArgs {
+    /// Seeds of the random surfaces (and of the noise and the learner): `1-20`, `3,5,9-12`.
+    #[arg(long, default_value = "1-8", value_parser = parse_seeds)]
+    pub seeds: SeedList,
+    /// Surfaces: `random` (one per seed), `r1`, `r2` (one case each, with the first seed).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "random")]
+    pub surfaces: Vec<SurfaceKind>,
+    /// Pixels per line and lines of the random surfaces.
+    #[arg(long, default_value_t = 48)]
+    pub pixels: usize,
+    /// Dips: plus, minus.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "plus,minus")]
+    pub dips: Vec<Dip>,
+    /// Feedforward sources (any of `sqdm-client scan --ff`).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "previous,fitc,oracle"
+    )]
+    pub sources: Vec<Source>,
+    /// The scan-time ladder, s.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "60,90,120,180,240,360,480,960"
+    )]
+    pub times: Vec<f64>,
+    /// Normalised-MSE threshold of "good".
+    #[arg(long, default_value_t = 1e-5)]
+    pub threshold: f64,
+    /// The source the others are compared with.
+    #[arg(long, value_enum, default_value = "previous")]
+    pub baseline: Source,
+    /// Scans at once.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Scans not started after this many minutes are skipped (and counted in the summary).
+    #[arg(long, default_value_t = 15.0)]
+    pub max_minutes: f64,
+    /// Learner gRPC URL; absent = one started in this process.
+    #[arg(long, env = "SQDM_SERVER")]
+    pub server: Option<String>,
+    /// JSON overrides `{"plant":{..},"esc":{..},"scan":{..},"surface":{..},"learner":{..}}`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Only re-summarise this CSV (from an earlier run) into --out; no scans.
+    #[arg(long)]
+    pub summarise: Option<PathBuf>,
+    /// Output directory: family.csv, family.json, family.md, family-*.png.
+    #[arg(long, default_value = "family-out")]
+    pub out: PathBuf,
+    /// Also write each scan's per-line record (lines.csv) under --out/scans/.
+    #[arg(long)]
+    pub per_line: bool,
+}
+
+/// A list of seeds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeedList(pub Vec<u64>);
+
+/// Parses `1-20`, `3,5,9-12`.
+pub fn parse_seeds(s: &str) -> Result<SeedList, String> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let bad = || format!("bad seed range `{part}` (e.g. 1-20 or 3,5,9-12)");
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u64, u64) =
+                    (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+                if b < a || b - a > 100_000 {
+                    return Err(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().map_err(|_| bad())?),
+        }
+    }
+    if out.is_empty() {
+        return Err("no seeds".into());
+    }
+    Ok(SeedList(out))
+}
+
+/// One scan of the family.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FamilyRow {
+    /// Surface name (`random-7`, `r1`).
+    pub surface: String,
+    /// Seed (surface, noise and learner).
+    pub seed: u64,
+    /// `vplus` / `vminus`.
+    pub dip: String,
+    /// Source name.
+    pub source: String,
+    /// Total scan time, s.
+    pub scan_time_s: f64,
+    /// The scan finished.
+    pub completed: bool,
+    /// Line the ESC lost the dip on.
+    pub abort_line: Option<usize>,
+    /// MSE, mV^2 (complete scans).
+    pub mse_mv2: Option<f64>,
+    /// Normalised MSE (complete scans).
+    pub nmse: Option<f64>,
+    /// Learner compute per line, mean, s.
+    pub mean_compute_s: Option<f64>,
+    /// Learner compute per line, max, s.
+    pub max_compute_s: Option<f64>,
+    /// Backward-scan time, s.
+    pub budget_s: f64,
+    /// Lines per predictor the server said it used (`gp:30 previous:12`), learner sources.
+    pub predictors: String,
+}
+
+impl FamilyRow {
+    /// The case this row belongs to.
+    pub fn case(&self) -> String {
+        format!("{} {}", self.surface, self.dip)
+    }
+
+    fn from_report(r: &Report, seed: u64) -> Self {
+        let mut pred: BTreeMap<String, usize> = BTreeMap::new();
+        for l in &r.lines {
+            if let Some(p) = l.learner.as_ref().and_then(|s| s.predictor.clone()) {
+                *pred.entry(p).or_default() += 1;
+            }
+        }
+        Self {
+            surface: r.surface.clone(),
+            seed,
+            dip: r.dip.tag().into(),
+            source: r.method.clone(),
+            scan_time_s: r.scan.scan_time_s,
+            completed: r.completed,
+            abort_line: r.aborted.as_ref().map(|a| a.line),
+            mse_mv2: r.mse_mv2,
+            nmse: r.nmse,
+            mean_compute_s: r.learner_summary.as_ref().map(|s| s.mean_compute_s),
+            max_compute_s: r.learner_summary.as_ref().map(|s| s.max_compute_s),
+            budget_s: r.timing.backward_s,
+            predictors: pred
+                .iter()
+                .map(|(k, v)| format!("{k}:{v}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+        }
+    }
+}
+
+const CSV_HEADER: &str = "surface,seed,dip,source,scan_time_s,completed,abort_line,mse_mv2,nmse,mean_compute_s,max_compute_s,budget_s,predictors";
+
+/// The rows as CSV (with header).
+pub fn rows_to_csv(rows: &[FamilyRow]) -> String {
+    let o = |v: Option<f64>| v.map(|v| format!("{v:.6e}")).unwrap_or_default();
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.surface,
+            r.seed,
+            r.dip,
+            r.source,
+            r.scan_time_s,
+            r.completed,
+            r.abort_line.map(|l| l.to_string()).unwrap_or_default(),
+            o(r.mse_mv2),
+            o(r.nmse),
+            o(r.mean_compute_s),
+            o(r.max_compute_s),
+            r.budget_s,
+            r.predictors
+        ));
+    }
+    s
+}
+
+/// A CSV could not be read.
+#[derive(Debug, thiserror::Error)]
+#[error("family CSV line {line}: {what}")]
+pub struct CsvError {
+    /// 1-based line number.
+    pub line: usize,
+    /// What was wrong.
+    pub what: String,
+}
+
+/// Reads the rows of [`rows_to_csv`] (columns found by header name; `predictors` optional).
+pub fn rows_from_csv(text: &str) -> Result<Vec<FamilyRow>, CsvError> {
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines.next().ok_or(CsvError {
+        line: 1,
+        what: "empty".into(),
+    })?;
+    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let col = |name: &str| cols.iter().position(|c| *c == name);
+    let need = |name: &str| {
+        col(name).ok_or(CsvError {
+            line: 1,
+            what: format!("no column `{name}`"),
+        })
+    };
+    let idx = [
+        need("surface")?,
+        need("seed")?,
+        need("dip")?,
+        need("source")?,
+        need("scan_time_s")?,
+        need("completed")?,
+    ];
+    let opt = |name: &str| col(name);
+    let (i_ab, i_mse, i_nmse, i_mc, i_xc, i_b, i_p) = (
+        opt("abort_line"),
+        opt("mse_mv2"),
+        opt("nmse"),
+        opt("mean_compute_s"),
+        opt("max_compute_s"),
+        opt("budget_s"),
+        opt("predictors"),
+    );
+    let mut out = Vec::new();
+    for (n, l) in lines {
+        let f: Vec<&str> = l.split(',').map(str::trim).collect();
+        let bad = |what: String| CsvError { line: n + 1, what };
+        let get = |i: usize| f.get(i).copied().unwrap_or("");
+        let num = |i: Option<usize>, name: &str| -> Result<Option<f64>, CsvError> {
+            match i.map(get).filter(|s| !s.is_empty()) {
+                None => Ok(None),
+                Some(s) => s
+                    .parse::<f64>()
+                    .map(Some)
+                    .map_err(|_| bad(format!("{name} `{s}` is not a number"))),
+            }
+        };
+        out.push(FamilyRow {
+            surface: get(idx[0]).into(),
+            seed: get(idx[1])
+                .parse()
+                .map_err(|_| bad(format!("seed `{}`", get(idx[1]))))?,
+            dip: get(idx[2]).into(),
+            source: get(idx[3]).into(),
+            scan_time_s: num(Some(idx[4]), "scan_time_s")?
+                .ok_or_else(|| bad("scan_time_s is empty".into()))?,
+            completed: match get(idx[5]) {
+                "true" | "1" => true,
+                "false" | "0" => false,
+                s => return Err(bad(format!("completed `{s}` is not true/false"))),
+            },
+            abort_line: num(i_ab, "abort_line")?.map(|v| v as usize),
+            mse_mv2: num(i_mse, "mse_mv2")?,
+            nmse: num(i_nmse, "nmse")?,
+            mean_compute_s: num(i_mc, "mean_compute_s")?,
+            max_compute_s: num(i_xc, "max_compute_s")?,
+            budget_s: num(i_b, "budget_s")?.unwrap_or(0.0),
+            predictors: i_p.map(get).unwrap_or("").to_string(),
+        });
+    }
+    Ok(out)
+}
+
+/// One source on one case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct SourceCase {
+    /// Shortest scan time that completed, s.
+    pub shortest_complete_s: Option<f64>,
+    /// Shortest scan time that completed with nMSE below the threshold, s.
+    pub shortest_good_s: Option<f64>,
+    /// Learner compute per line at the shortest completing time: mean over the budget.
+    pub compute_share_at_shortest: Option<f64>,
+}
+
+/// One case: every source's result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaseSummary {
+    /// `random-7 vplus`.
+    pub case: String,
+    /// By source.
+    pub sources: BTreeMap<String, SourceCase>,
+}
+
+/// One source over the family, against the baseline and the oracle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SourceSummary {
+    /// Source.
+    pub source: String,
+    /// Cases the source was run on.
+    pub cases: usize,
+    /// (case, time) pairs where this source and the baseline both completed.
+    pub mse_pairs: usize,
+    /// Geometric mean of MSE / baseline's MSE over those pairs.
+    pub mse_ratio_geo: Option<f64>,
+    /// Pairs where the MSE was above the baseline's.
+    pub mse_worse: usize,
+    /// Largest MSE / baseline's MSE over the pairs.
+    pub mse_ratio_max: Option<f64>,
+    /// Cases whose shortest good time is no later than the baseline's (neither reaching counts).
+    pub good_no_later: usize,
+    /// Geometric-mean speed-up (baseline time / this time) of the shortest good time, over the
+    /// cases where both have one.
+    pub good_speedup_geo: Option<f64>,
+    /// Cases in that mean.
+    pub good_speedup_n: usize,
+    /// Geometric mean of this source's shortest good time over the oracle's.
+    pub good_vs_oracle_geo: Option<f64>,
+    /// The same for the shortest completing time.
+    pub complete_no_later: usize,
+    /// Geometric-mean speed-up of the shortest completing time.
+    pub complete_speedup_geo: Option<f64>,
+    /// Cases in that mean.
+    pub complete_speedup_n: usize,
+    /// Geometric mean of the shortest completing time over the oracle's.
+    pub complete_vs_oracle_geo: Option<f64>,
+    /// Largest mean compute per line over the backward scan at the shortest completing time.
+    pub compute_share_max: Option<f64>,
+}
+
+/// The whole summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// nMSE threshold of "good".
+    pub threshold: f64,
+    /// Baseline source.
+    pub baseline: String,
+    /// Oracle source, if run.
+    pub oracle: Option<String>,
+    /// Per case.
+    pub cases: Vec<CaseSummary>,
+    /// Per source.
+    pub sources: Vec<SourceSummary>,
+}
+
+fn geo(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| (v.iter().map(|x| x.ln()).sum::<f64>() / v.len() as f64).exp())
+}
+
+/// `a` is no later than `b` (`None` = never reached; never vs never counts as no later).
+fn no_later(a: Option<f64>, b: Option<f64>) -> bool {
+    match (a, b) {
+        (Some(a), Some(b)) => a <= b,
+        (Some(_), None) | (None, None) => true,
+        (None, Some(_)) => false,
+    }
+}
+
+/// Summarises `rows` (pure; see the module doc).
+pub fn summarise(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summary {
+    let oracle = rows
+        .iter()
+        .any(|r| r.source == "oracle")
+        .then(|| "oracle".to_string());
+    let mut by_case: BTreeMap<String, BTreeMap<String, Vec<&FamilyRow>>> = BTreeMap::new();
+    for r in rows {
+        by_case
+            .entry(r.case())
+            .or_default()
+            .entry(r.source.clone())
+            .or_default()
+            .push(r);
+    }
+    let mut sources: Vec<String> = rows.iter().map(|r| r.source.clone()).collect();
+    sources.sort();
+    sources.dedup();
+    let cases: Vec<CaseSummary> = by_case
+        .iter()
+        .map(|(case, by_src)| CaseSummary {
+            case: case.clone(),
+            sources: by_src
+                .iter()
+                .map(|(s, rs)| {
+                    let min_t = |ok: &dyn Fn(&FamilyRow) -> bool| {
+                        rs.iter()
+                            .filter(|r| ok(r))
+                            .map(|r| r.scan_time_s)
+                            .min_by(f64::total_cmp)
+                    };
+                    let sc = min_t(&|r| r.completed);
+                    let share = sc.and_then(|t| {
+                        rs.iter()
+                            .find(|r| r.scan_time_s == t && r.completed)
+                            .and_then(|r| {
+                                r.mean_compute_s
+                                    .filter(|_| r.budget_s > 0.0)
+                                    .map(|c| c / r.budget_s)
+                            })
+                    });
+                    (
+                        s.clone(),
+                        SourceCase {
+                            shortest_complete_s: sc,
+                            shortest_good_s: min_t(&|r| {
+                                r.completed && r.nmse.is_some_and(|n| n < threshold)
+                            }),
+                            compute_share_at_shortest: share,
+                        },
+                    )
+                })
+                .collect(),
+        })
+        .collect();
+    let summaries = sources
+        .iter()
+        .map(|s| {
+            let mut ratios = Vec::new();
+            for by_src in by_case.values() {
+                let (Some(mine), Some(base)) = (by_src.get(s), by_src.get(baseline)) else {
+                    continue;
+                };
+                for r in mine {
+                    if let Some(b) = base.iter().find(|b| b.scan_time_s == r.scan_time_s)
+                        && let (Some(m), Some(bm)) = (r.mse_mv2, b.mse_mv2)
+                        && r.completed
+                        && b.completed
+                        && bm > 0.0
+                        && m > 0.0
+                    {
+                        ratios.push(m / bm);
+                    }
+                }
+            }
+            let ran: Vec<&CaseSummary> =
+                cases.iter().filter(|c| c.sources.contains_key(s)).collect();
+            let pick = |c: &CaseSummary, src: &str, good: bool| {
+                c.sources.get(src).and_then(|x| {
+                    if good {
+                        x.shortest_good_s
+                    } else {
+                        x.shortest_complete_s
+                    }
+                })
+            };
+            let stats = |good: bool| {
+                let mut n_no_later = 0;
+                let (mut speed, mut vs_oracle) = (Vec::new(), Vec::new());
+                for c in &ran {
+                    let (a, b) = (pick(c, s, good), pick(c, baseline, good));
+                    if c.sources.contains_key(baseline) && no_later(a, b) {
+                        n_no_later += 1;
+                    }
+                    if let (Some(a), Some(b)) = (a, b) {
+                        speed.push(b / a);
+                    }
+                    if let Some(o) = &oracle
+                        && let (Some(a), Some(o)) = (a, pick(c, o, good))
+                    {
+                        vs_oracle.push(a / o);
+                    }
+                }
+                (n_no_later, geo(&speed), speed.len(), geo(&vs_oracle))
+            };
+            let (g_nl, g_sp, g_n, g_o) = stats(true);
+            let (c_nl, c_sp, c_n, c_o) = stats(false);
+            SourceSummary {
+                source: s.clone(),
+                cases: ran.len(),
+                mse_pairs: ratios.len(),
+                mse_ratio_geo: geo(&ratios),
+                mse_worse: ratios.iter().filter(|&&r| r > 1.0).count(),
+                mse_ratio_max: ratios.iter().copied().max_by(f64::total_cmp),
+                good_no_later: g_nl,
+                good_speedup_geo: g_sp,
+                good_speedup_n: g_n,
+                good_vs_oracle_geo: g_o,
+                complete_no_later: c_nl,
+                complete_speedup_geo: c_sp,
+                complete_speedup_n: c_n,
+                complete_vs_oracle_geo: c_o,
+                compute_share_max: ran
+                    .iter()
+                    .filter_map(|c| c.sources.get(s).and_then(|x| x.compute_share_at_shortest))
+                    .max_by(f64::total_cmp),
+            }
+        })
+        .collect();
+    Summary {
+        threshold,
+        baseline: baseline.into(),
+        oracle,
+        cases,
+        sources: summaries,
+    }
+}
+
+/// The summary as a Markdown table (rows as in issue 12, one column per source).
+pub fn markdown(s: &Summary) -> String {
+    let f = |v: Option<f64>| v.map(|v| format!("{v:.2}x")).unwrap_or_else(|| "-".into());
+    let mut out = format!(
+        "| measure ({} cases; baseline {}) |",
+        s.cases.len(),
+        s.baseline
+    );
+    for x in &s.sources {
+        out.push_str(&format!(" {} |", x.source));
+    }
+    out.push('\n');
+    out.push_str("|---|");
+    for _ in &s.sources {
+        out.push_str("---|");
+    }
+    out.push('\n');
+    let mut row = |name: &str, cell: &dyn Fn(&SourceSummary) -> String| {
+        out.push_str(&format!("| {name} |"));
+        for x in &s.sources {
+            out.push_str(&format!(" {} |", cell(x)));
+        }
+        out.push('\n');
+    };
+    row(
+        "MSE / baseline where both complete: geo-mean (worse in, of pairs; max)",
+        &|x| {
+            format!(
+                "{} ({} of {}; {})",
+                f(x.mse_ratio_geo),
+                x.mse_worse,
+                x.mse_pairs,
+                f(x.mse_ratio_max)
+            )
+        },
+    );
+    let th = format!("{:.0e}", s.threshold);
+    row(
+        &format!("shortest time with nMSE < {th}: no later than baseline"),
+        &|x| format!("{} of {}", x.good_no_later, x.cases),
+    );
+    row(
+        "  the same: geo-mean speed-up over baseline (cases)",
+        &|x| format!("{} ({})", f(x.good_speedup_geo), x.good_speedup_n),
+    );
+    row("  the same: geo-mean time / oracle's", &|x| {
+        f(x.good_vs_oracle_geo)
+    });
+    row("shortest completing time: no later than baseline", &|x| {
+        format!("{} of {}", x.complete_no_later, x.cases)
+    });
+    row(
+        "  the same: geo-mean speed-up over baseline (cases)",
+        &|x| format!("{} ({})", f(x.complete_speedup_geo), x.complete_speedup_n),
+    );
+    row("  the same: geo-mean time / oracle's", &|x| {
+        f(x.complete_vs_oracle_geo)
+    });
+    row(
+        "max compute / backward scan at shortest completing time",
+        &|x| {
+            x.compute_share_max
+                .map(|v| format!("{:.1} %", 100.0 * v))
+                .unwrap_or_else(|| "-".into())
+        },
+    );
+    out
+}
+
+/// Per-case table: shortest completing / good time of each source.
+pub fn case_table(s: &Summary) -> String {
+    let t = |v: Option<f64>| v.map(|v| format!("{v:.0}")).unwrap_or_else(|| "-".into());
+    let names: Vec<&str> = s.sources.iter().map(|x| x.source.as_str()).collect();
+    let mut out = String::from("| case |");
+    for n in &names {
+        out.push_str(&format!(" {n}: complete / good (s) |"));
+    }
+    out.push_str("\n|---|");
+    for _ in &names {
+        out.push_str("---|");
+    }
+    out.push('\n');
+    for c in &s.cases {
+        out.push_str(&format!("| {} |", c.case));
+        for n in &names {
+            let x = c.sources.get(*n).cloned().unwrap_or_default();
+            out.push_str(&format!(
+                " {} / {} |",
+                t(x.shortest_complete_s),
+                t(x.shortest_good_s)
+            ));
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// Per line of one scan, the evidence of docs/feedforward-robustness.md: what fed it forward
+/// (kind, the server's predictor), the RMS error against the reference of the feedforward used
+/// and of the candidates the scan's own measured lines offered (previous line, linear
+/// extrapolation), the measured line's own error (the ESC's lag bias), and the model's
+/// hyperparameters. mV and nm.
+pub fn candidates_csv(r: &Report, o: &crate::scan::ScanOutcome, reference: &[f64]) -> String {
+    let w = r.grid.width;
+    let rms = |a: &[f64], b: &[f64]| {
+        (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len().max(1) as f64).sqrt()
+            * 1e3
+    };
+    let mut out = String::from(
+        "line,ff_kind,predictor,ff_used_mv,previous_mv,linear_mv,measured_lag_mv,hyperparameters\n",
+    );
+    for l in &r.lines {
+        let y = l.line;
+        let truth = &reference[y * w..(y + 1) * w];
+        let m = |k: usize| o.measured.get(k).map(Vec::as_slice);
+        let prev = y.checked_sub(1).and_then(m).map(|p| rms(p, truth));
+        let lin = y
+            .checked_sub(2)
+            .and_then(|k| Some((m(k)?, m(y - 1)?)))
+            .map(|(a, b)| {
+                let e: Vec<f64> = b.iter().zip(a).map(|(b, a)| 2.0 * b - a).collect();
+                rms(&e, truth)
+            });
+        let f = |v: Option<f64>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
+        let hyp = l
+            .learner
+            .as_ref()
+            .map(|s| {
+                s.hyperparameters
+                    .iter()
+                    .map(|(k, v)| format!("{k}={v:.4e}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            })
+            .unwrap_or_default();
+        out.push_str(&format!(
+            "{y},{},{},{:.3},{},{},{},{hyp}\n",
+            serde_json::to_value(l.ff_kind)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_owned))
+                .unwrap_or_default(),
+            l.learner
+                .as_ref()
+                .and_then(|s| s.predictor.clone())
+                .unwrap_or_default(),
+            l.ff_rms_error_v * 1e3,
+            f(prev),
+            f(lin),
+            f(m(y).map(|v| rms(v, truth))),
+        ));
+    }
+    out
+}
+
+fn write_all(
+    out: &Path,
+    rows: &[FamilyRow],
+    s: &Summary,
+    meta: serde_json::Value,
+) -> Result<(), RunError> {
+    create_dir(out)?;
+    let write = |name: &str, bytes: &[u8]| {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).map_err(RunError::io(&path))
+    };
+    write("family.csv", rows_to_csv(rows).as_bytes())?;
+    write(
+        "family.json",
+        &serde_json::to_vec_pretty(&serde_json::json!({
+            "run": meta, "summary": s, "rows": rows,
+        }))?,
+    )?;
+    write(
+        "family.md",
+        format!("{}\n{}", markdown(s), case_table(s)).as_bytes(),
+    )?;
+    for (good, file, what) in [
+        (
+            true,
+            "family-good.png",
+            format!("shortest time with nMSE < {:.0e}", s.threshold),
+        ),
+        (
+            false,
+            "family-complete.png",
+            "shortest completing time".to_string(),
+        ),
+    ] {
+        let series: Vec<Series> = s
+            .sources
+            .iter()
+            .map(|x| Series {
+                name: x.source.clone(),
+                points: s
+                    .cases
+                    .iter()
+                    .enumerate()
+                    .map(|(i, c)| {
+                        let v = c.sources.get(&x.source).and_then(|y| {
+                            if good {
+                                y.shortest_good_s
+                            } else {
+                                y.shortest_complete_s
+                            }
+                        });
+                        (i as f64 + 1.0, v)
+                    })
+                    .collect(),
+            })
+            .collect();
+        let path = out.join(file);
+        save_log_plot(
+            &path,
+            &format!("family: {what}"),
+            "case (family.md lists them in order)",
+            "scan time (s), log; missing = none on the ladder",
+            &series,
+        )
+        .map_err(RunError::io(&path))?;
+    }
+    Ok(())
+}
+
+/// What [`run`] produced (and wrote to `--out`).
+#[derive(Debug)]
+pub struct FamilyOutcome {
+    /// Every scan that ran, sorted by surface, dip, source and scan time.
+    pub rows: Vec<FamilyRow>,
+    /// Their summary.
+    pub summary: Summary,
+    /// Scans not started at the time bound.
+    pub skipped: usize,
+    /// Scans that failed (an error, not an abort), with the error.
+    pub failures: Vec<String>,
+    /// Wall-clock seconds.
+    pub elapsed_s: f64,
+}
+
+/// Re-summarises the CSV of an earlier run into `a.out`.
+pub fn resummarise(a: &FamilyArgs, csv: &Path) -> Result<Summary, RunError> {
+    let text = std::fs::read_to_string(csv).map_err(RunError::io(csv))?;
+    let rows =
+        rows_from_csv(&text).map_err(|e| RunError::Config(format!("{}: {e}", csv.display())))?;
+    let s = summarise(&rows, &a.baseline.to_string(), a.threshold);
+    write_all(
+        &a.out,
+        &rows,
+        &s,
+        serde_json::json!({"summarised_from": csv}),
+    )?;
+    Ok(s)
+}
+
+/// The surfaces of `a`: one random surface per seed, one R1/R2 with the first seed.
+fn surfaces(a: &FamilyArgs, o: &Settings) -> Result<Vec<(u64, Arc<Surface>)>, RunError> {
+    let mut out = Vec::new();
+    for &kind in &a.surfaces {
+        match kind {
+            SurfaceKind::Random => {
+                for &seed in &a.seeds.0 {
+                    let cfg = SurfaceConfig {
+                        kind,
+                        pixels_x: Some(a.pixels),
+                        pixels_y: Some(a.pixels),
+                        seed,
+                        ..o.surface.clone()
+                    };
+                    out.push((seed, Arc::new(Surface::build(&cfg, &o.plant)?)));
+                }
+            }
+            SurfaceKind::R1 | SurfaceKind::R2 => {
+                out.push((a.seeds.0[0], Arc::new(o.surface(kind)?)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the benchmark and writes `a.out`; `learner` serves the learner sources (the caller
+/// connects it when [`needs_learner`] says so); `on_done` is called after each scan.
+pub async fn run(
+    a: &FamilyArgs,
+    learner: Option<LearnerClient>,
+    on_done: impl Fn() + Clone + Send + 'static,
+) -> Result<FamilyOutcome, RunError> {
+    if a.times.iter().any(|t| !(*t > 0.0)) {
+        return Err(RunError::Config("--times must be > 0".into()));
+    }
+    if !(a.threshold > 0.0) {
+        return Err(RunError::Config("--threshold must be > 0".into()));
+    }
+    let o = match &a.config {
+        Some(p) => Settings::read(p)?,
+        None => Settings::default(),
+    };
+    let surfaces = surfaces(a, &o)?;
+    let sources = sources(a);
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(a.max_minutes.max(0.0) * 60.0);
+    let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
+    let mut tasks = Vec::new();
+    for (seed, s) in &surfaces {
+        for &dip in &a.dips {
+            for &src in &sources {
+                for &t in &a.times {
+                    let job = Job {
+                        dip,
+                        source: src,
+                        plant: o.plant.clone(),
+                        esc: o.esc.clone(),
+                        scan: ScanConfig {
+                            scan_time_s: t,
+                            seed: *seed,
+                            ..o.scan.clone()
+                        },
+                        learner: o.learner.clone(),
+                    };
+                    let (s, sem, client, done, seed) = (
+                        s.clone(),
+                        sem.clone(),
+                        learner.clone(),
+                        on_done.clone(),
+                        *seed,
+                    );
+                    let per_line = a.per_line.then(|| {
+                        a.out
+                            .join("scans")
+                            .join(format!("{}-{}-{}-{}", s.name, dip.tag(), src, t))
+                    });
+                    // Permits are taken here, in order, so the time bound skips the last cases
+                    // whole rather than random scans of every case. The semaphore is never
+                    // closed.
+                    let permit = sem
+                        .acquire_owned()
+                        .await
+                        .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
+                    tasks.push(tokio::spawn(async move {
+                        let _permit = permit;
+                        if Instant::now() > deadline {
+                            done();
+                            return Ok(None);
+                        }
+                        let r = run_job(
+                            s.clone(),
+                            job,
+                            client.filter(|_| src.method().is_some()),
+                            |_, _| {},
+                        )
+                        .await;
+                        done();
+                        let (report, outcome) = r?;
+                        if let Some(dir) = per_line {
+                            report.write(&dir).map_err(RunError::io(&dir))?;
+                            let path = dir.join("candidates.csv");
+                            std::fs::write(
+                                &path,
+                                candidates_csv(&report, &outcome, s.reference(dip)),
+                            )
+                            .map_err(RunError::io(&path))?;
+                        }
+                        Ok::<_, RunError>(Some(FamilyRow::from_report(&report, seed)))
+                    }));
+                }
+            }
+        }
+    }
+    let (mut rows, mut skipped, mut failures) = (Vec::new(), 0usize, Vec::new());
+    for t in tasks {
+        match t.await? {
+            Ok(Some(r)) => rows.push(r),
+            Ok(None) => skipped += 1,
+            Err(e) => failures.push(e.to_string()),
+        }
+    }
+    rows.sort_by(|x, y| {
+        (&x.surface, &x.dip, &x.source)
+            .cmp(&(&y.surface, &y.dip, &y.source))
+            .then(x.scan_time_s.total_cmp(&y.scan_time_s))
+    });
+    let summary = summarise(&rows, &a.baseline.to_string(), a.threshold);
+    let seeds: BTreeSet<u64> = surfaces.iter().map(|(k, _)| *k).collect();
+    let elapsed_s = started.elapsed().as_secs_f64();
+    let meta = serde_json::json!({
+        "seeds": seeds, "pixels": a.pixels, "surfaces": a.surfaces, "dips": a.dips,
+        "sources": sources.iter().map(Source::to_string).collect::<Vec<_>>(),
+        "times_s": a.times, "jobs": a.jobs, "elapsed_s": elapsed_s,
+        "skipped_scans": skipped, "failed_scans": failures.len(),
+        "learner": o.learner,
+    });
+    write_all(&a.out, &rows, &summary, meta)?;
+    Ok(FamilyOutcome {
+        rows,
+        summary,
+        skipped,
+        failures,
+        elapsed_s,
+    })
+}
+
+/// The sources scanned: `a.sources`, with the baseline first if it is not among them.
+pub fn sources(a: &FamilyArgs) -> Vec<Source> {
+    let mut sources = a.sources.clone();
+    if !sources.contains(&a.baseline) {
+        sources.insert(0, a.baseline);
+    }
+    sources
+}
+
+/// Some source of `a` needs a learner.
+pub fn needs_learner(a: &FamilyArgs) -> bool {
+    sources(a).iter().any(|s| s.method().is_some())
+}
+
+/// Scans in the benchmark.
+pub fn len(a: &FamilyArgs) -> usize {
+    let cases: usize = a
+        .surfaces
+        .iter()
+        .map(|k| match k {
+            SurfaceKind::Random => a.seeds.0.len(),
+            _ => 1,
+        })
+        .sum();
+    cases * a.dips.len() * sources(a).len() * a.times.len()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CSV: &str = "\
+surface,seed,dip,source,scan_time_s,completed,abort_line,mse_mv2,nmse,mean_compute_s,max_compute_s,budget_s
+random-1,1,vplus,previous,60,true,,4.0,4e-5,,,0.5
+random-1,1,vplus,previous,120,true,,1.0,1e-6,,,1
+random-1,1,vplus,gp,60,false,7,,,,,0.5
+random-1,1,vplus,gp,120,true,,0.25,2e-7,0.05,0.1,1
+random-1,1,vplus,oracle,60,true,,0.5,5e-6,,,0.5
+random-1,1,vplus,oracle,120,true,,0.25,2e-7,,,1
+random-2,2,vplus,previous,60,false,3,,,,,0.5
+random-2,2,vplus,previous,120,true,,9.0,9e-5,,,1
+random-2,2,vplus,gp,60,true,,1.0,8e-6,0.1,0.2,0.5
+random-2,2,vplus,gp,120,true,,1.0,1e-6,0.1,0.2,1
+random-2,2,vplus,oracle,60,true,,1.0,1e-6,,,0.5
+random-2,2,vplus,oracle,120,true,,1.0,1e-6,,,1
+";
+
+    #[test]
+    fn seed_lists_parse_ranges_and_refuse_nonsense() {
+        assert_eq!(parse_seeds("1-3,7").unwrap().0, vec![1, 2, 3, 7]);
+        assert!(parse_seeds("3-1").is_err());
+        assert!(parse_seeds("x").is_err());
+        assert!(parse_seeds("").is_err());
+    }
+
+    #[test]
+    fn the_summary_arithmetic_on_a_hand_made_csv() {
+        let rows = rows_from_csv(CSV).unwrap();
+        assert_eq!(rows.len(), 12);
+        let s = summarise(&rows, "previous", 1e-5);
+        assert_eq!(s.oracle.as_deref(), Some("oracle"));
+        assert_eq!(s.cases.len(), 2);
+        let c1 = &s.cases[0].sources;
+        assert_eq!(c1["gp"].shortest_complete_s, Some(120.0));
+        assert_eq!(c1["previous"].shortest_complete_s, Some(60.0));
+        assert_eq!(c1["previous"].shortest_good_s, Some(120.0));
+        assert_eq!(c1["oracle"].shortest_good_s, Some(60.0));
+        assert_eq!(c1["gp"].compute_share_at_shortest, Some(0.05));
+        let gp = s.sources.iter().find(|x| x.source == "gp").unwrap();
+        // Pairs where both complete: case 1 at 120 (0.25 / 1), case 2 at 120 (1 / 9).
+        assert_eq!(gp.mse_pairs, 2);
+        assert!((gp.mse_ratio_geo.unwrap() - (0.25f64 / 9.0).sqrt()).abs() < 1e-12);
+        assert_eq!(gp.mse_worse, 0);
+        assert!((gp.mse_ratio_max.unwrap() - 0.25).abs() < 1e-12);
+        // Good: case 1 gp 120 vs previous 120 (1x, no later); case 2 gp 60 vs previous never
+        // (no later, no speed-up defined).
+        assert_eq!(gp.good_no_later, 2);
+        assert_eq!(gp.good_speedup_n, 1);
+        assert!((gp.good_speedup_geo.unwrap() - 1.0).abs() < 1e-12);
+        // Against the oracle: case 1 120/60, case 2 60/60.
+        assert!((gp.good_vs_oracle_geo.unwrap() - 2f64.sqrt()).abs() < 1e-12);
+        // Completing: case 1 gp 120 vs previous 60 (later), case 2 gp 60 vs 120 (2x).
+        assert_eq!(gp.complete_no_later, 1);
+        assert_eq!(gp.complete_speedup_n, 2);
+        assert!((gp.complete_speedup_geo.unwrap() - (0.5f64 * 2.0).sqrt()).abs() < 1e-12);
+        assert!((gp.compute_share_max.unwrap() - 0.2).abs() < 1e-12);
+        let prev = s.sources.iter().find(|x| x.source == "previous").unwrap();
+        assert_eq!(prev.mse_pairs, 3);
+        assert_eq!(prev.good_no_later, 2);
+        assert!((prev.mse_ratio_geo.unwrap() - 1.0).abs() < 1e-12);
+        // The CSV round-trips.
+        assert_eq!(rows_from_csv(&rows_to_csv(&rows)).unwrap(), rows);
+        let md = markdown(&s);
+        assert!(md.contains("| 2 of 2 |") && md.contains("oracle"), "{md}");
+    }
+
+    #[test]
+    fn a_bad_csv_names_the_line_and_the_column() {
+        let e = rows_from_csv("surface,seed\nx,1\n").unwrap_err();
+        assert!(e.to_string().contains("dip"), "{e}");
+        let bad = CSV.replace(
+            "random-1,1,vplus,gp,120,true",
+            "random-1,1,vplus,gp,120,maybe",
+        );
+        let e = rows_from_csv(&bad).unwrap_err();
+        assert_eq!(e.line, 5);
+    }
+}

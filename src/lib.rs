@@ -9,8 +9,9 @@
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
 //!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),
 //!   `outcome` (predictions, line and fit outcomes, the `SessionInfo` view), `evolving` (the
-//!   evolving GP's scan-long set), `fit` (the fit job and applying it), `machine` (the
-//!   `Session`). No async, no I/O, no proto.
+//!   evolving GP's scan-long set), `fit` (the fit job and applying it), `forecast` (the
+//!   feedforward policy: per line the GP, the previous line or linear extrapolation, by their
+//!   one-line-ahead errors), `machine` (the `Session`). No async, no I/O, no proto.
 //! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
 //!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
 //!   adapter and the disk store).

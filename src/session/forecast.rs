@@ -207,16 +207,12 @@ impl Selector {
 }
 
 impl Selector {
-    /// Predictions served per predictor, and each predictor's RMS one-line-ahead error over its
-    /// scored window (V), for the session view.
-    pub fn view(&self) -> (Vec<(Predictor, u64)>, Vec<(Predictor, f64)>) {
-        (
-            self.served.iter().map(|(p, n)| (*p, *n)).collect(),
-            Predictor::ALL
-                .iter()
-                .filter_map(|p| self.recent_mse(*p).map(|e| (*p, e.sqrt())))
-                .collect(),
-        )
+    /// Each predictor's RMS one-line-ahead error over its scored window, V (for the view).
+    pub fn rms_errors(&self) -> Vec<(Predictor, f64)> {
+        Predictor::ALL
+            .iter()
+            .filter_map(|p| self.recent_mse(*p).map(|e| (*p, e.sqrt())))
+            .collect()
     }
 }
 

@@ -546,7 +546,6 @@ impl Session {
     /// What a client sees of the session (no token, no data). `fitting`: a fit is queued or
     /// running (the service knows, the session does not).
     pub fn info(&self, id: &str, fitting: bool) -> SessionInfo {
-        let (predictor_lines, predictor_rms_error) = self.selector.view();
         SessionInfo {
             session_id: id.to_string(),
             spec: self.spec.clone(),
@@ -571,8 +570,13 @@ impl Session {
             active_points: self.model_points() as u32,
             model_lines: self.model_lines(),
             last_predictor: self.last_prediction.as_ref().map(|p| p.predictor),
-            predictor_lines,
-            predictor_rms_error,
+            predictor_lines: self
+                .selector
+                .served()
+                .iter()
+                .map(|(p, n)| (*p, *n))
+                .collect(),
+            predictor_rms_error: self.selector.rms_errors(),
         }
     }
 

@@ -26,6 +26,7 @@ _METHODS = {
 }
 _DIPS = {"v_minus": pb2.DIP_V_MINUS, "v_plus": pb2.DIP_V_PLUS}
 _KERNELS = {"isotropic": pb2.KERNEL_FORM_ISOTROPIC, "ard": pb2.KERNEL_FORM_ARD}
+_FEEDFORWARD = {"gp": pb2.FEEDFORWARD_POLICY_GP, "select": pb2.FEEDFORWARD_POLICY_SELECT}
 
 
 def _enum(arg: str, value: str | int | None, table: Mapping[str, Any]) -> Any:
@@ -101,6 +102,7 @@ def session_config(
     max_evaluations: int = 0,
     seed: int = 0,
     label: str = "",
+    feedforward: str | None = None,
 ) -> Any:
     """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
 
@@ -122,6 +124,9 @@ def session_config(
         max_evaluations: CG function evaluations per fit.
         seed: Seeds every random choice of the session.
         label: A name a person recognises the scan by.
+        feedforward: ``"gp"`` (every prediction's mean is the GP's: the paper's method),
+            ``"select"`` or None (the server's default, select: per line the GP, the previous
+            line or linear extrapolation, whichever predicted the recent lines best).
 
     Raises:
         ValueError: An argument has an unknown name or a wrong shape (the message names it).
@@ -139,6 +144,7 @@ def session_config(
         dip=_enum("dip", dip, _DIPS),
         method=_enum("method", method, _METHODS),
         kernel=_enum("kernel", kernel, _KERNELS),
+        feedforward=_enum("feedforward", feedforward, _FEEDFORWARD),
         active_lines=int(active_lines),
         inducing_ratio=float(inducing_ratio),
         max_evaluations=int(max_evaluations),

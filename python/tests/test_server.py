@@ -128,7 +128,9 @@ def test_bad_config_is_invalid_argument_naming_the_field(server):
 
 def test_predict_takes_and_returns_numpy(server):
     with sq.Client(server.grpc_addr) as client:
-        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False))
+        # The GP policy: the line's served mean is the model's (the default may serve the
+        # previous line before it has scores).
+        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False, feedforward="gp"))
         with pytest.raises(sq.FailedPrecondition):
             s.predict([[0.0, 0.0]])
         with s.scan() as stream:

@@ -39,8 +39,10 @@ def scan(server, **cfg) -> tuple[sq.SessionInfo, sq.Prediction, np.ndarray, np.n
     img = surface()
     with sq.Client(server.grpc_addr) as client:
         t0 = time.time()
+        # The GP policy: the served mean is the GP's, which the numpy model rebuilds.
         s = client.create_session(sq.session_config(PIXELS, LINES, PITCH_X, PITCH_Y, origin=ORIGIN,
-                                                    max_evaluations=30, seed=3, **cfg))
+                                                    max_evaluations=30, seed=3, feedforward="gp",
+                                                    **cfg))
         with s.scan() as stream:
             for j in range(SENT):
                 stream.send_line(j, img[j], budget_seconds=5.0)

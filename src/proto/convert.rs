@@ -469,4 +469,40 @@ mod tests {
         assert_eq!(p.nlml, 0.0);
         assert_eq!(p.failure, f.failure);
     }
+
+    #[test]
+    fn the_predictor_and_its_counts_go_on_the_wire_by_name() {
+        let mut s = crate::session::Session::new(spec(&config()).unwrap()).unwrap();
+        let line = s
+            .validate_line(
+                LineInput {
+                    index: 0,
+                    values: vec![0.1; 8],
+                    valid: Vec::new(),
+                    budget_seconds: 0.0,
+                },
+                &SessionDefaults::default(),
+            )
+            .unwrap();
+        let crate::session::LineOutcome::Predicted(p) =
+            s.accept_line(line, std::time::Instant::now())
+        else {
+            panic!("no prediction")
+        };
+        // No score yet: the default policy serves the previous line.
+        assert_eq!(p.predictor, Predictor::PreviousLine);
+        assert_eq!(
+            proto::LinePrediction::from(p).predictor,
+            proto::Predictor::PreviousLine as i32
+        );
+        let info = proto::SessionInfo::from(&s.info("x", false));
+        assert_eq!(
+            info.predictor_lines,
+            vec![proto::NamedValue {
+                name: "previous_line".into(),
+                value: 1.0
+            }]
+        );
+        assert!(info.predictor_rms_error.is_empty());
+    }
 }

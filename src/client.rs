@@ -38,10 +38,12 @@ pub enum ClientError {
         source: tonic::transport::Error,
     },
     /// No connection could be made.
-    #[error("connecting to the learner at {url}: {source}")]
+    #[error("cannot connect to the learner at {url}: {cause}")]
     Connect {
         /// The URL given.
         url: String,
+        /// What failed, with what to try (from the transport error's chain).
+        cause: String,
         /// The transport's error.
         source: tonic::transport::Error,
     },
@@ -52,7 +54,7 @@ pub enum ClientError {
     #[error("the affinity key {0:?} is not valid gRPC metadata")]
     AffinityKey(String),
     /// A call was refused or failed.
-    #[error("{call}: {status}")]
+    #[error("{call}: {}", describe_status(status))]
     Status {
         /// The RPC (or stream step) that failed.
         call: &'static str,
@@ -101,11 +103,96 @@ pub async fn connect(url: &str) -> Result<LearnerClient<Channel>, ClientError> {
         .await
         .map_err(|source| ClientError::Connect {
             url: url.to_string(),
+            cause: describe_connect(url, &source),
             source,
         })?;
     Ok(LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES))
+}
+
+/// The innermost cause of a failed connection, said for a person at the microscope PC, with what
+/// to try. tonic's own message is only "transport error"; the reason is in its source chain.
+fn describe_connect(url: &str, e: &tonic::transport::Error) -> String {
+    use std::error::Error as _;
+    let mut io_kind = None;
+    let mut innermost = e.to_string();
+    let mut cur: Option<&(dyn std::error::Error + 'static)> = e.source();
+    while let Some(c) = cur {
+        if let Some(io) = c.downcast_ref::<std::io::Error>() {
+            io_kind = Some(io.kind());
+        }
+        innermost = c.to_string();
+        cur = c.source();
+    }
+    let tls = url.starts_with("https://");
+    use std::io::ErrorKind as K;
+    match io_kind {
+        Some(K::ConnectionRefused) => format!(
+            "connection refused ({innermost}): no learner listens there; start one \
+             (`sqdm-learner serve`, default 127.0.0.1:50051) or check the host and port"
+        ),
+        Some(K::TimedOut) => {
+            format!("timed out ({innermost}): check the address, the network and any firewall")
+        }
+        Some(K::ConnectionReset | K::ConnectionAborted | K::UnexpectedEof) => format!(
+            "the server closed the connection ({innermost}): {}",
+            if tls {
+                "it may not speak TLS: try http:// instead of https://"
+            } else {
+                "if it uses TLS (--tls-cert), use https://"
+            }
+        ),
+        _ if innermost.contains("dns") || innermost.contains("lookup") => {
+            format!("cannot resolve the host ({innermost}): check its name")
+        }
+        _ if tls && (innermost.contains("certificate") || innermost.contains("tls")) => format!(
+            "TLS failed ({innermost}): check the server's certificate and that it runs with \
+             --tls-cert"
+        ),
+        _ => innermost,
+    }
+}
+
+/// A status with a hint for the codes a user can act on.
+fn describe_status(s: &tonic::Status) -> String {
+    use tonic::Code;
+    let hint = match s.code() {
+        Code::Unauthenticated => {
+            " (the server requires an API key: send `authorization: Bearer <key>`)"
+        }
+        Code::PermissionDenied => " (the API key or the session token is wrong)",
+        Code::Unavailable => {
+            " (the learner is not reachable: is it running, and is the address right? If it \
+             uses TLS, use https://; if not, http://)"
+        }
+        Code::DeadlineExceeded => " (the learner did not answer in time)",
+        _ => "",
+    };
+    format!("{}: {}{hint}", code_name(s.code()), s.message())
+}
+
+fn code_name(c: tonic::Code) -> &'static str {
+    use tonic::Code::*;
+    match c {
+        Ok => "OK",
+        Cancelled => "CANCELLED",
+        Unknown => "UNKNOWN",
+        InvalidArgument => "INVALID_ARGUMENT",
+        DeadlineExceeded => "DEADLINE_EXCEEDED",
+        NotFound => "NOT_FOUND",
+        AlreadyExists => "ALREADY_EXISTS",
+        PermissionDenied => "PERMISSION_DENIED",
+        ResourceExhausted => "RESOURCE_EXHAUSTED",
+        FailedPrecondition => "FAILED_PRECONDITION",
+        Aborted => "ABORTED",
+        OutOfRange => "OUT_OF_RANGE",
+        Unimplemented => "UNIMPLEMENTED",
+        Internal => "INTERNAL",
+        Unavailable => "UNAVAILABLE",
+        DataLoss => "DATA_LOSS",
+        Unauthenticated => "UNAUTHENTICATED",
+    }
 }
 
 /// A fresh random affinity key (128-bit hex: valid as a session id and as metadata).
@@ -472,6 +559,33 @@ pub fn scan_line(line_index: u32, values: Vec<f64>, budget_seconds: f64) -> prot
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_refused_connection_says_so_and_what_to_try() {
+        // Port 1 on loopback: nothing listens there, so the kernel refuses at once.
+        let e = connect("http://127.0.0.1:1").await.unwrap_err().to_string();
+        assert!(
+            e.starts_with(
+                "cannot connect to the learner at http://127.0.0.1:1: connection refused"
+            ),
+            "{e}"
+        );
+        assert!(e.contains("sqdm-learner serve"), "{e}");
+    }
+
+    #[test]
+    fn a_status_names_its_code_and_a_hint_where_the_user_can_act() {
+        let s = describe_status(&tonic::Status::unauthenticated("missing API key"));
+        assert_eq!(
+            s,
+            "UNAUTHENTICATED: missing API key (the server requires an API key: send \
+             `authorization: Bearer <key>`)"
+        );
+        let s = describe_status(&tonic::Status::invalid_argument(
+            "line.values has 2 entries",
+        ));
+        assert_eq!(s, "INVALID_ARGUMENT: line.values has 2 entries");
+    }
 
     #[test]
     fn requests_carry_the_affinity_key_and_the_api_key_as_bearer() {

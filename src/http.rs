@@ -33,6 +33,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/v1/sessions", get(list))
         .route("/v1/sessions/{id}", get(one))
         .route("/v1/sessions/{id}/image.png", get(image))
+        .route("/v1/sessions/{id}/scan.gsf", get(scan_gsf))
         .with_state(state)
 }
 
@@ -208,6 +209,55 @@ async fn image(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
         Ok(None) => not_found(&id),
         Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
     }
+}
+
+/// The lines received so far as a Gwyddion Simple Field file (V, positions in m); pixels not
+/// scanned yet or flagged invalid are NaN.
+async fn scan_gsf(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
+    let Some(slot) = s.svc.get(&id) else {
+        return not_found(&id);
+    };
+    let bytes = tokio::task::spawn_blocking(move || slot.read(|s| scan_field(&id, s).to_bytes()))
+        .await;
+    match bytes {
+        Ok(Some(b)) => (
+            [
+                (header::CONTENT_TYPE, "application/octet-stream"),
+                (header::CONTENT_DISPOSITION, "attachment; filename=\"scan.gsf\""),
+            ],
+            b,
+        )
+            .into_response(),
+        Ok(None) => (StatusCode::NOT_FOUND, "session closed\n").into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}
+
+/// The session's received lines as one field.
+pub fn scan_field(id: &str, session: &crate::session::Session) -> crate::gsf::GsfField {
+    let spec = session.spec();
+    let g = spec.grid;
+    let w = g.pixels_per_line as usize;
+    let mut data = vec![f64::NAN; w * g.lines as usize];
+    for (&k, l) in session.lines() {
+        for (i, (&v, &ok)) in l.values.iter().zip(&l.valid).enumerate() {
+            if ok {
+                data[k as usize * w + i] = v;
+            }
+        }
+    }
+    let title = if spec.label.is_empty() {
+        format!("sqdm-learner session {id}")
+    } else {
+        spec.label.clone()
+    };
+    crate::gsf::GsfField::volts(
+        &title,
+        w,
+        data,
+        (g.pitch_x, g.pitch_y),
+        (g.origin_x - g.pitch_x / 2.0, g.origin_y - g.pitch_y / 2.0),
+    )
 }
 
 #[cfg(test)]

@@ -388,6 +388,9 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
     with_nan[5] = f64::NAN;
     let mut with_inf = surface(0);
     with_inf[2] = f64::NEG_INFINITY;
+    // Finite, but far outside any bias voltage (and where the GP's squares overflow).
+    let mut with_huge = surface(0);
+    with_huge[3] = 1e154;
     for (line, msg) in [
         (
             bad(0, vec![0.0; 7], vec![]),
@@ -395,6 +398,14 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         ),
         (bad(0, with_nan, vec![]), "line.values[5] is NaN"),
         (bad(0, with_inf, vec![]), "line.values[2] is -inf"),
+        (
+            bad(0, with_huge, vec![]),
+            "line.values[3] is 1e154 V, outside the physical range [-100, 100] V",
+        ),
+        (
+            bad(0, vec![1e300; 8], vec![]),
+            "line.values[0] is 1e300 V, outside the physical range",
+        ),
         (
             bad(0, surface(0), vec![true; 3]),
             "line.valid has 3 entries",
@@ -749,6 +760,27 @@ async fn health_reflection_metrics_and_views_reflect_what_happened() {
     let info = dec.read_info().unwrap().info().clone();
     let (w, h, _) = sqdm_learner::image::layout(PPL, LINES);
     assert_eq!((info.width, info.height), (w, h));
+
+    // The scan so far as a Gwyddion Simple Field file: lines 0-3 as sent (float32), the rest NaN.
+    let (status, head, gsf) = http_get(srv.http_addr, &format!("/v1/sessions/{id}/scan.gsf"))
+        .await
+        .unwrap();
+    assert_eq!(status, 200);
+    assert!(head.contains("scan.gsf"), "{head}");
+    let f = sqdm_learner::gsf::GsfField::from_bytes(&gsf).unwrap();
+    assert_eq!((f.width, f.height), (PPL as usize, LINES as usize));
+    assert_eq!((f.z_units.as_str(), f.xy_units.as_str()), ("V", "m"));
+    assert_eq!(f.title, "test scan");
+    for k in 0..LINES as usize {
+        let row = &f.data[k * PPL as usize..(k + 1) * PPL as usize];
+        if k < 4 {
+            for (a, b) in row.iter().zip(s.line(k as u32)) {
+                assert_eq!(*a, b as f32 as f64, "line {k}");
+            }
+        } else {
+            assert!(row.iter().all(|v| v.is_nan()), "line {k} was not scanned");
+        }
+    }
     srv.shutdown().await;
 }
 

@@ -35,6 +35,11 @@ pub struct ScanLine {
     pub budget: Duration,
 }
 
+/// Largest |V| a line may carry. A dip position is a bias voltage, a few volts in any SQDM;
+/// far outside that a value is a client's unit or encoding error, and near f64's range (~1e154)
+/// the GP's squares overflow: such input is INVALID_ARGUMENT, never a server fault.
+pub const MAX_ABS_VOLTS: f64 = 100.0;
+
 /// Checks a line against the grid. Errors name the field and, for a bad value, the pixel.
 pub fn check_line(
     grid: &Grid,
@@ -57,6 +62,12 @@ pub fn check_line(
     if let Some(i) = line.values.iter().position(|v| !v.is_finite()) {
         return Err(invalid(format!(
             "line.values[{i}] is {}, values must be finite",
+            line.values[i]
+        )));
+    }
+    if let Some(i) = line.values.iter().position(|v| v.abs() > MAX_ABS_VOLTS) {
+        return Err(invalid(format!(
+            "line.values[{i}] is {:e} V, outside the physical range [-{MAX_ABS_VOLTS}, {MAX_ABS_VOLTS}] V",
             line.values[i]
         )));
     }

@@ -217,13 +217,16 @@ async fn scan_gsf(State(s): State<HttpState>, Path(id): Path<String>) -> Respons
     let Some(slot) = s.svc.get(&id) else {
         return not_found(&id);
     };
-    let bytes = tokio::task::spawn_blocking(move || slot.read(|s| scan_field(&id, s).to_bytes()))
-        .await;
+    let bytes =
+        tokio::task::spawn_blocking(move || slot.read(|s| scan_field(&id, s).to_bytes())).await;
     match bytes {
         Ok(Some(b)) => (
             [
                 (header::CONTENT_TYPE, "application/octet-stream"),
-                (header::CONTENT_DISPOSITION, "attachment; filename=\"scan.gsf\""),
+                (
+                    header::CONTENT_DISPOSITION,
+                    "attachment; filename=\"scan.gsf\"",
+                ),
             ],
             b,
         )

@@ -513,8 +513,8 @@ mod tests {
         assert!(
             (s.grid.pitch_x_nm - 0.05).abs() < 1e-12 && (s.grid.pitch_y_nm - 0.1).abs() < 1e-12
         );
-        for k in 0..12 {
-            assert!((s.centre_plus[k] - map[k]).abs() < 1e-6, "float32 storage");
+        for (k, &v) in map.iter().enumerate() {
+            assert!((s.centre_plus[k] - v).abs() < 1e-6, "float32 storage");
             assert!((s.centre_plus[k] - s.centre_minus[k] - 2.5).abs() < 1e-6);
             assert!((s.reference_plus[k] - s.centre_plus[k]).abs() < 1e-3);
         }

@@ -34,6 +34,23 @@ pub enum GsfError {
     },
 }
 
+/// What is wrong with a file's bytes (the reader names the file around it).
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+#[error("{0}")]
+pub struct BadGsf(pub String);
+
+impl From<&str> for BadGsf {
+    fn from(s: &str) -> Self {
+        Self(s.to_string())
+    }
+}
+
+impl From<String> for BadGsf {
+    fn from(s: String) -> Self {
+        Self(s)
+    }
+}
+
 /// One channel: a `width x height` map, row-major, row 0 = scan line 0.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GsfField {
@@ -126,14 +143,14 @@ impl GsfField {
             path: path.to_owned(),
             source,
         })?;
-        Self::from_bytes(&bytes).map_err(|problem| GsfError::Format {
+        Self::from_bytes(&bytes).map_err(|BadGsf(problem)| GsfError::Format {
             path: path.to_owned(),
             problem,
         })
     }
 
     /// Parses a file's bytes; the error says what is wrong.
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, BadGsf> {
         if !bytes.starts_with(MAGIC.as_bytes()) {
             return Err("it does not start with the line `Gwyddion Simple Field 1.0`".into());
         }
@@ -169,21 +186,20 @@ impl GsfField {
             }
             let (k, v) = line
                 .split_once('=')
-                .ok_or_else(|| format!("header line {} has no `=`: {line:?}", n + 2))?;
+                .ok_or_else(|| BadGsf(format!("header line {} has no `=`: {line:?}", n + 2)))?;
             let (k, v) = (k.trim(), v.trim());
             let real = |v: &str| {
                 v.parse::<f64>()
                     .ok()
                     .filter(|x| x.is_finite())
-                    .ok_or_else(|| format!("{k} = {v:?} is not a finite number"))
+                    .ok_or_else(|| BadGsf(format!("{k} = {v:?} is not a finite number")))
             };
             match k {
                 "XRes" | "YRes" => {
-                    let r = v
-                        .parse::<usize>()
-                        .ok()
-                        .filter(|&r| r > 0)
-                        .ok_or_else(|| format!("{k} = {v:?} is not a positive integer"))?;
+                    let r =
+                        v.parse::<usize>().ok().filter(|&r| r > 0).ok_or_else(|| {
+                            BadGsf(format!("{k} = {v:?} is not a positive integer"))
+                        })?;
                     if k == "XRes" {
                         xres = Some(r)
                     } else {
@@ -208,13 +224,13 @@ impl GsfField {
             .ok_or("XRes x YRes overflows")?;
         let body = &bytes[data_start.min(bytes.len())..];
         if body.len() != 4 * n {
-            return Err(format!(
+            return Err(BadGsf(format!(
                 "XRes x YRes = {} x {} needs {} data bytes, the file has {}",
                 f.width,
                 f.height,
                 4 * n,
                 body.len()
-            ));
+            )));
         }
         f.data = body
             .chunks_exact(4)
@@ -280,17 +296,21 @@ mod tests {
     #[test]
     fn bad_files_say_what_is_wrong() {
         let good = GsfField::volts("t", 2, vec![1.0; 4], (1.0, 1.0), (0.0, 0.0)).to_bytes();
-        let e = GsfField::from_bytes(b"P6\n").unwrap_err();
+        let e = GsfField::from_bytes(b"P6\n").unwrap_err().0;
         assert!(e.contains("Gwyddion Simple Field 1.0"), "{e}");
-        let e = GsfField::from_bytes(&good[..good.len() - 4]).unwrap_err();
+        let e = GsfField::from_bytes(&good[..good.len() - 4]).unwrap_err().0;
         assert!(e.contains("needs 16 data bytes, the file has 12"), "{e}");
         let e = GsfField::from_bytes(b"Gwyddion Simple Field 1.0\nYRes = 1\n\0\0\0\0\0\0\0\0")
-            .unwrap_err();
+            .unwrap_err()
+            .0;
         assert_eq!(e, "XRes is missing");
-        let e = GsfField::from_bytes(b"Gwyddion Simple Field 1.0\nXRes = 2\n").unwrap_err();
+        let e = GsfField::from_bytes(b"Gwyddion Simple Field 1.0\nXRes = 2\n")
+            .unwrap_err()
+            .0;
         assert!(e.contains("no NUL"), "{e}");
         let e = GsfField::from_bytes(b"Gwyddion Simple Field 1.0\nXRes = -2\nYRes = 1\n\0\0\0\0")
-            .unwrap_err();
+            .unwrap_err()
+            .0;
         assert!(e.contains("XRes = \"-2\" is not a positive integer"), "{e}");
     }
 }

@@ -34,6 +34,23 @@ pub enum MapKind {
     Potential,
 }
 
+/// What is wrong with a map file's contents or a `--surface-file` argument.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+#[error("{0}")]
+pub struct BadMap(pub String);
+
+impl From<&str> for BadMap {
+    fn from(s: &str) -> Self {
+        Self(s.to_string())
+    }
+}
+
+impl From<String> for BadMap {
+    fn from(s: String) -> Self {
+        Self(s)
+    }
+}
+
 /// One map file of a surface.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -45,18 +62,18 @@ pub struct MapFile {
 }
 
 impl std::str::FromStr for MapFile {
-    type Err = String;
+    type Err = BadMap;
 
     /// `plus=PATH`, `minus=PATH`, `potential=PATH`, or a bare `PATH` (a V+ map).
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, BadMap> {
         let (kind, path) = match s.split_once('=') {
             Some(("plus", p)) => (MapKind::Plus, p),
             Some(("minus", p)) => (MapKind::Minus, p),
             Some(("potential", p)) => (MapKind::Potential, p),
             Some((k, _)) if !k.contains('/') && !k.contains('.') => {
-                return Err(format!(
+                return Err(BadMap(format!(
                     "{k:?} is not a map kind: use plus=PATH, minus=PATH or potential=PATH"
-                ));
+                )));
             }
             _ => (MapKind::Plus, s),
         };
@@ -276,7 +293,7 @@ fn read_map(path: &Path) -> Result<RawMap, SurfaceFileError> {
                 path: path.to_owned(),
                 source,
             })?;
-            let (width, height, values) = parse_npy(&bytes).map_err(invalid)?;
+            let (width, height, values) = parse_npy(&bytes).map_err(|BadMap(p)| invalid(p))?;
             RawMap {
                 width,
                 height,
@@ -289,7 +306,7 @@ fn read_map(path: &Path) -> Result<RawMap, SurfaceFileError> {
                 path: path.to_owned(),
                 source,
             })?;
-            let (width, height, values) = parse_csv(&text).map_err(invalid)?;
+            let (width, height, values) = parse_csv(&text).map_err(|BadMap(p)| invalid(p))?;
             RawMap {
                 width,
                 height,
@@ -320,23 +337,23 @@ fn read_map(path: &Path) -> Result<RawMap, SurfaceFileError> {
 }
 
 /// A 2-D little-endian float32/float64 `.npy` array (format versions 1-3), row-major or not.
-fn parse_npy(b: &[u8]) -> Result<(usize, usize, Vec<f64>), String> {
+fn parse_npy(b: &[u8]) -> Result<(usize, usize, Vec<f64>), BadMap> {
     if !b.starts_with(b"\x93NUMPY") || b.len() < 10 {
         return Err("not a NumPy .npy file".into());
     }
     let (hlen, start) = match b[6] {
         1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
         2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
-        v => return Err(format!(".npy format version {v} is not supported")),
+        v => return Err(BadMap(format!(".npy format version {v} is not supported"))),
     };
     let header = b
         .get(start..start + hlen)
         .and_then(|h| std::str::from_utf8(h).ok())
         .ok_or(".npy header is truncated")?;
-    let field = |key: &str| -> Result<&str, String> {
+    let field = |key: &str| -> Result<&str, BadMap> {
         let i = header
             .find(&format!("'{key}'"))
-            .ok_or(format!(".npy header has no '{key}'"))?;
+            .ok_or_else(|| BadMap(format!(".npy header has no '{key}'")))?;
         Ok(header[i + key.len() + 2..].trim_start_matches([':', ' ']))
     };
     let descr = field("descr")?;
@@ -345,10 +362,10 @@ fn parse_npy(b: &[u8]) -> Result<(usize, usize, Vec<f64>), String> {
     } else if descr.starts_with("'<f4'") {
         4
     } else {
-        return Err(format!(
+        return Err(BadMap(format!(
             "dtype {}: expected little-endian float64 or float32",
             descr.split(',').next().unwrap_or(descr)
-        ));
+        )));
     };
     let fortran = field("fortran_order")?.starts_with("True");
     let shape = field("shape")?;
@@ -362,23 +379,23 @@ fn parse_npy(b: &[u8]) -> Result<(usize, usize, Vec<f64>), String> {
         .filter(|s| !s.is_empty())
         .map(|s| {
             s.parse()
-                .map_err(|_| format!("shape {shape:?} is not numbers"))
+                .map_err(|_| BadMap(format!("shape {shape:?} is not numbers")))
         })
         .collect::<Result<_, _>>()?;
     let [h, w] = dims[..] else {
-        return Err(format!(
+        return Err(BadMap(format!(
             "a {}-D array: expected 2-D (lines, pixels)",
             dims.len()
-        ));
+        )));
     };
     let data = &b[start + hlen..];
     if data.len() != w * h * size {
-        return Err(format!(
+        return Err(BadMap(format!(
             "{h} x {w} {}-byte values need {} bytes, the file has {}",
             size,
             w * h * size,
             data.len()
-        ));
+        )));
     }
     let flat: Vec<f64> = if size == 8 {
         data.chunks_exact(8)
@@ -398,7 +415,7 @@ fn parse_npy(b: &[u8]) -> Result<(usize, usize, Vec<f64>), String> {
 }
 
 /// Rows of numbers: one image line a row, comma or whitespace separated, `#` comments.
-fn parse_csv(text: &str) -> Result<(usize, usize, Vec<f64>), String> {
+fn parse_csv(text: &str) -> Result<(usize, usize, Vec<f64>), BadMap> {
     let mut values = Vec::new();
     let mut width = None;
     let mut height = 0;
@@ -412,17 +429,17 @@ fn parse_csv(text: &str) -> Result<(usize, usize, Vec<f64>), String> {
             .filter(|s| !s.is_empty())
             .map(|s| {
                 s.parse()
-                    .map_err(|_| format!("line {}: {s:?} is not a number", n + 1))
+                    .map_err(|_| BadMap(format!("line {}: {s:?} is not a number", n + 1)))
             })
             .collect::<Result<_, _>>()?;
         match width {
             None => width = Some(row.len()),
             Some(w) if w != row.len() => {
-                return Err(format!(
+                return Err(BadMap(format!(
                     "line {} has {} values, the first row has {w}",
                     n + 1,
                     row.len()
-                ));
+                )));
             }
             _ => {}
         }
@@ -464,7 +481,7 @@ mod tests {
         assert_eq!(c, (3, 2, vec![1., 2., 3., 4., 5., 6.]));
         let f = parse_npy(&npy((2, 3), true, &[1., 4., 2., 5., 3., 6.])).unwrap();
         assert_eq!(f, c);
-        let e = parse_npy(&npy((2, 3), false, &[1., 2.])).unwrap_err();
+        let e = parse_npy(&npy((2, 3), false, &[1., 2.])).unwrap_err().0;
         assert!(e.contains("need 48 bytes, the file has 16"), "{e}");
     }
 
@@ -472,9 +489,9 @@ mod tests {
     fn csv_rows_must_be_alike() {
         let (w, h, v) = parse_csv("# V+ map\n1.5, 1.6,1.7\n1.5 1.6 1.8\n").unwrap();
         assert_eq!((w, h, v[5]), (3, 2, 1.8));
-        let e = parse_csv("1,2,3\n1,2\n").unwrap_err();
+        let e = parse_csv("1,2,3\n1,2\n").unwrap_err().0;
         assert_eq!(e, "line 2 has 2 values, the first row has 3");
-        let e = parse_csv("1,x\n").unwrap_err();
+        let e = parse_csv("1,x\n").unwrap_err().0;
         assert_eq!(e, "line 1: \"x\" is not a number");
     }
 
@@ -488,6 +505,7 @@ mod tests {
             "vplus=a.gsf"
                 .parse::<MapFile>()
                 .unwrap_err()
+                .0
                 .contains("plus=PATH")
         );
     }

@@ -1,8 +1,8 @@
 """SessionInfo read as a client would, against the proto's documentation.
 
 Each test runs a short scan, reads GetSession, rebuilds the model the documented way in numpy
-(dense matrices, from the published formulas, no code shared with the server: see
-shared/design/gp-reference.md) on the lines the client itself sent, and compares with the
+(dense matrices, from the published formulas, no code shared with the server: FITC as in
+Snelson & Ghahramani 2006 / GPML infFITC, SSGPR as in Lazaro-Gredilla et al. 2010) on the lines the client itself sent, and compares with the
 server's Predict at points off the grid, and with its NLML. Agreement to ~1e-9 means the fields
 mean what the proto says (units included); each test also shows that a plausible misreading
 is far off, so the comparison can fail.

@@ -8,14 +8,9 @@ ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 VENV="$TARGET/gsf-interop-venv"
 REQ="$ROOT/scripts/gsf-interop-requirements.txt"
-stamp="$VENV/.requirements.sha256"
-want="$(sha256sum "$REQ" | cut -d' ' -f1)"
-if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-    rm -rf "$VENV"
-    python3 -m venv "$VENV"
-    "$VENV/bin/pip" install -q -r "$REQ"
-    echo "$want" >"$stamp"
-fi
+# shellcheck source=scripts/pinned-venv.sh
+. "$ROOT/scripts/pinned-venv.sh"
+pinned_venv "$VENV" "$REQ"
 # The same build as `cargo test --workspace` (same feature unification, so a no-op after it).
 cargo test --workspace --locked --no-run -q
 work="$TARGET/gsf-interop"

@@ -14,14 +14,9 @@ REQ="$ROOT/python/requirements.txt"
 # The whole pytest run is bounded; each test bounds its own waits well below this.
 PYTEST_TIMEOUT="${SQDM_PYTEST_TIMEOUT:-900}"
 
-stamp="$VENV/.requirements.sha256"
-want="$(sha256sum "$REQ" | cut -d' ' -f1)"
-if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-    rm -rf "$VENV"
-    python3 -m venv "$VENV"
-    "$VENV/bin/python" -m pip install -q -r "$REQ"
-    echo "$want" >"$stamp"
-fi
+# shellcheck source=scripts/pinned-venv.sh
+. "$ROOT/scripts/pinned-venv.sh"
+pinned_venv "$VENV" "$REQ"
 
 # The same build as `cargo test --workspace` (same feature unification, so a no-op after it): it
 # links target/debug/sqdm-learner for the integration tests, and these tests use that binary.

@@ -1,5 +1,6 @@
 # Sourced by the test scripts: `pinned_venv VENV REQUIREMENTS` makes VENV a venv with exactly the
 # pinned REQUIREMENTS, rebuilt only when that file changes (its hash is kept in the venv).
+# shellcheck shell=bash
 pinned_venv() {
     local venv=$1 req=$2
     local stamp="$venv/.requirements.sha256" want

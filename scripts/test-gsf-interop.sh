@@ -8,7 +8,7 @@ ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 VENV="$TARGET/gsf-interop-venv"
 REQ="$ROOT/scripts/gsf-interop-requirements.txt"
-# shellcheck source=scripts/pinned-venv.sh
+# shellcheck source=pinned-venv.sh source-path=SCRIPTDIR
 . "$ROOT/scripts/pinned-venv.sh"
 pinned_venv "$VENV" "$REQ"
 # The same build as `cargo test --workspace` (same feature unification, so a no-op after it).

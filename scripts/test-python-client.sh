@@ -14,7 +14,7 @@ REQ="$ROOT/python/requirements.txt"
 # The whole pytest run is bounded; each test bounds its own waits well below this.
 PYTEST_TIMEOUT="${SQDM_PYTEST_TIMEOUT:-900}"
 
-# shellcheck source=scripts/pinned-venv.sh
+# shellcheck source=pinned-venv.sh source-path=SCRIPTDIR
 . "$ROOT/scripts/pinned-venv.sh"
 pinned_venv "$VENV" "$REQ"
 

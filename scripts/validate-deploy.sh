@@ -8,7 +8,7 @@
 #   - systemd-analyze verify on the unit (any warning fails), and its offline exposure score
 #   - promtool check config / check rules / test rules on deploy/prometheus
 #   - hadolint on deploy/Dockerfile, and its HEALTHCHECK command run against a loopback server
-#   - shellcheck on this script and scripts/test-python-client.sh
+#   - shellcheck on this script and the test scripts it sits beside
 #
 # Tools go to $SQDM_DEPLOY_TOOLS (default /tmp/sqdm-deploy-tools), nothing into the repository.
 # A second run reuses them. Exits non-zero if any check fails; every check runs regardless.
@@ -180,9 +180,10 @@ note "HEALTHCHECK command of deploy/Dockerfile, on loopback"
 record "HEALTHCHECK passes on /healthz 200, fails on 503 and no server" $?
 
 # --- the scripts themselves ---------------------------------------------------------------------
-note "shellcheck scripts/validate-deploy.sh scripts/test-python-client.sh"
+note "shellcheck -x scripts/validate-deploy.sh scripts/test-python-client.sh scripts/test-gsf-interop.sh scripts/pinned-venv.sh scripts/test-all"
 "$VENV/bin/shellcheck" --version | sed -n 2p
-"$VENV/bin/shellcheck" "$ROOT/scripts/validate-deploy.sh" "$ROOT/scripts/test-python-client.sh" && echo "no findings"
+"$VENV/bin/shellcheck" -x "$ROOT/scripts/validate-deploy.sh" "$ROOT/scripts/test-python-client.sh" \
+    "$ROOT/scripts/test-gsf-interop.sh" "$ROOT/scripts/pinned-venv.sh" "$ROOT/scripts/test-all" && echo "no findings"
 record "shellcheck of the deploy and client-test scripts" $?
 
 # --- summary -----------------------------------------------------------------------------------

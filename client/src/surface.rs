@@ -494,22 +494,43 @@ impl Surface {
                 "a dip crossed zero bias: reduce max_line_step_widths or topo_gamma".into(),
             ));
         }
-        let reference_minus = (0..n)
-            .map(|k| plant.true_minimum(Dip::Minus, centre_minus[k], centre_plus[k]))
-            .collect();
-        let reference_plus = (0..n)
-            .map(|k| plant.true_minimum(Dip::Plus, centre_minus[k], centre_plus[k]))
-            .collect();
-        Ok(Self {
+        Ok(Self::from_centres(
             name,
             grid,
-            config: cfg.clone(),
+            cfg.clone(),
+            scale,
+            (centre_minus, centre_plus),
+            plant,
+        ))
+    }
+
+    /// A surface with these dip centres (V-, V+ row-major); its reference is the spectrum's
+    /// argmin at each pixel.
+    pub fn from_centres(
+        name: String,
+        grid: Grid,
+        config: SurfaceConfig,
+        scale: f64,
+        (centre_minus, centre_plus): (Vec<f64>, Vec<f64>),
+        plant: &PlantConfig,
+    ) -> Self {
+        let reference = |dip| {
+            centre_minus
+                .iter()
+                .zip(&centre_plus)
+                .map(|(&m, &p)| plant.true_minimum(dip, m, p))
+                .collect()
+        };
+        Self {
+            name,
+            grid,
+            reference_minus: reference(Dip::Minus),
+            reference_plus: reference(Dip::Plus),
+            config,
             scale,
             centre_minus,
             centre_plus,
-            reference_minus,
-            reference_plus,
-        })
+        }
     }
 
     /// The reference map of `dip`.

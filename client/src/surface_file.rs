@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::plant::{Dip, PlantConfig};
+use crate::plant::PlantConfig;
 use crate::surface::{Grid, Surface, SurfaceConfig};
 use sqdm_learner::gsf::{GsfError, GsfField};
 
@@ -225,19 +225,12 @@ pub fn load(cfg: &SurfaceConfig, plant: &PlantConfig) -> Result<Surface, Surface
             "the pixel pitch must be > 0 nm, got {px} x {py}"
         )));
     }
-    let n = w * h;
-    let reference_minus = (0..n)
-        .map(|k| plant.true_minimum(Dip::Minus, centre_minus[k], centre_plus[k]))
-        .collect();
-    let reference_plus = (0..n)
-        .map(|k| plant.true_minimum(Dip::Plus, centre_minus[k], centre_plus[k]))
-        .collect();
     let name = path0
         .file_stem()
         .map_or_else(|| "file".to_string(), |s| s.to_string_lossy().into_owned());
-    Ok(Surface {
+    Ok(Surface::from_centres(
         name,
-        grid: Grid {
+        Grid {
             width: w,
             height: h,
             pitch_x_nm: px,
@@ -245,13 +238,11 @@ pub fn load(cfg: &SurfaceConfig, plant: &PlantConfig) -> Result<Surface, Surface
             origin_x_nm: 0.0,
             origin_y_nm: 0.0,
         },
-        config: cfg.clone(),
-        scale: 1.0,
-        centre_minus,
-        centre_plus,
-        reference_minus,
-        reference_plus,
-    })
+        cfg.clone(),
+        1.0,
+        (centre_minus, centre_plus),
+        plant,
+    ))
 }
 
 fn read_map(path: &Path) -> Result<RawMap, SurfaceFileError> {

@@ -1,5 +1,5 @@
 //! A PNG view of a scan so far: one cell per grid pixel, line 0 at the top, colour-mapped with a
-//! viridis-like map over the range of the data shown. Unscanned rows are light grey, invalid
+//! viridis map over the range of the data shown. Unscanned rows are light grey, invalid
 //! pixels dark grey; the predicted next line is drawn in its row and marked by a black tick in
 //! the white gap left of the colour bar; the bar on the right runs from the minimum (bottom) to the
 //! maximum (top).
@@ -33,30 +33,16 @@ const UNSCANNED: [u8; 3] = [200, 200, 200];
 const INVALID: [u8; 3] = [70, 70, 70];
 const BACKGROUND: [u8; 3] = [255, 255, 255];
 
-/// Anchors of matplotlib's viridis at 0, 1/4, 1/2, 3/4, 1.
-const VIRIDIS: [[f64; 3]; 5] = [
-    [68.0, 1.0, 84.0],
-    [59.0, 82.0, 139.0],
-    [33.0, 145.0, 140.0],
-    [94.0, 201.0, 98.0],
-    [253.0, 231.0, 37.0],
-];
-
-/// The colour of `t` in [0, 1] (clamped).
+/// Viridis (matplotlib's, through `colorous`) at `t` in [0, 1], clamped; NaN is the low end.
+/// The one colour map of the project: the client's figures use it too.
 pub fn colour(t: f64) -> [u8; 3] {
     let t = if t.is_finite() {
         t.clamp(0.0, 1.0)
     } else {
         0.0
     };
-    let s = t * (VIRIDIS.len() - 1) as f64;
-    let k = (s.floor() as usize).min(VIRIDIS.len() - 2);
-    let f = s - k as f64;
-    let mut c = [0u8; 3];
-    for (j, v) in c.iter_mut().enumerate() {
-        *v = (VIRIDIS[k][j] * (1.0 - f) + VIRIDIS[k + 1][j] * f).round() as u8;
-    }
-    c
+    let c = colorous::VIRIDIS.eval_continuous(t);
+    [c.r, c.g, c.b]
 }
 
 /// What one grid row shows.

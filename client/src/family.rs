@@ -138,8 +138,10 @@ pub struct FamilyRow {
     /// Learner compute per line, max, s.
     pub max_compute_s: Option<f64>,
     /// Backward-scan time, s.
+    #[serde(default)]
     pub budget_s: f64,
     /// Lines per predictor the server said it used (`gp:30 previous:12`), learner sources.
+    #[serde(default)]
     pub predictors: String,
 }
 
@@ -178,32 +180,9 @@ impl FamilyRow {
     }
 }
 
-const CSV_HEADER: &str = "surface,seed,dip,source,scan_time_s,completed,abort_line,mse_mv2,nmse,mean_compute_s,max_compute_s,budget_s,predictors";
-
-/// The rows as CSV (with header).
-pub fn rows_to_csv(rows: &[FamilyRow]) -> String {
-    let o = |v: Option<f64>| v.map(|v| format!("{v:.6e}")).unwrap_or_default();
-    let mut s = String::from(CSV_HEADER);
-    s.push('\n');
-    for r in rows {
-        s.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.surface,
-            r.seed,
-            r.dip,
-            r.source,
-            r.scan_time_s,
-            r.completed,
-            r.abort_line.map(|l| l.to_string()).unwrap_or_default(),
-            o(r.mse_mv2),
-            o(r.nmse),
-            o(r.mean_compute_s),
-            o(r.max_compute_s),
-            r.budget_s,
-            r.predictors
-        ));
-    }
-    s
+/// The rows as CSV (with header): one column per [`FamilyRow`] field.
+pub fn rows_to_csv(rows: &[FamilyRow]) -> std::io::Result<Vec<u8>> {
+    crate::report::csv_bytes(rows)
 }
 
 /// A CSV could not be read.
@@ -216,78 +195,21 @@ pub struct CsvError {
     pub what: String,
 }
 
-/// Reads the rows of [`rows_to_csv`] (columns found by header name; `predictors` optional).
+/// Reads the rows of [`rows_to_csv`]: columns found by header name, fields trimmed; the
+/// `surface` .. `completed` columns are needed, the others may be missing or empty.
 pub fn rows_from_csv(text: &str) -> Result<Vec<FamilyRow>, CsvError> {
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, header) = lines.next().ok_or(CsvError {
-        line: 1,
-        what: "empty".into(),
-    })?;
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
-    let col = |name: &str| cols.iter().position(|c| *c == name);
-    let need = |name: &str| {
-        col(name).ok_or(CsvError {
-            line: 1,
-            what: format!("no column `{name}`"),
-        })
-    };
-    let idx = [
-        need("surface")?,
-        need("seed")?,
-        need("dip")?,
-        need("source")?,
-        need("scan_time_s")?,
-        need("completed")?,
-    ];
-    let opt = |name: &str| col(name);
-    let (i_ab, i_mse, i_nmse, i_mc, i_xc, i_b, i_p) = (
-        opt("abort_line"),
-        opt("mse_mv2"),
-        opt("nmse"),
-        opt("mean_compute_s"),
-        opt("max_compute_s"),
-        opt("budget_s"),
-        opt("predictors"),
-    );
+    let mut r = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(text.as_bytes());
     let mut out = Vec::new();
-    for (n, l) in lines {
-        let f: Vec<&str> = l.split(',').map(str::trim).collect();
-        let bad = |what: String| CsvError { line: n + 1, what };
-        let get = |i: usize| f.get(i).copied().unwrap_or("");
-        let num = |i: Option<usize>, name: &str| -> Result<Option<f64>, CsvError> {
-            match i.map(get).filter(|s| !s.is_empty()) {
-                None => Ok(None),
-                Some(s) => s
-                    .parse::<f64>()
-                    .map(Some)
-                    .map_err(|_| bad(format!("{name} `{s}` is not a number"))),
-            }
-        };
-        out.push(FamilyRow {
-            surface: get(idx[0]).into(),
-            seed: get(idx[1])
-                .parse()
-                .map_err(|_| bad(format!("seed `{}`", get(idx[1]))))?,
-            dip: get(idx[2]).into(),
-            source: get(idx[3]).into(),
-            scan_time_s: num(Some(idx[4]), "scan_time_s")?
-                .ok_or_else(|| bad("scan_time_s is empty".into()))?,
-            completed: match get(idx[5]) {
-                "true" | "1" => true,
-                "false" | "0" => false,
-                s => return Err(bad(format!("completed `{s}` is not true/false"))),
+    for row in r.deserialize() {
+        out.push(row.map_err(|e: csv::Error| CsvError {
+            line: e.position().map_or(1, |p| p.line() as usize),
+            what: match e.kind() {
+                csv::ErrorKind::Deserialize { err, .. } => err.to_string(),
+                _ => e.to_string(),
             },
-            abort_line: num(i_ab, "abort_line")?.map(|v| v as usize),
-            mse_mv2: num(i_mse, "mse_mv2")?,
-            nmse: num(i_nmse, "nmse")?,
-            mean_compute_s: num(i_mc, "mean_compute_s")?,
-            max_compute_s: num(i_xc, "max_compute_s")?,
-            budget_s: num(i_b, "budget_s")?.unwrap_or(0.0),
-            predictors: i_p.map(get).unwrap_or("").to_string(),
-        });
+        })?);
     }
     Ok(out)
 }
@@ -616,20 +538,20 @@ pub fn case_table(s: &Summary) -> String {
 /// and of the candidates the scan's own measured lines offered (previous line, linear
 /// extrapolation), the measured line's own error (the ESC's lag bias), and the model's
 /// hyperparameters. mV and nm.
-pub fn candidates_csv(r: &Report, o: &crate::scan::ScanOutcome, reference: &[f64]) -> String {
+pub fn candidates_csv(
+    r: &Report,
+    o: &crate::scan::ScanOutcome,
+    reference: &[f64],
+) -> std::io::Result<Vec<u8>> {
     let w = r.grid.width;
     let rms = |a: &[f64], b: &[f64]| {
         (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len().max(1) as f64).sqrt()
             * 1e3
     };
-    let mut out = String::from(
-        "line,ff_kind,predictor,ff_used_mv,previous_mv,linear_mv,measured_lag_mv,hyperparameters\n",
-    );
-    for l in &r.lines {
+    let rows = r.lines.iter().map(|l| {
         let y = l.line;
         let truth = &reference[y * w..(y + 1) * w];
         let m = |k: usize| o.measured.get(k).map(Vec::as_slice);
-        let prev = y.checked_sub(1).and_then(m).map(|p| rms(p, truth));
         let lin = y
             .checked_sub(2)
             .and_then(|k| Some((m(k)?, m(y - 1)?)))
@@ -637,35 +559,45 @@ pub fn candidates_csv(r: &Report, o: &crate::scan::ScanOutcome, reference: &[f64
                 let e: Vec<f64> = b.iter().zip(a).map(|(b, a)| 2.0 * b - a).collect();
                 rms(&e, truth)
             });
-        let f = |v: Option<f64>| v.map(|v| format!("{v:.3}")).unwrap_or_default();
-        let hyp = l
-            .learner
-            .as_ref()
-            .map(|s| {
-                s.hyperparameters
-                    .iter()
-                    .map(|(k, v)| format!("{k}={v:.4e}"))
-                    .collect::<Vec<_>>()
-                    .join(" ")
-            })
-            .unwrap_or_default();
-        out.push_str(&format!(
-            "{y},{},{},{:.3},{},{},{},{hyp}\n",
-            serde_json::to_value(l.ff_kind)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_owned))
-                .unwrap_or_default(),
-            l.learner
+        CandidateRow {
+            line: y,
+            ff_kind: crate::report::kind_name(l.ff_kind),
+            predictor: l
+                .learner
                 .as_ref()
                 .and_then(|s| s.predictor.clone())
                 .unwrap_or_default(),
-            l.ff_rms_error_v * 1e3,
-            f(prev),
-            f(lin),
-            f(m(y).map(|v| rms(v, truth))),
-        ));
-    }
-    out
+            ff_used_mv: l.ff_rms_error_v * 1e3,
+            previous_mv: y.checked_sub(1).and_then(m).map(|p| rms(p, truth)),
+            linear_mv: lin,
+            measured_lag_mv: m(y).map(|v| rms(v, truth)),
+            hyperparameters: l
+                .learner
+                .as_ref()
+                .map(|s| {
+                    s.hyperparameters
+                        .iter()
+                        .map(|(k, v)| format!("{k}={v:.4e}"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .unwrap_or_default(),
+        }
+    });
+    crate::report::csv_bytes(rows)
+}
+
+/// One row of `candidates.csv` (mV; empty where a candidate had no lines to work from).
+#[derive(Serialize)]
+struct CandidateRow {
+    line: usize,
+    ff_kind: String,
+    predictor: String,
+    ff_used_mv: f64,
+    previous_mv: Option<f64>,
+    linear_mv: Option<f64>,
+    measured_lag_mv: Option<f64>,
+    hyperparameters: String,
 }
 
 fn write_all(
@@ -679,7 +611,8 @@ fn write_all(
         let path = out.join(name);
         std::fs::write(&path, bytes).map_err(RunError::io(&path))
     };
-    write("family.csv", rows_to_csv(rows).as_bytes())?;
+    let path = out.join("family.csv");
+    write("family.csv", &rows_to_csv(rows).map_err(RunError::io(&path))?)?;
     write(
         "family.json",
         &serde_json::to_vec_pretty(&serde_json::json!({
@@ -868,11 +801,9 @@ pub async fn run(
                         if let Some(dir) = per_line {
                             report.write(&dir).map_err(RunError::io(&dir))?;
                             let path = dir.join("candidates.csv");
-                            std::fs::write(
-                                &path,
-                                candidates_csv(&report, &outcome, s.reference(dip)),
-                            )
-                            .map_err(RunError::io(&path))?;
+                            candidates_csv(&report, &outcome, s.reference(dip))
+                                .and_then(|csv| std::fs::write(&path, csv))
+                                .map_err(RunError::io(&path))?;
                         }
                         Ok::<_, RunError>(Some(FamilyRow::from_report(&report, seed)))
                     }));
@@ -1004,7 +935,8 @@ random-2,2,vplus,oracle,120,true,,1.0,1e-6,,,1
         assert_eq!(prev.good_no_later, 2);
         assert!((prev.mse_ratio_geo.unwrap() - 1.0).abs() < 1e-12);
         // The CSV round-trips.
-        assert_eq!(rows_from_csv(&rows_to_csv(&rows)).unwrap(), rows);
+        let csv = String::from_utf8(rows_to_csv(&rows).unwrap()).unwrap();
+        assert_eq!(rows_from_csv(&csv).unwrap(), rows);
         let md = markdown(&s);
         assert!(md.contains("| 2 of 2 |") && md.contains("oracle"), "{md}");
     }

@@ -1,171 +1,114 @@
-//! PNG output without system fonts: colour-mapped maps with a labelled colour bar, and line plots
-//! (log MSE against scan time) in the style of the paper's figures. Text uses a built-in 5x7 font.
+//! Figures, drawn with plotters: colour maps of a scan with a labelled colour bar and nm axes, and
+//! log-scale line plots (MSE against scan time) in the style of the paper's figures, as PNG with
+//! an SVG beside it. Text is DejaVu Sans, shipped in `client/data/fonts` and compiled in, so a
+//! machine without fonts (a container, a fresh CI runner) draws the same figures.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
-/// An RGB canvas.
-pub struct Canvas {
-    /// Width, px.
-    pub w: usize,
-    /// Height, px.
-    pub h: usize,
-    px: Vec<[u8; 3]>,
-}
+use plotters::coord::Shift;
+use plotters::prelude::*;
 
-const WHITE: [u8; 3] = [255, 255, 255];
-const BLACK: [u8; 3] = [0, 0, 0];
-const GREY: [u8; 3] = [200, 200, 200];
+use crate::surface::Grid;
 
-impl Canvas {
-    /// A white canvas.
-    pub fn new(w: usize, h: usize) -> Self {
-        Self {
-            w,
-            h,
-            px: vec![WHITE; w * h],
-        }
-    }
+/// The family plotters resolves every text style to (we register only this one).
+const FONT: &str = "sans-serif";
+static DEJAVU_SANS: &[u8] = include_bytes!("../data/fonts/DejaVuSans.ttf");
 
-    /// Sets a pixel (clipped).
-    pub fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            self.px[y as usize * self.w + x as usize] = c;
-        }
-    }
-
-    /// Fills a rectangle.
-    pub fn rect(&mut self, x: i64, y: i64, w: i64, h: i64, c: [u8; 3]) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.set(xx, yy, c);
-            }
-        }
-    }
-
-    /// A line (Bresenham), `thick` px wide.
-    pub fn line(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: [u8; 3], thick: i64) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-        let (mut x, mut y, mut e) = (x0, y0, dx + dy);
-        loop {
-            self.rect(x - thick / 2, y - thick / 2, thick, thick, c);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * e;
-            if e2 >= dy {
-                e += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                e += dx;
-                y += sy;
-            }
-        }
-    }
-
-    /// Draws `text` with its top-left at (x, y), glyphs scaled by `s`. Returns the width.
-    pub fn text(&mut self, x: i64, y: i64, text: &str, s: i64, c: [u8; 3]) -> i64 {
-        let mut cx = x;
-        for ch in text.chars() {
-            let g = glyph(ch);
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..5 {
-                    if bits & (0x10 >> col) != 0 {
-                        self.rect(cx + col * s, y + row as i64 * s, s, s, c);
-                    }
-                }
-            }
-            cx += 6 * s;
-        }
-        cx - x
-    }
-
-    /// Width of `text` at scale `s`.
-    pub fn text_width(text: &str, s: i64) -> i64 {
-        text.chars().count() as i64 * 6 * s
-    }
-
-    /// Writes the canvas as an 8-bit RGB PNG.
-    pub fn save(&self, path: &Path) -> std::io::Result<()> {
-        let f = std::io::BufWriter::new(std::fs::File::create(path)?);
-        let mut enc = png::Encoder::new(f, self.w as u32, self.h as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().map_err(std::io::Error::other)?;
-        let data: Vec<u8> = self.px.iter().flatten().copied().collect();
-        wr.write_image_data(&data).map_err(std::io::Error::other)?;
-        wr.finish().map_err(std::io::Error::other)
+/// Registers the shipped font once; a figure drawn before it would have no text.
+fn font() -> std::io::Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        [FontStyle::Normal, FontStyle::Bold, FontStyle::Italic]
+            .into_iter()
+            .all(|style| plotters::style::register_font(FONT, style, DEJAVU_SANS).is_ok())
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(std::io::Error::other(
+            "the shipped font data/fonts/DejaVuSans.ttf did not load",
+        ))
     }
 }
+
+/// plotters' errors carry the backend's error type; callers want an `io::Error` with its text.
+fn drawing<E: std::error::Error + Send + Sync>(e: DrawingAreaErrorKind<E>) -> std::io::Error {
+    std::io::Error::other(format!("drawing failed: {e}"))
+}
+
+const GREY: RGBColor = RGBColor(200, 200, 200);
 
 /// Colour maps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ColourMap {
-    /// Viridis-like, for potentials.
+    /// Viridis, for potentials: the server's session view uses the same map
+    /// ([`sqdm_learner::image::colour`]).
     Viridis,
-    /// Blue-white-red, symmetric about zero, for errors.
+    /// Blue-white-red (ColorBrewer RdBu, reversed), symmetric about zero, for errors.
     Diverging,
 }
 
 impl ColourMap {
-    /// The colour at `t` in [0, 1].
+    /// The colour at `t` in [0, 1] (clamped; NaN is the low end).
     pub fn at(self, t: f64) -> [u8; 3] {
         let t = if t.is_finite() {
             t.clamp(0.0, 1.0)
         } else {
             0.0
         };
-        let stops: &[[f64; 3]] = match self {
-            ColourMap::Viridis => &[
-                [68.0, 1.0, 84.0],
-                [59.0, 82.0, 139.0],
-                [33.0, 145.0, 140.0],
-                [94.0, 201.0, 98.0],
-                [253.0, 231.0, 37.0],
-            ],
-            ColourMap::Diverging => &[
-                [33.0, 102.0, 172.0],
-                [146.0, 197.0, 222.0],
-                [247.0, 247.0, 247.0],
-                [244.0, 165.0, 130.0],
-                [178.0, 24.0, 43.0],
-            ],
-        };
-        let f = t * (stops.len() - 1) as f64;
-        let i = (f.floor() as usize).min(stops.len() - 2);
-        let u = f - i as f64;
-        let mut c = [0u8; 3];
-        for k in 0..3 {
-            c[k] = (stops[i][k] + u * (stops[i + 1][k] - stops[i][k])).round() as u8;
+        match self {
+            ColourMap::Viridis => sqdm_learner::image::colour(t),
+            ColourMap::Diverging => {
+                let c = colorous::RED_BLUE.eval_continuous(1.0 - t);
+                [c.r, c.g, c.b]
+            }
         }
-        c
+    }
+
+    fn rgb(self, t: f64) -> RGBColor {
+        let [r, g, b] = self.at(t);
+        RGBColor(r, g, b)
     }
 }
 
-/// Renders a `width x lines` map (row-major; `None` = not measured, grey) with a colour bar whose
-/// ticks are labelled in `unit` after multiplying by `unit_scale`.
-#[allow(clippy::too_many_arguments)]
-pub fn save_map(
+/// Writes RGB pixels as a PNG (plotters' own encoder would pull in the `image` crate).
+fn write_png(path: &Path, rgb: &[u8], (w, h): (u32, u32)) -> std::io::Result<()> {
+    let file = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let mut enc = png::Encoder::new(file, w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut wr = enc.write_header().map_err(std::io::Error::other)?;
+    wr.write_image_data(rgb).map_err(std::io::Error::other)?;
+    wr.finish().map_err(std::io::Error::other)
+}
+
+/// Draws with `draw` into a bitmap of `size` and saves it as the PNG `path`.
+fn save_bitmap(
     path: &Path,
-    title: &str,
-    values: &[Option<f64>],
-    width: usize,
-    lines: usize,
-    cmap: ColourMap,
-    unit: &str,
-    unit_scale: f64,
+    size: (u32, u32),
+    draw: impl FnOnce(DrawingArea<BitMapBackend<'_>, Shift>) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
-    let finite: Vec<f64> = values
+    font()?;
+    let mut rgb = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        draw(root.clone())?;
+        root.present().map_err(drawing)?;
+    }
+    write_png(path, &rgb, size)
+}
+
+/// The range of the finite values, widened so it is never empty (and symmetric for errors).
+fn value_range(values: &[Option<f64>], cmap: ColourMap) -> (f64, f64) {
+    let (mut lo, mut hi) = values
         .iter()
         .flatten()
-        .copied()
         .filter(|v| v.is_finite())
-        .collect();
-    let (mut lo, mut hi) = finite
-        .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
-    if finite.is_empty() {
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    if lo > hi {
         (lo, hi) = (0.0, 1.0);
     }
     if cmap == ColourMap::Diverging {
@@ -175,42 +118,107 @@ pub fn save_map(
     if hi - lo < 1e-12 {
         hi = lo + 1e-12;
     }
-    let cell = (400 / width.max(lines)).max(1) as i64;
-    let (mw, mh) = (width as i64 * cell, lines as i64 * cell);
-    let (left, top) = (10, 30);
-    let bar_x = left + mw + 14;
-    let cw = (bar_x + 20 + 8 + Canvas::text_width("-0000.00", 1) + 10) as usize;
-    let ch = (top + mh.max(200) + 14) as usize;
-    let mut c = Canvas::new(cw.max(Canvas::text_width(title, 2) as usize + 20), ch);
-    c.text(left, 8, title, 2, BLACK);
-    for y in 0..lines {
-        for x in 0..width {
-            let col = match values[y * width + x] {
-                Some(v) if v.is_finite() => cmap.at((v - lo) / (hi - lo)),
-                _ => GREY,
-            };
-            c.rect(
-                left + x as i64 * cell,
-                top + y as i64 * cell,
-                cell,
-                cell,
-                col,
-            );
-        }
+    (lo, hi)
+}
+
+/// Renders a map over `grid` (row-major, line 0 at the top; `None` = not measured, grey) with axes
+/// in nm and a colour bar labelled in `unit` after multiplying the values by `unit_scale`.
+pub fn save_map(
+    path: &Path,
+    title: &str,
+    values: &[Option<f64>],
+    grid: &Grid,
+    cmap: ColourMap,
+    unit: &str,
+    unit_scale: f64,
+) -> std::io::Result<()> {
+    let (w, h) = (grid.width, grid.height);
+    if values.len() != w * h {
+        return Err(std::io::Error::other(format!(
+            "map has {} values for a {w} x {h} grid",
+            values.len()
+        )));
     }
-    for y in 0..mh {
-        let t = 1.0 - y as f64 / (mh - 1).max(1) as f64;
-        c.rect(bar_x, top + y, 20, 1, cmap.at(t));
-    }
-    for k in 0..=4 {
-        let t = k as f64 / 4.0;
-        let y = top + ((1.0 - t) * (mh - 1) as f64).round() as i64;
-        c.rect(bar_x + 20, y, 4, 1, BLACK);
-        let v = (lo + t * (hi - lo)) * unit_scale;
-        c.text(bar_x + 27, y - 3, &format!("{v:.2}"), 1, BLACK);
-    }
-    c.text(bar_x, top + mh + 4, unit, 1, BLACK);
-    c.save(path)
+    let (lo, hi) = value_range(values, cmap);
+    let (x0, y0) = (grid.origin_x_nm, grid.origin_y_nm);
+    let (x1, y1) = (
+        x0 + w as f64 * grid.pitch_x_nm,
+        y0 + h as f64 * grid.pitch_y_nm,
+    );
+    // A square-ish plot area of ~460 px, the aspect of the scanned area kept.
+    let aspect = ((y1 - y0) / (x1 - x0)).clamp(0.2, 5.0);
+    let (pw, ph) = if aspect <= 1.0 {
+        (460.0, 460.0 * aspect)
+    } else {
+        (460.0 / aspect, 460.0)
+    };
+    let size = (pw as u32 + 231, ph as u32 + 110);
+    save_bitmap(path, size, |root| {
+        root.fill(&WHITE).map_err(drawing)?;
+        let root = root
+            .titled(title, (FONT, 20))
+            .map_err(drawing)?
+            .margin(4, 10, 8, 8);
+        let (map_area, bar_area) = root.split_horizontally(pw as u32 + 90);
+        let mut chart = ChartBuilder::on(&map_area)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1, y1..y0)
+            .map_err(drawing)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("x (nm)")
+            .y_desc("y (nm), line 0 at the top")
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .x_labels(6)
+            .y_labels(6)
+            .draw()
+            .map_err(drawing)?;
+        chart
+            .draw_series((0..h).flat_map(|y| {
+                (0..w).map(move |x| {
+                    let colour = match values[y * w + x] {
+                        Some(v) if v.is_finite() => cmap.rgb((v - lo) / (hi - lo)),
+                        _ => GREY,
+                    };
+                    let px = x0 + x as f64 * grid.pitch_x_nm;
+                    let py = y0 + y as f64 * grid.pitch_y_nm;
+                    Rectangle::new(
+                        [(px, py), (px + grid.pitch_x_nm, py + grid.pitch_y_nm)],
+                        colour.filled(),
+                    )
+                })
+            }))
+            .map_err(drawing)?;
+        let (s0, s1) = (lo * unit_scale, hi * unit_scale);
+        let mut bar = ChartBuilder::on(&bar_area)
+            .margin_top(0)
+            .margin_bottom(40)
+            .margin_left(15)
+            .right_y_label_area_size(80)
+            .build_cartesian_2d(0.0..1.0, s0..s1)
+            .map_err(drawing)?
+            .set_secondary_coord(0.0..1.0, s0..s1);
+        let steps = 256;
+        bar.draw_series((0..steps).map(|k| {
+            let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+            Rectangle::new(
+                [(0.0, s0 + a * (s1 - s0)), (1.0, s0 + b * (s1 - s0))],
+                cmap.rgb((a + b) / 2.0).filled(),
+            )
+        }))
+        .map_err(drawing)?;
+        bar.configure_secondary_axes()
+            .y_desc(unit)
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .y_labels(6)
+            .draw()
+            .map_err(drawing)?;
+        Ok(())
+    })
 }
 
 /// One curve of a plot: (x, y) points; `None` y = missing (an aborted scan), which breaks the line.
@@ -221,20 +229,24 @@ pub struct Series {
     pub points: Vec<(f64, Option<f64>)>,
 }
 
-const PALETTE: [[u8; 3]; 10] = [
-    [0, 0, 0],
-    [31, 119, 180],
-    [255, 127, 14],
-    [214, 39, 40],
-    [44, 160, 44],
-    [148, 103, 189],
-    [140, 86, 75],
-    [227, 119, 194],
-    [127, 127, 127],
-    [23, 190, 207],
+/// Tableau's ten colours, black first (the baseline is usually the first series).
+const PALETTE: [RGBColor; 10] = [
+    RGBColor(0, 0, 0),
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(23, 190, 207),
 ];
 
-/// A plot of log10(y) against x, one curve per series, decades labelled.
+const PLOT_SIZE: (u32, u32) = (900, 540);
+
+/// A plot of y (log scale) against x, one curve per series, as the PNG `path` and an SVG beside
+/// it (`path` with the extension `svg`).
 pub fn save_log_plot(
     path: &Path,
     title: &str,
@@ -242,151 +254,221 @@ pub fn save_log_plot(
     y_label: &str,
     series: &[Series],
 ) -> std::io::Result<()> {
-    let (w, h) = (820i64, 520i64);
-    let (l, r, t, b) = (80i64, 200i64, 40i64, 60i64);
-    let mut c = Canvas::new(w as usize, h as usize);
-    c.text(l, 6, title, 2, BLACK);
-    let pts: Vec<(f64, f64)> = series
-        .iter()
-        .flat_map(|s| s.points.iter())
-        .filter_map(|&(x, y)| {
-            y.filter(|y| *y > 0.0 && y.is_finite())
-                .map(|y| (x, y.log10()))
-        })
-        .collect();
+    save_bitmap(path, PLOT_SIZE, |root| {
+        log_plot(root, title, x_label, y_label, series)
+    })?;
+    let svg = path.with_extension("svg");
+    let root = SVGBackend::new(&svg, PLOT_SIZE).into_drawing_area();
+    log_plot(root.clone(), title, x_label, y_label, series)?;
+    root.present().map_err(drawing)
+}
+
+fn log_plot<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+) -> std::io::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let finite = |y: &Option<f64>| y.filter(|y| *y > 0.0 && y.is_finite());
     let xs: Vec<f64> = series
         .iter()
         .flat_map(|s| s.points.iter().map(|p| p.0))
+        .filter(|x| x.is_finite())
         .collect();
     let (x0, x1) = xs
         .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
     let (x0, x1) = if xs.is_empty() || x1 <= x0 {
-        (0.0, 1.0)
+        (x0.min(0.0).min(x1), x0.max(x1).max(0.0) + 1.0)
     } else {
-        (x0, x1)
+        let pad = 0.04 * (x1 - x0);
+        (x0 - pad, x1 + pad)
     };
-    let (mut y0, mut y1) = pts
+    let (y0, y1) = series
         .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-    if pts.is_empty() {
-        (y0, y1) = (0.0, 1.0);
-    }
-    let (y0, y1) = (y0.floor(), y1.ceil().max(y0.floor() + 1.0));
-    let pad = 0.04 * (x1 - x0);
-    let (x0, x1) = (x0 - pad, x1 + pad);
-    let px = |x: f64| l + ((x - x0) / (x1 - x0) * (w - l - r) as f64).round() as i64;
-    let py = |y: f64| h - b - ((y - y0) / (y1 - y0) * (h - t - b) as f64).round() as i64;
-    c.line(l, h - b, w - r, h - b, BLACK, 1);
-    c.line(l, t, l, h - b, BLACK, 1);
-    let mut d = y0;
-    while d <= y1 + 1e-9 {
-        let y = py(d);
-        c.line(l - 5, y, l, y, BLACK, 1);
-        c.line(l + 1, y, w - r, y, [230, 230, 230], 1);
-        let s = format!("1e{}", d as i64);
-        c.text(l - 8 - Canvas::text_width(&s, 1), y - 3, &s, 1, BLACK);
-        d += 1.0;
-    }
-    let mut ticks: Vec<f64> = xs.clone();
-    ticks.sort_by(f64::total_cmp);
-    ticks.dedup();
-    let mut last_x: Option<i64> = None;
-    for &x in &ticks {
-        let xp = px(x);
-        c.line(xp, h - b, xp, h - b + 5, BLACK, 1);
-        let s = format!("{}", (x * 100.0).round() / 100.0);
-        if last_x.is_none_or(|l| xp - l > Canvas::text_width(&s, 1) + 6) {
-            c.text(xp - Canvas::text_width(&s, 1) / 2, h - b + 9, &s, 1, BLACK);
-            last_x = Some(xp);
-        }
-    }
-    c.text(
-        l + (w - l - r) / 2 - Canvas::text_width(x_label, 1),
-        h - b + 28,
-        x_label,
-        2,
-        BLACK,
-    );
-    c.text(l, t - 12, y_label, 1, BLACK);
+        .flat_map(|s| s.points.iter().filter_map(|p| finite(&p.1)))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+    // Whole decades, so the log axis is labelled at powers of ten.
+    let (y0, y1) = if y0 > y1 {
+        (1.0, 10.0)
+    } else {
+        let (a, b) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
+        // A hair wider, so the end decades are inside the range and get their labels.
+        (10f64.powf(a) * 0.98, 10f64.powf(b) * 1.02)
+    };
+
+    root.fill(&WHITE).map_err(drawing)?;
+    let root = root
+        .titled(title, (FONT, 20))
+        .map_err(drawing)?
+        .margin(4, 10, 10, 10);
+    let (plot, legend) = root.split_horizontally(PLOT_SIZE.0 - 210);
+    let mut chart = ChartBuilder::on(&plot)
+        .x_label_area_size(45)
+        .y_label_area_size(75)
+        .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+        .map_err(drawing)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .max_light_lines(1)
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .x_label_formatter(&|v| format!("{}", (v * 100.0).round() / 100.0))
+        .draw()
+        .map_err(drawing)?;
     for (k, s) in series.iter().enumerate() {
-        let col = PALETTE[k % PALETTE.len()];
-        let mut pts: Vec<(f64, Option<f64>)> = s.points.clone();
+        let colour = PALETTE[k % PALETTE.len()];
+        let mut pts = s.points.clone();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut prev: Option<(i64, i64)> = None;
-        for (x, y) in pts {
-            match y.filter(|y| *y > 0.0 && y.is_finite()) {
-                Some(y) => {
-                    let p = (px(x), py(y.log10()));
-                    if let Some(q) = prev {
-                        c.line(q.0, q.1, p.0, p.1, col, 2);
-                    }
-                    c.rect(p.0 - 3, p.1 - 3, 7, 7, col);
-                    prev = Some(p);
-                }
-                None => prev = None,
-            }
+        // A missing point (an aborted scan) breaks the curve.
+        for run in pts.split(|p| finite(&p.1).is_none()) {
+            let run: Vec<(f64, f64)> = run.iter().map(|p| (p.0, p.1.unwrap_or(1.0))).collect();
+            chart
+                .draw_series(LineSeries::new(run.iter().copied(), colour.stroke_width(2)))
+                .map_err(drawing)?;
+            chart
+                .draw_series(run.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                .map_err(drawing)?;
         }
-        let ly = t + 10 + k as i64 * 20;
-        c.rect(w - r + 15, ly, 20, 4, col);
-        c.text(w - r + 42, ly - 4, &s.name, 1, BLACK);
     }
-    c.save(path)
+    // The legend beside the plot, so it never hides a curve.
+    for (k, s) in series.iter().enumerate() {
+        let colour = PALETTE[k % PALETTE.len()];
+        let y = 50 + 24 * k as i32;
+        legend
+            .draw(&PathElement::new(
+                vec![(10, y), (40, y)],
+                colour.stroke_width(3),
+            ))
+            .map_err(drawing)?;
+        legend
+            .draw(&Text::new(s.name.clone(), (48, y - 8), (FONT, 15)))
+            .map_err(drawing)?;
+    }
+    Ok(())
 }
 
-/// 5x7 glyphs (HD44780-style); upper case is drawn as lower case except `V`; unknown = blank.
-fn glyph(ch: char) -> [u8; 7] {
-    match ch {
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        'a' => [0x00, 0x00, 0x0E, 0x01, 0x0F, 0x11, 0x0F],
-        'b' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x1E],
-        'c' => [0x00, 0x00, 0x0E, 0x10, 0x10, 0x11, 0x0E],
-        'd' => [0x01, 0x01, 0x0D, 0x13, 0x11, 0x11, 0x0F],
-        'e' => [0x00, 0x00, 0x0E, 0x11, 0x1F, 0x10, 0x0E],
-        'f' => [0x06, 0x09, 0x08, 0x1C, 0x08, 0x08, 0x08],
-        'g' => [0x00, 0x0F, 0x11, 0x11, 0x0F, 0x01, 0x0E],
-        'h' => [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x11],
-        'i' => [0x04, 0x00, 0x0C, 0x04, 0x04, 0x04, 0x0E],
-        'j' => [0x02, 0x00, 0x06, 0x02, 0x02, 0x12, 0x0C],
-        'k' => [0x10, 0x10, 0x12, 0x14, 0x18, 0x14, 0x12],
-        'l' => [0x0C, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        'm' => [0x00, 0x00, 0x1A, 0x15, 0x15, 0x11, 0x11],
-        'n' => [0x00, 0x00, 0x16, 0x19, 0x11, 0x11, 0x11],
-        'o' => [0x00, 0x00, 0x0E, 0x11, 0x11, 0x11, 0x0E],
-        'p' => [0x00, 0x00, 0x1E, 0x11, 0x1E, 0x10, 0x10],
-        'q' => [0x00, 0x00, 0x0D, 0x13, 0x0F, 0x01, 0x01],
-        'r' => [0x00, 0x00, 0x16, 0x19, 0x10, 0x10, 0x10],
-        's' => [0x00, 0x00, 0x0E, 0x10, 0x0E, 0x01, 0x1E],
-        't' => [0x08, 0x08, 0x1C, 0x08, 0x08, 0x09, 0x06],
-        'u' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x13, 0x0D],
-        'v' => [0x00, 0x00, 0x11, 0x11, 0x11, 0x0A, 0x04],
-        'w' => [0x00, 0x00, 0x11, 0x11, 0x15, 0x15, 0x0A],
-        'x' => [0x00, 0x00, 0x11, 0x0A, 0x04, 0x0A, 0x11],
-        'y' => [0x00, 0x00, 0x11, 0x11, 0x0F, 0x01, 0x0E],
-        'z' => [0x00, 0x00, 0x1F, 0x02, 0x04, 0x08, 0x1F],
-        'V' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
-        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
-        '^' => [0x04, 0x0A, 0x11, 0x00, 0x00, 0x00, 0x00],
-        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00],
-        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
-        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
-        '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F],
-        c if c.is_ascii_uppercase() => glyph(c.to_ascii_lowercase()),
-        _ => [0; 7],
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn decode(path: &Path) -> (u32, u32, Vec<u8>) {
+        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        assert_eq!(info.color_type, png::ColorType::Rgb);
+        (info.width, info.height, buf)
+    }
+
+    fn grid(width: usize, height: usize) -> Grid {
+        Grid {
+            width,
+            height,
+            pitch_x_nm: 0.1,
+            pitch_y_nm: 0.1,
+            origin_x_nm: 0.0,
+            origin_y_nm: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_maps_share_the_servers_viridis_and_errors_are_blue_white_red() {
+        for t in [0.0, 0.3, 1.0] {
+            assert_eq!(
+                ColourMap::Viridis.at(t),
+                sqdm_learner::image::colour(t)
+            );
+        }
+        let [r, _, b] = ColourMap::Diverging.at(0.0);
+        assert!(b > r, "negative errors are blue");
+        let [r, _, b] = ColourMap::Diverging.at(1.0);
+        assert!(r > b, "positive errors are red");
+        let mid = ColourMap::Diverging.at(0.5);
+        assert!(mid.iter().all(|&c| c > 230), "zero is near white: {mid:?}");
+        assert_eq!(ColourMap::Diverging.at(f64::NAN), ColourMap::Diverging.at(0.0));
+    }
+
+    #[test]
+    fn a_map_draws_every_value_with_its_colour_and_text_from_the_shipped_font() {
+        let dir = std::env::temp_dir().join(format!("sqdm-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("map.png");
+        // Left half at the low end, right half at the high end, one row not measured.
+        let (w, h) = (8, 8);
+        let values: Vec<Option<f64>> = (0..w * h)
+            .map(|i| (i / w != 3).then_some(if i % w < w / 2 { 1.0 } else { 2.0 }))
+            .collect();
+        save_map(&path, "test map", &values, &grid(w, h), ColourMap::Viridis, "V", 1.0)
+            .unwrap();
+        let (pw, ph, rgb) = decode(&path);
+        let count = |c: [u8; 3]| rgb.chunks(3).filter(|p| *p == c).count();
+        let (low, high) = (ColourMap::Viridis.at(0.0), ColourMap::Viridis.at(1.0));
+        // Each half of the map is a solid block of tens of image pixels per cell.
+        assert!(count(low) > 1000, "low-end pixels: {}", count(low));
+        assert!(count(high) > 1000, "high-end pixels: {}", count(high));
+        assert!(count([200, 200, 200]) > 500, "the unmeasured row is grey");
+        // Text (title, ticks) is drawn: dark pixels that are not the map's.
+        let dark = rgb.chunks(3).filter(|p| p.iter().all(|&c| c < 60)).count();
+        assert!(dark > 300, "dark (text, axis) pixels: {dark} of {}", pw * ph);
+        if std::env::var_os("SQDM_KEEP_FIGURES").is_none() {
+            std::fs::remove_dir_all(&dir).ok();
+        }
+    }
+
+    #[test]
+    fn a_map_of_the_wrong_size_is_an_error_not_a_panic() {
+        let e = save_map(
+            Path::new("/nonexistent/x.png"),
+            "t",
+            &[Some(1.0); 5],
+            &grid(2, 2),
+            ColourMap::Viridis,
+            "V",
+            1.0,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("5 values for a 2 x 2 grid"), "{e}");
+    }
+
+    #[test]
+    fn a_log_plot_writes_a_png_and_an_svg_with_its_labels() {
+        let dir = std::env::temp_dir().join(format!("sqdm-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("mse.png");
+        let series = vec![
+            Series {
+                name: "previous".into(),
+                points: vec![(1.0, Some(1e-3)), (2.0, None), (3.0, Some(1e-5))],
+            },
+            Series {
+                name: "fitc".into(),
+                points: vec![(1.0, Some(2e-4)), (2.0, Some(3e-5)), (3.0, Some(1e-6))],
+            },
+        ];
+        save_log_plot(&path, "MSE", "scan time (min)", "MSE (mV^2)", &series).unwrap();
+        let (w, h, rgb) = decode(&path);
+        assert_eq!((w, h), PLOT_SIZE);
+        // The second series' colour is drawn (its line and markers).
+        let blue = rgb.chunks(3).filter(|p| *p == [31, 119, 180]).count();
+        assert!(blue > 100, "series pixels: {blue}");
+        let svg = std::fs::read_to_string(dir.join("mse.svg")).unwrap();
+        for text in ["scan time (min)", "MSE (mV^2)", "previous", "fitc", "1e-3", "1e-6"] {
+            assert!(svg.contains(text), "svg lacks {text:?}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

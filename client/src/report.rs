@@ -1,6 +1,5 @@
 //! Image quality and the scan report (`plant-model.md`, "Image quality").
 
-use std::io::Write;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -158,33 +157,55 @@ impl Report {
         std::fs::create_dir_all(dir)?;
         let f = std::io::BufWriter::new(std::fs::File::create(dir.join("report.json"))?);
         serde_json::to_writer_pretty(f, self).map_err(std::io::Error::other)?;
-        let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("lines.csv"))?);
-        writeln!(
-            f,
-            "line,ff_kind,ff_rms_error_mv,rms_error_mv,max_tracking_error_mv,budget_s,compute_s,provisional_s,refined_s,fit_seconds,deadline_hit"
-        )?;
-        for l in &self.lines {
-            let o = |v: Option<f64>| v.map(|v| format!("{v:.6}")).unwrap_or_default();
+        let rows = self.lines.iter().map(|l| {
             let s = l.learner.as_ref();
-            writeln!(
-                f,
-                "{},{},{:.4},{:.4},{:.4},{},{},{},{},{},{}",
-                l.line,
-                serde_json::to_value(l.ff_kind)
-                    .ok()
-                    .and_then(|v| v.as_str().map(str::to_owned))
-                    .unwrap_or_default(),
-                l.ff_rms_error_v * 1e3,
-                l.rms_error_v * 1e3,
-                l.max_tracking_error_v * 1e3,
-                o(Some(self.timing.backward_s)),
-                o(s.map(|s| s.compute_s)),
-                o(s.and_then(|s| s.provisional_s)),
-                o(s.and_then(|s| s.refined_s)),
-                o(s.and_then(|s| s.fit_seconds)),
-                s.map(|s| s.deadline_hit.to_string()).unwrap_or_default(),
-            )?;
-        }
-        f.flush()
+            LineRow {
+                line: l.line,
+                ff_kind: kind_name(l.ff_kind),
+                ff_rms_error_mv: l.ff_rms_error_v * 1e3,
+                rms_error_mv: l.rms_error_v * 1e3,
+                max_tracking_error_mv: l.max_tracking_error_v * 1e3,
+                budget_s: self.timing.backward_s,
+                compute_s: s.map(|s| s.compute_s),
+                provisional_s: s.and_then(|s| s.provisional_s),
+                refined_s: s.and_then(|s| s.refined_s),
+                fit_seconds: s.and_then(|s| s.fit_seconds),
+                deadline_hit: s.map(|s| s.deadline_hit),
+            }
+        });
+        std::fs::write(dir.join("lines.csv"), csv_bytes(rows)?)
     }
+}
+
+/// One row of `lines.csv`: mV, seconds; empty where the source has no learner.
+#[derive(Serialize)]
+struct LineRow {
+    line: usize,
+    ff_kind: String,
+    ff_rms_error_mv: f64,
+    rms_error_mv: f64,
+    max_tracking_error_mv: f64,
+    budget_s: f64,
+    compute_s: Option<f64>,
+    provisional_s: Option<f64>,
+    refined_s: Option<f64>,
+    fit_seconds: Option<f64>,
+    deadline_hit: Option<bool>,
+}
+
+/// The name a feedforward kind has in report.json (`gp`, `previous`, ...), for CSV columns.
+pub fn kind_name(k: FfKind) -> String {
+    serde_json::to_value(k)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default()
+}
+
+/// `rows` as CSV with a header from the row type's field names (`None` is an empty field).
+pub fn csv_bytes<T: Serialize>(rows: impl IntoIterator<Item = T>) -> std::io::Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for r in rows {
+        w.serialize(r)?;
+    }
+    w.into_inner().map_err(|e| e.into_error())
 }

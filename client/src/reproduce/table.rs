@@ -398,56 +398,82 @@ pub fn build_table(nmse_threshold: f64, scans: &[ScanRow]) -> Vec<TableRow> {
 /// Writes `summary.json` and `sweep.csv` (one row per scan) to `results`.
 pub fn write_results(sum: &Summary, results: &Path) -> Result<(), RunError> {
     write_json(&results.join("summary.json"), sum)?;
-    let o = |v: Option<f64>| v.map(|v| format!("{v:.6e}")).unwrap_or_default();
-    let mut csv = String::from(
-        "surface,dip,method,scan_time_s,completed,abort_line,mse_mv2,nmse,budget_s,median_compute_s,median_cpu_s,mean_compute_s,max_compute_s,refined,provisional,fallback,wall_s\n",
-    );
-    for r in &sum.scans {
-        let [a, b, c] = r
-            .refined_provisional_fallback
-            .map(|x| x.map(|v| v.to_string()))
-            .unwrap_or_default();
-        csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{:.4},{},{},{},{},{a},{b},{c},{:.2}\n",
-            r.surface,
-            r.dip.tag(),
-            r.method,
-            r.scan_time_s,
-            r.completed,
-            r.abort_line.map(|v| v.to_string()).unwrap_or_default(),
-            o(r.mse_mv2),
-            o(r.nmse),
-            r.budget_s,
-            o(r.median_compute_s),
-            o(r.median_cpu_s),
-            o(r.mean_compute_s),
-            o(r.max_compute_s),
-            r.wall_s
-        ));
-    }
-    let path = results.join("sweep.csv");
-    std::fs::write(&path, csv).map_err(RunError::io(&path))?;
+    let rows = sum.scans.iter().map(|r| {
+        let counts = |k: usize| r.refined_provisional_fallback.map(|c| c[k]);
+        SweepRow {
+            surface: &r.surface,
+            dip: r.dip.tag(),
+            method: &r.method,
+            scan_time_s: r.scan_time_s,
+            completed: r.completed,
+            abort_line: r.abort_line,
+            mse_mv2: r.mse_mv2,
+            nmse: r.nmse,
+            budget_s: r.budget_s,
+            median_compute_s: r.median_compute_s,
+            median_cpu_s: r.median_cpu_s,
+            mean_compute_s: r.mean_compute_s,
+            max_compute_s: r.max_compute_s,
+            refined: counts(0),
+            provisional: counts(1),
+            fallback: counts(2),
+            wall_s: r.wall_s,
+        }
+    });
+    write_csv(&results.join("sweep.csv"), rows)?;
     // Compute time per line, one file per measurement.
     for c in &sum.comptime {
-        let mut csv = String::from("line,compute_s,cpu_s,budget_s,line_s\n");
-        for &(l, s) in &c.per_line {
-            let cpu = c
-                .per_line_cpu
-                .iter()
-                .find(|p| p.0 == l)
-                .map(|p| format!("{:.6}", p.1))
-                .unwrap_or_default();
-            csv.push_str(&format!(
-                "{l},{s:.6},{cpu},{:.4},{:.4}\n",
-                c.budget_s, c.line_s
-            ));
-        }
+        let rows = c.per_line.iter().map(|&(line, compute_s)| CompTimeRow {
+            line,
+            compute_s,
+            cpu_s: c.per_line_cpu.iter().find(|p| p.0 == line).map(|p| p.1),
+            budget_s: c.budget_s,
+            line_s: c.line_s,
+        });
         let path = results.join(format!(
             "comptime-{}-{}min.csv",
             c.surface,
             minutes(c.scan_time_s)
         ));
-        std::fs::write(&path, csv).map_err(RunError::io(&path))?;
+        write_csv(&path, rows)?;
     }
     Ok(())
+}
+
+fn write_csv<T: Serialize>(path: &Path, rows: impl IntoIterator<Item = T>) -> Result<(), RunError> {
+    crate::report::csv_bytes(rows)
+        .and_then(|csv| std::fs::write(path, csv))
+        .map_err(RunError::io(path))
+}
+
+/// One row of `sweep.csv`: one scan.
+#[derive(Serialize)]
+struct SweepRow<'a> {
+    surface: &'a str,
+    dip: &'a str,
+    method: &'a str,
+    scan_time_s: f64,
+    completed: bool,
+    abort_line: Option<usize>,
+    mse_mv2: Option<f64>,
+    nmse: Option<f64>,
+    budget_s: f64,
+    median_compute_s: Option<f64>,
+    median_cpu_s: Option<f64>,
+    mean_compute_s: Option<f64>,
+    max_compute_s: Option<f64>,
+    refined: Option<usize>,
+    provisional: Option<usize>,
+    fallback: Option<usize>,
+    wall_s: f64,
+}
+
+/// One row of `comptime-*.csv`: one line of the measured scan.
+#[derive(Serialize)]
+struct CompTimeRow {
+    line: usize,
+    compute_s: f64,
+    cpu_s: Option<f64>,
+    budget_s: f64,
+    line_s: f64,
 }

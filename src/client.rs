@@ -29,6 +29,15 @@ const STREAM_QUEUE: usize = 16;
 /// What a learner call or stream failed with.
 #[derive(Debug, Error)]
 pub enum ClientError {
+    /// The address has no `http://` or `https://` (tonic would say only "scheme is missing").
+    #[error(
+        "the learner address {url:?} has no scheme: write http://{url} (or https://{url} if the \
+         learner runs with --tls-cert)"
+    )]
+    NoScheme {
+        /// The address given.
+        url: String,
+    },
     /// The URL is not a gRPC endpoint.
     #[error("learner URL {url:?}: {source}")]
     Url {
@@ -44,8 +53,8 @@ pub enum ClientError {
         url: String,
         /// What failed, with what to try (from the transport error's chain).
         cause: String,
-        /// The transport's error.
-        source: tonic::transport::Error,
+        /// The transport's error (not a `source`: `cause` already says what its chain does).
+        transport: tonic::transport::Error,
     },
     /// The API key cannot be sent as gRPC metadata (it must be visible ASCII).
     #[error("the API key is not valid gRPC metadata (visible ASCII only)")]
@@ -94,6 +103,11 @@ impl ClientError {
 /// Connects a gRPC client to `url` (e.g. `http://127.0.0.1:50051`), with message limits large
 /// enough for any grid the server accepts.
 pub async fn connect(url: &str) -> Result<LearnerClient<Channel>, ClientError> {
+    if !url.contains("://") {
+        return Err(ClientError::NoScheme {
+            url: url.to_string(),
+        });
+    }
     let endpoint = Endpoint::from_shared(url.to_string()).map_err(|source| ClientError::Url {
         url: url.to_string(),
         source,
@@ -101,10 +115,10 @@ pub async fn connect(url: &str) -> Result<LearnerClient<Channel>, ClientError> {
     let channel = endpoint
         .connect()
         .await
-        .map_err(|source| ClientError::Connect {
+        .map_err(|transport| ClientError::Connect {
             url: url.to_string(),
-            cause: describe_connect(url, &source),
-            source,
+            cause: describe_connect(url, &transport),
+            transport,
         })?;
     Ok(LearnerClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -571,6 +585,12 @@ mod tests {
             "{e}"
         );
         assert!(e.contains("sqdm-learner serve"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn an_address_without_a_scheme_says_how_to_write_it() {
+        let e = connect("127.0.0.1:50051").await.unwrap_err().to_string();
+        assert!(e.contains("write http://127.0.0.1:50051"), "{e}");
     }
 
     #[test]

@@ -38,6 +38,7 @@
 #![warn(missing_docs)]
 
 pub mod auth;
+pub mod cli;
 pub mod client;
 pub use sqdm_gp as gp;
 pub mod grpc;

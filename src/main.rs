@@ -184,19 +184,28 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     // Before binding: a SIGTERM right after start-up must drain, not kill.
     let signal = server::shutdown_signal().context("installing signal handlers")?;
-    let running = server::start(cfg).await.context("starting the server")?;
+    let running = server::start(cfg)
+        .await
+        .context("cannot start the server")?;
     running.wait_for(signal).await;
     Ok(())
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    match cli.command {
+    let result = match cli.command {
         Command::Serve(args) => {
             init_logging(args.log_format);
             tokio::runtime::Runtime::new()
-                .context("starting the tokio runtime")?
-                .block_on(serve(args))
+                .context("starting the tokio runtime")
+                .and_then(|rt| rt.block_on(serve(args)))
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", sqdm_learner::cli::describe(e.as_ref()));
+            std::process::ExitCode::FAILURE
         }
     }
 }

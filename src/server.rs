@@ -95,13 +95,17 @@ impl ServeConfig {
 /// Why the server could not start.
 #[derive(Debug, Error)]
 pub enum ServeError {
-    /// A listener could not bind.
-    #[error("cannot bind {addr}: {source}")]
+    /// A listener could not bind (the message says which, and what to try).
+    #[error("cannot listen for {what} on {addr} ({flag}): {error}{}", bind_hint(.error, .flag))]
     Bind {
+        /// `gRPC` or `HTTP`.
+        what: &'static str,
+        /// The flag that sets the address.
+        flag: &'static str,
         /// The address.
         addr: SocketAddr,
-        /// Why.
-        source: std::io::Error,
+        /// Why (not a `source`: the message already says it).
+        error: std::io::Error,
     },
     /// The metrics recorder could not be built.
     #[error("metrics: {0}")]
@@ -138,22 +142,54 @@ pub struct RunningServer {
     tasks: Vec<JoinHandle<()>>,
 }
 
-async fn bind(addr: SocketAddr) -> Result<TcpListener, ServeError> {
+/// What to try when a listener cannot bind, for the kinds a person can act on.
+fn bind_hint(e: &std::io::Error, flag: &str) -> String {
+    use std::io::ErrorKind as K;
+    match e.kind() {
+        K::AddrInUse => format!(
+            "; another process listens there (another sqdm-learner?): stop it or choose \
+             another port with {flag}"
+        ),
+        K::AddrNotAvailable => format!(
+            "; no interface of this machine has that address: use 127.0.0.1, 0.0.0.0 or one of \
+             its own addresses with {flag}"
+        ),
+        K::PermissionDenied => {
+            format!("; ports below 1024 need privileges: choose a higher port with {flag}")
+        }
+        _ => String::new(),
+    }
+}
+
+async fn bind(
+    what: &'static str,
+    flag: &'static str,
+    addr: SocketAddr,
+) -> Result<TcpListener, ServeError> {
     TcpListener::bind(addr)
         .await
-        .map_err(|source| ServeError::Bind { addr, source })
+        .map_err(|error| ServeError::Bind {
+            what,
+            flag,
+            addr,
+            error,
+        })
 }
 
 /// Binds both listeners, spawns the servers and returns at once.
 pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
-    let grpc_listener = bind(cfg.grpc_addr).await?;
-    let http_listener = bind(cfg.http_addr).await?;
-    let local = |l: &TcpListener, addr| {
-        l.local_addr()
-            .map_err(|source| ServeError::Bind { addr, source })
+    let grpc_listener = bind("gRPC", "--grpc-addr", cfg.grpc_addr).await?;
+    let http_listener = bind("HTTP", "--http-addr", cfg.http_addr).await?;
+    let local = |l: &TcpListener, what, flag, addr| {
+        l.local_addr().map_err(|error| ServeError::Bind {
+            what,
+            flag,
+            addr,
+            error,
+        })
     };
-    let grpc_addr = local(&grpc_listener, cfg.grpc_addr)?;
-    let http_addr = local(&http_listener, cfg.http_addr)?;
+    let grpc_addr = local(&grpc_listener, "gRPC", "--grpc-addr", cfg.grpc_addr)?;
+    let http_addr = local(&http_listener, "HTTP", "--http-addr", cfg.http_addr)?;
 
     let metrics = Metrics::new()?;
     let store: Arc<dyn Store> = cfg
@@ -317,4 +353,30 @@ pub fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()
     Ok(async {
         let _ = tokio::signal::ctrl_c().await;
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_taken_port_names_the_listener_the_flag_and_what_to_try() {
+        let taken = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = taken.local_addr().unwrap();
+        let e = start(ServeConfig {
+            http_addr: addr,
+            ..ServeConfig::loopback()
+        })
+        .await
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with(&format!("cannot listen for HTTP on {addr} (--http-addr): ")),
+            "{e}"
+        );
+        assert!(
+            e.contains("another process listens there") && e.ends_with("with --http-addr"),
+            "{e}"
+        );
+    }
 }

@@ -20,6 +20,22 @@ pub enum RunError {
         /// The error.
         source: std::io::Error,
     },
+    /// A directory could not be created.
+    #[error("cannot create the directory {}: {source}", path.display())]
+    CreateDir {
+        /// The directory.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// A file could not be read.
+    #[error("cannot read {}: {source}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
     /// A JSON file that does not parse (the message names the field).
     #[error("{}: {source}", path.display())]
     Json {
@@ -82,7 +98,10 @@ impl RunError {
 
 /// Reads and parses the JSON file at `path`.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunError> {
-    let text = std::fs::read_to_string(path).map_err(RunError::io(path))?;
+    let text = std::fs::read_to_string(path).map_err(|source| RunError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
     serde_json::from_str(&text).map_err(|source| RunError::Json {
         path: path.to_path_buf(),
         source,
@@ -96,5 +115,8 @@ pub fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), RunError
 
 /// Creates `dir` and its parents.
 pub fn create_dir(dir: &Path) -> Result<(), RunError> {
-    std::fs::create_dir_all(dir).map_err(RunError::io(dir))
+    std::fs::create_dir_all(dir).map_err(|source| RunError::CreateDir {
+        path: dir.to_path_buf(),
+        source,
+    })
 }

@@ -612,7 +612,10 @@ fn write_all(
         std::fs::write(&path, bytes).map_err(RunError::io(&path))
     };
     let path = out.join("family.csv");
-    write("family.csv", &rows_to_csv(rows).map_err(RunError::io(&path))?)?;
+    write(
+        "family.csv",
+        &rows_to_csv(rows).map_err(RunError::io(&path))?,
+    )?;
     write(
         "family.json",
         &serde_json::to_vec_pretty(&serde_json::json!({

@@ -212,6 +212,8 @@ pub fn save_map(
         .map_err(drawing)?;
         bar.configure_secondary_axes()
             .y_desc(unit)
+            // A gap after the tick mark, which would otherwise read as a minus sign.
+            .y_label_formatter(&|v| format!("  {v}"))
             .label_style((FONT, 13))
             .axis_desc_style((FONT, 14))
             .y_labels(6)
@@ -300,7 +302,10 @@ where
     let (y0, y1) = if y0 > y1 {
         (1.0, 10.0)
     } else {
-        let (a, b) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
+        let (a, b) = (
+            y0.log10().floor(),
+            y1.log10().ceil().max(y0.log10().floor() + 1.0),
+        );
         // A hair wider, so the end decades are inside the range and get their labels.
         (10f64.powf(a) * 0.98, 10f64.powf(b) * 1.02)
     };
@@ -333,6 +338,8 @@ where
         let colour = PALETTE[k % PALETTE.len()];
         let mut pts = s.points.clone();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Smaller markers where there are many points (per-line plots), so the curve shows.
+        let radius = if pts.len() > 25 { 2 } else { 4 };
         // A missing point (an aborted scan) breaks the curve.
         for run in pts.split(|p| finite(&p.1).is_none()) {
             let run: Vec<(f64, f64)> = run.iter().map(|p| (p.0, p.1.unwrap_or(1.0))).collect();
@@ -340,7 +347,7 @@ where
                 .draw_series(LineSeries::new(run.iter().copied(), colour.stroke_width(2)))
                 .map_err(drawing)?;
             chart
-                .draw_series(run.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                .draw_series(run.iter().map(|&p| Circle::new(p, radius, colour.filled())))
                 .map_err(drawing)?;
         }
     }
@@ -388,10 +395,7 @@ mod tests {
     #[test]
     fn the_maps_share_the_servers_viridis_and_errors_are_blue_white_red() {
         for t in [0.0, 0.3, 1.0] {
-            assert_eq!(
-                ColourMap::Viridis.at(t),
-                sqdm_learner::image::colour(t)
-            );
+            assert_eq!(ColourMap::Viridis.at(t), sqdm_learner::image::colour(t));
         }
         let [r, _, b] = ColourMap::Diverging.at(0.0);
         assert!(b > r, "negative errors are blue");
@@ -399,7 +403,10 @@ mod tests {
         assert!(r > b, "positive errors are red");
         let mid = ColourMap::Diverging.at(0.5);
         assert!(mid.iter().all(|&c| c > 230), "zero is near white: {mid:?}");
-        assert_eq!(ColourMap::Diverging.at(f64::NAN), ColourMap::Diverging.at(0.0));
+        assert_eq!(
+            ColourMap::Diverging.at(f64::NAN),
+            ColourMap::Diverging.at(0.0)
+        );
     }
 
     #[test]
@@ -412,8 +419,16 @@ mod tests {
         let values: Vec<Option<f64>> = (0..w * h)
             .map(|i| (i / w != 3).then_some(if i % w < w / 2 { 1.0 } else { 2.0 }))
             .collect();
-        save_map(&path, "test map", &values, &grid(w, h), ColourMap::Viridis, "V", 1.0)
-            .unwrap();
+        save_map(
+            &path,
+            "test map",
+            &values,
+            &grid(w, h),
+            ColourMap::Viridis,
+            "V",
+            1.0,
+        )
+        .unwrap();
         let (pw, ph, rgb) = decode(&path);
         let count = |c: [u8; 3]| rgb.chunks(3).filter(|p| *p == c).count();
         let (low, high) = (ColourMap::Viridis.at(0.0), ColourMap::Viridis.at(1.0));
@@ -423,7 +438,11 @@ mod tests {
         assert!(count([200, 200, 200]) > 500, "the unmeasured row is grey");
         // Text (title, ticks) is drawn: dark pixels that are not the map's.
         let dark = rgb.chunks(3).filter(|p| p.iter().all(|&c| c < 60)).count();
-        assert!(dark > 300, "dark (text, axis) pixels: {dark} of {}", pw * ph);
+        assert!(
+            dark > 300,
+            "dark (text, axis) pixels: {dark} of {}",
+            pw * ph
+        );
         if std::env::var_os("SQDM_KEEP_FIGURES").is_none() {
             std::fs::remove_dir_all(&dir).ok();
         }
@@ -466,7 +485,14 @@ mod tests {
         let blue = rgb.chunks(3).filter(|p| *p == [31, 119, 180]).count();
         assert!(blue > 100, "series pixels: {blue}");
         let svg = std::fs::read_to_string(dir.join("mse.svg")).unwrap();
-        for text in ["scan time (min)", "MSE (mV^2)", "previous", "fitc", "1e-3", "1e-6"] {
+        for text in [
+            "scan time (min)",
+            "MSE (mV^2)",
+            "previous",
+            "fitc",
+            "1e-3",
+            "1e-6",
+        ] {
             assert!(svg.contains(text), "svg lacks {text:?}");
         }
         std::fs::remove_dir_all(&dir).ok();

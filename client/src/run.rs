@@ -191,7 +191,8 @@ pub fn save_maps(
         ),
     ];
     for (path, title, values, cmap, unit, scale) in maps {
-        save_map(path, &title, values, &surface.grid, cmap, unit, scale).map_err(RunError::io(path))?;
+        save_map(path, &title, values, &surface.grid, cmap, unit, scale)
+            .map_err(RunError::io(path))?;
     }
     Ok(())
 }

@@ -65,6 +65,15 @@ impl DiskStore {
     /// another format, another program's redb database) is an error naming the file; so is a
     /// store another process holds open.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        if dir.exists() && !dir.is_dir() {
+            return Err(err(
+                dir,
+                format!(
+                    "is a file, not a directory: the data dir holds the store file {FILE_NAME}; \
+                     pass a directory"
+                ),
+            ));
+        }
         create_private_dir(dir)
             .map_err(|e| err(dir, format!("cannot create the data dir: {e}")))?;
         let path = dir.join(FILE_NAME);
@@ -425,6 +434,16 @@ mod tests {
             valid: vec![true, false, true, true],
             budget: Duration::from_nanos(1_234_567_891),
         }
+    }
+
+    #[test]
+    fn a_data_dir_that_is_a_file_is_refused_by_name() {
+        let file = tmp("is-a-file");
+        std::fs::write(&file, b"x").unwrap();
+        let e = DiskStore::open(&file).unwrap_err().to_string();
+        assert!(e.contains(&file.display().to_string()), "{e}");
+        assert!(e.contains("is a file, not a directory"), "{e}");
+        std::fs::remove_file(&file).unwrap();
     }
 
     #[test]

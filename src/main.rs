@@ -153,6 +153,18 @@ fn init_logging(format: LogFormat) {
 }
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    // A zero here would start a server that refuses every session, message or fit.
+    for (flag, v) in [
+        ("--max-sessions", args.max_sessions),
+        ("--max-message-bytes", args.max_message_bytes),
+        ("--max-points", args.max_points),
+        (
+            "--default-max-evaluations",
+            args.default_max_evaluations as usize,
+        ),
+    ] {
+        anyhow::ensure!(v >= 1, "{flag} must be >= 1, got {v}");
+    }
     let mut cfg = ServeConfig {
         grpc_addr: args.grpc_addr,
         http_addr: args.http_addr,

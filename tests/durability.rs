@@ -456,3 +456,46 @@ async fn a_corrupt_or_foreign_store_file_is_refused_naming_the_file() {
     assert!(e.contains(&name) && e.contains("corrupt"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Flags a server cannot run with are refused at start, naming the flag, as one `error:` line.
+#[tokio::test]
+async fn zero_limits_and_a_data_dir_that_is_a_file_are_refused_naming_the_flag() {
+    let run = |args: Vec<String>| async move {
+        let out = tokio::time::timeout(
+            WAIT,
+            tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
+                .args([
+                    "serve",
+                    "--grpc-addr",
+                    "127.0.0.1:0",
+                    "--http-addr",
+                    "127.0.0.1:0",
+                ])
+                .args(&args)
+                .env("RUST_BACKTRACE", "1")
+                .kill_on_drop(true)
+                .output(),
+        )
+        .await
+        .expect("exits in time")
+        .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(!out.status.success(), "started with {args:?}: {stderr}");
+        assert!(stderr.starts_with("error: "), "{stderr}");
+        assert!(!stderr.contains("backtrace"), "{stderr}");
+        stderr
+    };
+    for flag in [
+        "--max-sessions",
+        "--max-points",
+        "--default-max-evaluations",
+    ] {
+        let e = run(vec![flag.to_string(), "0".into()]).await;
+        assert!(e.contains(&format!("{flag} must be >= 1, got 0")), "{e}");
+    }
+    let file = tmp_dir("data-dir-is-a-file");
+    std::fs::write(&file, b"not a directory").unwrap();
+    let e = run(vec!["--data-dir".into(), file.display().to_string()]).await;
+    assert!(e.contains("is a file, not a directory"), "{e}");
+    let _ = std::fs::remove_file(&file);
+}

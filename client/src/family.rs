@@ -690,7 +690,10 @@ pub struct FamilyOutcome {
 
 /// Re-summarises the CSV of an earlier run into `a.out`.
 pub fn resummarise(a: &FamilyArgs, csv: &Path) -> Result<Summary, RunError> {
-    let text = std::fs::read_to_string(csv).map_err(RunError::io(csv))?;
+    let text = std::fs::read_to_string(csv).map_err(|source| RunError::Read {
+        path: csv.to_path_buf(),
+        source,
+    })?;
     let rows =
         rows_from_csv(&text).map_err(|e| RunError::Config(format!("{}: {e}", csv.display())))?;
     let s = summarise(&rows, &a.baseline.to_string(), a.threshold);

@@ -377,6 +377,12 @@ async fn sigkill_mid_scan(cfg: proto::SessionConfig, name: &str) -> proto::Sessi
 
 /// Runs the binary on `dir` and expects it to exit non-zero at once; returns its stderr.
 async fn refused(dir: &Path) -> String {
+    refused_with(&["--data-dir".as_ref(), dir.as_os_str()]).await
+}
+
+/// Runs `serve` with `args` and expects it to exit non-zero at once with one `error:` paragraph
+/// (no panic, no backtrace although RUST_BACKTRACE is set); returns its stderr.
+async fn refused_with(args: &[&std::ffi::OsStr]) -> String {
     let out = tokio::time::timeout(
         WAIT,
         tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
@@ -387,8 +393,8 @@ async fn refused(dir: &Path) -> String {
                 "--http-addr",
                 "127.0.0.1:0",
             ])
-            .arg("--data-dir")
-            .arg(dir)
+            .args(args)
+            .env("RUST_BACKTRACE", "1")
             .kill_on_drop(true)
             .output(),
     )
@@ -396,11 +402,13 @@ async fn refused(dir: &Path) -> String {
     .expect("exits in time")
     .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "started on a bad store: {stderr}");
+    assert!(!out.status.success(), "started with {args:?}: {stderr}");
     assert!(
         !stderr.contains("panicked"),
         "a panic, not an error: {stderr}"
     );
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    assert!(!stderr.contains("backtrace"), "{stderr}");
     stderr
 }
 
@@ -457,45 +465,20 @@ async fn a_corrupt_or_foreign_store_file_is_refused_naming_the_file() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Flags a server cannot run with are refused at start, naming the flag, as one `error:` line.
+/// Flags a server cannot run with are refused at start, naming the flag.
 #[tokio::test]
 async fn zero_limits_and_a_data_dir_that_is_a_file_are_refused_naming_the_flag() {
-    let run = |args: Vec<String>| async move {
-        let out = tokio::time::timeout(
-            WAIT,
-            tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
-                .args([
-                    "serve",
-                    "--grpc-addr",
-                    "127.0.0.1:0",
-                    "--http-addr",
-                    "127.0.0.1:0",
-                ])
-                .args(&args)
-                .env("RUST_BACKTRACE", "1")
-                .kill_on_drop(true)
-                .output(),
-        )
-        .await
-        .expect("exits in time")
-        .unwrap();
-        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-        assert!(!out.status.success(), "started with {args:?}: {stderr}");
-        assert!(stderr.starts_with("error: "), "{stderr}");
-        assert!(!stderr.contains("backtrace"), "{stderr}");
-        stderr
-    };
     for flag in [
         "--max-sessions",
         "--max-points",
         "--default-max-evaluations",
     ] {
-        let e = run(vec![flag.to_string(), "0".into()]).await;
+        let e = refused_with(&[flag.as_ref(), "0".as_ref()]).await;
         assert!(e.contains(&format!("{flag} must be >= 1, got 0")), "{e}");
     }
     let file = tmp_dir("data-dir-is-a-file");
     std::fs::write(&file, b"not a directory").unwrap();
-    let e = run(vec!["--data-dir".into(), file.display().to_string()]).await;
+    let e = refused(&file).await;
     assert!(e.contains("is a file, not a directory"), "{e}");
     let _ = std::fs::remove_file(&file);
 }

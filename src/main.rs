@@ -106,6 +106,11 @@ struct ServeArgs {
     /// TLS private key, PEM.
     #[arg(long, env = "SQDM_TLS_KEY", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
+    /// This replica's id (1-16 of [a-z0-9], e.g. `r0`), prefixed to every new session id as
+    /// `<id>-...` so a router sends each session's calls to the replica holding it
+    /// (deploy/README.md). Without it ids carry no replica.
+    #[arg(long, env = "SQDM_REPLICA_ID")]
+    replica_id: Option<String>,
     /// Log format.
     #[arg(long, env = "SQDM_LOG_FORMAT", value_enum, default_value = "text")]
     log_format: LogFormat,
@@ -168,6 +173,10 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         unready_grace: seconds("unready-grace-seconds", args.unready_grace_seconds)?,
         ..ServeConfig::default()
     };
+    if let Some(r) = &args.replica_id {
+        sqdm_learner::service::check_replica_id(r).context("--replica-id")?;
+        cfg.replica_id = Some(r.clone());
+    }
     if let Some(n) = args.fit_threads {
         anyhow::ensure!(n >= 1, "--fit-threads must be >= 1");
         cfg.fit_threads = n;

@@ -59,6 +59,8 @@ pub struct ServeConfig {
     pub security: SecurityConfig,
     /// TLS on the gRPC listener; `None` = plaintext. HTTP stays plain (see [`crate::tls`]).
     pub tls: Option<TlsIdentity>,
+    /// This replica's id, prefixed to every new session id (deploy/README.md, routing).
+    pub replica_id: Option<String>,
 }
 
 impl Default for ServeConfig {
@@ -77,6 +79,7 @@ impl Default for ServeConfig {
             store: None,
             security: SecurityConfig::default(),
             tls: None,
+            replica_id: None,
         }
     }
 }
@@ -169,6 +172,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             },
             fit_threads: cfg.fit_threads,
             session_ttl: cfg.session_ttl,
+            replica_id: cfg.replica_id.clone(),
         },
         store,
         metrics,

@@ -49,7 +49,7 @@ impl Default for Limits {
 }
 
 /// Everything the service needs besides its store.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ServiceConfig {
     /// Limits.
     pub limits: Limits,
@@ -59,6 +59,9 @@ pub struct ServiceConfig {
     pub fit_threads: usize,
     /// Sessions idle this long are evicted.
     pub session_ttl: Duration,
+    /// This replica's name (see [`check_replica_id`]); when set, every new session id is
+    /// `<replica_id>-<rest>`, so a router can send the id to its replica without a hash ring.
+    pub replica_id: Option<String>,
 }
 
 impl Default for ServiceConfig {
@@ -68,6 +71,7 @@ impl Default for ServiceConfig {
             defaults: SessionDefaults::default(),
             fit_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             session_ttl: Duration::from_secs(3600),
+            replica_id: None,
         }
     }
 }
@@ -113,6 +117,20 @@ pub fn check_requested_id(id: &str) -> Result<(), ServiceError> {
         Err(ServiceError::InvalidArgument(format!(
             "metadata {AFFINITY_HEADER} must be 16-64 characters of [A-Za-z0-9_-] (it becomes \
              the session id), got {id:?}"
+        )))
+    }
+}
+
+/// A replica id is 1-16 characters of `[a-z0-9]` (e.g. `r0`): it prefixes session ids (with a
+/// `-`, which it may not contain, so `r1-` never matches `r10-...`) and a router's
+/// header-prefix match.
+pub fn check_replica_id(id: &str) -> Result<(), ServiceError> {
+    let ok_char = |c: char| c.is_ascii_lowercase() || c.is_ascii_digit();
+    if (1..=16).contains(&id.len()) && id.chars().all(ok_char) {
+        Ok(())
+    } else {
+        Err(ServiceError::InvalidArgument(format!(
+            "replica id must be 1-16 characters of [a-z0-9], got {id:?}"
         )))
     }
 }
@@ -170,7 +188,16 @@ impl Service {
     }
 
     fn load(&self) -> Result<(), ServiceError> {
+        if let Some(r) = &self.inner.cfg.replica_id {
+            check_replica_id(r)?;
+        }
         for s in self.inner.store.load_all()? {
+            if let Some(r) = &self.inner.cfg.replica_id
+                && !s.id.starts_with(&format!("{r}-"))
+            {
+                // A router that routes on the prefix will not send this session's calls here.
+                tracing::warn!(session = %s.id, replica = %r, "restored session id does not carry this replica's id");
+            }
             let spec = SessionSpec::new(Some(&s.config), &self.inner.cfg.defaults)?;
             let mut session = Session::restore(spec, s.lines, s.hyperparameters)?;
             if let Err(why) = session.resume(s.model_version, s.points_anchor) {
@@ -230,7 +257,8 @@ impl Service {
     /// Creates a session.
     ///
     /// `requested_id` (the client's affinity key, see [`check_requested_id`]) becomes the session
-    /// id if given, so that the id alone routes to the session's replica; else a random one.
+    /// id if given (prefixed by the replica id, when the service has one), so that the id alone
+    /// routes to the session's replica; else a random one.
     pub fn create(
         &self,
         cfg: Option<&SessionConfig>,
@@ -242,7 +270,11 @@ impl Service {
         let spec =
             SessionSpec::new(cfg, &self.inner.cfg.defaults).map_err(|e| self.count(e.into()))?;
         let session = Session::new(spec.clone()).map_err(|e| self.count(e.into()))?;
-        let id = requested_id.map_or_else(random_hex::<16>, str::to_owned);
+        let base = requested_id.map_or_else(random_hex::<16>, str::to_owned);
+        let id = match &self.inner.cfg.replica_id {
+            Some(r) => format!("{r}-{base}"),
+            None => base,
+        };
         let token = random_hex::<32>();
         let max = self.inner.cfg.limits.max_sessions;
         // Check and insert under one registry lock, so concurrent creates cannot overshoot.
@@ -478,6 +510,37 @@ mod tests {
             ..ServiceConfig::default()
         };
         Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()).unwrap()
+    }
+
+    #[test]
+    fn a_replica_id_prefixes_every_new_session_id_and_a_bad_one_is_refused() {
+        let cfg = ServiceConfig {
+            fit_threads: 1,
+            replica_id: Some("r2".into()),
+            ..ServiceConfig::default()
+        };
+        let svc = Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()).unwrap();
+        let random = svc.create(Some(&config(4, 4)), None).unwrap().session_id;
+        assert!(random.starts_with("r2-") && random.len() == 3 + 32, "{random}");
+        let asked = svc
+            .create(Some(&config(4, 4)), Some("0123456789abcdef"))
+            .unwrap()
+            .session_id;
+        assert_eq!(asked, "r2-0123456789abcdef");
+        assert!(svc.get(&asked).is_some());
+        for bad in ["", "R0", "r-1", "r0.x", "abcdefghijklmnopq"] {
+            let e = check_replica_id(bad).unwrap_err();
+            assert!(e.to_string().contains("replica id"), "{e}");
+        }
+        let cfg = ServiceConfig {
+            fit_threads: 1,
+            replica_id: Some("r-1".into()),
+            ..ServiceConfig::default()
+        };
+        assert!(matches!(
+            Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()),
+            Err(ServiceError::InvalidArgument(_))
+        ));
     }
 
     #[test]

@@ -4,7 +4,7 @@
 #   - every rendered object against the Kubernetes OpenAPI schemas, strict (kubernetes-validate,
 #     offline schemas), for the oldest and newest Kubernetes versions it ships that we support
 #   - the Envoy bootstrap against Envoy's v3 protobuf API (envoy-data-plane), and cross-checks of
-#     the pieces against each other (ports, selectors, replica ring, drain vs grace periods)
+#     the pieces against each other (ports, selectors, per-replica routes, drain vs grace periods)
 #   - systemd-analyze verify on the unit (any warning fails), and its offline exposure score
 #   - promtool check config / check rules / test rules on deploy/prometheus
 #   - hadolint on deploy/Dockerfile, and its HEALTHCHECK command run against a loopback server
@@ -116,7 +116,7 @@ record "Envoy bootstrap proto schema" $?
 note "cross-checks"
 "$PY" "$ROOT/scripts/validate_deploy_checks.py" crosscheck "$RENDERED" "$ROOT/deploy/k8s/envoy.yaml" \
     "$ROOT/deploy/systemd/sqdm-learner.service" "$ROOT/deploy/systemd/sqdm-learner.env.example"
-record "manifests, Envoy, systemd agree (ports, selectors, ring, drain)" $?
+record "manifests, Envoy, systemd agree (ports, selectors, routes, drain)" $?
 
 # --- systemd -----------------------------------------------------------------------------------
 # verify checks that ExecStart's binary exists; CI has no installed sqdm-learner, so a copy of the

@@ -250,40 +250,67 @@ def crosscheck(rendered: Path, envoy_path: Path, unit: Path, env_example: Path) 
     routes = [r for vh in hcm["route_config"]["virtual_hosts"] for r in vh["routes"]]
     for r in routes:
         require(r["route"]["cluster"] in clusters, f"route to unknown cluster {r['route']['cluster']}")
-    learner_routes = [r for r in routes if r["match"].get("prefix") == "/sqdm.learner.v1.Learner/"]
-    require(len(learner_routes) == 1, "one route for the Learner service")
-    lr = learner_routes[0]["route"]
-    headers = [h["header"]["header_name"] for h in lr.get("hash_policy", []) if "header" in h]
-    require(headers == [HASH_HEADER], f"Learner route hashes {headers}, not [{HASH_HEADER}]")
-    require(lr.get("timeout") == "0s", "Learner route has no timeout (Scan streams are long)")
-    checks.append(f"Learner route hashes '{HASH_HEADER}' and has no stream timeout")
-
-    cl = clusters[lr["cluster"]]
-    policies = [p["typed_extension_config"]["name"] for p in cl["load_balancing_policy"]["policies"]]
-    require(
-        policies[0] in ("envoy.load_balancing_policies.ring_hash", "envoy.load_balancing_policies.maglev"),
-        f"learner cluster balances with {policies[0]}, not a consistent hash",
-    )
-    lbcfg = cl["load_balancing_policy"]["policies"][0]["typed_extension_config"]["typed_config"]
-    require(lbcfg.get("consistent_hashing_lb_config", {}).get("use_hostname_for_hashing") is True,
-            "ring keyed by hostname (stable across pod restarts)")
-    require(cl["type"] == "STRICT_DNS", "learner cluster resolves per-pod DNS names")
-    eps = [e["endpoint"] for g in cl["load_assignment"]["endpoints"] for e in g["lb_endpoints"]]
     replicas = sts["spec"]["replicas"]
-    want = [f"{sts['metadata']['name']}-{i}.{headless['metadata']['name']}" for i in range(replicas)]
-    got = [e["address"]["socket_address"]["address"] for e in eps]
-    require(got == want, f"Envoy endpoints {got} != StatefulSet replicas {want}")
-    require(all(e.get("hostname") == e["address"]["socket_address"]["address"] for e in eps),
-            "endpoint hostname = address (the hash key)")
-    require(all(e["address"]["socket_address"]["port_value"] == grpc_port for e in eps), "endpoint gRPC port")
-    hc = cl["health_checks"][0]
+    sts_name, hl_name = sts["metadata"]["name"], headless["metadata"]["name"]
+    pod_dns = [f"{sts_name}-{i}.{hl_name}" for i in range(replicas)]
+    env = {e["name"]: e for e in learner.get("env", [])}
+    # Replica N stamps its sessions `rN-`: SQDM_REPLICA_ID = r + the pod index label.
+    idx = [n for n, e in env.items()
+           if e.get("valueFrom", {}).get("fieldRef", {}).get("fieldPath")
+           == "metadata.labels['apps.kubernetes.io/pod-index']"]
+    require(len(idx) == 1, "learner gets its pod index from the downward API")
+    require(env.get("SQDM_REPLICA_ID", {}).get("value") == f"r$({idx[0]})",
+            "SQDM_REPLICA_ID = r<pod index>")
+
+    def eps_of(cl):
+        return [e["endpoint"] for g in cl["load_assignment"]["endpoints"] for e in g["lb_endpoints"]]
+
+    def check_upstream(cl, want):
+        require(cl.get("cluster_type", {}).get("name") == "envoy.clusters.dns",
+                f"cluster {cl['name']} resolves per-pod DNS names (DnsCluster)")
+        require("type" not in cl and "dns_refresh_rate" not in cl,
+                f"cluster {cl['name']}: no deprecated type/dns_refresh_rate fields")
+        got = [e["address"]["socket_address"]["address"] for e in eps_of(cl)]
+        require(got == want, f"cluster {cl['name']} endpoints {got} != {want}")
+        require(all(e["address"]["socket_address"]["port_value"] == grpc_port for e in eps_of(cl)),
+                f"cluster {cl['name']}: endpoint gRPC port")
+        require("http2_protocol_options" in cl["typed_extension_protocol_options"][
+            "envoy.extensions.upstreams.http.v3.HttpProtocolOptions"]["explicit_http_config"],
+                f"cluster {cl['name']}: upstream speaks HTTP/2 (gRPC)")
+
+    # CreateSession: to any healthy replica, never by the header.
+    create = [r for r in routes if r["match"].get("path") == "/sqdm.learner.v1.Learner/CreateSession"]
+    require(len(create) == 1 and routes.index(create[0]) == 0, "CreateSession is the first route")
+    any_cl = clusters[create[0]["route"]["cluster"]]
+    check_upstream(any_cl, pod_dns)
+    require("hash_policy" not in create[0]["route"], "CreateSession is not hashed")
+    hc = any_cl["health_checks"][0]
     require(hc["http_health_check"]["path"] == "/readyz", "Envoy health-checks /readyz")
-    require(all(e.get("health_check_config", {}).get("port_value") == http_port for e in eps),
+    require(all(e.get("health_check_config", {}).get("port_value") == http_port for e in eps_of(any_cl)),
             "health checks go to the learner's HTTP port")
-    require("http2_protocol_options" in cl["typed_extension_protocol_options"][
-        "envoy.extensions.upstreams.http.v3.HttpProtocolOptions"]["explicit_http_config"],
-            "upstream speaks HTTP/2 (gRPC)")
-    checks.append(f"ring of {replicas} endpoints = StatefulSet pods {want}, /readyz health-checked")
+    require(hc.get("no_traffic_interval") == hc["interval"],
+            "health checks at their interval before traffic too (no_traffic_interval)")
+    checks.append(f"CreateSession to any of {replicas} /readyz-checked replicas {pod_dns}")
+
+    # One route per replica on the session id's prefix, to a cluster of that replica alone.
+    per = [r for r in routes if r["match"].get("prefix") == "/sqdm.learner.v1.Learner/"
+           and r["match"].get("headers")]
+    require(len(per) == replicas, f"{len(per)} per-replica routes for {replicas} replicas")
+    for n, r in enumerate(per):
+        (h,) = r["match"]["headers"]
+        require(h["name"] == HASH_HEADER and h["string_match"] == {"prefix": f"r{n}-"},
+                f"route {n} matches {HASH_HEADER} prefix r{n}-")
+        require(r["route"].get("timeout") == "0s", f"route r{n} has no timeout (Scan streams are long)")
+        require("hash_policy" not in r["route"], f"route r{n} is not hashed")
+        cl = clusters[r["route"]["cluster"]]
+        check_upstream(cl, [pod_dns[n]])
+        require(not cl.get("health_checks"), f"cluster {cl['name']}: the call decides, no health check")
+    checks.append(f"{replicas} routes '{HASH_HEADER}: rN-' -> the one pod sqdm-learner-N, no timeout")
+
+    # A dead replica's calls get a message that says so.
+    mappers = hcm.get("local_reply_config", {}).get("mappers", [])
+    require(any("unavailable" in m.get("body_format_override", {}).get("text_format_source", {})
+                .get("inline_string", "") for m in mappers), "local reply names an unavailable replica")
 
     envoy_grace = envoy_dep["spec"]["template"]["spec"]["terminationGracePeriodSeconds"]
     require(envoy_grace > pause + drain, "Envoy's grace period outlasts the learner's drain")

@@ -1,6 +1,7 @@
 # The learners. A StatefulSet rather than a Deployment: each replica keeps its own session store on
-# its own volume and has a stable DNS name (sqdm-learner-N.sqdm-learner-headless), which the Envoy
-# router (envoy-configmap.yaml) hashes sessions onto.
+# its own volume and has a stable DNS name (sqdm-learner-N.sqdm-learner-headless). Replica N stamps
+# its session ids `rN-...` (SQDM_REPLICA_ID) and the Envoy router (envoy.yaml) sends each
+# session's calls to the replica its id names.
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:
@@ -10,7 +11,8 @@ metadata:
     app.kubernetes.io/component: learner
 spec:
   serviceName: sqdm-learner-headless
-  replicas: 2
+  # Must match the endpoints, per-replica clusters and routes of envoy.yaml (validate-deploy.sh).
+  replicas: 3
   # Replicas are independent (no quorum): start and replace them in parallel.
   podManagementPolicy: Parallel
   updateStrategy:
@@ -55,6 +57,15 @@ spec:
               value: 0.0.0.0:8080
             - name: SQDM_DATA_DIR
               value: /var/lib/sqdm-learner
+            # The pod's ordinal (label set by the StatefulSet controller, Kubernetes >= 1.28), so
+            # sqdm-learner-N stamps its sessions `rN-...`. It stays with the pod's name and volume
+            # across restarts, and so do the sessions' routes.
+            - name: SQDM_POD_INDEX
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.labels['apps.kubernetes.io/pod-index']
+            - name: SQDM_REPLICA_ID
+              value: r$(SQDM_POD_INDEX)
           envFrom:
             - configMapRef:
                 name: sqdm-learner-config

@@ -170,7 +170,8 @@ class Client:
         Args:
             config: A ``SessionConfig`` (see :func:`sqdm_learner.session_config`).
             affinity_key: The ``x-sqdm-session-id`` to send (16-64 of [A-Za-z0-9_-]); it
-                becomes the session id. Default: 32 random hex digits.
+                becomes the session id (prefixed ``rN-`` by a replica with a replica id; every
+                later call sends the id returned). Default: 32 random hex digits.
 
         Raises:
             InvalidArgument: A bad config (the message names the field).
@@ -183,7 +184,9 @@ class Client:
             raise ValueError(f"affinity_key={key!r}: must be 16-64 characters of [A-Za-z0-9_-]")
         md = [(AFFINITY_HEADER, key), *self.auth_metadata()]
         resp = self._unary("CreateSession", pb2.CreateSessionRequest(config=config), md, timeout, False)
-        return Session(self, resp.session_id, resp.token, resp.config, key)
+        # Later calls carry the id the server returned: a replica started with --replica-id
+        # prefixes it (`r1-<key>`), and the router routes on that prefix.
+        return Session(self, resp.session_id, resp.token, resp.config, resp.session_id)
 
     def attach(self, session_id: str, token: str, *, config: Any = None, affinity_key: str | None = None) -> "Session":
         """A handle on an existing session (e.g. after the control program restarted).
@@ -205,8 +208,8 @@ class Client:
 class Session:
     """One scan's session. Keep ``id`` and ``token`` (the token is shown once) to reattach.
 
-    Every call carries ``x-sqdm-session-id: <affinity_key>`` so a router sends it to the replica
-    holding the session.
+    Every call carries ``x-sqdm-session-id: <affinity_key>`` (the session id the server returned)
+    so a router sends it to the replica holding the session.
     """
 
     def __init__(self, client: Client, session_id: str, token: str, config: Any, affinity_key: str) -> None:

@@ -3,9 +3,10 @@
 //!
 //! The simulation (`sqdm-client`'s learner feedforward), the load test and the tests all speak
 //! this sequence; it is written here once, over the generated [`LearnerClient`]. Every call of a
-//! session carries its affinity key in [`AFFINITY_HEADER`] (the server adopts it as the session
-//! id, so a deployment can route the id alone to the session's replica); CreateSession carries
-//! the API key, when one is given, as `authorization: Bearer <key>`.
+//! session carries its id in [`AFFINITY_HEADER`] (a replica stamps the ids it creates `rN-...`,
+//! so a deployment routes the id alone to the session's replica); CreateSession carries the API
+//! key, when one is given, as `authorization: Bearer <key>`. A broken Scan stream is re-opened
+//! with bounded backoff by [`LearnerSession::reopen`] / [`LearnerSession::resume`].
 
 use std::time::{Duration, Instant};
 
@@ -70,6 +71,16 @@ pub enum ClientError {
     /// A stream call before `open` (or after `close`).
     #[error("the scan stream is not open: call `open` first")]
     NotOpen,
+    /// Re-opening the Scan stream failed for as long as the reconnect policy allowed.
+    #[error("could not re-open the scan stream: {attempts} attempts in {elapsed:.1?}, last: {last}")]
+    ReconnectFailed {
+        /// Open attempts made.
+        attempts: u32,
+        /// From the first attempt to giving up.
+        elapsed: Duration,
+        /// The last attempt's error.
+        last: Box<ClientError>,
+    },
     /// The server rejected the line (or built no model for it); the stream stays open.
     #[error("line {line_index} rejected (code {code}): {message}")]
     LineRejected {
@@ -88,6 +99,85 @@ impl ClientError {
             call,
             status: Box::new(s),
         }
+    }
+
+    /// A failure of the way to the server, not the server's verdict: no connection, UNAVAILABLE
+    /// (a replica down: the router says so), a stream reset in transit (a killed server or
+    /// proxy ends it with RST_STREAM, seen as INTERNAL or UNKNOWN), or a stream the server ended
+    /// without a status (a draining server). Re-opening the session may cure it; NOT_FOUND,
+    /// PERMISSION_DENIED and the like it will not.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            ClientError::Connect { .. } | ClientError::StreamClosed => true,
+            ClientError::Status { status, .. } => status_is_transient(status),
+            _ => false,
+        }
+    }
+}
+
+fn status_is_transient(s: &tonic::Status) -> bool {
+    use tonic::Code;
+    match s.code() {
+        Code::Unavailable => true,
+        Code::Internal | Code::Unknown | Code::Cancelled => {
+            let m = s.message().to_ascii_lowercase();
+            [
+                "rst_stream",
+                "stream removed",
+                "h2 protocol error",
+                "stream error",
+                "connection reset",
+                "broken pipe",
+                "goaway",
+                "transport error",
+                "error reading a body",
+            ]
+            .iter()
+            .any(|k| m.contains(k))
+        }
+        _ => false,
+    }
+}
+
+/// Bounded exponential backoff for re-opening a broken Scan stream: the n-th wait is
+/// `min(max_delay, initial_delay * multiplier^(n-1))`; give up after `max_attempts` attempts or
+/// once `deadline` has passed since the stream broke, whichever comes first. The same shape and
+/// defaults as the Python package's `ReconnectPolicy`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReconnectPolicy {
+    /// The first wait.
+    pub initial_delay: Duration,
+    /// Growth per attempt (>= 1).
+    pub multiplier: f64,
+    /// The longest wait.
+    pub max_delay: Duration,
+    /// Attempts at most (0 = never reconnect).
+    pub max_attempts: u32,
+    /// From the break to giving up.
+    pub deadline: Duration,
+}
+
+impl Default for ReconnectPolicy {
+    fn default() -> Self {
+        Self {
+            initial_delay: Duration::from_millis(100),
+            multiplier: 2.0,
+            max_delay: Duration::from_secs(2),
+            max_attempts: 20,
+            deadline: Duration::from_secs(30),
+        }
+    }
+}
+
+impl ReconnectPolicy {
+    /// The wait before attempt `n` (1-based) after a failed one.
+    pub fn delay(&self, n: u32) -> Duration {
+        let f = self
+            .multiplier
+            .max(1.0)
+            .powi(n.saturating_sub(1).min(64) as i32);
+        let d = self.initial_delay.as_secs_f64() * f;
+        Duration::from_secs_f64(d.min(self.max_delay.as_secs_f64()).max(0.0))
     }
 }
 
@@ -306,12 +396,12 @@ impl LearnerSession {
         config: proto::SessionConfig,
         options: &CreateOptions,
     ) -> Result<Self, ClientError> {
-        let affinity = options.affinity_key.clone().unwrap_or_else(affinity_key);
+        let key = options.affinity_key.clone().unwrap_or_else(affinity_key);
         let req = with_metadata(
             proto::CreateSessionRequest {
                 config: Some(config),
             },
-            &affinity,
+            &key,
             options.api_key.as_deref(),
         )?;
         let created = client
@@ -319,12 +409,10 @@ impl LearnerSession {
             .await
             .map_err(ClientError::status("CreateSession"))?
             .into_inner();
-        Ok(Self::attach(
-            client,
-            created.session_id,
-            created.token,
-            affinity,
-        ))
+        // Later calls carry the id the server returned: a replica with a replica id prefixes it
+        // (`r1-<key>`), and the router routes on that prefix (deploy/README.md).
+        let id = created.session_id;
+        Ok(Self::attach(client, id.clone(), created.token, id))
     }
 
     /// An existing session (e.g. to resume a scan after a reconnect); `affinity` is the key it
@@ -395,6 +483,65 @@ impl LearnerSession {
             None => Err(ClientError::StreamClosed),
             Some(other) => Err(ClientError::NotOpened(format!("{other:?}"))),
         }
+    }
+
+    /// Re-opens the Scan stream after a transient failure ([`ClientError::is_transient`]),
+    /// waiting `policy`'s backoff between attempts, each attempt bounded by what is left of the
+    /// policy's deadline. The new `ScanOpened.lines_received` says how many lines the session
+    /// holds: resend the lines from there (see [`LearnerSession::resume`]). An error that is not
+    /// transient (the session is gone, the token is wrong) is returned at once.
+    pub async fn reopen(
+        &mut self,
+        policy: &ReconnectPolicy,
+    ) -> Result<proto::ScanOpened, ClientError> {
+        self.stream = None;
+        let start = Instant::now();
+        let mut attempts = 0;
+        loop {
+            attempts += 1;
+            let left = policy.deadline.saturating_sub(start.elapsed());
+            let err = match tokio::time::timeout(left, self.open()).await {
+                Ok(Ok(o)) => return Ok(o),
+                Ok(Err(e)) if !e.is_transient() => return Err(e),
+                Ok(Err(e)) => e,
+                Err(_) => ClientError::Status {
+                    call: "Scan open",
+                    status: Box::new(tonic::Status::deadline_exceeded(
+                        "no ScanOpened before the reconnect deadline",
+                    )),
+                },
+            };
+            let wait = policy.delay(attempts);
+            if attempts >= policy.max_attempts || start.elapsed() + wait >= policy.deadline {
+                return Err(ClientError::ReconnectFailed {
+                    attempts,
+                    elapsed: start.elapsed(),
+                    last: Box::new(err),
+                });
+            }
+            tokio::time::sleep(wait).await;
+        }
+    }
+
+    /// [`reopen`](Self::reopen), then sends again every line of `sent` (the lines sent so far,
+    /// in any order) at or past `ScanOpened.lines_received`, in index order: the session then
+    /// holds every line, as if the stream had never broken. Their predictions arrive on the
+    /// stream like any others (`next_prediction` skips those of other lines).
+    pub async fn resume(
+        &mut self,
+        policy: &ReconnectPolicy,
+        sent: &[proto::ScanLine],
+    ) -> Result<proto::ScanOpened, ClientError> {
+        let opened = self.reopen(policy).await?;
+        let mut again: Vec<&proto::ScanLine> = sent
+            .iter()
+            .filter(|l| l.line_index >= opened.lines_received)
+            .collect();
+        again.sort_by_key(|l| l.line_index);
+        for l in again {
+            self.send_line(l.clone()).await?;
+        }
+        Ok(opened)
     }
 
     /// Sends one line on the open stream.
@@ -571,6 +718,38 @@ mod tests {
             "{e}"
         );
         assert!(e.contains("sqdm-learner serve"), "{e}");
+    }
+
+    #[test]
+    fn transport_failures_are_transient_and_server_verdicts_are_not() {
+        let st = |s: tonic::Status| ClientError::Status {
+            call: "Scan",
+            status: Box::new(s),
+        };
+        for t in [
+            tonic::Status::unavailable("no healthy upstream"),
+            tonic::Status::internal("h2 protocol error: stream error received: unspecific"),
+            tonic::Status::unknown("Received RST_STREAM with error code 2"),
+        ] {
+            assert!(st(t.clone()).is_transient(), "{t:?}");
+        }
+        for t in [
+            tonic::Status::not_found("session_id \"r1-x\" is not a live session"),
+            tonic::Status::permission_denied("token"),
+            tonic::Status::internal("the fit failed"),
+            tonic::Status::invalid_argument("values"),
+        ] {
+            assert!(!st(t.clone()).is_transient(), "{t:?}");
+        }
+        assert!(ClientError::StreamClosed.is_transient());
+        assert!(!ClientError::NotOpen.is_transient());
+    }
+
+    #[test]
+    fn the_backoff_grows_to_its_cap() {
+        let p = ReconnectPolicy::default();
+        let ms = |n| p.delay(n).as_millis();
+        assert_eq!((ms(1), ms(2), ms(3), ms(5), ms(6), ms(60)), (100, 200, 400, 1600, 2000, 2000));
     }
 
     #[test]

@@ -63,6 +63,10 @@ pub struct LearnerLineStats {
     /// `linear`).
     #[serde(default)]
     pub predictor: Option<String>,
+    /// The learner could not be reached for this line (its stream broke, or re-opening it is
+    /// still failing): the scan used the fallback feedforward.
+    #[serde(default)]
+    pub learner_unavailable: bool,
 }
 
 /// A prediction of the next line.

@@ -5,9 +5,18 @@
 //! The scan takes the REFINED one if it arrives within the backward-scan time, measured in
 //! wall-clock time from sending the line, else the PROVISIONAL one, else (nothing in time) the
 //! previous line.
+//!
+//! A server restart (or a replica down behind the router) does not end the scan: when the stream
+//! breaks with a transient error (UNAVAILABLE, a reset stream), the line goes on the fallback
+//! feedforward (the previous line, marked `learner_unavailable` in lines.csv) and each later line
+//! first tries once to re-open the session's stream, with the reconnect policy's bounded backoff
+//! between tries; once it is back, the lines the server lacks (after `ScanOpened.lines_received`)
+//! are resent and the learner predicts again.
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
-use sqdm_learner::client::{ClientError, LearnerSession, scan_line};
+use std::time::{Duration, Instant};
+
+use sqdm_learner::client::{ClientError, LearnerSession, ReconnectPolicy, scan_line};
 use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use tokio::runtime::Handle;
 use tonic::transport::Channel;
@@ -211,7 +220,46 @@ pub struct LearnerFeedforward {
     pub options: LearnerOptions,
     /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
     pub dip_width_v: f64,
+    /// Backoff between re-open tries while the learner is unreachable, and when to stop trying
+    /// (the scan then finishes on the fallback).
+    pub reconnect: ReconnectPolicy,
     session: Option<LearnerSession>,
+    outage: Option<Outage>,
+    /// Times the stream was re-opened after a break.
+    pub reconnects: u32,
+}
+
+/// The stream is broken since `since`; `tries` re-opens failed so far.
+#[derive(Debug)]
+struct Outage {
+    since: Instant,
+    tries: u32,
+    next_try: Instant,
+    gave_up: bool,
+}
+
+/// The default reconnect policy of a scan: a restart of a replica takes seconds to a minute.
+pub fn scan_reconnect_policy() -> ReconnectPolicy {
+    ReconnectPolicy {
+        max_attempts: 200,
+        deadline: Duration::from_secs(300),
+        ..ReconnectPolicy::default()
+    }
+}
+
+/// No prediction: the scan uses the previous line.
+fn unavailable(backward_s: f64) -> Prediction {
+    Prediction {
+        values: None,
+        kind: Some(FfKind::Fallback),
+        learner: Some(LearnerLineStats {
+            budget_s: backward_s,
+            compute_s: 0.0,
+            learner_unavailable: true,
+            ..Default::default()
+        }),
+        std: None,
+    }
 }
 
 impl LearnerFeedforward {
@@ -231,7 +279,59 @@ impl LearnerFeedforward {
             label,
             options: LearnerOptions::default(),
             dip_width_v: PlantConfig::default().dip_width_v,
+            reconnect: scan_reconnect_policy(),
             session: None,
+            outage: None,
+            reconnects: 0,
+        }
+    }
+
+    /// While the stream is broken: one re-open try if the backoff allows, resending the lines
+    /// before `line` that the server lacks. True when the stream is back.
+    fn try_resume(&mut self, measured: &[Vec<f64>], line: usize, backward_s: f64) -> bool {
+        let (Some(o), Some(session)) = (self.outage.as_mut(), self.session.as_mut()) else {
+            return false;
+        };
+        if o.gave_up || Instant::now() < o.next_try {
+            return false;
+        }
+        o.tries += 1;
+        // One try, bounded by this line's budget, so the scan never waits on the learner.
+        let once = ReconnectPolicy {
+            max_attempts: 1,
+            deadline: Duration::from_secs_f64(backward_s.clamp(0.05, 2.0)),
+            ..self.reconnect
+        };
+        let sent: Vec<_> = measured[..line]
+            .iter()
+            .enumerate()
+            .map(|(k, v)| scan_line(k as u32, v.clone(), backward_s))
+            .collect();
+        match self.handle.block_on(session.resume(&once, &sent)) {
+            Ok(opened) => {
+                tracing::info!(
+                    line,
+                    lines_held = opened.lines_received,
+                    down_s = o.since.elapsed().as_secs_f64(),
+                    "the learner is back: stream re-opened, lines resent"
+                );
+                self.outage = None;
+                self.reconnects += 1;
+                true
+            }
+            Err(e) => {
+                let transient = matches!(e, ClientError::ReconnectFailed { .. }) || e.is_transient();
+                let wait = self.reconnect.delay(o.tries);
+                o.next_try = Instant::now() + wait;
+                if !transient
+                    || o.tries >= self.reconnect.max_attempts
+                    || o.since.elapsed() + wait > self.reconnect.deadline
+                {
+                    tracing::warn!(line, "giving up on the learner, the scan goes on without it: {e}");
+                    o.gave_up = true;
+                }
+                false
+            }
         }
     }
 
@@ -286,16 +386,35 @@ impl Feedforward for LearnerFeedforward {
         measured: &[Vec<f64>],
         backward_s: f64,
     ) -> Result<Prediction, FeedforwardError> {
+        if self.session.is_none() {
+            return Err(FeedforwardError::Learner("predict_next before start".into()));
+        }
+        let line = measured.len().saturating_sub(1);
+        if self.outage.is_some() && !self.try_resume(measured, line, backward_s) {
+            return Ok(unavailable(backward_s));
+        }
         let session = self
             .session
             .as_mut()
             .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
-        let line = measured.len().saturating_sub(1);
         let values = measured.last().cloned().unwrap_or_default();
-        let answers = self
+        let answers = match self
             .handle
             .block_on(session.line_with_deadline(scan_line(line as u32, values, backward_s)))
-            .map_err(err)?;
+        {
+            Ok(a) => a,
+            Err(e) if e.is_transient() => {
+                tracing::warn!(line, "the learner is unreachable, going on with the previous line: {e}");
+                self.outage = Some(Outage {
+                    since: Instant::now(),
+                    tries: 0,
+                    next_try: Instant::now(),
+                    gave_up: false,
+                });
+                return Ok(unavailable(backward_s));
+            }
+            Err(e) => return Err(err(e)),
+        };
         if let Some(e) = &answers.rejected {
             tracing::warn!(
                 line,

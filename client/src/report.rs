@@ -37,6 +37,9 @@ pub struct LearnerSummary {
     pub provisional: usize,
     /// Lines the learner gave nothing for in time (previous line used).
     pub fallback: usize,
+    /// Of those, lines when the learner was unreachable (a restart or outage ridden out).
+    #[serde(default)]
+    pub unavailable: usize,
     /// Mean compute time per line, s.
     pub mean_compute_s: f64,
     /// Largest compute time of a line, s.
@@ -118,6 +121,7 @@ impl Report {
                 refined: count(FfKind::Refined),
                 provisional: count(FfKind::Provisional),
                 fallback: count(FfKind::Fallback),
+                unavailable: stats.iter().filter(|(_, s)| s.learner_unavailable).count(),
                 mean_compute_s: total / n as f64,
                 max_compute_s: max,
                 budget_s: outcome.timing.backward_s,
@@ -161,14 +165,14 @@ impl Report {
         let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join("lines.csv"))?);
         writeln!(
             f,
-            "line,ff_kind,ff_rms_error_mv,rms_error_mv,max_tracking_error_mv,budget_s,compute_s,provisional_s,refined_s,fit_seconds,deadline_hit"
+            "line,ff_kind,ff_rms_error_mv,rms_error_mv,max_tracking_error_mv,budget_s,compute_s,provisional_s,refined_s,fit_seconds,deadline_hit,learner_unavailable"
         )?;
         for l in &self.lines {
             let o = |v: Option<f64>| v.map(|v| format!("{v:.6}")).unwrap_or_default();
             let s = l.learner.as_ref();
             writeln!(
                 f,
-                "{},{},{:.4},{:.4},{:.4},{},{},{},{},{},{}",
+                "{},{},{:.4},{:.4},{:.4},{},{},{},{},{},{},{}",
                 l.line,
                 serde_json::to_value(l.ff_kind)
                     .ok()
@@ -183,6 +187,8 @@ impl Report {
                 o(s.and_then(|s| s.refined_s)),
                 o(s.and_then(|s| s.fit_seconds)),
                 s.map(|s| s.deadline_hit.to_string()).unwrap_or_default(),
+                s.map(|s| s.learner_unavailable.to_string())
+                    .unwrap_or_default(),
             )?;
         }
         f.flush()

@@ -1,5 +1,5 @@
-# The router is stateless: every Envoy replica builds the same ring from the same config, so any
-# of them sends a given x-sqdm-session-id to the same learner.
+# The router is stateless: every Envoy replica has the same per-replica routes from the same
+# config, so any of them sends a given x-sqdm-session-id (rN-...) to the same learner, sqdm-learner-N.
 apiVersion: apps/v1
 kind: Deployment
 metadata:

@@ -1,0 +1,151 @@
+//! A simulated scan rides out a learner restart: the real `sqdm-learner` binary on its
+//! `--data-dir` (loopback) is SIGKILLed by PID mid-scan and started again on the same address a
+//! few lines later. The scan must complete; the lines in between go on the fallback feedforward
+//! (previous line), marked `learner_unavailable` in lines.csv; after the restart the learner
+//! predicts again (the session re-opened, the missing lines resent).
+//!
+//! The server binary is the workspace's `target/<profile>/sqdm-learner`, which `cargo test
+//! --workspace` builds (the learner crate's own integration tests need it); `SQDM_LEARNER_BIN`
+//! names another.
+
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use sqdm_client::esc::EscConfig;
+use sqdm_client::feedforward::FfKind;
+use sqdm_client::plant::{Dip, PlantConfig};
+use sqdm_client::run::{Job, run_job, write_outputs};
+use sqdm_client::scan::ScanConfig;
+use sqdm_client::source::Source;
+use sqdm_client::surface::{Surface, SurfaceConfig, SurfaceKind};
+
+fn server_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("SQDM_LEARNER_BIN") {
+        return p.into();
+    }
+    // target/<profile>/deps/restart-<hash> -> target/<profile>/sqdm-learner
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(|d| d.join("sqdm-learner"))
+        .unwrap();
+    assert!(
+        bin.is_file(),
+        "{} is not built: run `cargo test --workspace` (or `cargo build -p sqdm-learner`), or set \
+         SQDM_LEARNER_BIN",
+        bin.display()
+    );
+    bin
+}
+
+fn start(bin: &Path, addr: SocketAddr, data: &Path) -> Child {
+    Command::new(bin)
+        .args(["serve", "--grpc-addr", &addr.to_string()])
+        .args(["--http-addr", "127.0.0.1:0", "--fit-threads", "1"])
+        .arg("--data-dir")
+        .arg(data)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("the server binary starts")
+}
+
+fn wait_listening(addr: SocketAddr) {
+    let end = Instant::now() + Duration::from_secs(30);
+    while TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
+        assert!(Instant::now() < end, "the server does not listen on {addr}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
+    let bin = server_bin();
+    let data = std::env::temp_dir().join(format!("sqdm-client-restart-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&data);
+    let addr = TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .unwrap();
+    let server = Arc::new(Mutex::new(Some(start(&bin, addr, &data))));
+    wait_listening(addr);
+    let client = sqdm_learner::client::connect(&format!("http://{addr}"))
+        .await
+        .unwrap();
+
+    let cfg = SurfaceConfig {
+        kind: SurfaceKind::R1,
+        pixels_x: Some(24),
+        pitch_nm: Some(0.135),
+        ..Default::default()
+    };
+    let surface = Arc::new(Surface::build(&cfg, &PlantConfig::default()).unwrap());
+    let job = Job {
+        dip: Dip::Plus,
+        source: Source::Fitc,
+        plant: PlantConfig::default(),
+        esc: EscConfig::default(),
+        // 24 lines, 2 s a line: the learner has a 1 s backward scan per line.
+        scan: ScanConfig {
+            scan_time_s: 48.0,
+            seed: 4,
+            ..Default::default()
+        },
+        learner: Default::default(),
+    };
+    // Killed after line 6, back after line 9 (the progress callback runs between lines).
+    let (srv, b, d) = (server.clone(), bin.clone(), data.clone());
+    let (report, outcome) = run_job(surface.clone(), job, Some(client), move |done, _| {
+        let mut g = srv.lock().unwrap();
+        if done == 6 {
+            let mut c = g.take().expect("running");
+            c.kill().unwrap(); // SIGKILL to its PID
+            c.wait().unwrap();
+        } else if done == 9 {
+            *g = Some(start(&b, addr, &d));
+        }
+    })
+    .await
+    .unwrap();
+
+    assert!(report.completed, "{:?}", report.aborted);
+    let lines = &report.lines;
+    let down: Vec<usize> = lines
+        .iter()
+        .filter(|l| l.learner.as_ref().is_some_and(|s| s.learner_unavailable))
+        .map(|l| l.line)
+        .collect();
+    assert!(!down.is_empty(), "some lines ran without the learner");
+    assert!(
+        down.iter().all(|&k| (6..=14).contains(&k)),
+        "only lines around the outage went without it: {down:?}"
+    );
+    for &k in &down {
+        assert_eq!(lines[k].ff_kind, FfKind::Fallback, "line {k}");
+    }
+    let last_down = *down.iter().max().unwrap();
+    assert!(
+        lines[last_down + 1..]
+            .iter()
+            .any(|l| matches!(l.ff_kind, FfKind::Refined | FfKind::Provisional)),
+        "after the restart the learner predicts again (down: {down:?})"
+    );
+    let sum = report.learner_summary.as_ref().unwrap();
+    assert_eq!(sum.unavailable, down.len());
+
+    let dir = data.join("out");
+    write_outputs(&dir, &surface, &report, &outcome).unwrap();
+    let csv = std::fs::read_to_string(dir.join("lines.csv")).unwrap();
+    assert!(csv.lines().next().unwrap().ends_with(",learner_unavailable"));
+    let marked = csv.lines().filter(|l| l.ends_with(",true")).count();
+    assert_eq!(marked, down.len(), "{csv}");
+
+    if let Some(mut c) = server.lock().unwrap().take() {
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+    let _ = std::fs::remove_dir_all(&data);
+}

@@ -1,0 +1,162 @@
+//! The Rust client (`sqdm_learner::client::LearnerSession`) rides out a server restart: the real
+//! binary on its `--data-dir` is SIGKILLed by PID in the middle of a scan and started again on
+//! the same address; the session re-opens its Scan stream with bounded backoff, resends the
+//! lines after `ScanOpened.lines_received`, and the scan finishes with every line held.
+
+use std::net::{SocketAddr, TcpListener};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+mod common;
+
+use sqdm_learner::client::{self, ClientError, LearnerSession, ReconnectPolicy, scan_line};
+use sqdm_learner::proto;
+use tokio::io::AsyncBufReadExt;
+
+const PPL: u32 = 16;
+const LINES: u32 = 12;
+const WAIT: Duration = Duration::from_secs(30);
+
+fn line(k: u32) -> proto::ScanLine {
+    let v = (0..PPL)
+        .map(|i| -0.6 + 0.03 * (f64::from(i) / 6.0 + f64::from(k) / 3.0).sin())
+        .collect();
+    scan_line(k, v, 1.0)
+}
+
+fn config() -> proto::SessionConfig {
+    proto::SessionConfig {
+        grid: common::grid(PPL, LINES),
+        dip: proto::Dip::VMinus as i32,
+        method: proto::Method::Fitc as i32,
+        optimize: Some(false),
+        ..Default::default()
+    }
+}
+
+fn free_addr() -> SocketAddr {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free loopback port")
+}
+
+/// The real binary on `addr` and `data_dir`, once it logs that it serves.
+async fn start(addr: SocketAddr, data_dir: &Path) -> tokio::process::Child {
+    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
+        .args(["serve", "--grpc-addr", &addr.to_string()])
+        .args(["--http-addr", "127.0.0.1:0", "--log-format", "json"])
+        .args(["--fit-threads", "1", "--replica-id", "r0"])
+        .arg("--data-dir")
+        .arg(data_dir)
+        .stdout(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("the binary starts");
+    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    loop {
+        let l = tokio::time::timeout(WAIT, lines.next_line())
+            .await
+            .expect("a log line in time")
+            .unwrap()
+            .expect("the binary logs that it serves");
+        if l.contains("sqdm-learner serving") {
+            break;
+        }
+    }
+    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+    child
+}
+
+/// Waits for the provisional prediction of `target`.
+async fn ack(s: &mut LearnerSession, target: u32) -> Result<(), ClientError> {
+    let p = s
+        .next_prediction(target, Instant::now() + WAIT)
+        .await?
+        .expect("a prediction in time");
+    assert_eq!(p.target_line, target);
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir() {
+    let dir = std::env::temp_dir().join(format!("sqdm-reconnect-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let addr = free_addr();
+    let mut server = start(addr, &dir).await;
+    let url = format!("http://{addr}");
+    let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config())
+        .await
+        .unwrap();
+    assert!(s.id().starts_with("r0-"), "{}", s.id());
+    s.open().await.unwrap();
+    let mut sent = Vec::new();
+    for k in 0..5 {
+        s.send_line(line(k)).await.unwrap();
+        sent.push(line(k));
+        ack(&mut s, k + 1).await.unwrap();
+    }
+
+    // SIGKILL by PID; line 5 goes into the dead stream.
+    let pid = server.id().expect("running") as libc::pid_t;
+    // SAFETY: kill(2) on our own child's PID.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    server.wait().await.unwrap();
+    let _ = s.send_line(line(5)).await;
+    sent.push(line(5));
+    let broke = ack(&mut s, 6).await.unwrap_err();
+    assert!(broke.is_transient(), "{broke}");
+
+    // With the server away, the bounded backoff gives up.
+    let short = ReconnectPolicy {
+        deadline: Duration::from_millis(600),
+        ..ReconnectPolicy::default()
+    };
+    let e = s.reopen(&short).await.unwrap_err();
+    assert!(
+        matches!(e, ClientError::ReconnectFailed { attempts, .. } if attempts >= 2),
+        "{e}"
+    );
+
+    // Back on its data dir 0.5 s later, while the client is already retrying.
+    let restart = {
+        let dir = dir.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            start(addr, &dir).await
+        })
+    };
+    let opened = s.resume(&ReconnectPolicy::default(), &sent).await.unwrap();
+    let mut server = restart.await.unwrap();
+    assert_eq!(
+        opened.lines_received, 5,
+        "lines 0-4 were acknowledged before the kill"
+    );
+    ack(&mut s, 6).await.unwrap();
+    for k in 6..LINES - 1 {
+        s.send_line(line(k)).await.unwrap();
+        ack(&mut s, k + 1).await.unwrap();
+    }
+    s.send_line(line(LINES - 1)).await.unwrap();
+    let deadline = Instant::now() + WAIT;
+    let info = loop {
+        let info = s.info().await.unwrap();
+        if info.lines_received == LINES || Instant::now() > deadline {
+            break info;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(info.lines_received, LINES, "every line is held");
+    // A session that is gone is not transient: reopen says so at once.
+    s.close().await.unwrap();
+    let mut gone = LearnerSession::attach(
+        client::connect(&url).await.unwrap(),
+        info.session_id.clone(),
+        "0".repeat(64),
+        info.session_id.clone(),
+    );
+    let e = gone.reopen(&ReconnectPolicy::default()).await.unwrap_err();
+    assert!(!e.is_transient(), "{e}");
+    server.start_kill().unwrap();
+    let _ = server.wait().await;
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -146,6 +146,22 @@ def test_predict_takes_and_returns_numpy(server):
         s.close()
 
 
+def test_a_replica_stamps_its_id_and_every_later_call_carries_the_returned_id(start_server):
+    """Behind the router (deploy/README.md) a replica started with --replica-id prefixes the ids
+    it creates; the Session must send that id, not the key it asked for, or the router would
+    not find the replica."""
+    srv = start_server("--replica-id", "r3")
+    with sq.Client(srv.grpc_addr) as client:
+        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5), affinity_key="control-pc-scan-0002")
+        assert s.id == "r3-control-pc-scan-0002" == s.affinity_key
+        assert (sq.AFFINITY_HEADER, s.id) in s.metadata()
+        t = client.create_session(sq.session_config(PIXELS, LINES, 2.5))
+        assert t.id.startswith("r3-") and len(t.id) == 3 + 32
+        assert s.info().session_id == s.id
+        s.close()
+        t.close()
+
+
 def test_affinity_key_is_the_session_id_and_unique(server):
     with sq.Client(server.grpc_addr) as client:
         s = client.create_session(sq.session_config(PIXELS, LINES, 2.5), affinity_key="control-pc-scan-0001")

@@ -9,9 +9,10 @@
 //! A server restart (or a replica down behind the router) does not end the scan: when the stream
 //! breaks with a transient error (UNAVAILABLE, a reset stream), the line goes on the fallback
 //! feedforward (the previous line, marked `learner_unavailable` in lines.csv) and each later line
-//! first tries once to re-open the session's stream, with the reconnect policy's bounded backoff
-//! between tries; once it is back, the lines the server lacks (after `ScanOpened.lines_received`)
-//! are resent and the learner predicts again.
+//! first tries to re-open the session's stream for at most its backward-scan time, with the
+//! reconnect policy's backoff between tries, until the policy's deadline (then the scan finishes
+//! without the learner); once it is back, the lines the server lacks (after
+//! `ScanOpened.lines_received`) are resent and the learner predicts again.
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::time::{Duration, Instant};
@@ -220,8 +221,9 @@ pub struct LearnerFeedforward {
     pub options: LearnerOptions,
     /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
     pub dip_width_v: f64,
-    /// Backoff between re-open tries while the learner is unreachable, and when to stop trying
-    /// (the scan then finishes on the fallback).
+    /// Backoff between re-open tries while the learner is unreachable (each line tries for at
+    /// most its backward-scan time), and when to stop trying (the scan then finishes on the
+    /// fallback).
     pub reconnect: ReconnectPolicy,
     session: Option<LearnerSession>,
     outage: Option<Outage>,
@@ -229,12 +231,10 @@ pub struct LearnerFeedforward {
     pub reconnects: u32,
 }
 
-/// The stream is broken since `since`; `tries` re-opens failed so far.
+/// The stream is broken since `since`; `gave_up` once the policy's deadline has passed.
 #[derive(Debug)]
 struct Outage {
     since: Instant,
-    tries: u32,
-    next_try: Instant,
     gave_up: bool,
 }
 
@@ -286,20 +286,21 @@ impl LearnerFeedforward {
         }
     }
 
-    /// While the stream is broken: one re-open try if the backoff allows, resending the lines
-    /// before `line` that the server lacks. True when the stream is back.
-    fn try_resume(&mut self, measured: &[Vec<f64>], line: usize, backward_s: f64) -> bool {
+    /// While the stream is broken: tries to re-open it for at most this line's budget (the
+    /// backward-scan time the line would have waited for its prediction anyway), with the
+    /// policy's backoff between tries, and resends the lines before `line` that the server
+    /// lacks. The budget left for the line itself when the stream is back; `None` if it is not.
+    fn try_resume(&mut self, measured: &[Vec<f64>], line: usize, backward_s: f64) -> Option<f64> {
         let (Some(o), Some(session)) = (self.outage.as_mut(), self.session.as_mut()) else {
-            return false;
+            return None;
         };
-        if o.gave_up || Instant::now() < o.next_try {
-            return false;
+        if o.gave_up {
+            return None;
         }
-        o.tries += 1;
-        // One try, bounded by this line's budget, so the scan never waits on the learner.
-        let once = ReconnectPolicy {
-            max_attempts: 1,
-            deadline: Duration::from_secs_f64(backward_s.clamp(0.05, 2.0)),
+        let t0 = Instant::now();
+        let within_line = ReconnectPolicy {
+            max_attempts: u32::MAX,
+            deadline: Duration::from_secs_f64(backward_s.max(0.05)),
             ..self.reconnect
         };
         let sent: Vec<_> = measured[..line]
@@ -307,7 +308,7 @@ impl LearnerFeedforward {
             .enumerate()
             .map(|(k, v)| scan_line(k as u32, v.clone(), backward_s))
             .collect();
-        match self.handle.block_on(session.resume(&once, &sent)) {
+        match self.handle.block_on(session.resume(&within_line, &sent)) {
             Ok(opened) => {
                 tracing::info!(
                     line,
@@ -317,20 +318,15 @@ impl LearnerFeedforward {
                 );
                 self.outage = None;
                 self.reconnects += 1;
-                true
+                Some((backward_s - t0.elapsed().as_secs_f64()).max(0.05))
             }
             Err(e) => {
                 let transient = matches!(e, ClientError::ReconnectFailed { .. }) || e.is_transient();
-                let wait = self.reconnect.delay(o.tries);
-                o.next_try = Instant::now() + wait;
-                if !transient
-                    || o.tries >= self.reconnect.max_attempts
-                    || o.since.elapsed() + wait > self.reconnect.deadline
-                {
+                if !transient || o.since.elapsed() > self.reconnect.deadline {
                     tracing::warn!(line, "giving up on the learner, the scan goes on without it: {e}");
                     o.gave_up = true;
                 }
-                false
+                None
             }
         }
     }
@@ -390,8 +386,12 @@ impl Feedforward for LearnerFeedforward {
             return Err(FeedforwardError::Learner("predict_next before start".into()));
         }
         let line = measured.len().saturating_sub(1);
-        if self.outage.is_some() && !self.try_resume(measured, line, backward_s) {
-            return Ok(unavailable(backward_s));
+        let mut budget_s = backward_s;
+        if self.outage.is_some() {
+            match self.try_resume(measured, line, backward_s) {
+                Some(left) => budget_s = left,
+                None => return Ok(unavailable(backward_s)),
+            }
         }
         let session = self
             .session
@@ -400,15 +400,13 @@ impl Feedforward for LearnerFeedforward {
         let values = measured.last().cloned().unwrap_or_default();
         let answers = match self
             .handle
-            .block_on(session.line_with_deadline(scan_line(line as u32, values, backward_s)))
+            .block_on(session.line_with_deadline(scan_line(line as u32, values, budget_s)))
         {
             Ok(a) => a,
             Err(e) if e.is_transient() => {
                 tracing::warn!(line, "the learner is unreachable, going on with the previous line: {e}");
                 self.outage = Some(Outage {
                     since: Instant::now(),
-                    tries: 0,
-                    next_try: Instant::now(),
                     gave_up: false,
                 });
                 return Ok(unavailable(backward_s));

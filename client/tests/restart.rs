@@ -88,9 +88,10 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
         source: Source::Fitc,
         plant: PlantConfig::default(),
         esc: EscConfig::default(),
-        // 24 lines, 2 s a line: the learner has a 1 s backward scan per line.
+        // 24 lines, 5 s a line: the learner has a 2.5 s backward scan per line (the lines
+        // without it wait that long trying to reconnect; the others are answered sooner).
         scan: ScanConfig {
-            scan_time_s: 48.0,
+            scan_time_s: 120.0,
             seed: 4,
             ..Default::default()
         },
@@ -111,13 +112,15 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     .await
     .unwrap();
 
-    assert!(report.completed, "{:?}", report.aborted);
     let lines = &report.lines;
+    let kinds: Vec<_> = lines.iter().map(|l| l.ff_kind).collect();
+    assert!(report.completed, "{:?} {kinds:?}", report.aborted);
     let down: Vec<usize> = lines
         .iter()
         .filter(|l| l.learner.as_ref().is_some_and(|s| s.learner_unavailable))
         .map(|l| l.line)
         .collect();
+    eprintln!("lines without the learner: {down:?}; kinds {kinds:?}");
     assert!(!down.is_empty(), "some lines ran without the learner");
     assert!(
         down.iter().all(|&k| (6..=14).contains(&k)),

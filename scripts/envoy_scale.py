@@ -23,7 +23,10 @@ from pathlib import Path
 import yaml
 
 import sqdm_learner as sq
-from envoy_it import Ports, Replica, Run, envoy_health, free_port, rewrite, start_replica, wait_for
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from envoy_it import (  # noqa: E402
+    Ports, Replica, Run, envoy_health, free_port, rewrite, start_replica, wait_for)
 
 
 def main() -> int:

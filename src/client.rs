@@ -72,7 +72,9 @@ pub enum ClientError {
     #[error("the scan stream is not open: call `open` first")]
     NotOpen,
     /// Re-opening the Scan stream failed for as long as the reconnect policy allowed.
-    #[error("could not re-open the scan stream: {attempts} attempts in {elapsed:.1?}, last: {last}")]
+    #[error(
+        "could not re-open the scan stream: {attempts} attempts in {elapsed:.1?}, last: {last}"
+    )]
     ReconnectFailed {
         /// Open attempts made.
         attempts: u32,
@@ -749,7 +751,10 @@ mod tests {
     fn the_backoff_grows_to_its_cap() {
         let p = ReconnectPolicy::default();
         let ms = |n| p.delay(n).as_millis();
-        assert_eq!((ms(1), ms(2), ms(3), ms(5), ms(6), ms(60)), (100, 200, 400, 1600, 2000, 2000));
+        assert_eq!(
+            (ms(1), ms(2), ms(3), ms(5), ms(6), ms(60)),
+            (100, 200, 400, 1600, 2000, 2000)
+        );
     }
 
     #[test]

@@ -321,9 +321,13 @@ impl LearnerFeedforward {
                 Some((backward_s - t0.elapsed().as_secs_f64()).max(0.05))
             }
             Err(e) => {
-                let transient = matches!(e, ClientError::ReconnectFailed { .. }) || e.is_transient();
+                let transient =
+                    matches!(e, ClientError::ReconnectFailed { .. }) || e.is_transient();
                 if !transient || o.since.elapsed() > self.reconnect.deadline {
-                    tracing::warn!(line, "giving up on the learner, the scan goes on without it: {e}");
+                    tracing::warn!(
+                        line,
+                        "giving up on the learner, the scan goes on without it: {e}"
+                    );
                     o.gave_up = true;
                 }
                 None
@@ -383,7 +387,9 @@ impl Feedforward for LearnerFeedforward {
         backward_s: f64,
     ) -> Result<Prediction, FeedforwardError> {
         if self.session.is_none() {
-            return Err(FeedforwardError::Learner("predict_next before start".into()));
+            return Err(FeedforwardError::Learner(
+                "predict_next before start".into(),
+            ));
         }
         let line = measured.len().saturating_sub(1);
         let mut budget_s = backward_s;
@@ -398,13 +404,17 @@ impl Feedforward for LearnerFeedforward {
             .as_mut()
             .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
         let values = measured.last().cloned().unwrap_or_default();
-        let answers = match self
-            .handle
-            .block_on(session.line_with_deadline(scan_line(line as u32, values, budget_s)))
-        {
+        let answers = match self.handle.block_on(session.line_with_deadline(scan_line(
+            line as u32,
+            values,
+            budget_s,
+        ))) {
             Ok(a) => a,
             Err(e) if e.is_transient() => {
-                tracing::warn!(line, "the learner is unreachable, going on with the previous line: {e}");
+                tracing::warn!(
+                    line,
+                    "the learner is unreachable, going on with the previous line: {e}"
+                );
                 self.outage = Some(Outage {
                     since: Instant::now(),
                     gave_up: false,

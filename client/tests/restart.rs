@@ -142,7 +142,12 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let dir = data.join("out");
     write_outputs(&dir, &surface, &report, &outcome).unwrap();
     let csv = std::fs::read_to_string(dir.join("lines.csv")).unwrap();
-    assert!(csv.lines().next().unwrap().ends_with(",learner_unavailable"));
+    assert!(
+        csv.lines()
+            .next()
+            .unwrap()
+            .ends_with(",learner_unavailable")
+    );
     let marked = csv.lines().filter(|l| l.ends_with(",true")).count();
     assert_eq!(marked, down.len(), "{csv}");
 

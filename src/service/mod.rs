@@ -521,7 +521,10 @@ mod tests {
         };
         let svc = Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()).unwrap();
         let random = svc.create(Some(&config(4, 4)), None).unwrap().session_id;
-        assert!(random.starts_with("r2-") && random.len() == 3 + 32, "{random}");
+        assert!(
+            random.starts_with("r2-") && random.len() == 3 + 32,
+            "{random}"
+        );
         let asked = svc
             .create(Some(&config(4, 4)), Some("0123456789abcdef"))
             .unwrap()

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import yaml
 
-HASH_HEADER = "x-sqdm-session-id"
+ROUTE_HEADER = "x-sqdm-session-id"
 
 
 class CheckError(Exception):
@@ -227,7 +227,7 @@ def crosscheck(rendered: Path, envoy_path: Path, unit: Path, env_example: Path) 
         require(matches(pdb["spec"]["selector"]["matchLabels"], pod_labels), "PDB selector")
     checks.append("every Service and the PDB select exactly one workload; target ports exist")
 
-    # The Envoy router: config mount and the affinity ring.
+    # The Envoy router: config mount and the per-replica routes.
     vols = {v["name"]: v for v in envoy_dep["spec"]["template"]["spec"]["volumes"]}
     mount = {m["name"]: m["mountPath"] for m in envoy_c["volumeMounts"]}
     cfg_vol = [n for n, v in vols.items() if "configMap" in v]
@@ -298,14 +298,14 @@ def crosscheck(rendered: Path, envoy_path: Path, unit: Path, env_example: Path) 
     require(len(per) == replicas, f"{len(per)} per-replica routes for {replicas} replicas")
     for n, r in enumerate(per):
         (h,) = r["match"]["headers"]
-        require(h["name"] == HASH_HEADER and h["string_match"] == {"prefix": f"r{n}-"},
-                f"route {n} matches {HASH_HEADER} prefix r{n}-")
+        require(h["name"] == ROUTE_HEADER and h["string_match"] == {"prefix": f"r{n}-"},
+                f"route {n} matches {ROUTE_HEADER} prefix r{n}-")
         require(r["route"].get("timeout") == "0s", f"route r{n} has no timeout (Scan streams are long)")
         require("hash_policy" not in r["route"], f"route r{n} is not hashed")
         cl = clusters[r["route"]["cluster"]]
         check_upstream(cl, [pod_dns[n]])
         require(not cl.get("health_checks"), f"cluster {cl['name']}: the call decides, no health check")
-    checks.append(f"{replicas} routes '{HASH_HEADER}: rN-' -> the one pod sqdm-learner-N, no timeout")
+    checks.append(f"{replicas} routes '{ROUTE_HEADER}: rN-' -> the one pod sqdm-learner-N, no timeout")
 
     # A dead replica's calls get a message that says so.
     mappers = hcm.get("local_reply_config", {}).get("mappers", [])

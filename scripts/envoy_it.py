@@ -14,7 +14,8 @@ It checks:
    sessions created during the outage go to r0/r2 and stay there;
 3. r1 restarted on its data dir: its sessions are back with every acknowledged line;
 4. a Scan stream through Envoy on an r1 session, cut by the SIGKILL, resumes (bounded backoff)
-   and the scan completes with every line.
+   and the scan completes with every line;
+5. with every replica down, CreateSession gets UNAVAILABLE saying no replica is available.
 
 Every wait is bounded; every process is started here and stopped by its PID (their PIDs are
 also written to --pidfile so the calling script's trap can stop them if this process dies).
@@ -423,6 +424,17 @@ def scenario(run: Run, a) -> int:
     wait_for("Envoy to see r1 healthy again", lambda: envoy_health(ports).get(victim.grpc_addr) == "healthy", 15)
     t = spray(stub, keys, replicas, set())
     check(t["r0"] == t["r1"] == t["r2"] == 100, f"after the restart: random ids split exactly as before: {t}")
+    # No replica at all: a new session gets UNAVAILABLE saying so.
+    for r in replicas:
+        r.proc.send_signal(signal.SIGKILL)
+        r.proc.wait(timeout=10)
+    try:
+        stub.CreateSession(sq.pb2.CreateSessionRequest(config=cfg_small), timeout=10)
+        code, msg = grpc.StatusCode.OK, ""
+    except grpc.RpcError as e:
+        code, msg = e.code(), e.details() or ""
+    check(code == grpc.StatusCode.UNAVAILABLE and "no learner replica is available" in msg,
+          f"every replica down: CreateSession gets UNAVAILABLE: {msg[:90]!r}")
     client.close()
     print(f"envoy-it: all checks passed ({time.monotonic() - t_start:.1f} s with Envoy up)")
     return 0

@@ -48,6 +48,19 @@ static_resources:
                 # recreating the session. The message is the gRPC status message (grpc-message).
                 local_reply_config:
                   mappers:
+                    # CreateSession with no replica up (the first matching mapper wins).
+                    - filter:
+                        and_filter:
+                          filters:
+                            - header_filter:
+                                header:
+                                  name: ":path"
+                                  string_match: { exact: /sqdm.learner.v1.Learner/CreateSession }
+                            - response_flag_filter:
+                                flags: [UH, UF, URX, UC, LR, UR]
+                      body_format_override:
+                        text_format_source:
+                          inline_string: "no learner replica is available for a new session; retry after a short wait (%LOCAL_REPLY_BODY%)"
                     - filter:
                         and_filter:
                           filters:

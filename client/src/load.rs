@@ -4,7 +4,8 @@
 //! measurement-like noise every `line_period_s`, with budget = half the period (the backward
 //! scan), and times the PROVISIONAL and REFINED answers. A line whose REFINED answer has not come
 //! within the budget counts as a missed deadline. When a microscope's image is complete it closes
-//! the session and starts the next image.
+//! the session and starts the next image. A transient failure (a restart, a replica down behind
+//! the router) is counted as an error and the session resumed with bounded backoff.
 
 use std::net::IpAddr;
 use std::sync::Arc;
@@ -14,7 +15,7 @@ use hdrhistogram::Histogram;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
-use sqdm_learner::client::{ClientError, LearnerSession, scan_line};
+use sqdm_learner::client::{ClientError, LearnerSession, LineAnswers, ReconnectPolicy, scan_line};
 use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use thiserror::Error;
 use tokio::sync::Mutex;
@@ -291,21 +292,36 @@ async fn scan_image(
 ) -> Result<(), ClientError> {
     let budget = cfg.line_period_s / 2.0;
     session.open().await?;
+    let mut sent = Vec::with_capacity(g.height);
     for line in 0..g.height {
         let t_line = Instant::now();
         if t_line >= end {
             break;
         }
-        session
-            .send_line(scan_line(line as u32, noisy(line), budget))
-            .await?;
+        let l = scan_line(line as u32, noisy(line), budget);
+        sent.push(l.clone());
         // The last line has no next line to predict.
         let last = line + 1 == g.height;
-        let answers = if last {
-            Default::default()
-        } else {
-            let deadline = t_line + Duration::from_secs_f64(budget);
-            session.answers(line as u32 + 1, t_line, deadline).await?
+        let answers = match line_step(session, l, last, t_line, budget).await {
+            Ok(a) => a,
+            // A restart or a replica down: re-open with bounded backoff (until the run's end)
+            // and resend what the server lacks; this line counts as missed.
+            Err(e) if e.is_transient() => {
+                tally
+                    .lock()
+                    .await
+                    .error(format!("line {line}: {e}; resuming"));
+                let policy = ReconnectPolicy {
+                    deadline: end
+                        .saturating_duration_since(Instant::now())
+                        .max(Duration::from_secs(1)),
+                    max_attempts: u32::MAX,
+                    ..ReconnectPolicy::default()
+                };
+                session.resume(&policy, &sent).await?;
+                LineAnswers::default()
+            }
+            Err(e) => return Err(e),
         };
         let mut t = tally.lock().await;
         t.lines += 1;
@@ -331,6 +347,23 @@ async fn scan_image(
         tokio::time::sleep_until(tokio::time::Instant::from_std(next.min(end))).await;
     }
     Ok(())
+}
+
+/// Sends one line and waits for the next line's answers until its budget has passed.
+async fn line_step(
+    session: &mut LearnerSession,
+    l: proto::ScanLine,
+    last: bool,
+    t_line: Instant,
+    budget: f64,
+) -> Result<LineAnswers, ClientError> {
+    let target = l.line_index + 1;
+    session.send_line(l).await?;
+    if last {
+        return Ok(LineAnswers::default());
+    }
+    let deadline = t_line + Duration::from_secs_f64(budget);
+    session.answers(target, t_line, deadline).await
 }
 
 #[cfg(test)]

@@ -157,3 +157,47 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     }
     let _ = std::fs::remove_dir_all(&data);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
+    let bin = server_bin();
+    let data = std::env::temp_dir().join(format!("sqdm-load-restart-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&data);
+    let addr = TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .unwrap();
+    let mut server = start(&bin, addr, &data);
+    wait_listening(addr);
+    let client = sqdm_learner::client::connect(&format!("http://{addr}"))
+        .await
+        .unwrap();
+    // 40 lines of 0.25 s: every image outlasts the 6 s run, so each microscope keeps one
+    // session through the restart.
+    let cfg = sqdm_client::load::LoadConfig {
+        microscopes: 2,
+        duration_s: 6.0,
+        line_period_s: 0.25,
+        pixels: 40,
+        ..Default::default()
+    };
+    let run = tokio::spawn(sqdm_client::load::run(client, cfg));
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    server.kill().unwrap(); // SIGKILL to its PID
+    server.wait().unwrap();
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let mut server = start(&bin, addr, &data);
+    let r = run.await.unwrap().unwrap();
+    eprintln!("{r:?}");
+    // One break per microscope, each resumed: no new session, no failed CreateSession.
+    assert_eq!(r.errors, 2, "{:?}", r.error_samples);
+    assert!(
+        r.error_samples.iter().all(|e| e.contains("resuming")),
+        "{:?}",
+        r.error_samples
+    );
+    // At most 2 x 8 lines fit before the kill: the rest came after the restart.
+    assert!(r.lines >= 24, "{r:?}");
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let _ = std::fs::remove_dir_all(&data);
+}

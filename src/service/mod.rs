@@ -308,12 +308,24 @@ impl Service {
         self.registry().get(id).cloned()
     }
 
+    /// The replica an id names when it is not this one (ids are `<replica>-...`).
+    fn other_replica<'a>(&self, id: &'a str) -> Option<&'a str> {
+        let me = self.inner.cfg.replica_id.as_deref()?;
+        let (owner, _) = id.split_once('-')?;
+        (owner != me && check_replica_id(owner).is_ok()).then_some(owner)
+    }
+
     /// Looks a session up and checks its token (constant time).
     pub fn authorize(&self, id: &str, token: &str) -> Result<Arc<Slot>, ServiceError> {
         let slot = self.get(id).ok_or_else(|| {
-            self.count(ServiceError::NotFound(format!(
-                "session_id {id:?} is not a live session"
-            )))
+            self.count(ServiceError::NotFound(match self.other_replica(id) {
+                Some(owner) => format!(
+                    "session_id {id:?} belongs to replica {owner:?}, this is {:?}: send the id \
+                     as metadata {AFFINITY_HEADER} so the router sends the call there",
+                    self.inner.cfg.replica_id.as_deref().unwrap_or_default()
+                ),
+                None => format!("session_id {id:?} is not a live session"),
+            }))
         })?;
         if !slot.token_matches(token) {
             return Err(self.count(ServiceError::PermissionDenied(format!(
@@ -531,6 +543,17 @@ mod tests {
             .session_id;
         assert_eq!(asked, "r2-0123456789abcdef");
         assert!(svc.get(&asked).is_some());
+        // A call that reached the wrong replica says where the session is.
+        let e = svc.authorize("r1-0123456789abcdef", "t").unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::NotFound(m) if m.contains("replica \"r1\"") && m.contains(AFFINITY_HEADER)),
+            "{e}"
+        );
+        let e = svc.authorize("r2-ffffffffffffffff", "t").unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::NotFound(m) if m.contains("not a live session")),
+            "{e}"
+        );
         for bad in ["", "R0", "r-1", "r0.x", "abcdefghijklmnopq"] {
             let e = check_replica_id(bad).unwrap_err();
             assert!(e.to_string().contains("replica id"), "{e}");

@@ -36,6 +36,9 @@ pub struct LearnerSummary {
     pub provisional: usize,
     /// Lines the learner gave nothing for in time (previous line used).
     pub fallback: usize,
+    /// Of those, lines when the learner was unreachable (a restart or outage ridden out).
+    #[serde(default)]
+    pub unavailable: usize,
     /// Mean compute time per line, s.
     pub mean_compute_s: f64,
     /// Largest compute time of a line, s.
@@ -117,6 +120,7 @@ impl Report {
                 refined: count(FfKind::Refined),
                 provisional: count(FfKind::Provisional),
                 fallback: count(FfKind::Fallback),
+                unavailable: stats.iter().filter(|(_, s)| s.learner_unavailable).count(),
                 mean_compute_s: total / n as f64,
                 max_compute_s: max,
                 budget_s: outcome.timing.backward_s,
@@ -171,6 +175,7 @@ impl Report {
                 refined_s: s.and_then(|s| s.refined_s),
                 fit_seconds: s.and_then(|s| s.fit_seconds),
                 deadline_hit: s.map(|s| s.deadline_hit),
+                learner_unavailable: s.map(|s| s.learner_unavailable),
             }
         });
         std::fs::write(dir.join("lines.csv"), csv_bytes(rows)?)
@@ -191,6 +196,8 @@ struct LineRow {
     refined_s: Option<f64>,
     fit_seconds: Option<f64>,
     deadline_hit: Option<bool>,
+    /// The learner could not be reached for this line (the previous line fed it forward).
+    learner_unavailable: Option<bool>,
 }
 
 /// The name a feedforward kind has in report.json (`gp`, `previous`, ...), for CSV columns.

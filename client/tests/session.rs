@@ -169,6 +169,9 @@ async fn create_carries_the_api_key_and_the_affinity_key_becomes_the_session_id(
 #[tokio::test]
 async fn a_url_that_is_not_an_endpoint_is_an_error_naming_it() {
     let e = connect("not a url").await.unwrap_err();
-    assert!(matches!(e, ClientError::Url { .. }), "{e:?}");
+    assert!(matches!(e, ClientError::NoScheme { .. }), "{e:?}");
     assert!(e.to_string().contains("not a url"), "{e}");
+    let e = connect("http://not a url").await.unwrap_err();
+    assert!(matches!(e, ClientError::Url { .. }), "{e:?}");
+    assert!(e.to_string().contains("http://not a url"), "{e}");
 }

@@ -73,6 +73,10 @@ pub struct FitView {
     pub converged: bool,
     /// Why it failed; empty on success.
     pub failure: String,
+    /// How it ended against its line's deadline: none, complete, cut, shared, skipped, late.
+    pub status: &'static str,
+    /// Why it was cut, shared, skipped or late.
+    pub reason: String,
 }
 
 impl From<&FitSummary> for FitView {
@@ -85,6 +89,8 @@ impl From<&FitSummary> for FitView {
             deadline_hit: f.deadline_hit,
             converged: f.converged,
             failure: f.failure.clone(),
+            status: f.status.name(),
+            reason: f.reason.clone(),
         }
     }
 }
@@ -133,6 +139,9 @@ pub struct SessionView {
     pub predictor_lines: BTreeMap<&'static str, u64>,
     /// Each predictor's recent RMS one-line-ahead error, V.
     pub predictor_rms_error: BTreeMap<&'static str, f64>,
+    /// Refined predictions of this session by timeliness: on_time, late (withheld), skipped,
+    /// and fits cut to a fair share under load (shared).
+    pub refined: BTreeMap<&'static str, u64>,
 }
 
 /// The API's name of a GP method.
@@ -206,6 +215,12 @@ impl From<&SessionInfo> for SessionView {
                 .iter()
                 .map(|(p, e)| (p.name(), *e))
                 .collect(),
+            refined: BTreeMap::from([
+                ("on_time", i.timeliness.on_time),
+                ("late", i.timeliness.late),
+                ("skipped", i.timeliness.skipped),
+                ("shared", i.timeliness.shared),
+            ]),
         }
     }
 }

@@ -15,6 +15,18 @@ const LATENCY_BUCKETS: &[f64] = &[
 /// Buckets of the fit duration, seconds: R1's backward scan is 9.5 s, R2's 27 s.
 const FIT_BUCKETS: &[f64] = &[0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0];
 
+/// Buckets of the refined slack (deadline minus send time), seconds: the issue's probe wants it
+/// within 5 % of a 1 s budget; R2's budget is 6.75 s.
+const SLACK_BUCKETS: &[f64] = &[
+    0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+/// Buckets of CG evaluations per fit (the default budget is 100).
+const EVAL_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0];
+/// Buckets of the fit queue wait, seconds.
+const WAIT_BUCKETS: &[f64] = &[
+    0.0005, 0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+
 const META: Metadata<'static> = Metadata::new("sqdm_learner", Level::INFO, Some(module_path!()));
 
 /// Metric names.
@@ -42,7 +54,84 @@ pub mod names {
     /// Counter: predictions sent, label `predictor` (gp, previous_line, linear): which
     /// predictor the session's feedforward policy served.
     pub const FEEDFORWARD_PREDICTOR: &str = "sqdm_feedforward_predictions_total";
+    /// Counter: refined predictions by timeliness, label `outcome` (on_time, late, skipped).
+    pub const REFINED: &str = "sqdm_refined_predictions_total";
+    /// Histogram: deadline minus send time of the refined predictions sent, seconds.
+    pub const REFINED_SLACK: &str = "sqdm_refined_slack_seconds";
+    /// Histogram: CG evaluations per fit run.
+    pub const FIT_EVALUATIONS: &str = "sqdm_fit_evaluations";
+    /// Counter: fits stopped at a fair share of their window because other fits waited.
+    pub const FITS_SHARED: &str = "sqdm_fits_shared_total";
+    /// Gauge: fits waiting for a fit worker.
+    pub const FIT_QUEUE: &str = "sqdm_fit_queue_length";
+    /// Histogram: time a fit waited for a worker, seconds.
+    pub const FIT_QUEUE_WAIT: &str = "sqdm_fit_queue_wait_seconds";
+    /// Counter (rendered at scrape time from /proc): CPU time of the process, seconds.
+    pub const PROCESS_CPU: &str = "process_cpu_seconds_total";
+    /// Gauge (rendered at scrape time from /proc): resident memory, bytes.
+    pub const PROCESS_RSS: &str = "process_resident_memory_bytes";
 }
+
+/// HELP text of every metric the recorder renders (the process ones are written by
+/// [`Metrics::render`] itself).
+const HELP: &[(&str, &str)] = &[
+    (names::LINES, "Scan lines accepted."),
+    (
+        names::ERRORS,
+        "Errors returned to clients or counted internally, by kind.",
+    ),
+    (
+        names::PREDICTIONS,
+        "Predictions sent, by kind (provisional, refined).",
+    ),
+    (
+        names::PROVISIONAL_LATENCY,
+        "Seconds from a line's arrival to its provisional prediction being sent.",
+    ),
+    (
+        names::FIT_DURATION,
+        "Wall-clock seconds of a hyperparameter fit.",
+    ),
+    (
+        names::FITS,
+        "Fits finished, by outcome (ok, failed, stale, skipped).",
+    ),
+    (
+        names::CONDITIONINGS,
+        "Provisional conditionings, by path (reused factorisation or fresh).",
+    ),
+    (names::SESSIONS, "Live sessions."),
+    (
+        names::PENDING_FITS,
+        "Sessions with a fit queued or running.",
+    ),
+    (
+        names::FEEDFORWARD_PREDICTOR,
+        "Predictions sent, by the predictor whose mean was served.",
+    ),
+    (
+        names::REFINED,
+        "Refined predictions by timeliness: on_time (sent before the line's deadline), late \
+         (ready after it, withheld), skipped (no evaluation fitted before it).",
+    ),
+    (
+        names::REFINED_SLACK,
+        "Seconds between sending a refined prediction and its line's deadline.",
+    ),
+    (
+        names::FIT_EVALUATIONS,
+        "CG evaluations (NLML + gradient) per fit run.",
+    ),
+    (
+        names::FITS_SHARED,
+        "Fits stopped at a fair share of their time to the deadline because other fits waited.",
+    ),
+    (names::FIT_QUEUE, "Fits waiting for a fit worker."),
+    (
+        names::FIT_QUEUE_WAIT,
+        "Seconds a fit waited for a fit worker.",
+    ),
+];
 
 /// The server's metrics.
 #[derive(Clone)]
@@ -62,6 +151,16 @@ pub struct Metrics {
     pub sessions: Gauge,
     /// Sessions with a fit queued or running.
     pub pending_fits: Gauge,
+    /// Deadline minus send time of refined predictions.
+    pub refined_slack: Histogram,
+    /// Evaluations per fit.
+    pub fit_evaluations: Histogram,
+    /// Fits cut to a fair share.
+    pub fits_shared: Counter,
+    /// Fits waiting for a worker.
+    pub fit_queue: Gauge,
+    /// Queue wait of a fit.
+    pub fit_queue_wait: Histogram,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -79,9 +178,16 @@ impl Metrics {
                 LATENCY_BUCKETS,
             )?
             .set_buckets_for_metric(Matcher::Full(names::FIT_DURATION.into()), FIT_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(names::REFINED_SLACK.into()), SLACK_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(names::FIT_EVALUATIONS.into()), EVAL_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(names::FIT_QUEUE_WAIT.into()), WAIT_BUCKETS)?
             .build_recorder();
         let recorder = Arc::new(recorder);
         let r = &*recorder;
+        for &(name, help) in HELP {
+            // The recorder renders one HELP line per name whatever its type.
+            r.describe_counter(name.into(), None, help.into());
+        }
         let kind = |k: &'static str| vec![Label::new("kind", k)];
         Ok(Self {
             lines: r.register_counter(&Key::from_name(names::LINES), &META),
@@ -96,6 +202,11 @@ impl Metrics {
             fit_duration: r.register_histogram(&Key::from_name(names::FIT_DURATION), &META),
             sessions: r.register_gauge(&Key::from_name(names::SESSIONS), &META),
             pending_fits: r.register_gauge(&Key::from_name(names::PENDING_FITS), &META),
+            refined_slack: r.register_histogram(&Key::from_name(names::REFINED_SLACK), &META),
+            fit_evaluations: r.register_histogram(&Key::from_name(names::FIT_EVALUATIONS), &META),
+            fits_shared: r.register_counter(&Key::from_name(names::FITS_SHARED), &META),
+            fit_queue: r.register_gauge(&Key::from_name(names::FIT_QUEUE), &META),
+            fit_queue_wait: r.register_histogram(&Key::from_name(names::FIT_QUEUE_WAIT), &META),
             recorder,
         })
     }
@@ -132,12 +243,66 @@ impl Metrics {
         self.count(names::CONDITIONINGS, "path", path);
     }
 
-    /// The Prometheus text exposition.
+    /// Counts one refined prediction by timeliness: `on_time`, `late` or `skipped`.
+    pub fn refined_outcome(&self, outcome: &'static str) {
+        self.count(names::REFINED, "outcome", outcome);
+    }
+
+    /// The Prometheus text exposition, with the process's CPU time and resident memory read
+    /// from /proc at scrape time (two small reads; absent where there is no /proc).
     pub fn render(&self) -> String {
         let h = self.recorder.handle();
         h.run_upkeep();
-        h.render()
+        let mut text = h.render();
+        if let Some(p) = process_stats() {
+            use std::fmt::Write;
+            let _ = write!(
+                text,
+                "# HELP {cpu} Total user and system CPU time of the process, seconds.\n\
+                 # TYPE {cpu} counter\n{cpu} {}\n\n\
+                 # HELP {rss} Resident memory of the process, bytes.\n\
+                 # TYPE {rss} gauge\n{rss} {}\n\n",
+                p.cpu_seconds,
+                p.resident_bytes,
+                cpu = names::PROCESS_CPU,
+                rss = names::PROCESS_RSS,
+            );
+        }
+        text
     }
+}
+
+/// The process's CPU time and resident memory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessStats {
+    /// User + system CPU, seconds.
+    pub cpu_seconds: f64,
+    /// Resident set, bytes.
+    pub resident_bytes: u64,
+}
+
+/// Reads /proc/self/stat (utime, stime: fields 14 and 15, after the parenthesised command) and
+/// /proc/self/statm (resident pages); `None` where they cannot be read.
+pub fn process_stats() -> Option<ProcessStats> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    // The command may contain spaces and parentheses: fields are counted after the last ')'.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let mut f = rest.split_whitespace().skip(11);
+    let utime: f64 = f.next()?.parse().ok()?;
+    let stime: f64 = f.next()?.parse().ok()?;
+    let resident: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    // SAFETY: sysconf takes and returns plain integers.
+    let (ticks, page) = unsafe {
+        (
+            libc::sysconf(libc::_SC_CLK_TCK),
+            libc::sysconf(libc::_SC_PAGESIZE),
+        )
+    };
+    (ticks > 0 && page > 0).then(|| ProcessStats {
+        cpu_seconds: (utime + stime) / ticks as f64,
+        resident_bytes: resident * page as u64,
+    })
 }
 
 #[cfg(test)]
@@ -165,5 +330,37 @@ mod tests {
         );
         assert!(tb.contains("sqdm_lines_received_total 1"), "{tb}");
         assert!(!tb.contains("sqdm_errors_total"), "{tb}");
+    }
+
+    /// Every metric rendered has a HELP line (what `promtool check metrics` asks for), and the
+    /// process metrics are there.
+    #[test]
+    fn every_metric_has_help() {
+        let m = Metrics::new().unwrap();
+        m.error("internal");
+        m.refined_outcome("late");
+        m.refined_slack.record(0.01);
+        m.fit("ok", Duration::from_millis(5));
+        m.conditioning(true);
+        m.predictor(crate::session::Predictor::Gp);
+        let text = m.render();
+        let mut seen = 0;
+        for line in text.lines().filter(|l| l.starts_with("# TYPE ")) {
+            let name = line.split_whitespace().nth(2).unwrap();
+            assert!(
+                text.contains(&format!("# HELP {name} ")),
+                "{name} has no HELP in {text}"
+            );
+            seen += 1;
+        }
+        assert!(seen >= 15, "{seen} metrics in {text}");
+        if cfg!(target_os = "linux") {
+            let p = process_stats().unwrap();
+            assert!(p.resident_bytes > 0 && p.cpu_seconds >= 0.0, "{p:?}");
+            assert!(
+                text.contains("# TYPE process_cpu_seconds_total counter"),
+                "{text}"
+            );
+        }
     }
 }

@@ -604,6 +604,11 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        transport_margin_seconds: match rng.random_range(0..3) {
+            0 => None,
+            1 => Some(rng.random_range(-1.0..12.0)),
+            _ => Some(wild(rng)),
+        },
     }
 }
 

@@ -7,7 +7,10 @@
 //!   (minimize.m only guards extrapolation) becomes the upper end of the bracket, and the next
 //!   trial point bisects the bracket;
 //! - a gradient that is exactly zero stops the run (minimize.m would spend its budget on it);
-//! - a wall-clock deadline, checked before every evaluation after the first;
+//! - a wall-clock deadline, checked before every evaluation after the first: an evaluation starts
+//!   only if it is expected to end by the deadline (the mean cost of this run's evaluations so
+//!   far), so a caller that reserves time after the deadline (conditioning, prediction, sending)
+//!   gets it;
 //! - the returned point is the best one seen, which is minimize.m's `X` except when a line search
 //!   accepted a point after having seen a lower value.
 //!
@@ -33,7 +36,9 @@ pub struct MinimizeOptions {
     /// Budget in function evaluations (minimize.m's negative `length`), >= 1. The evaluation at
     /// `x0` counts.
     pub max_evals: usize,
-    /// Wall-clock deadline; at it the best point seen so far is returned.
+    /// Wall-clock deadline by which the last evaluation must end: an evaluation expected (at
+    /// this run's mean cost so far) to end after it is not started, and the best point seen so
+    /// far is returned.
     pub deadline: Option<Instant>,
 }
 
@@ -90,6 +95,8 @@ struct Evaluator<'a, O: Objective + ?Sized> {
     max_evals: usize,
     deadline: Option<Instant>,
     evals: usize,
+    /// When the run began: `started.elapsed() / evals` is the mean cost of an evaluation.
+    started: Instant,
     /// Scratch: the trial point and its gradient.
     xt: Vec<f64>,
     gt: Vec<f64>,
@@ -103,7 +110,9 @@ impl<O: Objective + ?Sized> Evaluator<'_, O> {
         if self.evals >= self.max_evals {
             return Trial::Budget;
         }
-        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+        if let Some(d) = self.deadline
+            && !ends_in_time(Instant::now(), self.started, self.evals, d)
+        {
             return Trial::Deadline;
         }
         for ((xt, xi), si) in self.xt.iter_mut().zip(x).zip(s) {
@@ -123,6 +132,15 @@ impl<O: Objective + ?Sized> Evaluator<'_, O> {
     }
 }
 
+/// Whether one more evaluation, at the mean cost of the `evals` done since `started`, is
+/// expected to end by `deadline`: the rule [`minimize`] starts each evaluation after the first by.
+/// Takes the time as an argument so the rule can be checked without a clock.
+pub fn ends_in_time(now: Instant, started: Instant, evals: usize, deadline: Instant) -> bool {
+    let spent = now.saturating_duration_since(started);
+    let mean = spent / u32::try_from(evals.max(1)).unwrap_or(u32::MAX);
+    now + mean < deadline
+}
+
 /// Minimises `obj` from `x0`: Polak-Ribiere CG with minimize.m's line search. `Err` only if `obj`
 /// cannot be evaluated at `x0` at all (or `max_evals` is 0).
 ///
@@ -139,6 +157,7 @@ pub fn minimize<O: Objective + ?Sized>(
         ));
     }
     let n = x0.len();
+    let started = Instant::now();
     let mut df0 = vec![0.0; n];
     let f0 = obj.eval(x0, &mut df0)?;
     if !f0.is_finite() || df0.iter().any(|g| !g.is_finite()) {
@@ -151,6 +170,7 @@ pub fn minimize<O: Objective + ?Sized>(
         max_evals: opts.max_evals,
         deadline: opts.deadline,
         evals: 1,
+        started,
         xt: vec![0.0; n],
         gt: vec![0.0; n],
         best_x: x0.to_vec(),
@@ -351,6 +371,8 @@ pub(crate) struct Optimised {
     pub evals: usize,
     pub converged: bool,
     pub deadline_hit: bool,
+    /// When the optimiser returned: what follows until the report is the final conditioning.
+    pub finished: Instant,
 }
 
 impl Optimised {
@@ -362,6 +384,7 @@ impl Optimised {
             nlml,
             evals: self.evals,
             elapsed: start.elapsed(),
+            conditioning: self.finished.elapsed(),
             deadline_hit: self.deadline_hit,
             converged: self.converged,
         }
@@ -387,6 +410,7 @@ pub(crate) fn minimize_hyperparameters<O: Objective>(
             evals: 0,
             converged: false,
             deadline_hit: expired,
+            finished: Instant::now(),
         });
     }
     let opts = MinimizeOptions {
@@ -404,5 +428,6 @@ pub(crate) fn minimize_hyperparameters<O: Objective>(
         evals: out.evals,
         converged: out.converged,
         deadline_hit: out.deadline_hit,
+        finished: Instant::now(),
     })
 }

@@ -549,6 +549,7 @@ impl GpMethod for Ssgpr {
                 nlml: post.summary.nlml,
                 evals: 0,
                 elapsed: start.elapsed(),
+                conditioning: start.elapsed(),
                 deadline_hit: false,
                 converged: false,
             };
@@ -565,12 +566,14 @@ impl GpMethod for Ssgpr {
         )
         .map_err(|e| GpError::FitFailed(format!("SSGPR objective fails at the start: {e}")))?;
         let hyp = Hyperparameters::from_vec(&layout, &out.x)?;
+        let finished = Instant::now();
         let post = SsgprPosterior::new(data, &hyp, &spec.priors)?;
         let report = FitReport {
             hyperparameters: hyp,
             nlml: post.summary.nlml,
             evals: out.evals,
             elapsed: start.elapsed(),
+            conditioning: finished.elapsed(),
             deadline_hit: out.deadline_hit,
             converged: out.converged,
         };

@@ -240,6 +240,9 @@ pub struct FitReport {
     pub evals: usize,
     /// Wall-clock time of the fit.
     pub elapsed: Duration,
+    /// The part of `elapsed` after the optimiser: conditioning on the fitted hyperparameters
+    /// (what a caller budgeting a deadline must reserve after the last evaluation).
+    pub conditioning: Duration,
     /// The deadline stopped the optimiser.
     pub deadline_hit: bool,
     /// The optimiser stopped by its own convergence test rather than by the budget.

@@ -313,3 +313,30 @@ fn backs_off_from_failure_during_interpolation() {
     );
     assert!(out.f < 1e-12 && (out.x[0] - 1.0).abs() < 1e-5, "{out:?}");
 }
+
+/// With evaluations of a constant cost, the rule the optimiser starts each evaluation by never
+/// starts one that would end after the deadline, and stops less than one evaluation before it
+/// (simulated time: no clock, no sleep).
+#[test]
+fn the_last_evaluation_ends_before_the_deadline() {
+    use sqdm_gp::minimize::ends_in_time;
+    let t0 = Instant::now();
+    for (cost_ms, budget_ms) in [(20u64, 1000u64), (7, 100), (30, 59), (50, 50)] {
+        let cost = Duration::from_millis(cost_ms);
+        let deadline = t0 + Duration::from_millis(budget_ms);
+        let (mut now, mut evals) = (t0 + cost, 1usize);
+        while ends_in_time(now, t0, evals, deadline) {
+            now += cost;
+            evals += 1;
+        }
+        assert!(
+            now <= deadline,
+            "{cost_ms} ms in {budget_ms} ms: ended late"
+        );
+        assert!(
+            now + cost >= deadline,
+            "{cost_ms} ms in {budget_ms} ms: stopped {:?} early",
+            deadline - now
+        );
+    }
+}

@@ -5,9 +5,9 @@
 use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
 use crate::session::{
-    Dip, FeedforwardPolicy, FitSummary, Grid, InitialHyperparameters, LineInput, LinePrediction,
-    PredictionKind, Predictor, PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec,
-    SessionState, SodConfig, epoch_seconds,
+    Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, InitialHyperparameters, LineInput,
+    LinePrediction, PredictionKind, Predictor, PriorConfig, SessionConfig, SessionError,
+    SessionInfo, SessionSpec, SessionState, SodConfig, epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -185,6 +185,7 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             feedforward,
             selection_lines: c.selection_lines,
             selection_margin: c.selection_margin,
+            transport_margin_seconds: c.transport_margin_seconds,
         })
     }
 }
@@ -248,6 +249,7 @@ impl From<&SessionConfig> for super::SessionConfig {
                 .map_or(0, |f| super::FeedforwardPolicy::from(f) as i32),
             selection_lines: c.selection_lines,
             selection_margin: c.selection_margin,
+            transport_margin_seconds: c.transport_margin_seconds,
         }
     }
 }
@@ -298,6 +300,21 @@ impl From<&FitSummary> for super::FitSummary {
             deadline_hit: f.deadline_hit,
             converged: f.converged,
             failure: f.failure.clone(),
+            status: super::FitStatus::from(f.status) as i32,
+            reason: f.reason.clone(),
+        }
+    }
+}
+
+impl From<FitStatus> for super::FitStatus {
+    fn from(s: FitStatus) -> Self {
+        match s {
+            FitStatus::None => Self::Unspecified,
+            FitStatus::Complete => Self::Complete,
+            FitStatus::Cut => Self::Cut,
+            FitStatus::Shared => Self::Shared,
+            FitStatus::Skipped => Self::Skipped,
+            FitStatus::Late => Self::Late,
         }
     }
 }

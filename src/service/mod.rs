@@ -8,6 +8,7 @@
 //! is validated, committed and conditioned on (milliseconds, on a blocking thread) and while a
 //! finished fit is applied, never during the fit itself.
 
+pub mod deadline;
 mod error;
 pub mod pool;
 mod slot;
@@ -19,6 +20,7 @@ use std::time::Duration;
 
 use rand::Rng;
 
+pub use deadline::{Clock, SystemClock};
 pub use error::ServiceError;
 pub use slot::Slot;
 pub use stream::{Opened, StreamEvent, Subscriber};
@@ -55,7 +57,7 @@ pub struct ServiceConfig {
     pub limits: Limits,
     /// Defaults for zero config fields.
     pub defaults: SessionDefaults,
-    /// Fit worker threads.
+    /// Fit worker threads (they run at a lower CPU priority than the provisional path).
     pub fit_threads: usize,
     /// Sessions idle this long are evicted.
     pub session_ttl: Duration,
@@ -66,7 +68,9 @@ impl Default for ServiceConfig {
         Self {
             limits: Limits::default(),
             defaults: SessionDefaults::default(),
-            fit_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            // One core is left to the provisional path (and the runtime), so a line's
+            // conditioning never waits behind fits for a CPU.
+            fit_threads: std::thread::available_parallelism().map_or(1, |n| n.get().max(2) - 1),
             session_ttl: Duration::from_secs(3600),
         }
     }
@@ -78,6 +82,7 @@ struct Inner {
     store: Arc<dyn Store>,
     pool: pool::FitPool,
     metrics: Metrics,
+    clock: Arc<dyn Clock>,
 }
 
 /// The service. Cheap to clone.
@@ -156,13 +161,25 @@ impl Service {
         store: Arc<dyn Store>,
         metrics: Metrics,
     ) -> Result<Self, ServiceError> {
+        Self::with_clock(cfg, store, metrics, Arc::new(SystemClock))
+    }
+
+    /// [`Self::new`] with the clock the fit scheduling reads deadlines against (a fake one in
+    /// tests).
+    pub fn with_clock(
+        cfg: ServiceConfig,
+        store: Arc<dyn Store>,
+        metrics: Metrics,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, ServiceError> {
         let svc = Self {
             inner: Arc::new(Inner {
-                pool: pool::FitPool::new(cfg.fit_threads),
+                pool: pool::FitPool::new(cfg.fit_threads, clock.clone()),
                 cfg,
                 registry: Mutex::new(HashMap::new()),
                 store,
                 metrics,
+                clock,
             }),
         };
         svc.load()?;
@@ -450,7 +467,7 @@ mod tests {
 
     use super::*;
     use crate::gp::model::Method;
-    use crate::session::{Grid, LineInput, LineOutcome, PredictionKind, SessionState};
+    use crate::session::{FitStatus, Grid, LineInput, LineOutcome, PredictionKind, SessionState};
     use crate::store::MemoryStore;
 
     fn config(ppl: u32, lines: u32) -> SessionConfig {
@@ -653,7 +670,7 @@ mod tests {
         svc.attach(&slot, tx).unwrap();
         // Occupy the only fit worker so the session's fit waits in the queue.
         let (release, blocked) = std::sync::mpsc::channel::<()>();
-        svc.inner.pool.submit(move || {
+        svc.inner.pool.submit(None, move |_| {
             let _ = blocked.recv();
         });
         let t0 = Instant::now();
@@ -851,6 +868,166 @@ mod tests {
         svc.delivered(&slot);
         assert!(refined(&mut rx).is_empty());
         assert!(slot.lock().held_refined.is_none());
+    }
+
+    fn service_at(clock: Arc<dyn Clock>) -> Service {
+        let cfg = ServiceConfig {
+            fit_threads: 1,
+            ..ServiceConfig::default()
+        };
+        Service::with_clock(
+            cfg,
+            Arc::new(MemoryStore::new()),
+            Metrics::new().unwrap(),
+            clock,
+        )
+        .unwrap()
+    }
+
+    fn timed_line(k: u32, budget_seconds: f64) -> LineInput {
+        LineInput {
+            budget_seconds,
+            ..smooth_line(k, 6)
+        }
+    }
+
+    /// A fit taken up after its line's deadline (the fake clock says 5 s after a 1 s budget) is
+    /// skipped: no refined prediction, the provisional model stands, and the next prediction,
+    /// the view and the metrics say so.
+    #[test]
+    fn a_fit_past_its_deadline_is_skipped_and_the_provisional_model_stands() {
+        let t0 = Instant::now();
+        let clock = deadline::fake::ScriptedClock::at(t0 + Duration::from_secs(5));
+        let svc = service_at(Arc::new(clock));
+        let c = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx).unwrap();
+        svc.receive_line(&slot, timed_line(0, 1.0), t0).unwrap();
+        svc.delivered(&slot);
+        let v0 = slot.lock().session.model_version();
+        let h0 = slot.lock().session.hyperparameters().cloned();
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        assert!(refined(&mut rx).is_empty());
+        {
+            let st = slot.lock();
+            assert_eq!(st.session.model_version(), v0);
+            assert_eq!(st.session.hyperparameters().cloned(), h0);
+            let f = st.session.last_fit();
+            assert_eq!(f.status, FitStatus::Skipped);
+            assert!(
+                f.reason.starts_with("no time before the deadline"),
+                "{}",
+                f.reason
+            );
+            assert_eq!(f.evaluations, 0);
+        }
+        assert_eq!(slot.info().unwrap().timeliness.skipped, 1);
+        // The next line's provisional prediction carries why.
+        let out = svc.receive_line(&slot, timed_line(1, 1.0), t0).unwrap();
+        let LineOutcome::Predicted(p) = out else {
+            panic!("{out:?}")
+        };
+        assert_eq!(p.fit.status, FitStatus::Skipped);
+        let text = svc.metrics().render();
+        assert!(
+            text.contains("sqdm_refined_predictions_total{outcome=\"skipped\"} 1"),
+            "{text}"
+        );
+        assert!(
+            text.contains("sqdm_fits_total{outcome=\"skipped\"} 1"),
+            "{text}"
+        );
+        assert!(!text.contains("outcome=\"on_time\""), "{text}");
+    }
+
+    /// A fit that runs but whose prediction is ready after the deadline (the fake clock jumps
+    /// 20 s between the plan and the send) is withheld: the model is taken up, nothing is sent
+    /// late, and it is counted late.
+    #[test]
+    fn a_refined_prediction_ready_after_its_deadline_is_withheld() {
+        let t0 = Instant::now();
+        // The clock is read when the fit is queued, when a worker takes it, when it is planned
+        // and when its prediction would be sent.
+        let late = t0 + Duration::from_secs(20);
+        let clock = deadline::fake::ScriptedClock::new([t0, t0, t0, late]);
+        let svc = service_at(Arc::new(clock));
+        let c = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx).unwrap();
+        svc.receive_line(&slot, timed_line(0, 10.0), t0).unwrap();
+        svc.delivered(&slot);
+        let v0 = slot.lock().session.model_version();
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        assert!(refined(&mut rx).is_empty(), "never sent late");
+        let st = slot.lock();
+        assert_eq!(
+            st.session.model_version(),
+            v0 + 1,
+            "the fitted model is taken up"
+        );
+        assert_eq!(st.session.last_fit().status, FitStatus::Late);
+        assert!(st.session.last_fit().reason.contains("withheld"));
+        assert_eq!(st.timeliness.late, 1);
+        drop(st);
+        let text = svc.metrics().render();
+        assert!(
+            text.contains("sqdm_refined_predictions_total{outcome=\"late\"} 1"),
+            "{text}"
+        );
+        assert!(
+            text.contains("sqdm_refined_slack_seconds_count 0"),
+            "{text}"
+        );
+    }
+
+    /// In time: sent, counted on time, its slack (deadline minus the fake send time) recorded,
+    /// its evaluations counted, its status in the prediction.
+    #[test]
+    fn a_refined_prediction_in_time_is_sent_and_counted() {
+        let t0 = Instant::now();
+        let clock = deadline::fake::ScriptedClock::at(t0 + Duration::from_secs(1));
+        let svc = service_at(Arc::new(clock));
+        let c = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx).unwrap();
+        svc.receive_line(&slot, timed_line(0, 10.0), t0).unwrap();
+        svc.delivered(&slot);
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        let Ok(StreamEvent::Refined(p)) = rx.try_recv() else {
+            panic!("a refined prediction")
+        };
+        assert!(
+            matches!(p.fit.status, FitStatus::Complete | FitStatus::Cut),
+            "{:?}",
+            p.fit.status
+        );
+        assert!(p.fit.evaluations >= 1);
+        assert_eq!(slot.info().unwrap().timeliness.on_time, 1);
+        let text = svc.metrics().render();
+        assert!(
+            text.contains("sqdm_refined_predictions_total{outcome=\"on_time\"} 1"),
+            "{text}"
+        );
+        // 9 s of slack: in the (5, 10] bucket, not the (2.5, 5] one.
+        assert!(
+            text.contains("sqdm_refined_slack_seconds_bucket{le=\"5\"} 0"),
+            "{text}"
+        );
+        assert!(
+            text.contains("sqdm_refined_slack_seconds_bucket{le=\"10\"} 1"),
+            "{text}"
+        );
+        assert!(text.contains("sqdm_fit_evaluations_count 1"), "{text}");
+        assert!(
+            text.contains("sqdm_fit_queue_wait_seconds_count 1"),
+            "{text}"
+        );
     }
 
     #[tokio::test]

@@ -1,23 +1,75 @@
 //! A fixed pool of fit workers: plain OS threads, so a CG fit (seconds of CPU) never runs on the
-//! async runtime's threads. Jobs are taken in FIFO order; since a session has at most one fit
-//! queued or running (see `Service::schedule_fit`), FIFO is also fair across sessions: a busy
-//! session cannot queue a second job ahead of another session's first.
+//! async runtime's threads. Jobs are taken earliest deadline first (EDF; jobs without one last,
+//! ties in arrival order): the fit whose line is due soonest runs first. Since a session has at
+//! most one fit queued or running (see `Service::schedule_fit`), a busy session cannot queue a
+//! second job ahead of another session's first.
+//!
+//! The workers run at a lower CPU priority (nice +10 on Linux) than the provisional path (the
+//! async runtime and its blocking threads), so a line's conditioning preempts a running fit.
 
-use std::collections::VecDeque;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
-type Job = Box<dyn FnOnce() + Send + 'static>;
+use super::deadline::Clock;
+
+/// What a worker tells a job it takes from the queue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Taken {
+    /// Time in the queue.
+    pub waited: Duration,
+    /// Jobs still queued behind it.
+    pub behind: usize,
+    /// Workers of the pool.
+    pub threads: usize,
+}
+
+type Job = Box<dyn FnOnce(Taken) + Send + 'static>;
+
+struct Entry {
+    /// (deadline, or none = last), arrival order.
+    key: (Option<Instant>, u64),
+    queued_at: Instant,
+    job: Job,
+}
+
+impl Entry {
+    fn order(&self) -> (bool, Option<Instant>, u64) {
+        (self.key.0.is_none(), self.key.0, self.key.1)
+    }
+}
+
+impl PartialEq for Entry {
+    fn eq(&self, other: &Self) -> bool {
+        self.order() == other.order()
+    }
+}
+impl Eq for Entry {}
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Entry {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.order().cmp(&other.order())
+    }
+}
 
 #[derive(Default)]
 struct Queue {
-    jobs: VecDeque<Job>,
+    jobs: BinaryHeap<Reverse<Entry>>,
+    seq: u64,
     stopped: bool,
 }
 
 struct Shared {
     queue: Mutex<Queue>,
     ready: Condvar,
+    clock: Arc<dyn Clock>,
+    threads: usize,
 }
 
 /// The fit workers.
@@ -28,23 +80,42 @@ pub struct FitPool {
 
 impl std::fmt::Debug for FitPool {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FitPool").finish_non_exhaustive()
+        f.debug_struct("FitPool")
+            .field("threads", &self.shared.threads)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Lowers the calling thread's CPU priority (Linux: a thread is a task `setpriority` takes by
+/// its id). Best effort: a failure leaves it at the normal priority.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take and return plain integers; no memory is shared.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, 10);
     }
 }
 
 impl FitPool {
-    /// Starts `threads` workers (at least one).
-    pub fn new(threads: usize) -> Self {
+    /// Starts `threads` workers (at least one), reading the time from `clock`.
+    pub fn new(threads: usize, clock: Arc<dyn Clock>) -> Self {
+        let threads = threads.max(1);
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue::default()),
             ready: Condvar::new(),
+            clock,
+            threads,
         });
-        let workers = (0..threads.max(1))
+        let workers = (0..threads)
             .map(|k| {
                 let shared = shared.clone();
                 std::thread::Builder::new()
                     .name(format!("sqdm-fit-{k}"))
-                    .spawn(move || worker(&shared))
+                    .spawn(move || {
+                        lower_priority();
+                        worker(&shared)
+                    })
                     .expect("spawning a fit worker thread")
             })
             .collect();
@@ -54,15 +125,32 @@ impl FitPool {
         }
     }
 
-    /// Queues a job. Returns `false` (and drops the job) once the pool is stopped.
-    pub fn submit(&self, job: impl FnOnce() + Send + 'static) -> bool {
+    /// Workers.
+    pub fn threads(&self) -> usize {
+        self.shared.threads
+    }
+
+    /// Queues a job due at `deadline` (`None`: after every job with one). Returns `false` (and
+    /// drops the job) once the pool is stopped.
+    pub fn submit(
+        &self,
+        deadline: Option<Instant>,
+        job: impl FnOnce(Taken) + Send + 'static,
+    ) -> bool {
+        let queued_at = self.shared.clock.now();
         let Ok(mut q) = self.shared.queue.lock() else {
             return false;
         };
         if q.stopped {
             return false;
         }
-        q.jobs.push_back(Box::new(job));
+        q.seq += 1;
+        let key = (deadline, q.seq);
+        q.jobs.push(Reverse(Entry {
+            key,
+            queued_at,
+            job: Box::new(job),
+        }));
         drop(q);
         self.shared.ready.notify_one();
         true
@@ -104,7 +192,7 @@ impl Drop for FitPool {
 
 fn worker(shared: &Shared) {
     loop {
-        let job = {
+        let (entry, behind) = {
             let Ok(mut q) = shared.queue.lock() else {
                 return;
             };
@@ -112,8 +200,8 @@ fn worker(shared: &Shared) {
                 if q.stopped {
                     return;
                 }
-                if let Some(job) = q.jobs.pop_front() {
-                    break job;
+                if let Some(Reverse(e)) = q.jobs.pop() {
+                    break (e, q.jobs.len());
                 }
                 q = match shared.ready.wait(q) {
                     Ok(q) => q,
@@ -121,44 +209,83 @@ fn worker(shared: &Shared) {
                 };
             }
         };
+        let taken = Taken {
+            waited: shared
+                .clock
+                .now()
+                .saturating_duration_since(entry.queued_at),
+            behind,
+            threads: shared.threads,
+        };
+        let job = entry.job;
         // A panicking fit must not take the worker down with it.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(job));
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || job(taken)));
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::service::deadline::SystemClock;
     use std::sync::mpsc;
 
+    fn pool(threads: usize) -> FitPool {
+        FitPool::new(threads, Arc::new(SystemClock))
+    }
+
+    /// Blocks the pool's only worker until the returned sender sends (or drops).
+    fn occupy(pool: &FitPool) -> mpsc::Sender<()> {
+        let (release, blocked) = mpsc::channel::<()>();
+        pool.submit(None, move |_| {
+            let _ = blocked.recv();
+        });
+        while pool.queued() > 0 {
+            std::thread::yield_now();
+        }
+        release
+    }
+
     #[test]
-    fn runs_jobs_off_the_caller_thread_in_fifo_order() {
-        let pool = FitPool::new(1);
+    fn runs_jobs_off_the_caller_thread_earliest_deadline_first() {
+        let pool = pool(1);
+        let release = occupy(&pool);
         let (tx, rx) = mpsc::channel();
         let caller = std::thread::current().id();
-        for k in 0..5 {
+        let t0 = Instant::now();
+        // Queued in this order; due in another, two without a deadline, two due together.
+        let due = [Some(5), None, Some(1), Some(3), None, Some(3), Some(2)];
+        for (k, d) in due.into_iter().enumerate() {
             let tx = tx.clone();
-            assert!(pool.submit(move || {
-                tx.send((k, std::thread::current().id())).unwrap();
+            let deadline = d.map(|s| t0 + Duration::from_secs(s));
+            assert!(pool.submit(deadline, move |taken| {
+                tx.send((k, taken.behind, std::thread::current().id()))
+                    .unwrap();
             }));
         }
-        let got: Vec<_> = (0..5).map(|_| rx.recv().unwrap()).collect();
+        assert_eq!(pool.queued(), 7);
+        drop(release);
+        let got: Vec<_> = (0..7).map(|_| rx.recv().unwrap()).collect();
+        // Earliest first; ties and the undated in arrival order, the undated last.
         assert_eq!(
             got.iter().map(|g| g.0).collect::<Vec<_>>(),
-            vec![0, 1, 2, 3, 4]
+            vec![2, 6, 3, 5, 0, 1, 4]
         );
-        assert!(got.iter().all(|g| g.1 != caller));
+        assert_eq!(
+            got.iter().map(|g| g.1).collect::<Vec<_>>(),
+            vec![6, 5, 4, 3, 2, 1, 0]
+        );
+        assert!(got.iter().all(|g| g.2 != caller));
         pool.stop();
-        assert!(!pool.submit(|| {}));
+        assert!(!pool.submit(None, |_| {}));
         pool.join();
     }
 
     #[test]
     fn a_panicking_job_does_not_kill_the_worker() {
-        let pool = FitPool::new(1);
-        pool.submit(|| panic!("boom"));
+        let pool = pool(1);
+        pool.submit(None, |_| panic!("boom"));
         let (tx, rx) = mpsc::channel();
-        pool.submit(move || tx.send(1).unwrap());
+        pool.submit(None, move |_| tx.send(1).unwrap());
         assert_eq!(
             rx.recv_timeout(std::time::Duration::from_secs(5)).unwrap(),
             1

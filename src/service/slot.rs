@@ -6,8 +6,9 @@ use std::sync::{Mutex, MutexGuard};
 
 use subtle::ConstantTimeEq;
 
+use super::deadline::Costs;
 use super::stream::Subscriber;
-use crate::session::{LinePrediction, Session, SessionInfo};
+use crate::session::{LinePrediction, Session, SessionInfo, Timeliness};
 
 /// The mutable part of a live session.
 #[derive(Debug)]
@@ -25,8 +26,14 @@ pub(super) struct SlotState {
     /// The session's data version when the newest line's event was put on the stream.
     pub(super) delivered_version: u64,
     /// A refined prediction of data whose line's event is not on the stream yet, with that
-    /// data version: sent right after it (see `Service::delivered`).
-    pub(super) held_refined: Option<(u64, LinePrediction)>,
+    /// data version and its line's deadline: sent right after it if still in time (see
+    /// `Service::delivered`).
+    pub(super) held_refined: Option<(u64, LinePrediction, Option<std::time::Instant>)>,
+    /// Measured costs of this session's conditioning, prediction and evaluations (the
+    /// deadline policy's estimates, `service::deadline`).
+    pub(super) costs: Costs,
+    /// Its refined predictions by timeliness.
+    pub(super) timeliness: Timeliness,
 }
 
 /// One live session in the registry. Its `Debug` leaves the token out.
@@ -59,6 +66,8 @@ impl Slot {
                 fit_pending: false,
                 subscriber: None,
                 held_refined: None,
+                costs: Costs::default(),
+                timeliness: Timeliness::default(),
             }),
             last_used: Mutex::new(tokio::time::Instant::now()),
         }
@@ -77,7 +86,11 @@ impl Slot {
     /// What a client sees of the session; `None` once it is closed.
     pub fn info(&self) -> Option<SessionInfo> {
         let st = self.lock();
-        (!st.closed).then(|| st.session.info(&self.id, st.fit_running))
+        (!st.closed).then(|| {
+            let mut info = st.session.info(&self.id, st.fit_running);
+            info.timeliness = st.timeliness;
+            info
+        })
     }
 
     /// Runs `f` on the session under its lock (keep it short: a line waits meanwhile); `None`

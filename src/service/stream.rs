@@ -19,18 +19,25 @@
 //!
 //! Fits: at most one per session runs or is queued; a line that arrives meanwhile only sets a
 //! pending marker, and when the fit ends the next one starts on the newest data (coalescing: no
-//! queue of stale fits). Fits run on the [`super::pool::FitPool`], warm-started from the
-//! session's last solution, with the newest line's deadline (its arrival + its budget).
+//! queue of stale fits). Fits run on the [`super::pool::FitPool`], earliest deadline first,
+//! warm-started from the session's last solution, for the newest line's deadline (its arrival +
+//! its budget): when a worker takes the fit, [`super::deadline::plan`] gives the optimiser the
+//! time that leaves the measured conditioning, prediction and the session's transport margin
+//! before the deadline (a fair share of it when other fits wait), or skips the fit when that
+//! buys no evaluation. A refined prediction ready after its deadline is withheld, never sent
+//! late. Each decision is in the prediction's and the view's `FitSummary` (status, reason).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
+use super::deadline::{Plan, on_time, plan};
+use super::pool::Taken;
 use super::slot::{Slot, SlotState};
 use super::{Service, ServiceError, closed};
 use crate::session::{
-    FitJob, FitOutcome, FitResult, LineInput, LineOutcome, LinePrediction, Session,
+    FitJob, FitOutcome, FitResult, FitStatus, LineInput, LineOutcome, LinePrediction, Session,
 };
 
 /// What a session's stream carries, in order.
@@ -213,9 +220,16 @@ impl Service {
                 .map(|h| h.points.as_ref().map(|p| p.nrows()))
         };
         let before = shape(&st.session);
+        let t0 = Instant::now();
         let out = st.session.accept_line(line, arrived);
+        let took = t0.elapsed();
         if let Some(reused) = st.session.last_conditioning_reused() {
             self.inner.metrics.conditioning(reused);
+            if !reused {
+                // A fresh conditioning costs what a fit's final one does: the first fit's
+                // estimate.
+                st.costs.conditioning.observe(took);
+            }
         }
         // The first model, or a re-placed point set: save it, so a restart conditions on exactly
         // these hyperparameters (plain slides are replayed from the anchor).
@@ -241,25 +255,54 @@ impl Service {
     pub(super) fn delivered(&self, slot: &Slot) {
         let mut st = slot.lock();
         st.delivered_version = st.session.data_version();
-        if let Some((version, pred)) = st.held_refined.take()
+        if let Some((version, pred, deadline)) = st.held_refined.take()
             && version == st.delivered_version
         {
-            self.send_refined(&st, pred);
+            self.send_refined(&mut st, pred, deadline);
         }
     }
 
-    /// Never blocks a fit worker on a slow client: a full stream drops the refined prediction
-    /// (the provisional one stands).
-    fn send_refined(&self, st: &SlotState, pred: LinePrediction) {
-        if let Some(tx) = &st.subscriber {
-            let predictor = pred.predictor;
-            match tx.try_send(StreamEvent::Refined(pred)) {
-                Ok(()) => {
-                    self.inner.metrics.refined.increment(1);
-                    self.inner.metrics.predictor(predictor);
+    /// Sends a refined prediction if it is still in time for its line's `deadline`; a late one
+    /// is withheld and counted (the provisional prediction stands, the view says why). Never
+    /// blocks a fit worker on a slow client: a full stream drops the refined prediction.
+    fn send_refined(
+        &self,
+        st: &mut SlotState,
+        mut pred: LinePrediction,
+        deadline: Option<Instant>,
+    ) {
+        let m = &self.inner.metrics;
+        let now = self.inner.clock.now();
+        if let Some(d) = deadline
+            && !on_time(now, d)
+        {
+            let why = format!(
+                "ready {:.1} ms after the line's deadline: withheld",
+                (now - d).as_secs_f64() * 1e3
+            );
+            st.session.mark_fit(FitStatus::Late, why);
+            st.timeliness.late += 1;
+            m.refined_outcome("late");
+            return;
+        }
+        let Some(tx) = &st.subscriber else {
+            return;
+        };
+        let predictor = pred.predictor;
+        pred.fit.status = st.session.last_fit().status;
+        pred.fit.reason.clone_from(&st.session.last_fit().reason);
+        match tx.try_send(StreamEvent::Refined(pred)) {
+            Ok(()) => {
+                m.refined.increment(1);
+                m.predictor(predictor);
+                if let Some(d) = deadline {
+                    m.refined_outcome("on_time");
+                    m.refined_slack
+                        .record(d.saturating_duration_since(now).as_secs_f64());
+                    st.timeliness.on_time += 1;
                 }
-                Err(_) => self.inner.metrics.error("refined_dropped"),
             }
+            Err(_) => m.error("refined_dropped"),
         }
     }
 
@@ -285,41 +328,128 @@ impl Service {
         };
         let svc = self.clone();
         let slot = slot.clone();
-        self.inner.pool.submit(move || {
-            let t0 = Instant::now();
-            let result = job.run();
-            svc.finish_fit(&slot, job, result, t0.elapsed());
-        })
+        let deadline = job.budget.deadline;
+        let margin = st.session.spec().transport_margin;
+        let ok = self.inner.pool.submit(deadline, move |taken| {
+            svc.run_fit(&slot, job, deadline, margin, taken);
+        });
+        self.inner
+            .metrics
+            .fit_queue
+            .set(self.inner.pool.queued() as f64);
+        ok
     }
 
-    fn finish_fit(&self, slot: &Arc<Slot>, job: FitJob, result: FitResult, took: Duration) {
+    /// A fit worker took the job: plan it against its line's deadline, run it or skip it.
+    fn run_fit(
+        &self,
+        slot: &Arc<Slot>,
+        mut job: FitJob,
+        deadline: Option<Instant>,
+        margin: Duration,
+        taken: Taken,
+    ) {
+        let m = &self.inner.metrics;
+        m.fit_queue.set(self.inner.pool.queued() as f64);
+        m.fit_queue_wait.record(taken.waited.as_secs_f64());
+        let costs = slot.lock().costs;
+        let mut shared = None;
+        if let Some(d) = deadline {
+            let now = self.inner.clock.now();
+            match plan(now, d, &costs, margin, taken.behind, taken.threads) {
+                Plan::Skip(why) => return self.skip_fit(slot, &job, why),
+                Plan::Run { stop_at, shared: s } => {
+                    job.budget.deadline = Some(stop_at);
+                    shared = s;
+                }
+            }
+        }
+        let t0 = Instant::now();
+        let result = job.run();
+        self.finish_fit(slot, job, result, t0.elapsed(), deadline, shared);
+    }
+
+    /// The fit could not buy one evaluation before its deadline: the provisional prediction
+    /// stands, and the session's `last_fit` says why.
+    fn skip_fit(&self, slot: &Arc<Slot>, job: &FitJob, why: String) {
         let mut st = slot.lock();
         if st.closed {
             return;
         }
-        let outcome = st.session.apply_fit(&job, result);
-        if let FitOutcome::Failed(e) = &outcome {
-            tracing::warn!(session = %slot.id(), "fit failed: {e}");
+        let m = &self.inner.metrics;
+        m.fit("skipped", Duration::ZERO);
+        if !st.session.is_stale(job) {
+            tracing::debug!(session = %slot.id(), "fit skipped: {why}");
+            st.session.skip_fit(why);
+            st.timeliness.skipped += 1;
+            m.refined_outcome("skipped");
         }
-        self.inner.metrics.fit(outcome.label(), took);
-        if !matches!(outcome, FitOutcome::Failed(_)) {
-            self.save_model(slot, &st.session);
-        }
+        self.fit_done(slot, &mut st);
+    }
+
+    /// The session's fit ended: the pending one starts (`true`), or the session has none.
+    fn fit_done(&self, slot: &Arc<Slot>, st: &mut SlotState) -> bool {
         if st.fit_pending {
             st.fit_pending = false;
-            if self.submit_fit(slot, &st) {
-                return;
+            if self.submit_fit(slot, st) {
+                return true;
             }
         }
         st.fit_running = false;
         self.inner.metrics.pending_fits.decrement(1.0);
-        if let FitOutcome::Fitted(Some(pred)) = outcome {
+        false
+    }
+
+    fn finish_fit(
+        &self,
+        slot: &Arc<Slot>,
+        job: FitJob,
+        result: FitResult,
+        took: Duration,
+        deadline: Option<Instant>,
+        shared: Option<String>,
+    ) {
+        let mut st = slot.lock();
+        if st.closed {
+            return;
+        }
+        let m = &self.inner.metrics;
+        if let Ok((_, r)) = &result {
+            st.costs.conditioning.observe(r.conditioning);
+            if r.evals > 0 {
+                let optimiser = r.elapsed.saturating_sub(r.conditioning);
+                st.costs.evaluation.observe(optimiser / r.evals as u32);
+            }
+            m.fit_evaluations.record(r.evals as f64);
+        }
+        let t0 = Instant::now();
+        let outcome = st.session.apply_fit(&job, result);
+        if let FitOutcome::Failed(e) = &outcome {
+            tracing::warn!(session = %slot.id(), "fit failed: {e}");
+        }
+        m.fit(outcome.label(), took);
+        if let FitOutcome::Fitted(Some(_)) = &outcome {
+            st.costs.predict.observe(t0.elapsed());
+            if let Some(why) = shared {
+                st.session.mark_fit(FitStatus::Shared, why);
+                st.timeliness.shared += 1;
+                m.fits_shared.increment(1);
+            }
+        }
+        let failed = matches!(outcome, FitOutcome::Failed(_));
+        if !self.fit_done(slot, &mut st)
+            && let FitOutcome::Fitted(Some(pred)) = outcome
+        {
             if job.data_version > st.delivered_version {
                 // Its line's own event is still on its way: this follows it.
-                st.held_refined = Some((job.data_version, pred));
+                st.held_refined = Some((job.data_version, pred, deadline));
             } else {
-                self.send_refined(&st, pred);
+                self.send_refined(&mut st, pred, deadline);
             }
+        }
+        // After the send: the store's write is not on the deadline's path.
+        if !failed {
+            self.save_model(slot, &st.session);
         }
     }
 }

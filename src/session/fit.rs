@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::SystemTime;
 
 use super::machine::Session;
-use super::outcome::{FitOutcome, FitSummary, PredictionKind};
+use super::outcome::{FitOutcome, FitStatus, FitSummary, PredictionKind};
 use crate::gp::GpError;
 use crate::gp::model::{
     self, CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, Posterior,
@@ -72,6 +72,22 @@ impl Session {
             points_n: self.points_n,
             preselected: self.evolving.is_some(),
         })
+    }
+
+    /// Records how the last fit ended with respect to its deadline (the service's scheduling
+    /// decides it): the next prediction's and the view's `last_fit` carry it.
+    pub fn mark_fit(&mut self, status: FitStatus, reason: String) {
+        self.last_fit.status = status;
+        self.last_fit.reason = reason;
+    }
+
+    /// Records a fit that was not run: the model and its hyperparameters stay as they are.
+    pub fn skip_fit(&mut self, reason: String) {
+        self.last_fit.evaluations = 0;
+        self.last_fit.fit_seconds = 0.0;
+        self.last_fit.deadline_hit = true;
+        self.last_fit.converged = false;
+        self.mark_fit(FitStatus::Skipped, reason);
     }
 
     /// Whether lines arrived since `job` was made.

@@ -570,6 +570,7 @@ impl Session {
             active_points: self.model_points() as u32,
             model_lines: self.model_lines(),
             last_predictor: self.last_prediction.as_ref().map(|p| p.predictor),
+            timeliness: Default::default(),
             predictor_lines: self
                 .selector
                 .served()

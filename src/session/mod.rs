@@ -29,8 +29,8 @@ pub use forecast::{FeedforwardPolicy, Policy, Predictor, Selector};
 pub use line::{LineInput, ScanLine, check_line};
 pub use machine::{Session, predict_with};
 pub use outcome::{
-    FitOutcome, FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo,
-    SessionState, epoch_seconds,
+    FitOutcome, FitStatus, FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind,
+    SessionInfo, SessionState, Timeliness, epoch_seconds,
 };
 pub use spec::{
     Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,

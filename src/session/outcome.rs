@@ -17,6 +17,39 @@ pub enum PredictionKind {
     Refined,
 }
 
+/// How the last fit ended with respect to its line's deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FitStatus {
+    /// No fit yet (the initial guess).
+    #[default]
+    None,
+    /// The optimiser converged or spent its evaluation budget.
+    Complete,
+    /// Stopped early so the refined prediction is sent before the line's deadline.
+    Cut,
+    /// Under load: stopped at a fair share of the time to the deadline, other fits waiting.
+    Shared,
+    /// Not run: the time left before the deadline could not buy one evaluation; the
+    /// provisional prediction stands.
+    Skipped,
+    /// Finished after the deadline: its model was taken up, its prediction withheld.
+    Late,
+}
+
+impl FitStatus {
+    /// A short name for views and metric labels.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Complete => "complete",
+            Self::Cut => "cut",
+            Self::Shared => "shared",
+            Self::Skipped => "skipped",
+            Self::Late => "late",
+        }
+    }
+}
+
 /// What the last fit (or, before any fit, the initial guess) produced.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FitSummary {
@@ -34,6 +67,10 @@ pub struct FitSummary {
     pub converged: bool,
     /// Why the fit or the conditioning failed; empty on success.
     pub failure: String,
+    /// How the fit ended with respect to its line's deadline.
+    pub status: FitStatus,
+    /// Why it was cut, shared, skipped or late; empty otherwise.
+    pub reason: String,
 }
 
 impl FitSummary {
@@ -46,6 +83,19 @@ impl FitSummary {
             deadline_hit: r.deadline_hit,
             converged: r.converged,
             failure: String::new(),
+            status: if r.deadline_hit {
+                FitStatus::Cut
+            } else {
+                FitStatus::Complete
+            },
+            reason: if r.deadline_hit {
+                format!(
+                    "stopped after {} evaluations so the prediction is sent before the deadline",
+                    r.evals
+                )
+            } else {
+                String::new()
+            },
         }
     }
 
@@ -181,11 +231,26 @@ pub struct SessionInfo {
     pub model_lines: Vec<u32>,
     /// Which predictor made the last prediction.
     pub last_predictor: Option<Predictor>,
+    /// This session's refined predictions by timeliness (filled in by the service).
+    pub timeliness: Timeliness,
     /// Predictions served per predictor, this scan (not kept across a restart).
     pub predictor_lines: Vec<(Predictor, u64)>,
     /// Each predictor's RMS one-line-ahead error over the last `selection_lines` lines measured,
     /// V (what the select policy chooses by; kept under the GP policy too).
     pub predictor_rms_error: Vec<(Predictor, f64)>,
+}
+
+/// A session's refined predictions by how they met their lines' deadlines.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Timeliness {
+    /// Sent before the deadline.
+    pub on_time: u64,
+    /// Ready after it, withheld.
+    pub late: u64,
+    /// Not fitted: no evaluation fitted before the deadline.
+    pub skipped: u64,
+    /// Fits cut to a fair share of their window because other fits waited.
+    pub shared: u64,
 }
 
 /// Seconds since the epoch (0 before it).

@@ -160,7 +160,15 @@ pub struct SessionConfig {
     /// Select: fraction of the previous line's recent error another predictor must beat; 0 =
     /// 0.5, else in (0, 1].
     pub selection_margin: f64,
+    /// Seconds a refined prediction needs from the server to the microscope, reserved before
+    /// each line's deadline; `None`: [`DEFAULT_TRANSPORT_MARGIN`]. In [0, 10].
+    pub transport_margin_seconds: Option<f64>,
 }
+
+/// Default transport margin: loopback or a LAN delivers a prediction in well under this.
+pub const DEFAULT_TRANSPORT_MARGIN: Duration = Duration::from_millis(5);
+/// Largest transport margin a session may ask for, seconds.
+pub const MAX_TRANSPORT_MARGIN_SECONDS: f64 = 10.0;
 
 /// A prior on a named parameter (the name kept to echo the config back).
 #[derive(Debug, Clone, PartialEq)]
@@ -206,6 +214,8 @@ pub struct SessionSpec {
     pub label: String,
     /// How the next line's feedforward is made.
     pub feedforward: Policy,
+    /// Reserved before each line's deadline for the transport of its refined prediction.
+    pub transport_margin: Duration,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -346,6 +356,19 @@ fn check_sod(s: Option<&SodConfig>) -> Result<SodSpec, SessionError> {
     })
 }
 
+fn check_transport_margin(v: Option<f64>) -> Result<Duration, SessionError> {
+    match v {
+        None => Ok(DEFAULT_TRANSPORT_MARGIN),
+        Some(s) if (0.0..=MAX_TRANSPORT_MARGIN_SECONDS).contains(&s) => {
+            Ok(Duration::from_secs_f64(s))
+        }
+        Some(s) => Err(invalid(format!(
+            "config.transport_margin_seconds must be in [0, {MAX_TRANSPORT_MARGIN_SECONDS}] \
+             seconds, got {s}"
+        ))),
+    }
+}
+
 /// The feedforward policy of a config; errors name the field.
 fn check_feedforward(cfg: &SessionConfig) -> Result<Policy, SessionError> {
     if cfg.selection_lines > MAX_SELECTION_LINES {
@@ -453,6 +476,7 @@ impl SessionSpec {
             sod,
             label: cfg.label.clone(),
             feedforward: check_feedforward(cfg)?,
+            transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
@@ -520,6 +544,7 @@ impl SessionSpec {
             feedforward: Some(feedforward),
             selection_lines,
             selection_margin,
+            transport_margin_seconds: Some(self.transport_margin.as_secs_f64()),
         }
     }
 }

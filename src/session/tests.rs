@@ -313,6 +313,33 @@ fn feedforward_options_default_to_select_and_bad_values_name_the_field() {
     }
 }
 
+/// The transport margin: 5 ms by default, echoed back, checked with the field named.
+#[test]
+fn the_transport_margin_defaults_round_trips_and_is_checked() {
+    let s = spec(&config(8, 6)).unwrap();
+    assert_eq!(s.transport_margin, std::time::Duration::from_millis(5));
+    assert_eq!(s.to_config().transport_margin_seconds, Some(0.005));
+    assert_eq!(spec(&s.to_config()).unwrap(), s);
+    let mut c = config(8, 6);
+    c.transport_margin_seconds = Some(0.0);
+    assert_eq!(
+        spec(&c).unwrap().transport_margin,
+        std::time::Duration::ZERO
+    );
+    c.transport_margin_seconds = Some(0.25);
+    assert_eq!(
+        spec(&c).unwrap().transport_margin,
+        std::time::Duration::from_millis(250)
+    );
+    for m in [-0.001, 10.5, f64::NAN, f64::INFINITY] {
+        c.transport_margin_seconds = Some(m);
+        assert!(
+            err_msg(spec(&c)).starts_with("config.transport_margin_seconds must be in [0, 10]"),
+            "{m}"
+        );
+    }
+}
+
 /// A surface that rises steeply for six lines and then stays flat: the GP extrapolates the
 /// rise past its end. Under the paper's policy every prediction is the GP's; under the
 /// default one, once the GP has mispredicted the measured lines more than the previous line,

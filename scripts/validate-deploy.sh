@@ -164,6 +164,29 @@ yaml.safe_dump(d, open(sys.argv[2], "w"), sort_keys=False)' \
     record "promtool check rules alerts.yml" $?
     (cd "$ROOT/deploy/prometheus" && "$PROMTOOL" test rules alerts.test.yml)
     record "promtool test rules alerts.test.yml" $?
+    # The server's own exposition (HELP on every metric, names, types), from a built binary on
+    # loopback; skipped when none is built.
+    server=""
+    for b in "$ROOT/target/release/sqdm-learner" "$ROOT/target/debug/sqdm-learner"; do
+        [ -x "$b" ] && server="$b" && break
+    done
+    if [ -n "$server" ]; then
+        port=$((20000 + RANDOM % 20000))
+        "$server" serve --grpc-addr "127.0.0.1:$((port + 1))" --http-addr "127.0.0.1:$port" \
+            >"$WORK/server.log" 2>&1 &
+        pid=$!
+        for _ in $(seq 50); do
+            curl -fsS "http://127.0.0.1:$port/metrics" >"$WORK/metrics.txt" 2>/dev/null && break
+            sleep 0.1
+        done
+        kill "$pid" 2>/dev/null
+        wait "$pid" 2>/dev/null
+        grep -q '^# HELP sqdm_lines_received_total ' "$WORK/metrics.txt" &&
+            "$PROMTOOL" check metrics <"$WORK/metrics.txt"
+        record "promtool check metrics on $(basename "$(dirname "$server")")/sqdm-learner /metrics" $?
+    else
+        echo "no built sqdm-learner: promtool check metrics skipped"
+    fi
 else
     echo "promtool could not be installed"
     record "promtool available" 1

@@ -57,7 +57,8 @@ struct ServeArgs {
     /// Points per Predict request at most.
     #[arg(long, env = "SQDM_MAX_POINTS", default_value_t = Limits::default().max_points)]
     max_points: usize,
-    /// Fit worker threads (default: available cores).
+    /// Fit worker threads, run below the provisional path's CPU priority (default: available
+    /// cores minus one, at least one).
     #[arg(long, env = "SQDM_FIT_THREADS")]
     fit_threads: Option<usize>,
     /// Fit budget of a line that gives none, seconds.

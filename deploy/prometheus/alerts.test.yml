@@ -173,3 +173,35 @@ tests:
             exp_annotations:
               summary: "Provisional predictions on a take 7.222ms (p50)"
               description: "The median time from a line's arrival to its provisional prediction is above 5 ms."
+
+  - name: refined predictions late or skipped
+    interval: 1m
+    input_series:
+      # a: 10 refined predictions a minute, one of them late, three skipped.
+      - series: 'sqdm_refined_predictions_total{job="sqdm-learner", instance="a", outcome="on_time"}'
+        values: '0+6x30'
+      - series: 'sqdm_refined_predictions_total{job="sqdm-learner", instance="a", outcome="late"}'
+        values: '0+1x30'
+      - series: 'sqdm_refined_predictions_total{job="sqdm-learner", instance="a", outcome="skipped"}'
+        values: '0+3x30'
+      # b: all on time.
+      - series: 'sqdm_refined_predictions_total{job="sqdm-learner", instance="b", outcome="on_time"}'
+        values: '0+10x30'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: SqdmRefinedPredictionsLate
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: SqdmRefinedPredictionsLate
+        exp_alerts:
+          - exp_labels: { severity: warning, job: sqdm-learner, instance: a }
+            exp_annotations:
+              summary: "10% of refined predictions on a are late"
+              description: "More than 1 % of refined predictions were ready after their line's deadline and were withheld (the provisional prediction stood). Give the server CPU it does not share, or raise the sessions' transport_margin_seconds."
+      - eval_time: 25m
+        alertname: SqdmRefinedPredictionsSkipped
+        exp_alerts:
+          - exp_labels: { severity: warning, job: sqdm-learner, instance: a }
+            exp_annotations:
+              summary: "30% of fits on a are skipped"
+              description: "More than 20 % of fits could not buy one evaluation before their line's deadline: the server holds more microscopes than its capacity (README, Deadlines and capacity). Move sessions to another replica or add cores (--fit-threads)."

@@ -22,8 +22,49 @@ groups:
           histogram_quantile(0.5,
             sum by (job, instance, le) (rate(sqdm_provisional_latency_seconds_bucket[10m])))
 
+      # Refined predictions by timeliness (sqdm_refined_predictions_total{outcome}): late ones
+      # were ready after their line's deadline and withheld; skipped ones could not buy one CG
+      # evaluation before it (the server is past its capacity, or budgets are too short).
+      - record: sqdm:refined_late_ratio:rate10m
+        expr: |
+          sum by (job, instance) (rate(sqdm_refined_predictions_total{outcome="late"}[10m]))
+            /
+          clamp_min(sum by (job, instance) (rate(sqdm_refined_predictions_total[10m])), 1e-9)
+      - record: sqdm:refined_skipped_ratio:rate10m
+        expr: |
+          sum by (job, instance) (rate(sqdm_refined_predictions_total{outcome="skipped"}[10m]))
+            /
+          clamp_min(sum by (job, instance) (rate(sqdm_refined_predictions_total[10m])), 1e-9)
+
   - name: sqdm-learner.alerts
     rules:
+      - alert: SqdmRefinedPredictionsLate
+        # The fit scheduler reserves measured conditioning and prediction time and the session's
+        # transport margin before each deadline; late ones mean its estimates are off (a
+        # machine much busier than when they were measured).
+        expr: sqdm:refined_late_ratio:rate10m > 0.01
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of refined predictions on {{ $labels.instance }} are late"
+          description: >-
+            More than 1 % of refined predictions were ready after their line's deadline and were
+            withheld (the provisional prediction stood). Give the server CPU it does not share,
+            or raise the sessions' transport_margin_seconds.
+
+      - alert: SqdmRefinedPredictionsSkipped
+        expr: sqdm:refined_skipped_ratio:rate10m > 0.2
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of fits on {{ $labels.instance }} are skipped"
+          description: >-
+            More than 20 % of fits could not buy one evaluation before their line's deadline:
+            the server holds more microscopes than its capacity (README, Deadlines and
+            capacity). Move sessions to another replica or add cores (--fit-threads).
+
       - alert: SqdmLearnerDown
         expr: up{job="sqdm-learner"} == 0
         for: 2m

@@ -2,11 +2,18 @@
 //!
 //! Each microscope scans a seeded random surface: it sends the surface's reference line plus
 //! measurement-like noise every `line_period_s`, with budget = half the period (the backward
-//! scan), and times the PROVISIONAL and REFINED answers. A line whose REFINED answer has not come
-//! within the budget counts as a missed deadline. When a microscope's image is complete it closes
-//! the session and starts the next image.
+//! scan) unless set, and times the PROVISIONAL and REFINED answers. A REFINED answer is on time
+//! if it arrives within the budget, late if it arrives after (the client waits on until most of
+//! the rest of the period), missing if it never comes (the server skipped the fit or withheld a
+//! late result; the next prediction's `FitSummary` says which). When a microscope's image is
+//! complete it closes the session and starts the next image.
+//!
+//! What a lab reads off it: the on-time fraction of refined predictions, the provisional p50/p99,
+//! CG evaluations per refined prediction, and the server's CPU per line (from its /metrics
+//! `process_cpu_seconds_total`, when a metrics URL is known). [`Preset`]s give R1- and R2-like
+//! sizes at line periods from real scan times.
 
-use std::net::IpAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -59,6 +66,12 @@ pub struct LoadConfig {
     pub noise_v: f64,
     /// Seeds the surfaces and noise.
     pub seed: u64,
+    /// Fit budget per line, s; `None`: half the line period.
+    pub budget_s: Option<f64>,
+    /// CG evaluations per fit; 0: the server's default.
+    pub max_evaluations: u32,
+    /// The server's HTTP address, to read its CPU time from /metrics before and after.
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 impl Default for LoadConfig {
@@ -71,7 +84,37 @@ impl Default for LoadConfig {
             method: Source::Fitc,
             noise_v: 2e-4,
             seed: 1,
+            budget_s: None,
+            max_evaluations: 0,
+            metrics_addr: None,
         }
+    }
+}
+
+/// Scan sizes and speeds of the paper's two settings, line periods from real scan times.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+pub enum Preset {
+    /// R1: 63 x 63 pixels, a 5 min image: 4.76 s lines (budget 2.38 s); FITC on 5 lines is
+    /// n = 315 training points.
+    R1,
+    /// R2: 200 x 200 pixels, a 45 min image: 13.5 s lines (budget 6.75 s); n = 1000.
+    R2,
+}
+
+impl Preset {
+    /// (pixels per line and lines, line period s).
+    pub fn size_and_period(self) -> (usize, f64) {
+        match self {
+            Self::R1 => (63, 300.0 / 63.0),
+            Self::R2 => (200, 2700.0 / 200.0),
+        }
+    }
+}
+
+impl LoadConfig {
+    /// The fit budget of each line, s.
+    pub fn budget(&self) -> f64 {
+        self.budget_s.unwrap_or(self.line_period_s / 2.0)
     }
 }
 
@@ -88,8 +131,30 @@ pub struct LoadReport {
     pub provisional_ms: [f64; 3],
     /// Refined latency p50/p99/max (lines whose refined answer came), ms.
     pub refined_ms: [f64; 3],
-    /// Lines whose refined prediction missed the budget.
+    /// Lines whose refined prediction did not arrive within the budget (late + missing).
     pub deadlines_missed: u64,
+    /// Lines with a next line to predict (the denominator of the fractions).
+    pub predicted_lines: u64,
+    /// Refined predictions that arrived within the budget.
+    pub refined_on_time: u64,
+    /// Refined predictions that arrived after the budget.
+    pub refined_late: u64,
+    /// Lines whose refined prediction never came.
+    pub refined_missing: u64,
+    /// refined_on_time / predicted_lines.
+    pub on_time_fraction: f64,
+    /// Slack of the on-time ones (budget minus arrival) p50 and min, ms.
+    pub slack_ms: [f64; 2],
+    /// CG evaluations per refined prediction, mean and p50.
+    pub evaluations_per_fit: [f64; 2],
+    /// Refined predictions whose fit was cut to a fair share (the server was loaded).
+    pub shared_fits: u64,
+    /// Fits the server reported skipped or late (the status in the next prediction).
+    pub reported_skipped: u64,
+    /// As above, late (withheld).
+    pub reported_late: u64,
+    /// Server CPU per line sent, ms (from /metrics; 0 when no metrics address).
+    pub server_cpu_ms_per_line: f64,
     /// Failed calls (each also ends that microscope's current image) and rejected lines.
     pub errors: u64,
     /// The first few error messages.
@@ -102,8 +167,16 @@ pub struct LoadReport {
 struct Tally {
     provisional: Option<Histogram<u64>>,
     refined: Option<Histogram<u64>>,
+    slack: Option<Histogram<u64>>,
+    evals: Option<Histogram<u64>>,
     lines: u64,
-    missed: u64,
+    predicted: u64,
+    on_time: u64,
+    late: u64,
+    missing: u64,
+    shared: u64,
+    reported_skipped: u64,
+    reported_late: u64,
     errors: u64,
     samples: Vec<String>,
 }
@@ -149,6 +222,12 @@ impl LoadConfig {
                 "microscopes, duration_s and line_period_s must be > 0".into(),
             ));
         }
+        let b = self.budget();
+        if !(b > 0.0 && b <= self.line_period_s) {
+            return Err(LoadError::Config(format!(
+                "budget_s must be in (0, line_period_s], got {b}"
+            )));
+        }
         if self.method.method().is_none() {
             return Err(LoadError::NotALearnerMethod(self.method));
         }
@@ -171,8 +250,17 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
     let tally = Arc::new(Mutex::new(Tally {
         provisional: Some(histogram()?),
         refined: Some(histogram()?),
+        slack: Some(histogram()?),
+        evals: Some(
+            Histogram::new_with_bounds(1, 1_000_000, 3)
+                .map_err(|e| LoadError::Config(format!("evaluations histogram: {e}")))?,
+        ),
         ..Default::default()
     }));
+    let cpu0 = match cfg.metrics_addr {
+        Some(a) => server_cpu_seconds(a).await,
+        None => None,
+    };
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(cfg.duration_s.max(0.0));
     let mut tasks = Vec::new();
@@ -195,6 +283,10 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         let _ = t.await;
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let cpu1 = match cfg.metrics_addr {
+        Some(a) => server_cpu_seconds(a).await,
+        None => None,
+    };
     let t = tally.lock().await;
     let q = |h: &Option<Histogram<u64>>| {
         h.as_ref()
@@ -214,7 +306,32 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         lines_per_second: t.lines as f64 / elapsed.max(1e-9),
         provisional_ms: q(&t.provisional),
         refined_ms: q(&t.refined),
-        deadlines_missed: t.missed,
+        deadlines_missed: t.late + t.missing,
+        predicted_lines: t.predicted,
+        refined_on_time: t.on_time,
+        refined_late: t.late,
+        refined_missing: t.missing,
+        on_time_fraction: t.on_time as f64 / t.predicted.max(1) as f64,
+        slack_ms: t
+            .slack
+            .as_ref()
+            .filter(|h| !h.is_empty())
+            .map(|h| [h.value_at_quantile(0.5) as f64 / 1e3, h.min() as f64 / 1e3])
+            .unwrap_or([0.0; 2]),
+        evaluations_per_fit: t
+            .evals
+            .as_ref()
+            .filter(|h| !h.is_empty())
+            // Recorded + 1 (the histogram's floor is 1).
+            .map(|h| [h.mean() - 1.0, h.value_at_quantile(0.5) as f64 - 1.0])
+            .unwrap_or([0.0; 2]),
+        shared_fits: t.shared,
+        reported_skipped: t.reported_skipped,
+        reported_late: t.reported_late,
+        server_cpu_ms_per_line: match (cpu0, cpu1) {
+            (Some(a), Some(b)) if t.lines > 0 => (b - a) * 1e3 / t.lines as f64,
+            _ => 0.0,
+        },
         errors: t.errors,
         error_samples: t.samples.clone(),
         elapsed_s: elapsed,
@@ -222,7 +339,13 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
 }
 
 /// The session config of one microscope's image.
-fn session_config(g: &Grid, method: proto::Method, id: u64, image: u64) -> SessionConfig {
+fn session_config(
+    g: &Grid,
+    method: proto::Method,
+    max_evaluations: u32,
+    id: u64,
+    image: u64,
+) -> SessionConfig {
     SessionConfig {
         grid: Some(GridGeometry {
             pixels_per_line: g.width as u32,
@@ -234,6 +357,7 @@ fn session_config(g: &Grid, method: proto::Method, id: u64, image: u64) -> Sessi
         }),
         dip: proto::Dip::VPlus as i32,
         method: method as i32,
+        max_evaluations,
         seed: id,
         label: format!("load-{id}-{image}"),
         ..Default::default()
@@ -256,7 +380,7 @@ async fn microscope(
     let reference = surface.reference(Dip::Plus);
     let mut image = 0u64;
     while Instant::now() < end {
-        let config = session_config(&g, method, id, image);
+        let config = session_config(&g, method, cfg.max_evaluations, id, image);
         let mut session = match LearnerSession::create(client.clone(), config).await {
             Ok(s) => s,
             Err(e) => {
@@ -289,7 +413,10 @@ async fn scan_image(
     tally: &Mutex<Tally>,
     noisy: &mut impl FnMut(usize) -> Vec<f64>,
 ) -> Result<(), ClientError> {
-    let budget = cfg.line_period_s / 2.0;
+    let budget = cfg.budget();
+    // A refined prediction after the budget is late: wait for one until 80 % of the rest of the
+    // period (the next line goes out on time regardless).
+    let wait = budget + 0.8 * (cfg.line_period_s - budget);
     session.open().await?;
     for line in 0..g.height {
         let t_line = Instant::now();
@@ -304,23 +431,49 @@ async fn scan_image(
         let answers = if last {
             Default::default()
         } else {
-            let deadline = t_line + Duration::from_secs_f64(budget);
-            session.answers(line as u32 + 1, t_line, deadline).await?
+            let until = t_line + Duration::from_secs_f64(wait);
+            session.answers(line as u32 + 1, t_line, until).await?
         };
         let mut t = tally.lock().await;
         t.lines += 1;
         if !last {
+            t.predicted += 1;
             let us = |d: Duration| (d.as_micros() as u64).max(1);
-            if let (Some(p), Some(h)) = (&answers.provisional, t.provisional.as_mut()) {
-                let _ = h.record(us(p.after));
+            let budget_d = Duration::from_secs_f64(budget);
+            if let Some(p) = &answers.provisional {
+                if let Some(h) = t.provisional.as_mut() {
+                    let _ = h.record(us(p.after));
+                }
+                // The fit before this line, as the server reports it.
+                match p.prediction.fit.as_ref().map(|f| f.status()) {
+                    Some(proto::FitStatus::Skipped) => t.reported_skipped += 1,
+                    Some(proto::FitStatus::Late) => t.reported_late += 1,
+                    _ => {}
+                }
             }
             match &answers.refined {
                 Some(r) => {
                     if let Some(h) = t.refined.as_mut() {
                         let _ = h.record(us(r.after));
                     }
+                    if r.after <= budget_d {
+                        t.on_time += 1;
+                        if let Some(h) = t.slack.as_mut() {
+                            let _ = h.record(us(budget_d - r.after));
+                        }
+                    } else {
+                        t.late += 1;
+                    }
+                    if let Some(f) = &r.prediction.fit {
+                        if let Some(h) = t.evals.as_mut() {
+                            let _ = h.record(u64::from(f.evaluations) + 1);
+                        }
+                        if f.status() == proto::FitStatus::Shared {
+                            t.shared += 1;
+                        }
+                    }
                 }
-                None => t.missed += 1,
+                None => t.missing += 1,
             }
             if let Some(e) = &answers.rejected {
                 t.error(format!("line {} rejected: {}", e.line_index, e.message));
@@ -331,6 +484,27 @@ async fn scan_image(
         tokio::time::sleep_until(tokio::time::Instant::from_std(next.min(end))).await;
     }
     Ok(())
+}
+
+/// The server's `process_cpu_seconds_total` from its /metrics (plain HTTP/1.0 on `addr`);
+/// `None` if it cannot be read.
+pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let read = async {
+        let mut s = tokio::net::TcpStream::connect(addr).await.ok()?;
+        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: sqdm\r\n\r\n")
+            .await
+            .ok()?;
+        let mut body = String::new();
+        s.read_to_string(&mut body).await.ok()?;
+        body.lines()
+            .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
+            .and_then(|v| v.trim().parse().ok())
+    };
+    tokio::time::timeout(Duration::from_secs(5), read)
+        .await
+        .ok()
+        .flatten()
 }
 
 #[cfg(test)]

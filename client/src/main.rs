@@ -189,12 +189,26 @@ struct LoadArgs {
     /// Run time, s.
     #[arg(long, default_value_t = 10.0)]
     duration: f64,
-    /// Time between lines of one microscope, s (the budget is half).
+    /// Time between lines of one microscope, s (the budget is half unless --budget).
     #[arg(long, default_value_t = 1.0)]
     line_period: f64,
     /// Pixels per line (and lines).
     #[arg(long, default_value_t = 32)]
     pixels: usize,
+    /// R1- or R2-like size and line period (overrides --pixels and --line-period): r1 = 63 px,
+    /// 4.76 s lines (a 5 min image); r2 = 200 px, 13.5 s lines (45 min).
+    #[arg(long, value_enum)]
+    preset: Option<sqdm_client::load::Preset>,
+    /// Fit budget per line, s (default: half the line period).
+    #[arg(long)]
+    budget: Option<f64>,
+    /// CG evaluations per fit (default: the server's, 100).
+    #[arg(long, default_value_t = 0)]
+    max_evaluations: u32,
+    /// The server's HTTP address (host:port), to report its CPU per line from /metrics;
+    /// defaults to the in-process learner's.
+    #[arg(long)]
+    metrics_addr: Option<std::net::SocketAddr>,
     /// Learner method.
     #[arg(long, value_enum, default_value = "fitc")]
     method: Source,
@@ -446,18 +460,27 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
     if let Some(url) = &a.server {
         check_loopback(url, a.allow_remote)?;
     }
-    let cfg = LoadConfig {
+    let (pixels, line_period_s) = a
+        .preset
+        .map_or((a.pixels, a.line_period), |p| p.size_and_period());
+    let mut cfg = LoadConfig {
         microscopes: a.microscopes,
         duration_s: a.duration,
-        line_period_s: a.line_period,
-        pixels: a.pixels,
+        line_period_s,
+        pixels,
         method: a.method,
         seed: a.seed,
+        budget_s: a.budget,
+        max_evaluations: a.max_evaluations,
+        metrics_addr: a.metrics_addr,
         ..Default::default()
     };
     cfg.check()?;
     let (client, guard) = learner(&a.server, true).await?;
     let client = client.context("no learner")?;
+    if let Some(g) = &guard {
+        cfg.metrics_addr = cfg.metrics_addr.or(Some(g.http_addr));
+    }
     let r = sqdm_client::load::run(client, cfg).await?;
     println!(
         "{} microscopes, {:.1} s: {} lines ({:.2} lines/s), provisional p50/p99/max {:.1}/{:.1}/{:.1} ms, refined {:.1}/{:.1}/{:.1} ms, deadlines missed {}, errors {}",
@@ -473,6 +496,22 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         r.refined_ms[2],
         r.deadlines_missed,
         r.errors
+    );
+    println!(
+        "refined: {}/{} on time ({:.1} %), {} late, {} missing (server: {} skipped, {} withheld late), {} shared; slack p50/min {:.1}/{:.1} ms; evaluations per fit mean/p50 {:.1}/{:.0}; server CPU {:.1} ms/line",
+        r.refined_on_time,
+        r.predicted_lines,
+        100.0 * r.on_time_fraction,
+        r.refined_late,
+        r.refined_missing,
+        r.reported_skipped,
+        r.reported_late,
+        r.shared_fits,
+        r.slack_ms[0],
+        r.slack_ms[1],
+        r.evaluations_per_fit[0],
+        r.evaluations_per_fit[1],
+        r.server_cpu_ms_per_line
     );
     for e in &r.error_samples {
         println!("  error: {e}");

@@ -124,6 +124,19 @@ async fn load_test_counts_lines_and_latencies() {
     assert_eq!(r.errors, 0, "{:?}", r.error_samples);
     assert!(r.lines >= 4, "{r:?}");
     assert!(r.provisional_ms[0] > 0.0 && r.provisional_ms[2] >= r.provisional_ms[1]);
+    // Every predicted line's refined answer is on time, late or missing; the fraction matches.
+    assert!(
+        r.predicted_lines >= 2 && r.predicted_lines <= r.lines,
+        "{r:?}"
+    );
+    assert_eq!(
+        r.refined_on_time + r.refined_late + r.refined_missing,
+        r.predicted_lines,
+        "{r:?}"
+    );
+    assert_eq!(r.deadlines_missed, r.refined_late + r.refined_missing);
+    let f = r.refined_on_time as f64 / r.predicted_lines as f64;
+    assert!((r.on_time_fraction - f).abs() < 1e-12, "{r:?}");
     server.shutdown().await;
 }
 

@@ -72,6 +72,9 @@ pub struct LoadConfig {
     pub max_evaluations: u32,
     /// The server's HTTP address, to read its CPU time from /metrics before and after.
     pub metrics_addr: Option<SocketAddr>,
+    /// Lines at the start of each image sent every `min(budget, 1 s)` and not counted, so the
+    /// counted lines see a full active set (FITC's 5 lines) within a short run.
+    pub warmup_lines: usize,
 }
 
 impl Default for LoadConfig {
@@ -87,6 +90,7 @@ impl Default for LoadConfig {
             budget_s: None,
             max_evaluations: 0,
             metrics_addr: None,
+            warmup_lines: 0,
         }
     }
 }
@@ -143,8 +147,11 @@ pub struct LoadReport {
     pub refined_missing: u64,
     /// refined_on_time / predicted_lines.
     pub on_time_fraction: f64,
-    /// Slack of the on-time ones (budget minus arrival) p50 and min, ms.
-    pub slack_ms: [f64; 2],
+    /// Slack of the on-time ones (budget minus arrival) p50, min and max, ms.
+    pub slack_ms: [f64; 3],
+    /// On-time refined predictions of fits the deadline cut (or shared) that still arrived more
+    /// than 5 % of the budget early (time wasted without reason: the target is 0).
+    pub cut_early: u64,
     /// CG evaluations per refined prediction, mean and p50.
     pub evaluations_per_fit: [f64; 2],
     /// Refined predictions whose fit was cut to a fair share (the server was loaded).
@@ -175,6 +182,7 @@ struct Tally {
     late: u64,
     missing: u64,
     shared: u64,
+    cut_early: u64,
     reported_skipped: u64,
     reported_late: u64,
     errors: u64,
@@ -316,8 +324,15 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
             .slack
             .as_ref()
             .filter(|h| !h.is_empty())
-            .map(|h| [h.value_at_quantile(0.5) as f64 / 1e3, h.min() as f64 / 1e3])
-            .unwrap_or([0.0; 2]),
+            .map(|h| {
+                [
+                    h.value_at_quantile(0.5) as f64 / 1e3,
+                    h.min() as f64 / 1e3,
+                    h.max() as f64 / 1e3,
+                ]
+            })
+            .unwrap_or([0.0; 3]),
+        cut_early: t.cut_early,
         evaluations_per_fit: t
             .evals
             .as_ref()
@@ -418,10 +433,20 @@ async fn scan_image(
     // period (the next line goes out on time regardless).
     let wait = budget + 0.8 * (cfg.line_period_s - budget);
     session.open().await?;
+    let warm_budget = budget.min(1.0);
     for line in 0..g.height {
         let t_line = Instant::now();
         if t_line >= end {
             break;
+        }
+        if line < cfg.warmup_lines && line + 1 < g.height {
+            session
+                .send_line(scan_line(line as u32, noisy(line), warm_budget))
+                .await?;
+            let until = t_line + Duration::from_secs_f64(warm_budget);
+            let _ = session.answers(line as u32 + 1, t_line, until).await?;
+            tokio::time::sleep_until(tokio::time::Instant::from_std(until.min(end))).await;
+            continue;
         }
         session
             .send_line(scan_line(line as u32, noisy(line), budget))
@@ -458,8 +483,15 @@ async fn scan_image(
                     }
                     if r.after <= budget_d {
                         t.on_time += 1;
+                        let slack = budget_d - r.after;
                         if let Some(h) = t.slack.as_mut() {
-                            let _ = h.record(us(budget_d - r.after));
+                            let _ = h.record(us(slack));
+                        }
+                        let cut = r.prediction.fit.as_ref().is_some_and(|f| {
+                            matches!(f.status(), proto::FitStatus::Cut | proto::FitStatus::Shared)
+                        });
+                        if cut && slack > budget_d / 20 {
+                            t.cut_early += 1;
                         }
                     } else {
                         t.late += 1;

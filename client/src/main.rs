@@ -209,6 +209,10 @@ struct LoadArgs {
     /// defaults to the in-process learner's.
     #[arg(long)]
     metrics_addr: Option<std::net::SocketAddr>,
+    /// Lines at the start of each image sent every min(budget, 1 s), not counted (default:
+    /// 5 with --preset, the active set, else 0).
+    #[arg(long)]
+    warmup_lines: Option<usize>,
     /// Learner method.
     #[arg(long, value_enum, default_value = "fitc")]
     method: Source,
@@ -473,6 +477,9 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         budget_s: a.budget,
         max_evaluations: a.max_evaluations,
         metrics_addr: a.metrics_addr,
+        warmup_lines: a
+            .warmup_lines
+            .unwrap_or(if a.preset.is_some() { 5 } else { 0 }),
         ..Default::default()
     };
     cfg.check()?;
@@ -498,7 +505,7 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         r.errors
     );
     println!(
-        "refined: {}/{} on time ({:.1} %), {} late, {} missing (server: {} skipped, {} withheld late), {} shared; slack p50/min {:.1}/{:.1} ms; evaluations per fit mean/p50 {:.1}/{:.0}; server CPU {:.1} ms/line",
+        "refined: {}/{} on time ({:.1} %), {} late, {} missing (server: {} skipped, {} withheld late), {} shared, {} cut but > 5 % early; slack p50/min/max {:.1}/{:.1}/{:.1} ms; evaluations per fit mean/p50 {:.1}/{:.0}; server CPU {:.1} ms/line",
         r.refined_on_time,
         r.predicted_lines,
         100.0 * r.on_time_fraction,
@@ -507,8 +514,10 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         r.reported_skipped,
         r.reported_late,
         r.shared_fits,
+        r.cut_early,
         r.slack_ms[0],
         r.slack_ms[1],
+        r.slack_ms[2],
         r.evaluations_per_fit[0],
         r.evaluations_per_fit[1],
         r.server_cpu_ms_per_line

@@ -53,10 +53,11 @@ impl CostEstimate {
         }
     }
 
-    /// The mean plus twice the deviation; `None` before the first sample.
+    /// The mean plus the deviation; `None` before the first sample. (Twice the deviation left
+    /// 50-100 ms unused of a 1 s budget at R2 on a loaded machine, with the least slack 16 ms.)
     pub fn bound(&self) -> Option<Duration> {
         self.mean
-            .map(|m| Duration::from_secs_f64((m + 2.0 * self.dev).max(0.0)))
+            .map(|m| Duration::from_secs_f64((m + self.dev).max(0.0)))
     }
 }
 
@@ -256,9 +257,12 @@ mod tests {
             panic!("a 1 s budget buys evaluations");
         };
         assert!(shared.is_none());
-        // Reserved: the bounds of the conditioning (10 + 2 * 5 ms) and prediction (1 + 1 ms),
-        // and the margin.
-        assert_eq!(deadline - stop_at, Duration::from_millis(20 + 2 + 5));
+        // Reserved: the bounds of the conditioning (10 + 5 ms) and prediction (1 + 0.5 ms), and
+        // the margin.
+        assert_eq!(
+            deadline - stop_at,
+            Duration::from_micros(15_000 + 1_500 + 5_000)
+        );
         // The fit's real costs are the estimates' means: it sends before the deadline, less
         // than one evaluation plus the reserve's slack before it.
         let sent = simulate(
@@ -269,7 +273,11 @@ mod tests {
         );
         assert!(on_time(sent, deadline), "{:?} late", sent - deadline);
         let slack = deadline - sent;
-        assert!(slack < Duration::from_millis(20 + 16 + 5), "{slack:?}");
+        // Slack: the reserve (21.5 ms) plus under one evaluation, minus the real tail (11 ms).
+        assert!(
+            slack < Duration::from_micros(21_500 + 20_000 - 11_000),
+            "{slack:?}"
+        );
     }
 
     #[test]
@@ -277,7 +285,7 @@ mod tests {
         let t0 = Instant::now();
         let c = costs(10, 1, 20);
         let margin = Duration::from_millis(5);
-        // 40 ms: the reserve (27 ms) leaves 13 ms, less than an evaluation (20 + 2 * 10 ms).
+        // 40 ms: the reserve (21.5 ms) leaves 18.5 ms, less than an evaluation (20 + 10 ms).
         let why = match plan(t0, t0 + Duration::from_millis(40), &c, margin, 0, 1) {
             Plan::Skip(why) => why,
             other => panic!("{other:?}"),
@@ -356,7 +364,7 @@ mod tests {
         let mut e = CostEstimate::default();
         assert_eq!(e.bound(), None);
         e.observe(Duration::from_millis(10));
-        assert_eq!(e.bound(), Some(Duration::from_millis(20)));
+        assert_eq!(e.bound(), Some(Duration::from_millis(15)));
         for _ in 0..100 {
             e.observe(Duration::from_millis(4));
         }

@@ -160,8 +160,11 @@ pub struct LoadReport {
     pub reported_skipped: u64,
     /// As above, late (withheld).
     pub reported_late: u64,
-    /// Server CPU per line sent, ms (from /metrics; 0 when no metrics address).
+    /// Server CPU per line sent (warm-up lines included: their fits ran too), ms (from
+    /// /metrics; 0 when no metrics address).
     pub server_cpu_ms_per_line: f64,
+    /// Lines sent, warm-up lines included.
+    pub lines_sent: u64,
     /// Failed calls (each also ends that microscope's current image) and rejected lines.
     pub errors: u64,
     /// The first few error messages.
@@ -177,6 +180,7 @@ struct Tally {
     slack: Option<Histogram<u64>>,
     evals: Option<Histogram<u64>>,
     lines: u64,
+    warmup: u64,
     predicted: u64,
     on_time: u64,
     late: u64,
@@ -344,9 +348,12 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         reported_skipped: t.reported_skipped,
         reported_late: t.reported_late,
         server_cpu_ms_per_line: match (cpu0, cpu1) {
-            (Some(a), Some(b)) if t.lines > 0 => (b - a) * 1e3 / t.lines as f64,
+            (Some(a), Some(b)) if t.lines + t.warmup > 0 => {
+                (b - a) * 1e3 / (t.lines + t.warmup) as f64
+            }
             _ => 0.0,
         },
+        lines_sent: t.lines + t.warmup,
         errors: t.errors,
         error_samples: t.samples.clone(),
         elapsed_s: elapsed,
@@ -445,6 +452,7 @@ async fn scan_image(
                 .await?;
             let until = t_line + Duration::from_secs_f64(warm_budget);
             let _ = session.answers(line as u32 + 1, t_line, until).await?;
+            tally.lock().await.warmup += 1;
             tokio::time::sleep_until(tokio::time::Instant::from_std(until.min(end))).await;
             continue;
         }

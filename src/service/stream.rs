@@ -422,6 +422,8 @@ impl Service {
             }
             m.fit_evaluations.record(r.evals as f64);
         }
+        // A share only cut the fit if its deadline stopped the optimiser.
+        let cut = result.as_ref().is_ok_and(|(_, r)| r.deadline_hit);
         let t0 = Instant::now();
         let outcome = st.session.apply_fit(&job, result);
         if let FitOutcome::Failed(e) = &outcome {
@@ -430,7 +432,7 @@ impl Service {
         m.fit(outcome.label(), took);
         if let FitOutcome::Fitted(Some(_)) = &outcome {
             st.costs.predict.observe(t0.elapsed());
-            if let Some(why) = shared {
+            if let Some(why) = shared.filter(|_| cut) {
                 st.session.mark_fit(FitStatus::Shared, why);
                 st.timeliness.shared += 1;
                 m.fits_shared.increment(1);

@@ -20,9 +20,10 @@
 //!   open) so sessions survive a crash.
 //! - [`metrics`]: the server's own (non-global) Prometheus recorder and its metrics.
 //! - [`service`]: the session registry, tokens, limits, each session's stream of
-//!   `StreamEvent`s and the fit scheduling behind it (a pool of worker threads, one fit per
-//!   session, coalesced; ordering guarantees in `service::stream`), idle eviction. Domain types
-//!   in and out; no tonic, no proto.
+//!   `StreamEvent`s and the fit scheduling behind it (a pool of low-priority worker threads
+//!   taking fits earliest deadline first, one fit per session, coalesced; ordering guarantees in
+//!   `service::stream`; the deadline policy, with its injectable clock, in `service::deadline`),
+//!   idle eviction. Domain types in and out; no tonic, no proto.
 //! - [`image`]: the PNG rendering of a scan so far with the predicted next line.
 //! - [`gsf`]: Gwyddion Simple Field files (the scan so far for SPM software; the client's
 //!   exports and surface files).

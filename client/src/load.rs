@@ -149,8 +149,9 @@ pub struct LoadReport {
     pub on_time_fraction: f64,
     /// Slack of the on-time ones (budget minus arrival) p50, min and max, ms.
     pub slack_ms: [f64; 3],
-    /// On-time refined predictions of fits the deadline cut (or shared) that still arrived more
-    /// than 5 % of the budget early (time wasted without reason: the target is 0).
+    /// On-time refined predictions of fits the deadline cut (not shared ones, which end at their
+    /// share) that still arrived more than 5 % of the budget early (time wasted without reason:
+    /// the target is 0).
     pub cut_early: u64,
     /// CG evaluations per refined prediction, mean and p50.
     pub evaluations_per_fit: [f64; 2],
@@ -495,9 +496,12 @@ async fn scan_image(
                         if let Some(h) = t.slack.as_mut() {
                             let _ = h.record(us(slack));
                         }
-                        let cut = r.prediction.fit.as_ref().is_some_and(|f| {
-                            matches!(f.status(), proto::FitStatus::Cut | proto::FitStatus::Shared)
-                        });
+                        // A shared fit ends early by design (its share); a cut one should not.
+                        let cut = r
+                            .prediction
+                            .fit
+                            .as_ref()
+                            .is_some_and(|f| f.status() == proto::FitStatus::Cut);
                         if cut && slack > budget_d / 20 {
                             t.cut_early += 1;
                         }

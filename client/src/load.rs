@@ -2,12 +2,20 @@
 //!
 //! Each microscope scans a seeded random surface: it sends the surface's reference line plus
 //! measurement-like noise every `line_period_s`, with budget = half the period (the backward
-//! scan), and times the PROVISIONAL and REFINED answers. A line whose REFINED answer has not come
-//! within the budget counts as a missed deadline. When a microscope's image is complete it closes
-//! the session and starts the next image. A transient failure (a restart, a replica down behind
-//! the router) is counted as an error and the session resumed with bounded backoff.
+//! scan) unless set, and times the PROVISIONAL and REFINED answers. A REFINED answer is on time
+//! if it arrives within the budget, late if it arrives after (the client waits on until most of
+//! the rest of the period), missing if it never comes (the server skipped the fit or withheld a
+//! late result; the next prediction's `FitSummary` says which). When a microscope's image is
+//! complete it closes the session and starts the next image. A transient failure (a restart, a
+//! replica down behind the router) is counted as an error and the session resumed with bounded
+//! backoff.
+//!
+//! What a lab reads off it: the on-time fraction of refined predictions, the provisional p50/p99,
+//! CG evaluations per refined prediction, and the server's CPU per line (from its /metrics
+//! `process_cpu_seconds_total`, when a metrics URL is known). [`Preset`]s give R1- and R2-like
+//! sizes at line periods from real scan times.
 
-use std::net::IpAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -60,6 +68,15 @@ pub struct LoadConfig {
     pub noise_v: f64,
     /// Seeds the surfaces and noise.
     pub seed: u64,
+    /// Fit budget per line, s; `None`: half the line period.
+    pub budget_s: Option<f64>,
+    /// CG evaluations per fit; 0: the server's default.
+    pub max_evaluations: u32,
+    /// The server's HTTP address, to read its CPU time from /metrics before and after.
+    pub metrics_addr: Option<SocketAddr>,
+    /// Lines at the start of each image sent every `min(budget, 1 s)` and not counted, so the
+    /// counted lines see a full active set (FITC's 5 lines) within a short run.
+    pub warmup_lines: usize,
 }
 
 impl Default for LoadConfig {
@@ -72,7 +89,38 @@ impl Default for LoadConfig {
             method: Source::Fitc,
             noise_v: 2e-4,
             seed: 1,
+            budget_s: None,
+            max_evaluations: 0,
+            metrics_addr: None,
+            warmup_lines: 0,
         }
+    }
+}
+
+/// Scan sizes and speeds of the paper's two settings, line periods from real scan times.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+pub enum Preset {
+    /// R1: 63 x 63 pixels, a 5 min image: 4.76 s lines (budget 2.38 s); FITC on 5 lines is
+    /// n = 315 training points.
+    R1,
+    /// R2: 200 x 200 pixels, a 45 min image: 13.5 s lines (budget 6.75 s); n = 1000.
+    R2,
+}
+
+impl Preset {
+    /// (pixels per line and lines, line period s).
+    pub fn size_and_period(self) -> (usize, f64) {
+        match self {
+            Self::R1 => (63, 300.0 / 63.0),
+            Self::R2 => (200, 2700.0 / 200.0),
+        }
+    }
+}
+
+impl LoadConfig {
+    /// The fit budget of each line, s.
+    pub fn budget(&self) -> f64 {
+        self.budget_s.unwrap_or(self.line_period_s / 2.0)
     }
 }
 
@@ -89,8 +137,37 @@ pub struct LoadReport {
     pub provisional_ms: [f64; 3],
     /// Refined latency p50/p99/max (lines whose refined answer came), ms.
     pub refined_ms: [f64; 3],
-    /// Lines whose refined prediction missed the budget.
+    /// Lines whose refined prediction did not arrive within the budget (late + missing).
     pub deadlines_missed: u64,
+    /// Lines with a next line to predict (the denominator of the fractions).
+    pub predicted_lines: u64,
+    /// Refined predictions that arrived within the budget.
+    pub refined_on_time: u64,
+    /// Refined predictions that arrived after the budget.
+    pub refined_late: u64,
+    /// Lines whose refined prediction never came.
+    pub refined_missing: u64,
+    /// refined_on_time / predicted_lines.
+    pub on_time_fraction: f64,
+    /// Slack of the on-time ones (budget minus arrival) p50, min and max, ms.
+    pub slack_ms: [f64; 3],
+    /// On-time refined predictions of fits the deadline cut (not shared ones, which end at their
+    /// share) that still arrived more than 5 % of the budget early (time wasted without reason:
+    /// the target is 0).
+    pub cut_early: u64,
+    /// CG evaluations per refined prediction, mean and p50.
+    pub evaluations_per_fit: [f64; 2],
+    /// Refined predictions whose fit was cut to a fair share (the server was loaded).
+    pub shared_fits: u64,
+    /// Fits the server reported skipped or late (the status in the next prediction).
+    pub reported_skipped: u64,
+    /// As above, late (withheld).
+    pub reported_late: u64,
+    /// Server CPU per line sent (warm-up lines included: their fits ran too), ms (from
+    /// /metrics; 0 when no metrics address).
+    pub server_cpu_ms_per_line: f64,
+    /// Lines sent, warm-up lines included.
+    pub lines_sent: u64,
     /// Failed calls (each also ends that microscope's current image) and rejected lines.
     pub errors: u64,
     /// The first few error messages.
@@ -103,8 +180,18 @@ pub struct LoadReport {
 struct Tally {
     provisional: Option<Histogram<u64>>,
     refined: Option<Histogram<u64>>,
+    slack: Option<Histogram<u64>>,
+    evals: Option<Histogram<u64>>,
     lines: u64,
-    missed: u64,
+    warmup: u64,
+    predicted: u64,
+    on_time: u64,
+    late: u64,
+    missing: u64,
+    shared: u64,
+    cut_early: u64,
+    reported_skipped: u64,
+    reported_late: u64,
     errors: u64,
     samples: Vec<String>,
 }
@@ -150,6 +237,12 @@ impl LoadConfig {
                 "microscopes, duration_s and line_period_s must be > 0".into(),
             ));
         }
+        let b = self.budget();
+        if !(b > 0.0 && b <= self.line_period_s) {
+            return Err(LoadError::Config(format!(
+                "budget_s must be in (0, line_period_s], got {b}"
+            )));
+        }
         if self.method.method().is_none() {
             return Err(LoadError::NotALearnerMethod(self.method));
         }
@@ -172,8 +265,17 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
     let tally = Arc::new(Mutex::new(Tally {
         provisional: Some(histogram()?),
         refined: Some(histogram()?),
+        slack: Some(histogram()?),
+        evals: Some(
+            Histogram::new_with_bounds(1, 1_000_000, 3)
+                .map_err(|e| LoadError::Config(format!("evaluations histogram: {e}")))?,
+        ),
         ..Default::default()
     }));
+    let cpu0 = match cfg.metrics_addr {
+        Some(a) => server_cpu_seconds(a).await,
+        None => None,
+    };
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(cfg.duration_s.max(0.0));
     let mut tasks = Vec::new();
@@ -196,6 +298,10 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         let _ = t.await;
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let cpu1 = match cfg.metrics_addr {
+        Some(a) => server_cpu_seconds(a).await,
+        None => None,
+    };
     let t = tally.lock().await;
     let q = |h: &Option<Histogram<u64>>| {
         h.as_ref()
@@ -215,7 +321,42 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         lines_per_second: t.lines as f64 / elapsed.max(1e-9),
         provisional_ms: q(&t.provisional),
         refined_ms: q(&t.refined),
-        deadlines_missed: t.missed,
+        deadlines_missed: t.late + t.missing,
+        predicted_lines: t.predicted,
+        refined_on_time: t.on_time,
+        refined_late: t.late,
+        refined_missing: t.missing,
+        on_time_fraction: t.on_time as f64 / t.predicted.max(1) as f64,
+        slack_ms: t
+            .slack
+            .as_ref()
+            .filter(|h| !h.is_empty())
+            .map(|h| {
+                [
+                    h.value_at_quantile(0.5) as f64 / 1e3,
+                    h.min() as f64 / 1e3,
+                    h.max() as f64 / 1e3,
+                ]
+            })
+            .unwrap_or([0.0; 3]),
+        cut_early: t.cut_early,
+        evaluations_per_fit: t
+            .evals
+            .as_ref()
+            .filter(|h| !h.is_empty())
+            // Recorded + 1 (the histogram's floor is 1).
+            .map(|h| [h.mean() - 1.0, h.value_at_quantile(0.5) as f64 - 1.0])
+            .unwrap_or([0.0; 2]),
+        shared_fits: t.shared,
+        reported_skipped: t.reported_skipped,
+        reported_late: t.reported_late,
+        server_cpu_ms_per_line: match (cpu0, cpu1) {
+            (Some(a), Some(b)) if t.lines + t.warmup > 0 => {
+                (b - a) * 1e3 / (t.lines + t.warmup) as f64
+            }
+            _ => 0.0,
+        },
+        lines_sent: t.lines + t.warmup,
         errors: t.errors,
         error_samples: t.samples.clone(),
         elapsed_s: elapsed,
@@ -223,7 +364,13 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
 }
 
 /// The session config of one microscope's image.
-fn session_config(g: &Grid, method: proto::Method, id: u64, image: u64) -> SessionConfig {
+fn session_config(
+    g: &Grid,
+    method: proto::Method,
+    max_evaluations: u32,
+    id: u64,
+    image: u64,
+) -> SessionConfig {
     SessionConfig {
         grid: Some(GridGeometry {
             pixels_per_line: g.width as u32,
@@ -235,6 +382,7 @@ fn session_config(g: &Grid, method: proto::Method, id: u64, image: u64) -> Sessi
         }),
         dip: proto::Dip::VPlus as i32,
         method: method as i32,
+        max_evaluations,
         seed: id,
         label: format!("load-{id}-{image}"),
         ..Default::default()
@@ -257,7 +405,7 @@ async fn microscope(
     let reference = surface.reference(Dip::Plus);
     let mut image = 0u64;
     while Instant::now() < end {
-        let config = session_config(&g, method, id, image);
+        let config = session_config(&g, method, cfg.max_evaluations, id, image);
         let mut session = match LearnerSession::create(client.clone(), config).await {
             Ok(s) => s,
             Err(e) => {
@@ -290,19 +438,29 @@ async fn scan_image(
     tally: &Mutex<Tally>,
     noisy: &mut impl FnMut(usize) -> Vec<f64>,
 ) -> Result<(), ClientError> {
-    let budget = cfg.line_period_s / 2.0;
+    let budget = cfg.budget();
+    // A refined prediction after the budget is late: wait for one until 80 % of the rest of the
+    // period (the next line goes out on time regardless).
+    let wait = budget + 0.8 * (cfg.line_period_s - budget);
     session.open().await?;
+    let warm_budget = budget.min(1.0);
     let mut sent = Vec::with_capacity(g.height);
     for line in 0..g.height {
         let t_line = Instant::now();
         if t_line >= end {
             break;
         }
-        let l = scan_line(line as u32, noisy(line), budget);
+        let warm = line < cfg.warmup_lines && line + 1 < g.height;
+        let l = scan_line(
+            line as u32,
+            noisy(line),
+            if warm { warm_budget } else { budget },
+        );
         sent.push(l.clone());
         // The last line has no next line to predict.
         let last = line + 1 == g.height;
-        let answers = match line_step(session, l, last, t_line, budget).await {
+        let until = t_line + Duration::from_secs_f64(if warm { warm_budget } else { wait });
+        let answers = match line_step(session, l, last, t_line, until).await {
             Ok(a) => a,
             // A restart or a replica down: re-open with bounded backoff (until the run's end)
             // and resend what the server lacks; this line counts as missed.
@@ -323,20 +481,61 @@ async fn scan_image(
             }
             Err(e) => return Err(e),
         };
+        if warm {
+            tally.lock().await.warmup += 1;
+            tokio::time::sleep_until(tokio::time::Instant::from_std(until.min(end))).await;
+            continue;
+        }
         let mut t = tally.lock().await;
         t.lines += 1;
         if !last {
+            t.predicted += 1;
             let us = |d: Duration| (d.as_micros() as u64).max(1);
-            if let (Some(p), Some(h)) = (&answers.provisional, t.provisional.as_mut()) {
-                let _ = h.record(us(p.after));
+            let budget_d = Duration::from_secs_f64(budget);
+            if let Some(p) = &answers.provisional {
+                if let Some(h) = t.provisional.as_mut() {
+                    let _ = h.record(us(p.after));
+                }
+                // The fit before this line, as the server reports it.
+                match p.prediction.fit.as_ref().map(|f| f.status()) {
+                    Some(proto::FitStatus::Skipped) => t.reported_skipped += 1,
+                    Some(proto::FitStatus::Late) => t.reported_late += 1,
+                    _ => {}
+                }
             }
             match &answers.refined {
                 Some(r) => {
                     if let Some(h) = t.refined.as_mut() {
                         let _ = h.record(us(r.after));
                     }
+                    if r.after <= budget_d {
+                        t.on_time += 1;
+                        let slack = budget_d - r.after;
+                        if let Some(h) = t.slack.as_mut() {
+                            let _ = h.record(us(slack));
+                        }
+                        // A shared fit ends early by design (its share); a cut one should not.
+                        let cut = r
+                            .prediction
+                            .fit
+                            .as_ref()
+                            .is_some_and(|f| f.status() == proto::FitStatus::Cut);
+                        if cut && slack > budget_d / 20 {
+                            t.cut_early += 1;
+                        }
+                    } else {
+                        t.late += 1;
+                    }
+                    if let Some(f) = &r.prediction.fit {
+                        if let Some(h) = t.evals.as_mut() {
+                            let _ = h.record(u64::from(f.evaluations) + 1);
+                        }
+                        if f.status() == proto::FitStatus::Shared {
+                            t.shared += 1;
+                        }
+                    }
                 }
-                None => t.missed += 1,
+                None => t.missing += 1,
             }
             if let Some(e) = &answers.rejected {
                 t.error(format!("line {} rejected: {}", e.line_index, e.message));
@@ -349,21 +548,41 @@ async fn scan_image(
     Ok(())
 }
 
-/// Sends one line and waits for the next line's answers until its budget has passed.
+/// Sends one line and waits for the next line's answers until `until`.
 async fn line_step(
     session: &mut LearnerSession,
     l: proto::ScanLine,
     last: bool,
     t_line: Instant,
-    budget: f64,
+    until: Instant,
 ) -> Result<LineAnswers, ClientError> {
     let target = l.line_index + 1;
     session.send_line(l).await?;
     if last {
         return Ok(LineAnswers::default());
     }
-    let deadline = t_line + Duration::from_secs_f64(budget);
-    session.answers(target, t_line, deadline).await
+    session.answers(target, t_line, until).await
+}
+
+/// The server's `process_cpu_seconds_total` from its /metrics (plain HTTP/1.0 on `addr`);
+/// `None` if it cannot be read.
+pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let read = async {
+        let mut s = tokio::net::TcpStream::connect(addr).await.ok()?;
+        s.write_all(b"GET /metrics HTTP/1.0\r\nHost: sqdm\r\n\r\n")
+            .await
+            .ok()?;
+        let mut body = String::new();
+        s.read_to_string(&mut body).await.ok()?;
+        body.lines()
+            .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
+            .and_then(|v| v.trim().parse().ok())
+    };
+    tokio::time::timeout(Duration::from_secs(5), read)
+        .await
+        .ok()
+        .flatten()
 }
 
 #[cfg(test)]

@@ -37,6 +37,7 @@
 //! `1e-6` is available as [`Jitter::Absolute`] for comparisons.
 
 mod evaluator;
+mod incremental;
 mod posterior;
 mod update;
 
@@ -46,6 +47,7 @@ use faer::{Mat, MatRef, Par};
 
 pub use crate::spec::inducing_count;
 pub use evaluator::{FitcEvaluator, FitcWorkspace};
+pub use incremental::{IncrementalFitc, IncrementalOptions, RefactorCounts};
 pub use posterior::FitcPosterior;
 
 use crate::error::{GpError, Result};

@@ -1,0 +1,539 @@
+//! An incremental FITC posterior over a sliding window of points, at fixed hyperparameters and
+//! inducing inputs: the pixel path of a scan, where one point arrives (and the oldest leaves)
+//! per pixel.
+//!
+//! With `Kuu + eps I = Luu Luu^T` fixed, a point `x_i` contributes `v_i = Luu^-1 k_u(x_i)`,
+//! `g_i = k(x_i, x_i) + sn^2 - |v_i|^2` (clamped like [`super::FitcEvaluator`]) and
+//! `A = I + sum_i v_i v_i^T / g_i = La La^T`, `b = sum_i v_i (y_i - mean) / g_i`. Adding or
+//! dropping a point is a rank-one update or downdate of `La` by `w = v_i / sqrt(g_i)` (faer's
+//! `rank_r_update_clobber`, O(m^2)) and an O(m) change of `b`; predictions are
+//! `mean + (La^-1 t)^T (La^-1 b)` and `k** - |t|^2 + |La^-1 t|^2` with `t = Luu^-1 k_u(x*)`.
+//!
+//! Rounding accumulates in `La` and `b`, so after [`IncrementalOptions::max_updates`] rank-one
+//! changes the window is conditioned afresh with the evaluator (the one code path of a fresh
+//! conditioning). A downdate that would lose positive definiteness (`1 - |La^-1 w|^2 <= tol`;
+//! in exact arithmetic it is at least `1 / lambda_max(A)`, since `A - w w^T >= I`), a failed faer
+//! update, or a pivot below 1 (every Schur complement of `A >= I` is at least 1) also refactors.
+//!
+//! A *tracked* test set (the rest of a scan line and the next line) keeps `T = Luu^-1 Ks`, the
+//! Nyström part `k** - |t_j|^2` and `q_j = t_j^T A^-1 t_j` up to date by Sherman–Morrison at
+//! O(m ns) per rank-one change, so its variances cost no O(m^2 ns) solve per pixel.
+
+use std::collections::VecDeque;
+
+use faer::linalg::cholesky::llt::update::rank_r_update_clobber;
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::{Accum, Mat, MatRef, Par};
+
+use super::evaluator::FitcEvaluator;
+use crate::error::{GpError, Result};
+use crate::kernel::{SeKernel, se_and_noise};
+use crate::linalg::{check_inputs, col_mut, col_ref};
+use crate::types::{Hyperparameters, Predictive};
+
+/// Options of an [`IncrementalFitc`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IncrementalOptions {
+    /// Rank-one changes (an add is one, a drop another) after which the window is conditioned
+    /// afresh. At R2 a refactorisation costs about as much as a few hundred updates, so a bound
+    /// of a few thousand keeps its amortised cost small while rounding stays near 1e-12.
+    pub max_updates: usize,
+    /// A downdate whose `1 - |La^-1 w|^2` is at most this refactors instead.
+    pub downdate_tol: f64,
+}
+
+impl Default for IncrementalOptions {
+    fn default() -> Self {
+        Self {
+            max_updates: 2000,
+            downdate_tol: 1e-10,
+        }
+    }
+}
+
+/// Why the last refactorisation happened (counted, for the metrics and the tests).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RefactorCounts {
+    /// After [`IncrementalOptions::max_updates`] rank-one changes.
+    pub stability: u64,
+    /// A downdate that would have lost positive definiteness (or a failed update).
+    pub fallback: u64,
+    /// New hyperparameters or inducing inputs, or an explicit [`IncrementalFitc::refactor`].
+    pub requested: u64,
+}
+
+/// One point of the window with its fixed-hyperparameter quantities.
+#[derive(Debug, Clone)]
+struct Point {
+    x: Vec<f64>,
+    y: f64,
+    /// `Luu^-1 k_u(x)`.
+    v: Vec<f64>,
+    /// The FITC diagonal `g`.
+    g: f64,
+}
+
+/// The factors of the current window (absent while it is empty and nothing was factored).
+#[derive(Debug, Clone)]
+struct Factor {
+    luu: Mat<f64>,
+    la: Mat<f64>,
+    /// `sum_i v_i r_i / g_i`.
+    b: Vec<f64>,
+}
+
+/// The tracked test set.
+#[derive(Debug, Clone)]
+struct Tracked {
+    xs: Mat<f64>,
+    /// `Luu^-1 K(Z, xs)` (m x ns).
+    t: Mat<f64>,
+    /// `k** - |t_j|^2`.
+    nystrom: Vec<f64>,
+    /// `t_j^T A^-1 t_j`.
+    q: Vec<f64>,
+}
+
+/// FITC conditioned on a sliding window of at most `capacity` points, updated one point at a
+/// time in O(m^2).
+#[derive(Debug, Clone)]
+pub struct IncrementalFitc {
+    hyp: Hyperparameters,
+    z: Mat<f64>,
+    kern: SeKernel,
+    sn2: f64,
+    capacity: usize,
+    opts: IncrementalOptions,
+    window: VecDeque<Point>,
+    factor: Option<Factor>,
+    tracked: Option<Tracked>,
+    updates: usize,
+    generation: u64,
+    counts: RefactorCounts,
+}
+
+impl IncrementalFitc {
+    /// An empty window of at most `capacity` points for the model `hyp` with inducing inputs `z`
+    /// (m x d). Predictions of an empty window are the prior.
+    pub fn new(
+        hyp: &Hyperparameters,
+        z: MatRef<'_, f64>,
+        capacity: usize,
+        opts: IncrementalOptions,
+    ) -> Result<Self> {
+        let d = z.ncols();
+        if z.nrows() == 0 || d == 0 {
+            return Err(GpError::InvalidInput("no inducing inputs".into()));
+        }
+        if capacity == 0 {
+            return Err(GpError::InvalidInput("window capacity is 0".into()));
+        }
+        check_inputs(z, d, "inducing inputs")?;
+        let (kern, sn2) = se_and_noise(hyp, d)?;
+        Ok(Self {
+            hyp: hyp.clone(),
+            z: z.to_owned(),
+            kern,
+            sn2,
+            capacity,
+            opts,
+            window: VecDeque::with_capacity(capacity + 1),
+            factor: None,
+            tracked: None,
+            updates: 0,
+            generation: 0,
+            counts: RefactorCounts::default(),
+        })
+    }
+
+    /// Points in the window.
+    pub fn len(&self) -> usize {
+        self.window.len()
+    }
+
+    /// Whether the window is empty.
+    pub fn is_empty(&self) -> bool {
+        self.window.is_empty()
+    }
+
+    /// The most points the window holds.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// The hyperparameters in use.
+    pub fn hyperparameters(&self) -> &Hyperparameters {
+        &self.hyp
+    }
+
+    /// The inducing inputs in use.
+    pub fn inducing(&self) -> MatRef<'_, f64> {
+        self.z.as_ref()
+    }
+
+    /// Rank-one changes since the last refactorisation.
+    pub fn updates_since_refactor(&self) -> usize {
+        self.updates
+    }
+
+    /// Refactorisations so far (each also increments it), by cause.
+    pub fn refactors(&self) -> RefactorCounts {
+        self.counts
+    }
+
+    /// Increments on every refactorisation.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// The window's points (oldest first) as `(x, y)`: what a fresh conditioning would use.
+    pub fn window(&self) -> (Mat<f64>, Vec<f64>) {
+        let d = self.z.ncols();
+        let x = Mat::from_fn(self.window.len(), d, |i, j| self.window[i].x[j]);
+        (x, self.window.iter().map(|p| p.y).collect())
+    }
+
+    /// Bytes held by the window, the factors and the tracked set (the per-session memory bound:
+    /// O(capacity (m + d) + m^2 + m ns)).
+    pub fn memory_bytes(&self) -> usize {
+        let (m, d) = (self.z.nrows(), self.z.ncols());
+        let f = std::mem::size_of::<f64>();
+        let points = self.window.len() * ((m + d + 2) * f + std::mem::size_of::<Point>());
+        let factor = self.factor.as_ref().map_or(0, |_| (2 * m * m + m) * f);
+        let tracked = self
+            .tracked
+            .as_ref()
+            .map_or(0, |t| (t.xs.nrows() * (d + m + 2)) * f);
+        points + factor + tracked + m * d * f
+    }
+
+    /// New hyperparameters (and inducing inputs) after a fit: the window is conditioned afresh.
+    /// On error nothing changes.
+    pub fn set_hyperparameters(&mut self, hyp: &Hyperparameters, z: MatRef<'_, f64>) -> Result<()> {
+        let mut next = Self::new(hyp, z, self.capacity, self.opts)?;
+        next.window = self.window.clone();
+        next.tracked = self.tracked.as_ref().map(|t| Tracked {
+            xs: t.xs.clone(),
+            t: Mat::zeros(0, 0),
+            nystrom: Vec::new(),
+            q: Vec::new(),
+        });
+        next.generation = self.generation;
+        next.counts = self.counts;
+        next.rebuild()?;
+        next.counts.requested += 1;
+        *self = next;
+        Ok(())
+    }
+
+    /// Conditions the window afresh (same hyperparameters).
+    pub fn refactor(&mut self) -> Result<()> {
+        self.rebuild()?;
+        self.counts.requested += 1;
+        Ok(())
+    }
+
+    /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
+    /// non-finite value or a wrong dimension without changing anything.
+    pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
+        let d = self.z.ncols();
+        if x.len() != d {
+            return Err(GpError::InvalidInput(format!(
+                "point has {} coordinates, expected {d}",
+                x.len()
+            )));
+        }
+        if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::InvalidInput("non-finite point".into()));
+        }
+        let Some(f) = self.factor.as_ref() else {
+            self.window.push_back(Point {
+                x: x.to_vec(),
+                y,
+                v: Vec::new(),
+                g: 0.0,
+            });
+            self.trim();
+            return self.rebuild();
+        };
+        let point = self.point(&f.luu, x, y);
+        self.window.push_back(point);
+        let last = self.window.len() - 1;
+        if !self.rank_one(last, 1.0) {
+            self.trim();
+            self.counts.fallback += 1;
+            return self.rebuild();
+        }
+        if self.window.len() > self.capacity {
+            if !self.rank_one(0, -1.0) {
+                self.trim();
+                self.counts.fallback += 1;
+                return self.rebuild();
+            }
+            self.window.pop_front();
+        }
+        if self.updates >= self.opts.max_updates {
+            self.counts.stability += 1;
+            return self.rebuild();
+        }
+        Ok(())
+    }
+
+    /// Drops the oldest point (no-op on an empty window).
+    pub fn pop_oldest(&mut self) -> Result<()> {
+        if self.window.is_empty() {
+            return Ok(());
+        }
+        if self.factor.is_none() || !self.rank_one(0, -1.0) {
+            self.window.pop_front();
+            if self.factor.is_some() {
+                self.counts.fallback += 1;
+            }
+            return self.rebuild();
+        }
+        self.window.pop_front();
+        Ok(())
+    }
+
+    /// Mean and latent variance at `xs` (ns x d) from the current factors: O(m^2 ns).
+    pub fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
+        let d = self.z.ncols();
+        check_inputs(xs, d, "test inputs")?;
+        let ns = xs.nrows();
+        let Some(f) = self.factor.as_ref() else {
+            return self.prior(ns);
+        };
+        let mut t = Mat::zeros(self.z.nrows(), ns);
+        self.kern.cross_into(self.z.as_ref(), xs, t.as_mut());
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        let mut var: Vec<f64> = (0..ns)
+            .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
+            .collect();
+        solve_lower_triangular_in_place(f.la.as_ref(), t.as_mut(), Par::Seq);
+        let s = la_solve(f);
+        let mean = (0..ns)
+            .map(|j| {
+                let u = col_ref(t.as_ref(), j);
+                var[j] = (var[j] + sq(u)).max(0.0);
+                self.hyp.mean + dot(u, &s)
+            })
+            .collect();
+        Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
+    }
+
+    /// Tracks `xs` (ns x d): [`Self::predict_tracked`] then answers for any range of its rows in
+    /// O(m + m ns) per rank-one change instead of O(m^2 ns) per call. Replaces the previous set.
+    pub fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
+        check_inputs(xs, self.z.ncols(), "test inputs")?;
+        let mut tracked = Tracked {
+            xs: xs.to_owned(),
+            t: Mat::zeros(0, 0),
+            nystrom: Vec::new(),
+            q: Vec::new(),
+        };
+        if let Some(f) = self.factor.as_ref() {
+            self.fill_tracked(f, &mut tracked);
+        }
+        self.tracked = Some(tracked);
+        Ok(())
+    }
+
+    /// The tracked test inputs, if any.
+    pub fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
+        self.tracked.as_ref().map(|t| t.xs.as_ref())
+    }
+
+    /// Mean and latent variance at rows `range` of the tracked set: O(m^2 + m |range|).
+    pub fn predict_tracked(&self, range: std::ops::Range<usize>) -> Result<Predictive> {
+        let tr = self
+            .tracked
+            .as_ref()
+            .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
+        if range.start > range.end || range.end > tr.xs.nrows() {
+            return Err(GpError::InvalidInput(format!(
+                "rows {range:?} of a tracked set of {}",
+                tr.xs.nrows()
+            )));
+        }
+        let Some(f) = self.factor.as_ref() else {
+            return self.prior(range.len());
+        };
+        // alpha' = A^-1 b, mean_j = mean + t_j^T alpha'.
+        let mut a = Mat::from_fn(f.b.len(), 1, |i, _| f.b[i]);
+        solve_lower_triangular_in_place(f.la.as_ref(), a.as_mut(), Par::Seq);
+        solve_upper_triangular_in_place(f.la.transpose(), a.as_mut(), Par::Seq);
+        let alpha = col_ref(a.as_ref(), 0);
+        let mean = range
+            .clone()
+            .map(|j| self.hyp.mean + dot(col_ref(tr.t.as_ref(), j), alpha))
+            .collect();
+        let var = range.map(|j| (tr.nystrom[j] + tr.q[j]).max(0.0)).collect();
+        Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
+    }
+
+    fn prior(&self, ns: usize) -> Result<Predictive> {
+        Predictive::checked(
+            vec![self.hyp.mean; ns],
+            vec![self.kern.sf2; ns],
+            self.sn2,
+            "incremental FITC prior",
+        )
+    }
+
+    /// Drops the oldest points beyond capacity (before a rebuild).
+    fn trim(&mut self) {
+        while self.window.len() > self.capacity {
+            self.window.pop_front();
+        }
+    }
+
+    fn point(&self, luu: &Mat<f64>, x: &[f64], y: f64) -> Point {
+        let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
+        let mut v = Mat::zeros(self.z.nrows(), 1);
+        self.kern
+            .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
+        solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
+        let v = col_ref(v.as_ref(), 0).to_vec();
+        let g = (self.kern.sf2 - sq(&v)).max(0.0) + self.sn2;
+        Point {
+            x: x.to_vec(),
+            y,
+            v,
+            g,
+        }
+    }
+
+    /// `La La^T += sign w w^T` and `b += sign v r / g` for window point `i`, with the tracked
+    /// set's `q` by Sherman–Morrison. `false` if the result would not be positive definite (the
+    /// caller refactors; `La` may then be clobbered).
+    fn rank_one(&mut self, i: usize, sign: f64) -> bool {
+        let f = self.factor.as_mut().expect("rank_one needs a factor");
+        let pt = &self.window[i];
+        let m = pt.v.len();
+        let sc = 1.0 / pt.g.sqrt();
+        let need_p = sign < 0.0 || self.tracked.is_some();
+        if need_p {
+            // p = La^-1 w, h = A^-1 w; den = 1 + sign |p|^2.
+            let mut p = Mat::from_fn(m, 1, |k, _| pt.v[k] * sc);
+            solve_lower_triangular_in_place(f.la.as_ref(), p.as_mut(), Par::Seq);
+            let den = 1.0 + sign * sq(col_ref(p.as_ref(), 0));
+            if !(den.is_finite() && den > self.opts.downdate_tol) {
+                return false;
+            }
+            if let Some(tr) = self.tracked.as_mut() {
+                solve_upper_triangular_in_place(f.la.transpose(), p.as_mut(), Par::Seq);
+                // c = T^T h (ns).
+                let mut c = Mat::zeros(tr.t.ncols(), 1);
+                matmul(
+                    c.as_mut(),
+                    Accum::Replace,
+                    tr.t.transpose(),
+                    p.as_ref(),
+                    1.0,
+                    Par::Seq,
+                );
+                for (q, c) in tr.q.iter_mut().zip(col_ref(c.as_ref(), 0)) {
+                    *q -= sign * c * c / den;
+                }
+            }
+        }
+        let mut w = Mat::from_fn(m, 1, |k, _| pt.v[k] * sc);
+        let mut alpha = faer::Col::from_fn(1, |_| sign);
+        if rank_r_update_clobber(f.la.as_mut(), w.as_mut(), alpha.as_diagonal_mut()).is_err() {
+            return false;
+        }
+        if (0..m).any(|k| !(f.la[(k, k)] >= 1.0 - 1e-8)) {
+            return false;
+        }
+        let c = sign * (pt.y - self.hyp.mean) / pt.g;
+        for (bk, vk) in f.b.iter_mut().zip(&pt.v) {
+            *bk += vk * c;
+        }
+        self.updates += 1;
+        true
+    }
+
+    /// Conditions the window afresh with the evaluator (the fresh-conditioning code path) and
+    /// refreshes every point's `v`, `g` and the tracked set. On error the window stays and the
+    /// factor is dropped (predictions fall back to the prior until the next successful rebuild).
+    fn rebuild(&mut self) -> Result<()> {
+        self.generation += 1;
+        self.updates = 0;
+        if self.window.is_empty() {
+            self.factor = None;
+            if let Some(tr) = self.tracked.as_mut() {
+                tr.t = Mat::zeros(0, 0);
+            }
+            return Ok(());
+        }
+        let (x, y) = self.window();
+        let mut ev = FitcEvaluator::default();
+        let post = match ev.posterior(x.as_ref(), &y, self.z.as_ref(), &self.hyp, 0.0) {
+            Ok(p) => p,
+            Err(e) => {
+                self.factor = None;
+                return Err(e);
+            }
+        };
+        let fac = &*post.factor;
+        for (i, pt) in self.window.iter_mut().enumerate() {
+            pt.v = col_ref(fac.v.as_ref(), i).to_vec();
+            pt.g = fac.g[i];
+        }
+        let m = self.z.nrows();
+        let mut b = vec![0.0; m];
+        for pt in &self.window {
+            let c = (pt.y - self.hyp.mean) / pt.g;
+            for (bk, vk) in b.iter_mut().zip(&pt.v) {
+                *bk += vk * c;
+            }
+        }
+        let f = Factor {
+            luu: fac.luu.clone(),
+            la: fac.la.clone(),
+            b,
+        };
+        if let Some(mut tr) = self.tracked.take() {
+            self.fill_tracked(&f, &mut tr);
+            self.tracked = Some(tr);
+        }
+        self.factor = Some(f);
+        Ok(())
+    }
+
+    /// `T`, the Nyström part and `q` of the tracked set from scratch: O(m^2 ns).
+    fn fill_tracked(&self, f: &Factor, tr: &mut Tracked) {
+        let ns = tr.xs.nrows();
+        let mut t = Mat::zeros(self.z.nrows(), ns);
+        self.kern
+            .cross_into(self.z.as_ref(), tr.xs.as_ref(), t.as_mut());
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        tr.nystrom = (0..ns)
+            .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
+            .collect();
+        let mut u = t.clone();
+        solve_lower_triangular_in_place(f.la.as_ref(), u.as_mut(), Par::Seq);
+        tr.q = (0..ns).map(|j| sq(col_ref(u.as_ref(), j))).collect();
+        tr.t = t;
+    }
+}
+
+/// `La^-1 b`.
+fn la_solve(f: &Factor) -> Vec<f64> {
+    let mut s = Mat::from_fn(f.b.len(), 1, |i, _| f.b[i]);
+    solve_lower_triangular_in_place(f.la.as_ref(), s.as_mut(), Par::Seq);
+    let mut out = vec![0.0; f.b.len()];
+    out.copy_from_slice(col_mut(s.as_mut(), 0));
+    out
+}
+
+fn sq(a: &[f64]) -> f64 {
+    a.iter().map(|t| t * t).sum()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}

@@ -219,6 +219,8 @@ pub enum ScanEvent {
     Error(proto::ScanError),
     /// The grid's last line was stored.
     LastLine(proto::LastLineStored),
+    /// The answer to a pixel chunk (pixelwise streaming).
+    Pixels(proto::PixelPrediction),
 }
 
 /// A prediction and when it arrived, measured from the moment its line was sent.
@@ -407,6 +409,16 @@ impl LearnerSession {
         .map_err(|_| ClientError::StreamClosed)
     }
 
+    /// Sends one pixel chunk on the open stream (pixelwise streaming).
+    pub async fn send_pixels(&mut self, chunk: proto::ScanPixels) -> Result<(), ClientError> {
+        let s = self.stream.as_mut().ok_or(ClientError::NotOpen)?;
+        s.tx.send(proto::ScanRequest {
+            kind: Some(scan_request::Kind::Pixels(chunk)),
+        })
+        .await
+        .map_err(|_| ClientError::StreamClosed)
+    }
+
     /// The next response of the stream, or `None` once `deadline` has passed. A stream that
     /// ends is [`ClientError::StreamClosed`], or the status it ended with.
     pub async fn next_event(
@@ -425,6 +437,7 @@ impl LearnerSession {
                 Some(scan_response::Kind::Prediction(p)) => ScanEvent::Prediction(p),
                 Some(scan_response::Kind::Error(e)) => ScanEvent::Error(e),
                 Some(scan_response::Kind::LastLine(l)) => ScanEvent::LastLine(l),
+                Some(scan_response::Kind::PixelPrediction(p)) => ScanEvent::Pixels(p),
                 // A second `opened` or an empty response carries nothing for us.
                 Some(scan_response::Kind::Opened(_)) | None => continue,
             }));

@@ -17,7 +17,7 @@ use crate::auth::{Guard, SecurityConfig};
 use crate::proto::learner_server::Learner;
 use crate::proto::{self, scan_request, scan_response};
 use crate::service::{AFFINITY_HEADER, Service, ServiceError, Slot, StreamEvent, Subscriber};
-use crate::session::{LineInput, SessionConfig, SessionError};
+use crate::session::{LineInput, PixelsInput, SessionConfig, SessionError};
 
 /// The gRPC status code of a service error.
 pub fn code(e: &ServiceError) -> tonic::Code {
@@ -68,6 +68,7 @@ pub fn scan_item(event: StreamEvent) -> Result<proto::ScanResponse, Status> {
             lines_received,
             model_version,
         }),
+        StreamEvent::Pixels(p) => scan_response::Kind::PixelPrediction(p.into()),
         StreamEvent::LineError { line_index, error } => {
             scan_response::Kind::Error(proto::ScanError {
                 code: code(&error) as u32,
@@ -320,6 +321,17 @@ impl ScanDriver {
             while let Some(req) = self.next(&mut inbound).await {
                 let line = match req.kind {
                     Some(scan_request::Kind::Line(line)) => line,
+                    Some(scan_request::Kind::Pixels(chunk)) => {
+                        let arrived = Instant::now();
+                        if !self
+                            .svc
+                            .stream_pixels(&slot, PixelsInput::from(chunk), arrived, &self.tx)
+                            .await
+                        {
+                            break;
+                        }
+                        continue;
+                    }
                     Some(scan_request::Kind::Open(_)) => {
                         let e = self.svc.count(ServiceError::FailedPrecondition(
                             "`open` may be sent only once, as the first message of the stream"
@@ -330,7 +342,7 @@ impl ScanDriver {
                     }
                     None => {
                         let error = self.svc.count(ServiceError::InvalidArgument(
-                            "request.kind is empty: send `line`".into(),
+                            "request.kind is empty: send `line` or `pixels`".into(),
                         ));
                         let event = StreamEvent::LineError {
                             line_index: 0,

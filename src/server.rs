@@ -166,6 +166,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             defaults: SessionDefaults {
                 max_evaluations: cfg.default_max_evaluations,
                 budget: cfg.default_budget,
+                ..SessionDefaults::default()
             },
             fit_threads: cfg.fit_threads,
             session_ttl: cfg.session_ttl,

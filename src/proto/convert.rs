@@ -6,8 +6,8 @@ use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
 use crate::session::{
     Dip, FeedforwardPolicy, FitSummary, Grid, InitialHyperparameters, LineInput, LinePrediction,
-    PredictionKind, Predictor, PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec,
-    SessionState, SodConfig, epoch_seconds,
+    PixelPrediction, PixelsInput, PredictionKind, Predictor, PriorConfig, SessionConfig,
+    SessionError, SessionInfo, SessionSpec, SessionState, SodConfig, epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -277,6 +277,50 @@ impl From<&LineInput> for super::ScanLine {
             values: l.values.clone(),
             valid: l.valid.clone(),
             budget_seconds: l.budget_seconds,
+        }
+    }
+}
+
+impl From<super::ScanPixels> for PixelsInput {
+    fn from(c: super::ScanPixels) -> Self {
+        Self {
+            line_index: c.line_index,
+            first_pixel: c.first_pixel,
+            values: c.values,
+            valid: c.valid,
+            no_prediction: c.no_prediction,
+            budget_seconds: c.budget_seconds,
+        }
+    }
+}
+
+impl From<&PixelsInput> for super::ScanPixels {
+    fn from(c: &PixelsInput) -> Self {
+        Self {
+            line_index: c.line_index,
+            first_pixel: c.first_pixel,
+            values: c.values.clone(),
+            valid: c.valid.clone(),
+            no_prediction: c.no_prediction,
+            budget_seconds: c.budget_seconds,
+        }
+    }
+}
+
+impl From<PixelPrediction> for super::PixelPrediction {
+    fn from(p: PixelPrediction) -> Self {
+        Self {
+            line_index: p.line_index,
+            first_pixel: p.first_pixel,
+            current_mean: p.current_mean,
+            current_variance: p.current_variance,
+            has_next_line: p.next_line.is_some(),
+            next_line: p.next_line.unwrap_or(0),
+            next_mean: p.next_mean,
+            next_variance: p.next_variance,
+            noise_variance: p.noise_variance,
+            model_version: p.model_version,
+            points_used: p.points_used,
         }
     }
 }

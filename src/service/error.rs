@@ -58,6 +58,7 @@ impl From<SessionError> for ServiceError {
         match e {
             SessionError::Invalid(m) => Self::InvalidArgument(m),
             SessionError::NoModel => Self::FailedPrecondition(e.to_string()),
+            SessionError::RateLimited(m) => Self::ResourceExhausted(m),
             other => Self::Internal(other.to_string()),
         }
     }

@@ -30,7 +30,8 @@ use tokio::sync::mpsc;
 use super::slot::{Slot, SlotState};
 use super::{Service, ServiceError, closed};
 use crate::session::{
-    FitJob, FitOutcome, FitResult, LineInput, LineOutcome, LinePrediction, Session,
+    FitJob, FitOutcome, FitResult, LineInput, LineOutcome, LinePrediction, PixelPrediction,
+    PixelsInput, Session, SessionError,
 };
 
 /// What a session's stream carries, in order.
@@ -42,6 +43,8 @@ pub enum StreamEvent {
     Provisional(LinePrediction),
     /// A fit's refined prediction of the next line.
     Refined(LinePrediction),
+    /// A pixel chunk's prediction of the rest of its line and the next line.
+    Pixels(PixelPrediction),
     /// The grid's last line is stored: there is no next line to predict.
     LastLine {
         /// The line.
@@ -183,6 +186,73 @@ impl Service {
             self.schedule_fit(slot);
         }
         true
+    }
+
+    /// Handles one pixel chunk of a stream: the session's pixel path answers at once (the chunk
+    /// never waits for a fit: O(m^2) per pixel, run here on the runtime thread), then a chunk that
+    /// completed its line goes on as a `line` ([`Self::stream_line`]). A bad chunk is a
+    /// `LineError` and the stream carries on. Returns `false` when the stream should end.
+    pub async fn stream_pixels(
+        &self,
+        slot: &Arc<Slot>,
+        chunk: PixelsInput,
+        arrived: Instant,
+        tx: &Subscriber,
+    ) -> bool {
+        let index = chunk.line_index;
+        let outcome = {
+            slot.touch();
+            let mut st = slot.lock();
+            if st.closed {
+                Err(self.count(closed(slot.id())))
+            } else {
+                st.session
+                    .accept_pixels(chunk, arrived, &self.inner.cfg.defaults)
+                    .map_err(|e| self.count(e.into()))
+            }
+        };
+        let outcome = match outcome {
+            Ok(o) => o,
+            Err(e @ ServiceError::NotFound(_)) => {
+                let _ = tx.send(StreamEvent::End(e)).await;
+                return false;
+            }
+            Err(error) => {
+                let event = StreamEvent::LineError {
+                    line_index: index,
+                    error,
+                };
+                return tx.send(event).await.is_ok();
+            }
+        };
+        let event = match outcome.prediction {
+            None => None,
+            Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
+            Some(Err(e)) => {
+                let error = match e {
+                    // Stored, but nothing to predict with yet.
+                    SessionError::NoModel => ServiceError::FailedPrecondition(
+                        "pixels stored; no model yet: the session predicts from its first \
+                         completed line on"
+                            .into(),
+                    ),
+                    other => other.into(),
+                };
+                Some(StreamEvent::LineError {
+                    line_index: index,
+                    error: self.count(error),
+                })
+            }
+        };
+        if let Some(event) = event {
+            if tx.send(event).await.is_err() {
+                return false;
+            }
+        }
+        match outcome.completed {
+            Some(line) => self.stream_line(slot, line, arrived, tx).await,
+            None => true,
+        }
     }
 
     /// Validates a line, commits it to the store, conditions the model on it and predicts the

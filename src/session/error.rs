@@ -30,6 +30,9 @@ pub enum SessionError {
     /// The model predicted NaN or infinity; never sent to a client.
     #[error("the model predicted non-finite values")]
     NonFinite,
+    /// Over a per-session rate (the pixel path's chunk rate); the message gives the limit.
+    #[error("{0}")]
+    RateLimited(String),
     /// Replaying the stored lines at a restart failed at `line`.
     #[error("replaying line {line} failed: {source}")]
     Replay {

@@ -22,6 +22,7 @@ use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{
     FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
 };
+use super::pixels::PixelState;
 use super::spec::{SessionDefaults, SessionSpec};
 use crate::gp::GpError;
 use crate::gp::model::{self, CheckedSpec, Dataset, Hyperparameters, Method, Posterior};
@@ -69,6 +70,8 @@ pub struct Session {
     pub(super) updated_at: SystemTime,
     /// The feedforward policy's one-line-ahead scores (not persisted: a restart scores afresh).
     pub(super) selector: Selector,
+    /// The pixel path (partial lines); idle until the first chunk.
+    pub(super) pixels: PixelState,
 }
 
 fn finite_prediction(p: &model::Predictive) -> bool {
@@ -103,6 +106,7 @@ impl Session {
             created_at: now,
             updated_at: now,
             selector,
+            pixels: PixelState::default(),
         })
     }
 
@@ -336,6 +340,7 @@ impl Session {
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
         self.selector.observe(index, &line.values, &line.valid);
+        let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.newest_deadline = Some(arrived + line.budget);
         let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
@@ -359,6 +364,9 @@ impl Session {
         };
         if let Some(e) = &failure {
             self.last_fit.failure = format!("conditioning on line {index} failed: {e}");
+        }
+        if let Some(l) = &pixel_line {
+            self.pixels_after_line(l);
         }
         if target >= self.spec.grid.lines {
             return LineOutcome::EndOfGrid {

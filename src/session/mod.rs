@@ -21,6 +21,7 @@ pub mod forecast;
 pub mod line;
 pub mod machine;
 pub mod outcome;
+pub mod pixels;
 pub mod spec;
 
 pub use error::SessionError;
@@ -32,6 +33,7 @@ pub use outcome::{
     FitOutcome, FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo,
     SessionState, epoch_seconds,
 };
+pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
 pub use spec::{
     Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
     SessionConfig, SessionDefaults, SessionSpec, SodConfig,

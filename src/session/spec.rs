@@ -27,6 +27,9 @@ pub struct SessionDefaults {
     pub max_evaluations: u32,
     /// Fit budget of a line whose `budget_seconds` is 0.
     pub budget: Duration,
+    /// Pixel chunks per second a session may send (sustained, with a second's worth of burst);
+    /// above it a chunk is RESOURCE_EXHAUSTED. 0 = no limit.
+    pub max_chunks_per_second: f64,
 }
 
 impl Default for SessionDefaults {
@@ -35,6 +38,9 @@ impl Default for SessionDefaults {
             max_evaluations: 100,
             // R1's backward-scan time (63 lines in 20 min), the paper's smaller setting.
             budget: Duration::from_secs_f64(9.5),
+            // Two one-pixel chunks per pixel of a 200-pixel line scanned in 20 ms: far above any
+            // SQDM (R2 dwells ~10 ms per pixel), low enough to stop a runaway client.
+            max_chunks_per_second: 20_000.0,
         }
     }
 }

@@ -740,3 +740,279 @@ fn grid_positions() {
     assert_eq!((m.nrows(), m.ncols()), (3, 2));
     assert_eq!((m[(1, 0)], m[(1, 1)]), (11.0, -3.0));
 }
+
+// ---- Pixelwise streaming -------------------------------------------------------------------
+
+fn chunk(line_index: u32, first_pixel: u32, values: Vec<f64>) -> PixelsInput {
+    PixelsInput {
+        line_index,
+        first_pixel,
+        values,
+        ..Default::default()
+    }
+}
+
+fn pixels(s: &mut Session, c: PixelsInput) -> Result<PixelsOutcome, SessionError> {
+    s.accept_pixels(c, Instant::now(), &SessionDefaults::default())
+}
+
+fn pixel_err(s: &mut Session, c: PixelsInput) -> String {
+    match pixels(s, c) {
+        Err(SessionError::Invalid(m)) => m,
+        other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+    }
+}
+
+/// A session without fits (the hyperparameters stay put), `lines` lines of `ppl` pixels.
+fn pixel_session(ppl: u32, lines: u32, active: u32) -> Session {
+    let mut c = config(ppl, lines);
+    c.optimize = Some(false);
+    c.active_lines = active;
+    Session::new(spec(&c).unwrap()).unwrap()
+}
+
+/// A fresh FITC conditioning at the session's hyperparameters on the last `cap` valid pixels
+/// of `measured` (position, value, valid; in measuring order), predicting at `xs`.
+fn fresh_prediction(
+    s: &Session,
+    measured: &[((f64, f64), f64, bool)],
+    cap: usize,
+    xs: &[(f64, f64)],
+) -> model::Predictive {
+    let ok: Vec<_> = measured.iter().filter(|m| m.2).collect();
+    let ok = &ok[ok.len().saturating_sub(cap)..];
+    let x = faer::Mat::from_fn(
+        ok.len(),
+        2,
+        |i, j| if j == 0 { ok[i].0.0 } else { ok[i].0.1 },
+    );
+    let y: Vec<f64> = ok.iter().map(|m| m.1).collect();
+    let h = s.hyperparameters().unwrap();
+    let z = h.points.as_ref().unwrap();
+    let post = crate::gp::fitc::FitcEvaluator::default()
+        .posterior(x.as_ref(), &y, z.as_ref(), h, 0.0)
+        .unwrap();
+    predict_with(&post, xs).unwrap()
+}
+
+#[test]
+fn pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
+    let (ppl, active) = (12u32, 3u32);
+    let mut s = pixel_session(ppl, 8, active);
+    let g = s.spec().grid;
+    let cap = (ppl * active) as usize;
+    let mut measured = Vec::new();
+    for k in 0..2 {
+        let v = wave(k, ppl);
+        for (i, &y) in v.iter().enumerate() {
+            measured.push((g.position(i as u32, k), y, true));
+        }
+        accept(&mut s, k, v, Vec::new());
+    }
+    let mut worst = 0.0f64;
+    for k in 2..6u32 {
+        let v = wave(k, ppl);
+        // Chunks of 1, 2 and 3 pixels, one pixel invalid per line.
+        let mut i = 0usize;
+        let mut size = 1;
+        while i < ppl as usize {
+            let end = (i + size).min(ppl as usize);
+            let mut c = chunk(k, i as u32, v[i..end].to_vec());
+            c.valid = (i..end).map(|p| p != 5).collect();
+            for p in i..end {
+                measured.push((g.position(p as u32, k), v[p], p != 5));
+            }
+            let out = pixels(&mut s, c).unwrap();
+            let p = out.prediction.unwrap().unwrap();
+            assert_eq!((p.line_index, p.first_pixel), (k, end as u32));
+            assert_eq!(p.current_mean.len(), ppl as usize - end);
+            assert_eq!(p.next_line, Some(k + 1));
+            assert_eq!(p.next_mean.len(), ppl as usize);
+            assert_eq!(
+                s.pixel_window_points(),
+                measured.iter().filter(|m| m.2).count().min(cap)
+            );
+            let xs: Vec<(f64, f64)> = (end as u32..ppl)
+                .map(|q| g.position(q, k))
+                .chain((0..ppl).map(|q| g.position(q, k + 1)))
+                .collect();
+            let want = fresh_prediction(&s, &measured, cap, &xs);
+            let got_mean: Vec<f64> = p.current_mean.iter().chain(&p.next_mean).copied().collect();
+            let got_var: Vec<f64> = p
+                .current_variance
+                .iter()
+                .chain(&p.next_variance)
+                .copied()
+                .collect();
+            for (a, b) in got_mean
+                .iter()
+                .zip(&want.mean)
+                .chain(got_var.iter().zip(&want.var))
+            {
+                worst = worst.max((a - b).abs());
+            }
+            if end == ppl as usize {
+                // The completing chunk hands the line on; the line path goes on as for `line`.
+                let l = out.completed.expect("line complete");
+                assert_eq!((l.index, &l.values), (k, &v));
+                let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+                assert!(matches!(
+                    s.accept_line(l, Instant::now()),
+                    LineOutcome::Predicted(_)
+                ));
+                assert_eq!(s.line_in_progress(), None);
+            } else {
+                assert!(out.completed.is_none());
+                assert_eq!(s.line_in_progress(), Some((k, end as u32)));
+            }
+            i = end;
+            size = size % 3 + 1;
+        }
+    }
+    assert!(worst < 1e-9, "pixel path vs fresh conditioning: {worst:e}");
+    // The per-line slide of the inducing inputs refactored the pixel model each line.
+    assert!(s.pixel_refactors().unwrap().requested >= 4);
+}
+
+#[test]
+fn bad_chunks_name_the_field_and_store_nothing() {
+    let mut s = pixel_session(6, 4, 2);
+    accept(&mut s, 0, wave(0, 6), Vec::new());
+    pixels(&mut s, chunk(1, 0, vec![0.1, 0.2])).unwrap();
+    let before = (s.line_in_progress(), s.pixel_window_points());
+    assert_eq!(
+        pixel_err(&mut s, chunk(1, 1, vec![0.3])),
+        "pixels.first_pixel 1 overlaps pixels already received (the line has 2)"
+    );
+    assert_eq!(
+        pixel_err(&mut s, chunk(1, 3, vec![0.3])),
+        "pixels.first_pixel 3 is out of order: expected 2"
+    );
+    assert!(
+        pixel_err(&mut s, chunk(2, 0, vec![0.3]))
+            .starts_with("pixels.line_index is 2, but line 1 is in progress")
+    );
+    assert_eq!(
+        pixel_err(&mut s, chunk(1, 2, vec![0.0; 5])),
+        "pixels.values: pixels 2..7 go beyond the line's end (6 pixels)"
+    );
+    assert_eq!(
+        pixel_err(&mut s, chunk(1, 2, vec![0.3, f64::NAN])),
+        "pixels.values[1] is NaN, values must be finite"
+    );
+    assert!(pixel_err(&mut s, chunk(1, 2, vec![f64::INFINITY])).starts_with("pixels.values[0]"));
+    assert!(pixel_err(&mut s, chunk(1, 2, vec![1e3])).contains("outside the physical range"));
+    let mut c = chunk(1, 2, vec![0.3, 0.4]);
+    c.valid = vec![true];
+    assert_eq!(
+        pixel_err(&mut s, c),
+        "pixels.valid has 1 entries, expected 0 (all valid) or 2 (one per value)"
+    );
+    assert!(pixel_err(&mut s, chunk(4, 0, vec![0.3])).starts_with("pixels.line_index must be <"));
+    assert!(pixel_err(&mut s, chunk(1, 2, vec![])).starts_with("pixels.values is empty"));
+    let mut c = chunk(1, 2, vec![0.3]);
+    c.budget_seconds = -1.0;
+    assert!(pixel_err(&mut s, c).starts_with("pixels.budget_seconds"));
+    assert_eq!((s.line_in_progress(), s.pixel_window_points()), before);
+    // The line goes on where it was.
+    let out = pixels(&mut s, chunk(1, 2, vec![0.3])).unwrap();
+    assert_eq!(out.prediction.unwrap().unwrap().first_pixel, 3);
+    // A new line must start at pixel 0.
+    let mut t = pixel_session(6, 4, 2);
+    assert_eq!(
+        pixel_err(&mut t, chunk(0, 2, vec![0.3])),
+        "pixels.first_pixel must be 0 to start line 0, got 2"
+    );
+    // Only FITC has a pixel path.
+    let mut c = config(6, 4);
+    c.method = Some(Method::Exact);
+    let mut e = Session::new(spec(&c).unwrap()).unwrap();
+    assert!(pixel_err(&mut e, chunk(0, 0, vec![0.3])).contains("METHOD_FITC"));
+}
+
+#[test]
+fn chunks_before_the_first_line_are_stored_without_a_prediction() {
+    let mut s = pixel_session(4, 4, 2);
+    let out = pixels(&mut s, chunk(0, 0, vec![0.1, 0.2])).unwrap();
+    assert!(matches!(out.prediction, Some(Err(SessionError::NoModel))));
+    let mut c = chunk(0, 2, vec![0.3, 0.4]);
+    c.no_prediction = true;
+    let out = pixels(&mut s, c).unwrap();
+    assert!(out.prediction.is_none(), "opted out");
+    let l = out.completed.expect("line 0 complete");
+    assert_eq!(l.values, vec![0.1, 0.2, 0.3, 0.4]);
+    let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+    assert!(matches!(
+        s.accept_line(l, Instant::now()),
+        LineOutcome::Predicted(_)
+    ));
+    // Now there is a model, built on line 0.
+    let out = pixels(&mut s, chunk(1, 0, vec![0.5])).unwrap();
+    assert_eq!(out.prediction.unwrap().unwrap().points_used, 5);
+}
+
+#[test]
+fn a_line_message_replaces_the_line_in_progress_and_joins_the_window() {
+    let mut s = pixel_session(4, 6, 2);
+    accept(&mut s, 0, wave(0, 4), Vec::new());
+    pixels(&mut s, chunk(1, 0, vec![0.1, 0.2])).unwrap();
+    assert_eq!(s.pixel_window_points(), 6);
+    // `line` for the line in progress: the partial line is dropped, the line is taken whole.
+    accept(&mut s, 1, wave(1, 4), Vec::new());
+    assert_eq!(s.line_in_progress(), None);
+    assert_eq!(s.lines()[&1].values, wave(1, 4));
+    // Its pixels joined the (8-pixel) window, which slid.
+    assert_eq!(s.pixel_window_points(), 8);
+    // Old-style lines keep the window current once the pixel path is in use.
+    accept(&mut s, 2, wave(2, 4), Vec::new());
+    let out = pixels(&mut s, chunk(3, 0, vec![0.7])).unwrap();
+    let p = out.prediction.unwrap().unwrap();
+    assert_eq!(p.points_used, 8);
+    assert_eq!(p.current_mean.len(), 3);
+}
+
+#[test]
+fn the_chunk_rate_is_limited_per_session() {
+    let mut s = pixel_session(100, 4, 2);
+    let d = SessionDefaults {
+        max_chunks_per_second: 5.0,
+        ..SessionDefaults::default()
+    };
+    let t0 = Instant::now();
+    for i in 0..5 {
+        s.accept_pixels(chunk(0, i, vec![0.1]), t0, &d).unwrap();
+    }
+    let e = s.accept_pixels(chunk(0, 5, vec![0.1]), t0, &d).unwrap_err();
+    assert!(matches!(&e, SessionError::RateLimited(m) if m.contains("5 chunks per second")));
+    assert_eq!(
+        s.line_in_progress(),
+        Some((0, 5)),
+        "the refused chunk is not stored"
+    );
+    // A second later the bucket has refilled.
+    let t1 = t0 + std::time::Duration::from_secs(1);
+    s.accept_pixels(chunk(0, 5, vec![0.1]), t1, &d).unwrap();
+}
+
+#[test]
+fn pixel_memory_is_bounded_by_the_window() {
+    let ppl = 20u32;
+    let mut s = pixel_session(ppl, 40, 3);
+    accept(&mut s, 0, wave(0, ppl), Vec::new());
+    let mut sizes = Vec::new();
+    for k in 1..30u32 {
+        let v = wave(k, ppl);
+        for i in 0..ppl {
+            let out = pixels(&mut s, chunk(k, i, vec![v[i as usize]])).unwrap();
+            if let Some(l) = out.completed {
+                let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+                s.accept_line(l, Instant::now());
+            }
+        }
+        sizes.push(s.pixel_memory_bytes());
+        assert!(s.pixel_window_points() <= (3 * ppl) as usize);
+    }
+    // Once the window is full the footprint no longer grows with the scan.
+    let full = &sizes[5..];
+    assert!(full.iter().all(|&b| b == full[0]), "{sizes:?}");
+}

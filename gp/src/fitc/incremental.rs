@@ -229,6 +229,39 @@ impl IncrementalFitc {
         Ok(())
     }
 
+    /// Replaces the window by the last `capacity` rows of `(x, y)` and conditions it afresh (one
+    /// O(n m^2) factorisation instead of n updates). On error the window is empty.
+    pub fn reset_window(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
+        let d = self.z.ncols();
+        if x.nrows() != y.len() {
+            return Err(GpError::InvalidInput(format!(
+                "x has {} rows, y has {} values",
+                x.nrows(),
+                y.len()
+            )));
+        }
+        check_inputs(x, d, "x")?;
+        if y.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::InvalidInput("non-finite target".into()));
+        }
+        let skip = y.len().saturating_sub(self.capacity);
+        self.window = (skip..y.len())
+            .map(|i| Point {
+                x: (0..d).map(|j| x[(i, j)]).collect(),
+                y: y[i],
+                v: Vec::new(),
+                g: 0.0,
+            })
+            .collect();
+        let r = self.rebuild();
+        if r.is_err() {
+            self.window.clear();
+            self.factor = None;
+        }
+        self.counts.requested += 1;
+        r
+    }
+
     /// Conditions the window afresh (same hyperparameters).
     pub fn refactor(&mut self) -> Result<()> {
         self.rebuild()?;
@@ -306,19 +339,24 @@ impl IncrementalFitc {
         let Some(f) = self.factor.as_ref() else {
             return self.prior(ns);
         };
-        let mut t = Mat::zeros(self.z.nrows(), ns);
-        self.kern.cross_into(self.z.as_ref(), xs, t.as_mut());
-        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        // Columns 0..ns: t = Luu^-1 k*, then La^-1 t; column ns: b, then s = La^-1 b (one
+        // solve with ns + 1 right-hand sides reads La once).
+        let m = self.z.nrows();
+        let mut t = Mat::zeros(m, ns + 1);
+        self.kern
+            .cross_into(self.z.as_ref(), xs, t.as_mut().subcols_mut(0, ns));
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut().subcols_mut(0, ns), Par::Seq);
         let mut var: Vec<f64> = (0..ns)
             .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
             .collect();
+        col_mut(t.as_mut(), ns).copy_from_slice(&f.b);
         solve_lower_triangular_in_place(f.la.as_ref(), t.as_mut(), Par::Seq);
-        let s = la_solve(f);
+        let s = col_ref(t.as_ref(), ns);
         let mean = (0..ns)
             .map(|j| {
                 let u = col_ref(t.as_ref(), j);
                 var[j] = (var[j] + sq(u)).max(0.0);
-                self.hyp.mean + dot(u, &s)
+                self.hyp.mean + dot(u, s)
             })
             .collect();
         Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
@@ -519,15 +557,6 @@ impl IncrementalFitc {
         tr.q = (0..ns).map(|j| sq(col_ref(u.as_ref(), j))).collect();
         tr.t = t;
     }
-}
-
-/// `La^-1 b`.
-fn la_solve(f: &Factor) -> Vec<f64> {
-    let mut s = Mat::from_fn(f.b.len(), 1, |i, _| f.b[i]);
-    solve_lower_triangular_in_place(f.la.as_ref(), s.as_mut(), Par::Seq);
-    let mut out = vec![0.0; f.b.len()];
-    out.copy_from_slice(col_mut(s.as_mut(), 0));
-    out
 }
 
 fn sq(a: &[f64]) -> f64 {

@@ -1,0 +1,431 @@
+//! The pixel path: partial lines (chunks of pixels, down to one) as the tip measures them, each
+//! answered from an incremental FITC posterior ([`crate::gp::fitc::IncrementalFitc`]) whose
+//! window is the last `active_lines` lines' worth of valid pixels, sliding pixel by pixel.
+//!
+//! The pixel path never waits for a fit: it conditions at the session's current hyperparameters
+//! and inducing inputs, and when those change (a fit ended, or a completed line slid the learned
+//! inducing inputs with the active set) the incremental posterior is refactored on its window.
+//! A chunk that completes its line hands the line to the line path ([`PixelsOutcome::completed`]),
+//! which then goes on as for a `line` message (provisional, then refined prediction).
+//!
+//! Rules for a chunk (each violation is [`SessionError::Invalid`] naming the field; nothing is
+//! stored): a line starts at pixel 0; the next chunk of the line in progress starts where the
+//! previous ended (no overlap, no gap); chunks of another line are refused while one is in
+//! progress (a `line` message for the line in progress replaces it and ends it); values finite
+//! and within [`MAX_ABS_VOLTS`]; `valid` empty or one flag per value. Over the server's chunk rate
+//! the chunk is [`SessionError::RateLimited`].
+
+use std::time::Instant;
+
+use faer::Mat;
+
+use super::error::{SessionError, invalid};
+use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine};
+use super::machine::Session;
+use super::spec::SessionDefaults;
+use crate::gp::fitc::{IncrementalFitc, IncrementalOptions};
+use crate::gp::model::{Hyperparameters, Method};
+
+/// A chunk of pixels as a transport decoded it, unchecked.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PixelsInput {
+    /// The line the pixels belong to.
+    pub line_index: u32,
+    /// Index of the chunk's first pixel in its line.
+    pub first_pixel: u32,
+    /// One value per pixel.
+    pub values: Vec<f64>,
+    /// One flag per value, or empty (all valid).
+    pub valid: Vec<bool>,
+    /// The client does not want a prediction for this chunk.
+    pub no_prediction: bool,
+    /// Fit budget of the line if this chunk completes it, seconds; 0 = the server's default.
+    pub budget_seconds: f64,
+}
+
+/// The pixel path's answer to a chunk: the rest of the line in progress and the next line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PixelPrediction {
+    /// The line in progress.
+    pub line_index: u32,
+    /// The first pixel `current_mean` covers (the pixels received so far on the line).
+    pub first_pixel: u32,
+    /// Mean of pixels `first_pixel..pixels_per_line` of the line in progress, V.
+    pub current_mean: Vec<f64>,
+    /// Their latent variance, V^2.
+    pub current_variance: Vec<f64>,
+    /// The next line, if the grid has one.
+    pub next_line: Option<u32>,
+    /// Its mean per pixel (empty without a next line).
+    pub next_mean: Vec<f64>,
+    /// Its latent variance per pixel.
+    pub next_variance: Vec<f64>,
+    /// sigma_n^2.
+    pub noise_variance: f64,
+    /// The session's model version (hyperparameters and line conditionings).
+    pub model_version: u64,
+    /// Points in the incremental window.
+    pub points_used: u32,
+}
+
+/// What a chunk did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PixelsOutcome {
+    /// The prediction (absent if the client opted out), or why there is none although the
+    /// chunk was stored (no model yet, or the GP failed).
+    pub prediction: Option<Result<PixelPrediction, SessionError>>,
+    /// The chunk completed its line: the line, for the line path.
+    pub completed: Option<LineInput>,
+}
+
+/// The pixel path's state in a session.
+#[derive(Debug, Default)]
+pub(crate) struct PixelState {
+    /// The line in progress: index, values and flags so far.
+    line: Option<(u32, Vec<f64>, Vec<bool>)>,
+    inc: Option<IncrementalFitc>,
+    /// The hyperparameters `inc` conditions at.
+    inc_hyp: Option<Hyperparameters>,
+    /// The line the tracked test set is for.
+    tracked: Option<u32>,
+    /// A line completed by chunks, on its way through the line path (not pushed twice).
+    completed: Option<u32>,
+    /// Token bucket of the chunk rate: tokens and when it was last filled.
+    bucket: Option<(f64, Instant)>,
+    /// Chunks and refactorisations so far.
+    pub(crate) chunks: u64,
+}
+
+impl PixelState {
+    /// Whether a chunk was ever received (the line path then keeps the pixel window current).
+    pub(crate) fn in_use(&self) -> bool {
+        self.chunks > 0 || self.line.is_some() || self.completed.is_some()
+    }
+
+    /// Bytes the pixel path holds (window, factors, tracked set, the line in progress).
+    pub(crate) fn memory_bytes(&self) -> usize {
+        self.inc.as_ref().map_or(0, |i| i.memory_bytes())
+            + self
+                .line
+                .as_ref()
+                .map_or(0, |(_, v, f)| v.len() * 8 + f.len())
+    }
+}
+
+impl Session {
+    /// Takes a chunk of pixels: checks it, stores it on the line in progress, updates the
+    /// incremental posterior pixel by pixel and predicts the rest of the line and the next one.
+    /// A bad chunk is `Err` and changes nothing. A stored chunk may still get no prediction:
+    /// `NoModel` before the session has hyperparameters (before its first line).
+    pub fn accept_pixels(
+        &mut self,
+        chunk: PixelsInput,
+        arrived: Instant,
+        defaults: &SessionDefaults,
+    ) -> Result<PixelsOutcome, SessionError> {
+        self.check_chunk(&chunk)?;
+        self.take_chunk_token(arrived, defaults)?;
+        let g = self.spec.grid;
+        let n = g.pixels_per_line as usize;
+        let (index, first) = (chunk.line_index, chunk.first_pixel as usize);
+        let valid = if chunk.valid.is_empty() {
+            vec![true; chunk.values.len()]
+        } else {
+            chunk.valid
+        };
+        // The incremental model first (built on the pixels before this chunk, refactored if the
+        // hyperparameters moved), then the chunk, pixel by pixel.
+        let mut model = self.sync_incremental();
+        self.pixels.chunks += 1;
+        let (_, values, flags) = self
+            .pixels
+            .line
+            .get_or_insert_with(|| (index, Vec::with_capacity(n), Vec::with_capacity(n)));
+        values.extend_from_slice(&chunk.values);
+        flags.extend_from_slice(&valid);
+        let filled = values.len();
+        if model.is_ok()
+            && let Some(inc) = self.pixels.inc.as_mut()
+        {
+            for (k, (&v, &ok)) in chunk.values.iter().zip(&valid).enumerate() {
+                if ok {
+                    let (x, y) = g.position((first + k) as u32, index);
+                    if let Err(e) = inc.push(&[x, y], v) {
+                        model = Err(e.into());
+                        break;
+                    }
+                }
+            }
+        }
+        self.updated_at = std::time::SystemTime::now();
+        let completed = (filled == n).then(|| {
+            let (i, values, valid) = self.pixels.line.take().expect("line in progress");
+            self.pixels.completed = Some(i);
+            LineInput {
+                index: i,
+                values,
+                valid,
+                budget_seconds: chunk.budget_seconds,
+            }
+        });
+        let prediction = if chunk.no_prediction {
+            None
+        } else {
+            Some(model.and_then(|()| self.pixel_prediction(index, filled as u32)))
+        };
+        Ok(PixelsOutcome {
+            prediction,
+            completed,
+        })
+    }
+
+    /// The line in progress: its index and pixels received.
+    pub fn line_in_progress(&self) -> Option<(u32, u32)> {
+        self.pixels
+            .line
+            .as_ref()
+            .map(|(i, v, _)| (*i, v.len() as u32))
+    }
+
+    /// Points in the pixel path's window (0 if it is not in use).
+    pub fn pixel_window_points(&self) -> usize {
+        self.pixels.inc.as_ref().map_or(0, |i| i.len())
+    }
+
+    /// Bytes the pixel path holds: bounded by the window (O(n (m + d) + m^2 + m ns)).
+    pub fn pixel_memory_bytes(&self) -> usize {
+        self.pixels.memory_bytes()
+    }
+
+    /// Refactorisations of the pixel path's model so far (`None` if it is not in use).
+    pub fn pixel_refactors(&self) -> Option<crate::gp::fitc::RefactorCounts> {
+        self.pixels.inc.as_ref().map(|i| i.refactors())
+    }
+
+    /// Called by the line path for every accepted line: a line that did not come in as chunks
+    /// (a `line` message) joins the pixel window too, and replaces a partial line of its index.
+    pub(super) fn pixels_after_line(&mut self, line: &ScanLine) {
+        if self.pixels.completed.take() == Some(line.index) {
+            // Its pixels are in the window already; only the hyperparameters may have moved.
+            let _ = self.sync_incremental();
+            return;
+        }
+        if self
+            .pixels
+            .line
+            .as_ref()
+            .is_some_and(|(i, _, _)| *i == line.index)
+        {
+            self.pixels.line = None;
+        }
+        let had = self.pixels.inc.is_some();
+        let _ = self.sync_incremental();
+        if !had {
+            return; // built just now from the active lines, this one included
+        }
+        let g = self.spec.grid;
+        if let Some(inc) = self.pixels.inc.as_mut() {
+            for (k, (&v, &ok)) in line.values.iter().zip(&line.valid).enumerate() {
+                if ok {
+                    let (x, y) = g.position(k as u32, line.index);
+                    // A GP failure here leaves the previous window; the next chunk resyncs.
+                    let _ = inc.push(&[x, y], v);
+                }
+            }
+        }
+    }
+
+    fn check_chunk(&self, c: &PixelsInput) -> Result<(), SessionError> {
+        let g = &self.spec.grid;
+        if self.spec.method != Method::Fitc {
+            return Err(invalid(format!(
+                "pixels: the pixel path needs config.method METHOD_FITC, this session uses {:?}",
+                self.spec.method
+            )));
+        }
+        if c.line_index >= g.lines {
+            return Err(invalid(format!(
+                "pixels.line_index must be < config.grid.lines ({}), got {}",
+                g.lines, c.line_index
+            )));
+        }
+        let n = g.pixels_per_line as usize;
+        if c.values.is_empty() {
+            return Err(invalid("pixels.values is empty: send at least one pixel"));
+        }
+        let end = c.first_pixel as usize + c.values.len();
+        if end > n {
+            return Err(invalid(format!(
+                "pixels.values: pixels {}..{end} go beyond the line's end ({n} pixels)",
+                c.first_pixel
+            )));
+        }
+        match &self.pixels.line {
+            Some((i, _, _)) if *i != c.line_index => {
+                return Err(invalid(format!(
+                    "pixels.line_index is {}, but line {i} is in progress: finish it (or send it \
+                     as a `line`) first",
+                    c.line_index
+                )));
+            }
+            Some((_, v, _)) if (c.first_pixel as usize) < v.len() => {
+                return Err(invalid(format!(
+                    "pixels.first_pixel {} overlaps pixels already received (the line has {})",
+                    c.first_pixel,
+                    v.len()
+                )));
+            }
+            Some((_, v, _)) if c.first_pixel as usize > v.len() => {
+                return Err(invalid(format!(
+                    "pixels.first_pixel {} is out of order: expected {}",
+                    c.first_pixel,
+                    v.len()
+                )));
+            }
+            None if c.first_pixel != 0 => {
+                return Err(invalid(format!(
+                    "pixels.first_pixel must be 0 to start line {}, got {}",
+                    c.line_index, c.first_pixel
+                )));
+            }
+            _ => {}
+        }
+        if let Some(i) = c.values.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(format!(
+                "pixels.values[{i}] is {}, values must be finite",
+                c.values[i]
+            )));
+        }
+        if let Some(i) = c.values.iter().position(|v| v.abs() > MAX_ABS_VOLTS) {
+            return Err(invalid(format!(
+                "pixels.values[{i}] is {:e} V, outside the physical range [-{MAX_ABS_VOLTS}, {MAX_ABS_VOLTS}] V",
+                c.values[i]
+            )));
+        }
+        if !c.valid.is_empty() && c.valid.len() != c.values.len() {
+            return Err(invalid(format!(
+                "pixels.valid has {} entries, expected 0 (all valid) or {} (one per value)",
+                c.valid.len(),
+                c.values.len()
+            )));
+        }
+        if !(0.0..=86_400.0).contains(&c.budget_seconds) {
+            return Err(invalid(format!(
+                "pixels.budget_seconds must be in [0, 86400], got {}",
+                c.budget_seconds
+            )));
+        }
+        Ok(())
+    }
+
+    /// Token bucket: `defaults.max_chunks_per_second` sustained, a second's worth of burst.
+    fn take_chunk_token(
+        &mut self,
+        now: Instant,
+        defaults: &SessionDefaults,
+    ) -> Result<(), SessionError> {
+        let rate = defaults.max_chunks_per_second;
+        if rate <= 0.0 {
+            return Ok(());
+        }
+        let (tokens, at) = self.pixels.bucket.get_or_insert((rate, now));
+        let dt = now.saturating_duration_since(*at).as_secs_f64();
+        *tokens = (*tokens + dt * rate).min(rate);
+        *at = now;
+        if *tokens < 1.0 {
+            return Err(SessionError::RateLimited(format!(
+                "pixels: more than {rate} chunks per second on this session"
+            )));
+        }
+        *tokens -= 1.0;
+        Ok(())
+    }
+
+    /// Brings the incremental posterior to the session's hyperparameters: built on the active
+    /// lines' valid pixels (plus the line in progress) the first time, refactored when they
+    /// changed. `NoModel` before the session has hyperparameters.
+    fn sync_incremental(&mut self) -> Result<(), SessionError> {
+        let hyp = self.hyp.clone().ok_or(SessionError::NoModel)?;
+        let z = match (&self.checked.fixed_inducing, &hyp.points) {
+            (Some(z), _) | (None, Some(z)) => z.clone(),
+            (None, None) => return Err(SessionError::NoModel),
+        };
+        if self.pixels.inc_hyp.as_ref() == Some(&hyp) && self.pixels.inc.is_some() {
+            return Ok(());
+        }
+        if let Some(inc) = self.pixels.inc.as_mut() {
+            inc.set_hyperparameters(&hyp, z.as_ref())?;
+        } else {
+            let g = self.spec.grid;
+            let cap = (self.spec.active_lines * g.pixels_per_line) as usize;
+            let mut inc =
+                IncrementalFitc::new(&hyp, z.as_ref(), cap, IncrementalOptions::default())?;
+            let mut pts: Vec<([f64; 2], f64)> = Vec::new();
+            for k in self.active_lines() {
+                let l = &self.lines[&k];
+                for (i, (&v, &ok)) in l.values.iter().zip(&l.valid).enumerate() {
+                    if ok {
+                        let (x, y) = g.position(i as u32, k);
+                        pts.push(([x, y], v));
+                    }
+                }
+            }
+            if let Some((k, vals, flags)) = &self.pixels.line {
+                for (i, (&v, &ok)) in vals.iter().zip(flags).enumerate() {
+                    if ok {
+                        let (x, y) = g.position(i as u32, *k);
+                        pts.push(([x, y], v));
+                    }
+                }
+            }
+            let skip = pts.len().saturating_sub(cap);
+            let x = Mat::from_fn(pts.len() - skip, 2, |i, j| pts[skip + i].0[j]);
+            let y: Vec<f64> = pts[skip..].iter().map(|p| p.1).collect();
+            inc.reset_window(x.as_ref(), &y)?;
+            self.pixels.inc = Some(inc);
+            self.pixels.tracked = None;
+        }
+        self.pixels.inc_hyp = Some(hyp);
+        Ok(())
+    }
+
+    /// The rest of line `index` from pixel `from` and the next line, from the tracked set.
+    fn pixel_prediction(&mut self, index: u32, from: u32) -> Result<PixelPrediction, SessionError> {
+        let g = self.spec.grid;
+        let n = g.pixels_per_line as usize;
+        let next = (index + 1 < g.lines).then_some(index + 1);
+        let inc = self.pixels.inc.as_mut().ok_or(SessionError::NoModel)?;
+        if self.pixels.tracked != Some(index) || inc.tracked_inputs().is_none() {
+            let rows = if next.is_some() { 2 * n } else { n };
+            let xs = Mat::from_fn(rows, 2, |r, j| {
+                let (x, y) = g.position((r % n) as u32, index + (r / n) as u32);
+                if j == 0 { x } else { y }
+            });
+            inc.track(xs.as_ref())?;
+            self.pixels.tracked = Some(index);
+        }
+        let cur = inc.predict_tracked(from as usize..n)?;
+        let nxt = match next {
+            Some(_) => Some(inc.predict_tracked(n..2 * n)?),
+            None => None,
+        };
+        let points_used = inc.len() as u32;
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !finite(&cur.mean) || !finite(&cur.var) {
+            return Err(SessionError::NonFinite);
+        }
+        let (next_mean, next_variance) = nxt.map(|p| (p.mean, p.var)).unwrap_or_default();
+        Ok(PixelPrediction {
+            line_index: index,
+            first_pixel: from,
+            current_mean: cur.mean,
+            current_variance: cur.var,
+            next_line: next,
+            next_mean,
+            next_variance,
+            noise_variance: cur.noise_var,
+            model_version: self.model_version,
+            points_used,
+        })
+    }
+}

@@ -59,6 +59,8 @@ pub struct ServeConfig {
     pub security: SecurityConfig,
     /// TLS on the gRPC listener; `None` = plaintext. HTTP stays plain (see [`crate::tls`]).
     pub tls: Option<TlsIdentity>,
+    /// Pixel chunks per second per session (pixelwise streaming); 0 = no limit.
+    pub max_chunks_per_second: f64,
 }
 
 impl Default for ServeConfig {
@@ -77,6 +79,7 @@ impl Default for ServeConfig {
             store: None,
             security: SecurityConfig::default(),
             tls: None,
+            max_chunks_per_second: svc.defaults.max_chunks_per_second,
         }
     }
 }
@@ -166,7 +169,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             defaults: SessionDefaults {
                 max_evaluations: cfg.default_max_evaluations,
                 budget: cfg.default_budget,
-                ..SessionDefaults::default()
+                max_chunks_per_second: cfg.max_chunks_per_second,
             },
             fit_threads: cfg.fit_threads,
             session_ttl: cfg.session_ttl,

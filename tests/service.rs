@@ -946,3 +946,228 @@ async fn create_session_adopts_the_affinity_key_as_the_session_id() {
         "{id}"
     );
 }
+
+// ---- Pixelwise streaming -------------------------------------------------------------------
+
+impl Scan {
+    async fn send_pixels(&self, line_index: u32, first_pixel: u32, values: Vec<f64>) {
+        self.send_chunk(proto::ScanPixels {
+            line_index,
+            first_pixel,
+            values,
+            budget_seconds: 5.0,
+            ..Default::default()
+        })
+        .await
+    }
+
+    async fn send_chunk(&self, chunk: proto::ScanPixels) {
+        self.tx
+            .send(proto::ScanRequest {
+                kind: Some(scan_request::Kind::Pixels(chunk)),
+            })
+            .await
+            .unwrap();
+    }
+
+    /// The next response that is not a refined prediction of a line before `source`.
+    async fn next_skipping_refined(&mut self, source: u32) -> scan_response::Kind {
+        loop {
+            match self.next().await {
+                Ok(Some(scan_response::Kind::Prediction(p)))
+                    if p.kind == proto::PredictionKind::Refined as i32
+                        && p.source_line < source => {}
+                Ok(Some(k)) => return k,
+                other => panic!("expected a response, got {other:?}"),
+            }
+        }
+    }
+
+    async fn pixel_prediction(&mut self, line: u32) -> proto::PixelPrediction {
+        match self.next_skipping_refined(line).await {
+            scan_response::Kind::PixelPrediction(p) => p,
+            other => panic!("expected a pixel prediction, got {other:?}"),
+        }
+    }
+}
+
+fn pixelwise_config() -> proto::SessionConfig {
+    proto::SessionConfig {
+        max_evaluations: 5,
+        active_lines: 3,
+        ..grid_config(PPL, 6)
+    }
+}
+
+#[tokio::test]
+async fn pixel_chunks_are_answered_and_a_completed_line_goes_on_as_a_line() {
+    let srv = start(Limits::default()).await;
+    let mut client = LearnerClient::new(channel(&srv).await);
+    let (id, token) = create(&mut client, pixelwise_config()).await;
+    let (mut scan, _) = Scan::open(&mut client, &id, &token).await.unwrap();
+    let s = Surface::a();
+    // Before any line: stored, but no model to predict with.
+    scan.send_pixels(0, 0, s.line(0)[..4].to_vec()).await;
+    let e = scan.error().await;
+    assert_eq!((e.code, e.line_index), (Code::FailedPrecondition as u32, 0));
+    // The rest of line 0 as a `line` (mixed use): replaces the partial line, as today.
+    scan.send(0, s.line(0)).await;
+    scan.provisional(0).await;
+    // Line 1 pixel by pixel in chunks of 1, 2, 3, ...: one pixel prediction each.
+    let line = s.line(1);
+    let (mut first, mut size) = (0usize, 1usize);
+    let mut last_version = 0;
+    while first < PPL as usize {
+        let end = (first + size).min(PPL as usize);
+        scan.send_pixels(1, first as u32, line[first..end].to_vec())
+            .await;
+        let p = scan.pixel_prediction(1).await;
+        assert_eq!((p.line_index, p.first_pixel), (1, end as u32));
+        assert_eq!(p.current_mean.len(), PPL as usize - end);
+        assert_eq!(p.current_variance.len(), p.current_mean.len());
+        assert!(p.has_next_line);
+        assert_eq!((p.next_line, p.next_mean.len()), (2, PPL as usize));
+        assert!(
+            p.current_mean
+                .iter()
+                .chain(&p.next_mean)
+                .all(|v| v.is_finite())
+        );
+        assert!(
+            p.current_variance
+                .iter()
+                .chain(&p.next_variance)
+                .all(|&v| v >= 0.0)
+        );
+        assert!(p.model_version >= last_version);
+        last_version = p.model_version;
+        // The rest of the line is predicted well from what was measured so far.
+        if end >= 8 && end < PPL as usize {
+            assert!(rms(&p.current_mean, &line[end..]) < 0.1, "pixel {end}");
+        }
+        first = end;
+        size += 1;
+    }
+    // The completing chunk's pixel prediction came first; then the line's provisional
+    // prediction (and later its refined one), as for a `line`.
+    let prov = scan.provisional(1).await;
+    assert_eq!(prov.mean.len(), PPL as usize);
+    let refined = loop {
+        let p = scan.prediction().await;
+        if p.source_line == 1 && p.kind == proto::PredictionKind::Refined as i32 {
+            break p;
+        }
+    };
+    assert!(refined.model_version > prov.model_version);
+    let info = common::get_session(&mut client, &id, &token).await.unwrap();
+    assert_eq!(info.lines_received, 2);
+    // A pixel chunk for line 2 after the fit: the model moved (a refactor), still answered.
+    scan.send_pixels(2, 0, s.line(2)[..1].to_vec()).await;
+    let p = scan.pixel_prediction(2).await;
+    assert!(p.model_version >= refined.model_version);
+    assert_eq!(p.points_used as usize, 2 * PPL as usize + 1);
+    srv.shutdown().await;
+}
+
+#[tokio::test]
+async fn bad_chunks_get_an_error_naming_the_field_and_the_stream_goes_on() {
+    let srv = start(Limits::default()).await;
+    let mut client = LearnerClient::new(channel(&srv).await);
+    let (id, token) = create(&mut client, pixelwise_config()).await;
+    let (mut scan, _) = Scan::open(&mut client, &id, &token).await.unwrap();
+    let s = Surface::b();
+    scan.send(0, s.line(0)).await;
+    scan.provisional(0).await;
+    scan.send_pixels(1, 0, s.line(1)[..4].to_vec()).await;
+    scan.pixel_prediction(1).await;
+    let invalid = Code::InvalidArgument as u32;
+    for (chunk, field) in [
+        ((1, 2, vec![0.0]), "pixels.first_pixel 2 overlaps"),
+        ((1, 6, vec![0.0]), "pixels.first_pixel 6 is out of order"),
+        (
+            (2, 0, vec![0.0]),
+            "pixels.line_index is 2, but line 1 is in progress",
+        ),
+        (
+            (1, 4, vec![0.0; PPL as usize]),
+            "pixels.values: pixels 4..36 go beyond",
+        ),
+        ((1, 4, vec![f64::NAN]), "pixels.values[0] is NaN"),
+    ] {
+        scan.send_pixels(chunk.0, chunk.1, chunk.2).await;
+        let e = scan.error().await;
+        assert_eq!(e.code, invalid, "{}", e.message);
+        assert!(e.message.starts_with(field), "{}", e.message);
+    }
+    scan.send_chunk(proto::ScanPixels {
+        line_index: 1,
+        first_pixel: 4,
+        values: vec![0.0, 0.0],
+        valid: vec![true],
+        ..Default::default()
+    })
+    .await;
+    assert!(
+        scan.error()
+            .await
+            .message
+            .starts_with("pixels.valid has 1 entries")
+    );
+    // Nothing was stored: the line goes on at pixel 4; opting out gets no answer, so the next
+    // thing on the stream is the answer to the chunk after it.
+    scan.send_chunk(proto::ScanPixels {
+        line_index: 1,
+        first_pixel: 4,
+        values: s.line(1)[4..6].to_vec(),
+        no_prediction: true,
+        ..Default::default()
+    })
+    .await;
+    scan.send_pixels(1, 6, s.line(1)[6..7].to_vec()).await;
+    let p = scan.pixel_prediction(1).await;
+    assert_eq!(p.first_pixel, 7);
+    assert_eq!(p.points_used as usize, PPL as usize + 7);
+    srv.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_chunk_rate_above_the_session_limit_is_resource_exhausted() {
+    let srv = server::start(ServeConfig {
+        max_chunks_per_second: 1.0,
+        ..ServeConfig::loopback()
+    })
+    .await
+    .expect("server starts");
+    let mut client = LearnerClient::new(channel(&srv).await);
+    let mut cfg = pixelwise_config();
+    cfg.optimize = Some(false);
+    let (id, token) = create(&mut client, cfg).await;
+    let (mut scan, _) = Scan::open(&mut client, &id, &token).await.unwrap();
+    scan.send(0, Surface::a().line(0)).await;
+    scan.provisional(0).await;
+    let (mut codes, mut next) = (Vec::new(), 0);
+    for _ in 0..6 {
+        scan.send_pixels(1, next, vec![0.0]).await;
+        match scan.next().await.unwrap().unwrap() {
+            scan_response::Kind::PixelPrediction(p) => {
+                assert_eq!(p.first_pixel, next + 1);
+                next += 1;
+                codes.push(0)
+            }
+            scan_response::Kind::Error(e) => {
+                assert!(e.message.contains("chunks per second"), "{}", e.message);
+                codes.push(e.code)
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+    // A burst of one, then one a second: of six chunks sent back to back (on loopback, far
+    // quicker than the five seconds that would refill the bucket five times) some are refused,
+    // and a refused chunk is not stored (the next one starts at the same pixel).
+    assert_eq!(codes[0], 0);
+    assert!(
+        codes.contains(&(Code::ResourceExhausted as u32)),
+        "{codes:?}"
+    );
+    srv.shutdown().await;
+}

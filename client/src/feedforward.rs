@@ -78,6 +78,16 @@ pub struct Prediction {
     pub std: Option<Vec<f64>>,
 }
 
+/// A pixelwise source's answer after a pixel: the feedforward for the pixels ahead on the line.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PixelAnswer {
+    /// V_FF for pixels `pixel + 1..width` of the line in progress, V.
+    pub ahead: Vec<f64>,
+    /// Wall-clock time from sending the pixel to receiving this, s (taken from the next pixel's
+    /// dwell by the scan).
+    pub latency_s: f64,
+}
+
 /// A source of `V_FF` for the next line.
 pub trait Feedforward: Send {
     /// A short name for reports.
@@ -93,6 +103,21 @@ pub trait Feedforward: Send {
         measured: &[Vec<f64>],
         backward_s: f64,
     ) -> Result<Prediction, FeedforwardError>;
+    /// Whether [`Self::pixel_measured`] talks to a learner (the scan then sends every pixel).
+    fn is_pixelwise(&self) -> bool {
+        false
+    }
+    /// Pixelwise sources: pixel `pixel` of line `line` was measured as `value`. `Some` refreshes
+    /// the feedforward of the pixels ahead on this line; `None` (line-wise sources, or no answer
+    /// within the pixel dwell) leaves the last prediction in use.
+    fn pixel_measured(
+        &mut self,
+        _line: usize,
+        _pixel: usize,
+        _value: f64,
+    ) -> Result<Option<PixelAnswer>, FeedforwardError> {
+        Ok(None)
+    }
     /// Called once after the scan (finished or aborted).
     fn finish(&mut self) {}
 }

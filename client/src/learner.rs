@@ -12,7 +12,13 @@ use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use tokio::runtime::Handle;
 use tonic::transport::Channel;
 
-use crate::feedforward::{Feedforward, FeedforwardError, FfKind, LearnerLineStats, Prediction};
+use std::time::{Duration, Instant};
+
+use sqdm_learner::client::ScanEvent;
+
+use crate::feedforward::{
+    Feedforward, FeedforwardError, FfKind, LearnerLineStats, PixelAnswer, Prediction,
+};
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
 
@@ -211,7 +217,16 @@ pub struct LearnerFeedforward {
     pub options: LearnerOptions,
     /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
     pub dip_width_v: f64,
+    /// Pixelwise streaming: every pixel goes to the learner as a one-pixel chunk, and its answer
+    /// refreshes the feedforward of the pixels ahead (`fitc-pixel`).
+    pub pixelwise: bool,
     session: Option<LearnerSession>,
+    /// Backward-scan time and pixel dwell of the scan, s.
+    backward_s: f64,
+    pixel_s: f64,
+    width: usize,
+    /// When the chunk that completed the last line was sent.
+    line_sent: Option<Instant>,
 }
 
 impl LearnerFeedforward {
@@ -231,7 +246,12 @@ impl LearnerFeedforward {
             label,
             options: LearnerOptions::default(),
             dip_width_v: PlantConfig::default().dip_width_v,
+            pixelwise: false,
             session: None,
+            backward_s: 0.0,
+            pixel_s: 0.0,
+            width: 0,
+            line_sent: None,
         }
     }
 
@@ -269,7 +289,11 @@ impl Feedforward for LearnerFeedforward {
         self.method.as_str_name().to_string()
     }
 
-    fn start(&mut self, grid: &Grid, dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
+    fn start(&mut self, grid: &Grid, dip: Dip, backward_s: f64) -> Result<(), FeedforwardError> {
+        // The forward half of a line is as long as the backward half: t_px = backward / width.
+        self.backward_s = backward_s;
+        self.pixel_s = backward_s / grid.width.max(1) as f64;
+        self.width = grid.width;
         let config = self.session_config(grid, dip);
         let client = self.client.clone();
         let session = self.handle.block_on(async move {
@@ -292,10 +316,19 @@ impl Feedforward for LearnerFeedforward {
             .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
         let line = measured.len().saturating_sub(1);
         let values = measured.last().cloned().unwrap_or_default();
-        let answers = self
-            .handle
-            .block_on(session.line_with_deadline(scan_line(line as u32, values, backward_s)))
-            .map_err(err)?;
+        let answers = match self.line_sent.take() {
+            // Pixelwise: the line's last chunk completed it on the server already.
+            Some(sent) if self.pixelwise => {
+                let deadline = sent + Duration::from_secs_f64(backward_s.max(0.0));
+                self.handle
+                    .block_on(session.answers(line as u32 + 1, sent, deadline))
+                    .map_err(err)?
+            }
+            _ => self
+                .handle
+                .block_on(session.line_with_deadline(scan_line(line as u32, values, backward_s)))
+                .map_err(err)?,
+        };
         if let Some(e) = &answers.rejected {
             tracing::warn!(
                 line,
@@ -354,6 +387,64 @@ impl Feedforward for LearnerFeedforward {
             std: (p.variance.len() == p.mean.len())
                 .then(|| p.variance.iter().map(|v| v.max(0.0).sqrt()).collect()),
         })
+    }
+
+    fn is_pixelwise(&self) -> bool {
+        self.pixelwise
+    }
+
+    /// Sends the pixel as a one-pixel chunk and waits for its answer at most one pixel dwell
+    /// (wall clock); a later answer is skipped when it arrives, and the last prediction stays.
+    fn pixel_measured(
+        &mut self,
+        line: usize,
+        pixel: usize,
+        value: f64,
+    ) -> Result<Option<PixelAnswer>, FeedforwardError> {
+        if !self.pixelwise {
+            return Ok(None);
+        }
+        let session = self
+            .session
+            .as_mut()
+            .ok_or_else(|| FeedforwardError::Learner("pixel_measured before start".into()))?;
+        let chunk = proto::ScanPixels {
+            line_index: line as u32,
+            first_pixel: pixel as u32,
+            values: vec![value],
+            budget_seconds: self.backward_s,
+            ..Default::default()
+        };
+        let sent = Instant::now();
+        let deadline = sent + Duration::from_secs_f64(self.pixel_s.max(1e-4));
+        let expect = pixel as u32 + 1;
+        let answer = self.handle.block_on(async {
+            session.send_pixels(chunk).await?;
+            while let Some(ev) = session.next_event(deadline).await? {
+                match ev {
+                    ScanEvent::Pixels(p)
+                        if p.line_index == line as u32 && p.first_pixel == expect =>
+                    {
+                        return Ok(Some(p));
+                    }
+                    // This chunk's error (e.g. no model before the first line): no answer.
+                    ScanEvent::Error(e) if e.line_index == line as u32 => return Ok(None),
+                    // Late answers to earlier chunks, late refined predictions: skipped.
+                    _ => {}
+                }
+            }
+            Ok::<_, ClientError>(None)
+        });
+        if pixel + 1 == self.width {
+            self.line_sent = Some(sent);
+        }
+        let Some(p) = answer.map_err(err)? else {
+            return Ok(None);
+        };
+        Ok(Some(PixelAnswer {
+            ahead: p.current_mean,
+            latency_s: sent.elapsed().as_secs_f64(),
+        }))
     }
 
     fn finish(&mut self) {

@@ -111,6 +111,25 @@ pub struct LineRecord {
     pub rms_error_v: f64,
     /// Learner timing for the prediction this line was scanned with.
     pub learner: Option<LearnerLineStats>,
+    /// Pixelwise sources: how the per-pixel answers went on this line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixelwise: Option<PixelLineStats>,
+}
+
+/// A pixelwise source's answers over one line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct PixelLineStats {
+    /// Pixels whose answer came within the next pixel's dwell and refreshed the feedforward.
+    pub answers: usize,
+    /// Pixels whose answer came too late (or not at all): the last prediction stayed in use.
+    pub late: usize,
+    /// Median and largest wall-clock latency of the answers that came, s.
+    pub latency_p50_s: f64,
+    /// Largest.
+    pub latency_max_s: f64,
+    /// RMS of V_FF - V_reference over the line of the line-start prediction alone (what the
+    /// line-wise source would have used), V: against `ff_rms_error_v`, what the refreshes did.
+    pub line_start_ff_rms_error_v: f64,
 }
 
 /// A scan's outcome.
@@ -220,7 +239,14 @@ pub fn run_scan(
         let mut values = Vec::with_capacity(w);
         let mut max_err = 0.0_f64;
         let mut out_steps = 0usize;
-        for (i, &v_ff) in vff.iter().enumerate() {
+        // Pixelwise: the refreshed feedforward of the pixels ahead and the simulation step of
+        // the current pixel's dwell at which it arrives (its latency is taken from the dwell).
+        let line_start_vff = vff.clone();
+        let mut pending: Option<(Vec<f64>, usize)> = None;
+        let mut px_stats = PixelLineStats::default();
+        let mut latencies = Vec::new();
+        for i in 0..w {
+            let mut v_ff = vff[i];
             let k = k0 + i;
             let (cm, cp, v_true) = (
                 surface.centre_minus[k],
@@ -229,6 +255,13 @@ pub fn run_scan(
             );
             let mut sum = 0.0;
             for s in 0..n_px {
+                if let Some((_, at)) = &pending
+                    && s >= *at
+                {
+                    let (ahead, _) = pending.take().expect("pending");
+                    vff[i..].copy_from_slice(&ahead[..w - i]);
+                    v_ff = vff[i];
+                }
                 let vb = v_ff + esc.u + esc.dither();
                 let m = sensor.step(plant.df(vb, cm, cp), &mut rng);
                 esc.update(m);
@@ -254,6 +287,27 @@ pub fn run_scan(
                 }
             }
             values.push(sum / (n_px - settle_from) as f64);
+            if ff.is_pixelwise() {
+                // Every pixel goes to the learner (line 0's answers are errors: no model yet; the
+                // last pixel completes the line). An answer refreshes the pixels ahead from the
+                // moment it arrives, its latency taken from the next pixel's dwell; a late one
+                // (more than a dwell, or none) leaves the last prediction in use.
+                let answer = ff.pixel_measured(line, i, values[i])?;
+                if line > 0 && i + 1 < w {
+                    match answer {
+                        Some(a)
+                            if a.ahead.len() == w - i - 1
+                                && a.ahead.iter().all(|x| x.is_finite())
+                                && ((a.latency_s / dt).ceil() as usize) < n_px =>
+                        {
+                            pending = Some((a.ahead, (a.latency_s / dt).ceil() as usize));
+                            px_stats.answers += 1;
+                            latencies.push(a.latency_s);
+                        }
+                        _ => px_stats.late += 1,
+                    }
+                }
+            }
             if cfg.real_time {
                 sleep_until(
                     wall0,
@@ -269,6 +323,14 @@ pub fn run_scan(
             max_tracking_error_v: max_err,
             rms_error_v: rms(values.iter().zip(refl).map(|(a, b)| a - b)),
             learner: learner.take(),
+            pixelwise: ff.is_pixelwise().then(|| {
+                latencies.sort_by(f64::total_cmp);
+                px_stats.latency_p50_s = latencies.get(latencies.len() / 2).copied().unwrap_or(0.0);
+                px_stats.latency_max_s = latencies.last().copied().unwrap_or(0.0);
+                px_stats.line_start_ff_rms_error_v =
+                    rms(line_start_vff.iter().zip(refl).map(|(a, b)| a - b));
+                px_stats
+            }),
         });
         measured.push(values);
         feedforward.push(vff.clone());
@@ -300,5 +362,108 @@ fn sleep_until(wall0: Instant, sim_s: f64) {
     let now = Instant::now();
     if target > now {
         std::thread::sleep(target - now);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::feedforward::{PixelAnswer, Prediction};
+    use crate::surface::{Grid, SurfaceConfig, SurfaceKind};
+
+    /// A pixelwise source whose answer is the true rest of the line, after `latency_s`; lines
+    /// start with the previous line.
+    struct Ahead {
+        reference: Vec<f64>,
+        width: usize,
+        latency_s: f64,
+    }
+
+    impl Feedforward for Ahead {
+        fn name(&self) -> String {
+            "ahead".into()
+        }
+        fn start(&mut self, grid: &Grid, _: Dip, _: f64) -> Result<(), FeedforwardError> {
+            self.width = grid.width;
+            Ok(())
+        }
+        fn predict_next(&mut self, m: &[Vec<f64>], _: f64) -> Result<Prediction, FeedforwardError> {
+            Ok(Prediction {
+                values: m.last().cloned(),
+                kind: Some(FfKind::Previous),
+                ..Default::default()
+            })
+        }
+        fn is_pixelwise(&self) -> bool {
+            true
+        }
+        fn pixel_measured(
+            &mut self,
+            line: usize,
+            pixel: usize,
+            _: f64,
+        ) -> Result<Option<PixelAnswer>, FeedforwardError> {
+            let w = self.width;
+            Ok(Some(PixelAnswer {
+                ahead: self.reference[line * w + pixel + 1..(line + 1) * w].to_vec(),
+                latency_s: self.latency_s,
+            }))
+        }
+    }
+
+    fn scan(latency_s: f64) -> ScanOutcome {
+        let plant = PlantConfig::default();
+        let cfg = SurfaceConfig {
+            kind: SurfaceKind::Random,
+            seed: 3,
+            ..Default::default()
+        };
+        let s = Surface::build(&cfg, &plant).unwrap();
+        let mut ff = Ahead {
+            reference: s.reference(Dip::Plus).to_vec(),
+            width: 0,
+            latency_s,
+        };
+        let sc = ScanConfig {
+            scan_time_s: 2400.0,
+            ..Default::default()
+        };
+        run_scan(
+            &s,
+            Dip::Plus,
+            &plant,
+            &EscConfig::default(),
+            &sc,
+            &mut ff,
+            &mut |_, _| {},
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn answers_in_time_refresh_the_pixels_ahead_and_late_ones_leave_the_last_prediction() {
+        let fast = scan(0.0);
+        assert!(fast.lines.len() > 3);
+        for l in &fast.lines[1..] {
+            let p = l.pixelwise.as_ref().expect("pixelwise stats");
+            let width = fast.measured[0].len();
+            assert_eq!((p.answers, p.late), (width - 1, 0), "line {}", l.line);
+            // Pixel 0 keeps the line-start prediction; every later one is the truth.
+            assert!(
+                l.ff_rms_error_v < p.line_start_ff_rms_error_v,
+                "line {}",
+                l.line
+            );
+        }
+        // An answer slower than a pixel dwell is late every time: the line start stays.
+        let slow = scan(fast.timing.pixel_s * 1.5);
+        for l in &slow.lines[1..] {
+            let p = l.pixelwise.as_ref().unwrap();
+            assert_eq!(p.answers, 0);
+            assert_eq!(p.late, slow.measured[0].len() - 1);
+            assert_eq!(l.ff_rms_error_v, p.line_start_ff_rms_error_v);
+        }
+        // Line 0 is scanned at a constant feedforward for every source: no stats to speak of.
+        assert_eq!(fast.lines[0].pixelwise.as_ref().unwrap().answers, 0);
     }
 }

@@ -44,6 +44,9 @@ pub enum Source {
     /// FITC with the server's default feedforward policy (per-line selection between the GP
     /// and simple predictors, issue 12); the method sources above keep the paper's GP-only one.
     Robust,
+    /// FITC streamed pixel by pixel (issue 13): each line starts with line-wise FITC's
+    /// prediction, and after every pixel the learner's answer refreshes the pixels ahead.
+    FitcPixel,
 }
 
 impl Source {
@@ -56,7 +59,7 @@ impl Source {
     pub fn method(self) -> Option<proto::Method> {
         Some(match self {
             Source::None | Source::Previous | Source::Linear | Source::Oracle => return None,
-            Source::Fitc | Source::Robust => proto::Method::Fitc,
+            Source::Fitc | Source::Robust | Source::FitcPixel => proto::Method::Fitc,
             Source::Ssgpr => proto::Method::Ssgpr,
             Source::Exact => proto::Method::Exact,
             Source::SodSw => proto::Method::SodSlidingWindow,
@@ -107,6 +110,7 @@ impl Source {
         let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
         f.options = self.learner_options(options);
         f.dip_width_v = plant.dip_width_v;
+        f.pixelwise = self == Source::FitcPixel;
         Ok(Box::new(f))
     }
 }
@@ -146,7 +150,8 @@ mod tests {
                 "sod-clustered",
                 "kronecker",
                 "oracle",
-                "robust"
+                "robust",
+                "fitc-pixel"
             ]
         );
     }

@@ -244,10 +244,10 @@ impl Service {
                 })
             }
         };
-        if let Some(event) = event {
-            if tx.send(event).await.is_err() {
-                return false;
-            }
+        if let Some(event) = event
+            && tx.send(event).await.is_err()
+        {
+            return false;
         }
         match outcome.completed {
             Some(line) => self.stream_line(slot, line, arrived, tx).await,

@@ -819,8 +819,8 @@ fn pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
             let end = (i + size).min(ppl as usize);
             let mut c = chunk(k, i as u32, v[i..end].to_vec());
             c.valid = (i..end).map(|p| p != 5).collect();
-            for p in i..end {
-                measured.push((g.position(p as u32, k), v[p], p != 5));
+            for (p, &y) in v.iter().enumerate().take(end).skip(i) {
+                measured.push((g.position(p as u32, k), y, p != 5));
             }
             let out = pixels(&mut s, c).unwrap();
             let p = out.prediction.unwrap().unwrap();

@@ -483,7 +483,8 @@ impl IncrementalFitc {
         if rank_r_update_clobber(f.la.as_mut(), w.as_mut(), alpha.as_diagonal_mut()).is_err() {
             return false;
         }
-        if (0..m).any(|k| !(f.la[(k, k)] >= 1.0 - 1e-8)) {
+        // `is_nan` too: a NaN pivot fails every comparison.
+        if (0..m).any(|k| f.la[(k, k)].is_nan() || f.la[(k, k)] < 1.0 - 1e-8) {
             return false;
         }
         let c = sign * (pt.y - self.hyp.mean) / pt.g;

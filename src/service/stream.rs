@@ -113,7 +113,10 @@ impl Service {
     /// the previous factorisation (a full window sliding at unchanged hyperparameters). A guess:
     /// a lost pixel or a refit in between makes the next one a full conditioning after all.
     fn expects_cheap_line(&self, slot: &Slot) -> bool {
-        slot.lock().session.last_conditioning_reused() == Some(true)
+        let st = slot.lock();
+        // A session on the pixel path refactors its pixel model on every line (the inducing
+        // inputs slid): O(n m^2), not cheap.
+        st.session.last_conditioning_reused() == Some(true) && !st.session.pixel_path_in_use()
     }
 
     /// Handles one line of a stream: [`Self::receive_line`], its event to `tx` (waiting for

@@ -187,6 +187,11 @@ impl Session {
             .map(|(i, v, _)| (*i, v.len() as u32))
     }
 
+    /// Whether the pixel path is in use (a chunk was received).
+    pub fn pixel_path_in_use(&self) -> bool {
+        self.pixels.in_use()
+    }
+
     /// Points in the pixel path's window (0 if it is not in use).
     pub fn pixel_window_points(&self) -> usize {
         self.pixels.inc.as_ref().map_or(0, |i| i.len())

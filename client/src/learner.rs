@@ -227,6 +227,37 @@ pub struct LearnerFeedforward {
     width: usize,
     /// When the chunk that completed the last line was sent.
     line_sent: Option<Instant>,
+    /// Chunks sent whose answer (a pixel prediction or an error: exactly one each, in order)
+    /// has not been read yet.
+    outstanding: usize,
+}
+
+/// Reads the answers of the chunks sent until none is outstanding or `deadline` passes; the
+/// pixel prediction answering the last chunk if it is the one `expect`s (line, first pixel).
+async fn read_chunk_answers(
+    session: &mut LearnerSession,
+    outstanding: &mut usize,
+    expect: Option<(u32, u32)>,
+    deadline: Instant,
+) -> Result<Option<proto::PixelPrediction>, ClientError> {
+    let mut last = None;
+    while *outstanding > 0 {
+        match session.next_event(deadline).await? {
+            None => break,
+            Some(ScanEvent::Pixels(p)) => {
+                *outstanding -= 1;
+                last = (*outstanding == 0 && expect == Some((p.line_index, p.first_pixel)))
+                    .then_some(p);
+            }
+            Some(ScanEvent::Error(_)) => {
+                *outstanding -= 1;
+                last = None;
+            }
+            // Late refined predictions of earlier lines.
+            Some(_) => {}
+        }
+    }
+    Ok(last)
 }
 
 impl LearnerFeedforward {
@@ -252,6 +283,7 @@ impl LearnerFeedforward {
             pixel_s: 0.0,
             width: 0,
             line_sent: None,
+            outstanding: 0,
         }
     }
 
@@ -320,8 +352,13 @@ impl Feedforward for LearnerFeedforward {
             // Pixelwise: the line's last chunk completed it on the server already.
             Some(sent) if self.pixelwise => {
                 let deadline = sent + Duration::from_secs_f64(backward_s.max(0.0));
+                let outstanding = &mut self.outstanding;
                 self.handle
-                    .block_on(session.answers(line as u32 + 1, sent, deadline))
+                    .block_on(async {
+                        // The chunks' own answers come first on the stream.
+                        read_chunk_answers(session, outstanding, None, deadline).await?;
+                        session.answers(line as u32 + 1, sent, deadline).await
+                    })
                     .map_err(err)?
             }
             _ => self
@@ -417,23 +454,12 @@ impl Feedforward for LearnerFeedforward {
         };
         let sent = Instant::now();
         let deadline = sent + Duration::from_secs_f64(self.pixel_s.max(1e-4));
-        let expect = pixel as u32 + 1;
+        let expect = Some((line as u32, pixel as u32 + 1));
+        let outstanding = &mut self.outstanding;
         let answer = self.handle.block_on(async {
             session.send_pixels(chunk).await?;
-            while let Some(ev) = session.next_event(deadline).await? {
-                match ev {
-                    ScanEvent::Pixels(p)
-                        if p.line_index == line as u32 && p.first_pixel == expect =>
-                    {
-                        return Ok(Some(p));
-                    }
-                    // This chunk's error (e.g. no model before the first line): no answer.
-                    ScanEvent::Error(e) if e.line_index == line as u32 => return Ok(None),
-                    // Late answers to earlier chunks, late refined predictions: skipped.
-                    _ => {}
-                }
-            }
-            Ok::<_, ClientError>(None)
+            *outstanding += 1;
+            read_chunk_answers(session, outstanding, expect, deadline).await
         });
         if pixel + 1 == self.width {
             self.line_sent = Some(sent);

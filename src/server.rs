@@ -61,6 +61,8 @@ pub struct ServeConfig {
     pub tls: Option<TlsIdentity>,
     /// This replica's id, prefixed to every new session id (deploy/README.md, routing).
     pub replica_id: Option<String>,
+    /// Pixel chunks per second per session (pixelwise streaming); 0 = no limit.
+    pub max_chunks_per_second: f64,
 }
 
 impl Default for ServeConfig {
@@ -80,6 +82,7 @@ impl Default for ServeConfig {
             security: SecurityConfig::default(),
             tls: None,
             replica_id: None,
+            max_chunks_per_second: svc.defaults.max_chunks_per_second,
         }
     }
 }
@@ -205,6 +208,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             defaults: SessionDefaults {
                 max_evaluations: cfg.default_max_evaluations,
                 budget: cfg.default_budget,
+                max_chunks_per_second: cfg.max_chunks_per_second,
             },
             fit_threads: cfg.fit_threads,
             session_ttl: cfg.session_ttl,

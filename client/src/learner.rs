@@ -17,12 +17,14 @@
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::time::{Duration, Instant};
 
-use sqdm_learner::client::{ClientError, LearnerSession, ReconnectPolicy, scan_line};
+use sqdm_learner::client::{ClientError, LearnerSession, ReconnectPolicy, ScanEvent, scan_line};
 use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use tokio::runtime::Handle;
 use tonic::transport::Channel;
 
-use crate::feedforward::{Feedforward, FeedforwardError, FfKind, LearnerLineStats, Prediction};
+use crate::feedforward::{
+    Feedforward, FeedforwardError, FfKind, LearnerLineStats, PixelAnswer, Prediction,
+};
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
 
@@ -225,10 +227,22 @@ pub struct LearnerFeedforward {
     /// most its backward-scan time), and when to stop trying (the scan then finishes on the
     /// fallback).
     pub reconnect: ReconnectPolicy,
+    /// Pixelwise streaming: every pixel goes to the learner as a one-pixel chunk, and its answer
+    /// refreshes the feedforward of the pixels ahead (`fitc-pixel`).
+    pub pixelwise: bool,
     session: Option<LearnerSession>,
     outage: Option<Outage>,
     /// Times the stream was re-opened after a break.
     pub reconnects: u32,
+    /// Backward-scan time and pixel dwell of the scan, s.
+    backward_s: f64,
+    pixel_s: f64,
+    width: usize,
+    /// When the chunk that completed the last line was sent.
+    line_sent: Option<Instant>,
+    /// Chunks sent whose answer (a pixel prediction or an error: exactly one each, in order)
+    /// has not been read yet.
+    outstanding: usize,
 }
 
 /// The stream is broken since `since`; `gave_up` once the policy's deadline has passed.
@@ -236,6 +250,34 @@ pub struct LearnerFeedforward {
 struct Outage {
     since: Instant,
     gave_up: bool,
+}
+
+/// Reads the answers of the chunks sent until none is outstanding or `deadline` passes; the
+/// pixel prediction answering the last chunk if it is the one `expect`s (line, first pixel).
+async fn read_chunk_answers(
+    session: &mut LearnerSession,
+    outstanding: &mut usize,
+    expect: Option<(u32, u32)>,
+    deadline: Instant,
+) -> Result<Option<proto::PixelPrediction>, ClientError> {
+    let mut last = None;
+    while *outstanding > 0 {
+        match session.next_event(deadline).await? {
+            None => break,
+            Some(ScanEvent::Pixels(p)) => {
+                *outstanding -= 1;
+                last = (*outstanding == 0 && expect == Some((p.line_index, p.first_pixel)))
+                    .then_some(p);
+            }
+            Some(ScanEvent::Error(_)) => {
+                *outstanding -= 1;
+                last = None;
+            }
+            // Late refined predictions of earlier lines.
+            Some(_) => {}
+        }
+    }
+    Ok(last)
 }
 
 /// The default reconnect policy of a scan: a restart of a replica takes seconds to a minute.
@@ -280,9 +322,15 @@ impl LearnerFeedforward {
             options: LearnerOptions::default(),
             dip_width_v: PlantConfig::default().dip_width_v,
             reconnect: scan_reconnect_policy(),
+            pixelwise: false,
             session: None,
             outage: None,
             reconnects: 0,
+            backward_s: 0.0,
+            pixel_s: 0.0,
+            width: 0,
+            line_sent: None,
+            outstanding: 0,
         }
     }
 
@@ -369,7 +417,11 @@ impl Feedforward for LearnerFeedforward {
         self.method.as_str_name().to_string()
     }
 
-    fn start(&mut self, grid: &Grid, dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
+    fn start(&mut self, grid: &Grid, dip: Dip, backward_s: f64) -> Result<(), FeedforwardError> {
+        // The forward half of a line is as long as the backward half: t_px = backward / width.
+        self.backward_s = backward_s;
+        self.pixel_s = backward_s / grid.width.max(1) as f64;
+        self.width = grid.width;
         let config = self.session_config(grid, dip);
         let client = self.client.clone();
         let session = self.handle.block_on(async move {
@@ -404,11 +456,24 @@ impl Feedforward for LearnerFeedforward {
             .as_mut()
             .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
         let values = measured.last().cloned().unwrap_or_default();
-        let answers = match self.handle.block_on(session.line_with_deadline(scan_line(
-            line as u32,
-            values,
-            budget_s,
-        ))) {
+        let answers = match self.line_sent.take() {
+            // Pixelwise: the line's last chunk completed it on the server already.
+            Some(sent) if self.pixelwise => {
+                let deadline = sent + Duration::from_secs_f64(budget_s.max(0.0));
+                let outstanding = &mut self.outstanding;
+                self.handle.block_on(async {
+                    // The chunks' own answers come first on the stream.
+                    read_chunk_answers(session, outstanding, None, deadline).await?;
+                    session.answers(line as u32 + 1, sent, deadline).await
+                })
+            }
+            _ => self.handle.block_on(session.line_with_deadline(scan_line(
+                line as u32,
+                values,
+                budget_s,
+            ))),
+        };
+        let answers = match answers {
             Ok(a) => a,
             Err(e) if e.is_transient() => {
                 tracing::warn!(
@@ -419,6 +484,8 @@ impl Feedforward for LearnerFeedforward {
                     since: Instant::now(),
                     gave_up: false,
                 });
+                // The chunks in flight died with the stream.
+                self.outstanding = 0;
                 return Ok(unavailable(backward_s));
             }
             Err(e) => return Err(err(e)),
@@ -481,6 +548,69 @@ impl Feedforward for LearnerFeedforward {
             std: (p.variance.len() == p.mean.len())
                 .then(|| p.variance.iter().map(|v| v.max(0.0).sqrt()).collect()),
         })
+    }
+
+    fn is_pixelwise(&self) -> bool {
+        self.pixelwise
+    }
+
+    /// Sends the pixel as a one-pixel chunk and waits for its answer at most one pixel dwell
+    /// (wall clock); a later answer is skipped when it arrives, and the last prediction stays.
+    fn pixel_measured(
+        &mut self,
+        line: usize,
+        pixel: usize,
+        value: f64,
+    ) -> Result<Option<PixelAnswer>, FeedforwardError> {
+        // While the learner is unreachable, pixels wait for the stream to come back with their
+        // line (resent by `try_resume`).
+        if !self.pixelwise || self.outage.is_some() {
+            return Ok(None);
+        }
+        let session = self
+            .session
+            .as_mut()
+            .ok_or_else(|| FeedforwardError::Learner("pixel_measured before start".into()))?;
+        let chunk = proto::ScanPixels {
+            line_index: line as u32,
+            first_pixel: pixel as u32,
+            values: vec![value],
+            budget_seconds: self.backward_s,
+            ..Default::default()
+        };
+        let sent = Instant::now();
+        let deadline = sent + Duration::from_secs_f64(self.pixel_s.max(1e-4));
+        let expect = Some((line as u32, pixel as u32 + 1));
+        let outstanding = &mut self.outstanding;
+        let answer = self.handle.block_on(async {
+            session.send_pixels(chunk).await?;
+            *outstanding += 1;
+            read_chunk_answers(session, outstanding, expect, deadline).await
+        });
+        if pixel + 1 == self.width {
+            self.line_sent = Some(sent);
+        }
+        let p = match answer {
+            Ok(Some(p)) => p,
+            Ok(None) => return Ok(None),
+            // The stream broke: the line goes on with the last prediction; `predict_next`
+            // re-opens it for the next line.
+            Err(e) if e.is_transient() => {
+                tracing::warn!(line, pixel, "the learner is unreachable mid-line: {e}");
+                self.outage = Some(Outage {
+                    since: Instant::now(),
+                    gave_up: false,
+                });
+                self.outstanding = 0;
+                self.line_sent = None;
+                return Ok(None);
+            }
+            Err(e) => return Err(err(e)),
+        };
+        Ok(Some(PixelAnswer {
+            ahead: p.current_mean,
+            latency_s: sent.elapsed().as_secs_f64(),
+        }))
     }
 
     fn finish(&mut self) {

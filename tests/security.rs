@@ -604,6 +604,16 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        pixel_dwell_s: if small {
+            rng.random_range(-0.1..0.2)
+        } else {
+            wild(rng)
+        },
+        esc_tau_s: if small {
+            rng.random_range(-0.1..0.2)
+        } else {
+            wild(rng)
+        },
     }
 }
 

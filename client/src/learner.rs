@@ -115,6 +115,10 @@ pub struct LearnerOptions {
     pub selection_lines: u32,
     /// Fraction of the previous line's recent MSE another predictor must beat; 0 = default.
     pub selection_margin: f64,
+    /// Tell the server the pixel dwell and the ESC's time constant (`pixel_dwell_s`,
+    /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
+    /// Default true; false sends 0 (unknown), the behaviour before.
+    pub esc_lag: bool,
 }
 
 impl Default for LearnerOptions {
@@ -130,6 +134,7 @@ impl Default for LearnerOptions {
             feedforward: None,
             selection_lines: 0,
             selection_margin: 0.0,
+            esc_lag: true,
         }
     }
 }
@@ -211,6 +216,8 @@ pub struct LearnerFeedforward {
     pub options: LearnerOptions,
     /// The plant's dip width w, V (scales `options.noise_prior_dip_widths`).
     pub dip_width_v: f64,
+    /// The ESC's time constant, s, sent with the pixel dwell when `options.esc_lag`.
+    pub esc_tau_s: f64,
     session: Option<LearnerSession>,
 }
 
@@ -231,12 +238,14 @@ impl LearnerFeedforward {
             label,
             options: LearnerOptions::default(),
             dip_width_v: PlantConfig::default().dip_width_v,
+            esc_tau_s: crate::esc::EscConfig::default().tau_esc_s,
             session: None,
         }
     }
 
-    /// The session config of a scan of `grid` tracking `dip`.
-    fn session_config(&self, grid: &Grid, dip: Dip) -> SessionConfig {
+    /// The session config of a scan of `grid` tracking `dip` with `backward_s` a line (the
+    /// pixel dwell is `backward_s / width`: forward and backward halves take the same time).
+    fn session_config(&self, grid: &Grid, dip: Dip, backward_s: f64) -> SessionConfig {
         let mut config = SessionConfig {
             grid: Some(GridGeometry {
                 pixels_per_line: grid.width as u32,
@@ -256,6 +265,11 @@ impl LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
+        let dwell = backward_s / grid.width.max(1) as f64;
+        if self.options.esc_lag && dwell > 0.0 && self.esc_tau_s > 0.0 {
+            config.pixel_dwell_s = dwell;
+            config.esc_tau_s = self.esc_tau_s;
+        }
         config
     }
 }
@@ -269,8 +283,8 @@ impl Feedforward for LearnerFeedforward {
         self.method.as_str_name().to_string()
     }
 
-    fn start(&mut self, grid: &Grid, dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
-        let config = self.session_config(grid, dip);
+    fn start(&mut self, grid: &Grid, dip: Dip, backward_s: f64) -> Result<(), FeedforwardError> {
+        let config = self.session_config(grid, dip, backward_s);
         let client = self.client.clone();
         let session = self.handle.block_on(async move {
             let mut s = LearnerSession::create(client, config).await?;

@@ -104,6 +104,7 @@ pub async fn run_job(
                 learner.map(|c| (c, handle)),
                 &job.learner,
                 &job.plant,
+                job.esc.tau_esc_s,
                 job.scan.seed,
                 label,
             )?,

@@ -83,6 +83,7 @@ impl Source {
         learner: Option<(LearnerClient, Handle)>,
         options: &LearnerOptions,
         plant: &PlantConfig,
+        esc_tau_s: f64,
         seed: u64,
         label: String,
     ) -> Result<Box<dyn Feedforward>, FeedforwardError> {
@@ -107,6 +108,7 @@ impl Source {
         let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
         f.options = self.learner_options(options);
         f.dip_width_v = plant.dip_width_v;
+        f.esc_tau_s = esc_tau_s;
         Ok(Box::new(f))
     }
 }
@@ -171,7 +173,7 @@ mod tests {
             Some(FeedforwardPolicy::Select)
         );
         assert_eq!(Source::Robust.method(), Some(proto::Method::Fitc));
-        let oracle = Source::Oracle.build(None, &d, &PlantConfig::default(), 1, "t".into());
+        let oracle = Source::Oracle.build(None, &d, &PlantConfig::default(), 0.04, 1, "t".into());
         assert!(matches!(oracle, Err(FeedforwardError::Config(_))));
     }
 
@@ -181,6 +183,7 @@ mod tests {
             None,
             &LearnerOptions::default(),
             &PlantConfig::default(),
+            0.04,
             1,
             "t".into(),
         );
@@ -191,6 +194,7 @@ mod tests {
                     None,
                     &LearnerOptions::default(),
                     &PlantConfig::default(),
+                    0.04,
                     1,
                     "t".into()
                 )

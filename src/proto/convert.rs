@@ -185,6 +185,8 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             feedforward,
             selection_lines: c.selection_lines,
             selection_margin: c.selection_margin,
+            pixel_dwell_s: c.pixel_dwell_s,
+            esc_tau_s: c.esc_tau_s,
         })
     }
 }
@@ -248,6 +250,8 @@ impl From<&SessionConfig> for super::SessionConfig {
                 .map_or(0, |f| super::FeedforwardPolicy::from(f) as i32),
             selection_lines: c.selection_lines,
             selection_margin: c.selection_margin,
+            pixel_dwell_s: c.pixel_dwell_s,
+            esc_tau_s: c.esc_tau_s,
         }
     }
 }
@@ -411,9 +415,27 @@ mod tests {
         assert_eq!(back.feedforward, proto::FeedforwardPolicy::Select as i32);
         assert_eq!(back.selection_lines, 2);
         assert_eq!(back.selection_margin, 0.5);
+        assert_eq!((back.pixel_dwell_s, back.esc_tau_s), (0.0, 0.0));
         let again = spec(&back).unwrap();
         assert_eq!(again, s);
         assert_eq!(proto::SessionConfig::from(&again), back);
+    }
+
+    #[test]
+    fn the_escs_lag_goes_through_the_wire_both_ways() {
+        let mut c = config();
+        c.pixel_dwell_s = 0.026;
+        c.esc_tau_s = 0.04;
+        let s = spec(&c).unwrap();
+        assert_eq!(
+            s.esc_lag,
+            Some(crate::session::EscLag {
+                pixel_dwell_s: 0.026,
+                tau_s: 0.04
+            })
+        );
+        let back = proto::SessionConfig::from(&s);
+        assert_eq!((back.pixel_dwell_s, back.esc_tau_s), (0.026, 0.04));
     }
 
     #[test]

@@ -75,10 +75,61 @@ pub const DEFAULT_SELECTION_LINES: u32 = 2;
 /// Largest `selection_lines` accepted.
 pub const MAX_SELECTION_LINES: u32 = 64;
 
+/// The ESC's lag along a line, as the session was told it (`pixel_dwell_s`, `esc_tau_s`).
+///
+/// Near the dip the ESC is first order (`plant-model.md`): within a line its integrator `u`
+/// starts at 0 (reset to the feedforward) and relaxes towards `e = V_true - V_FF` with time
+/// constant `tau_s`, and a pixel's value is `V_FF + mean(u)` over the second half of its dwell.
+/// At short scan times (dwell ~ tau / 3) a measured line is the true line low-passed along x,
+/// the more so the worse its feedforward was; scoring predictors against it flatters
+/// extrapolators (`docs/feedforward-robustness.md`). [`EscLag::undo`] inverts that model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EscLag {
+    /// Dwell per pixel, s (> 0).
+    pub pixel_dwell_s: f64,
+    /// The ESC's time constant, s (> 0).
+    pub tau_s: f64,
+}
+
+impl EscLag {
+    /// The line the ESC was tracking, from the `measured` line and the `feedforward` it was
+    /// scanned with (same length; a shorter feedforward is padded with its last value).
+    /// Exact for the first-order model; measurement noise grows by about `1 / (1 - c)`
+    /// (`c` below: 4.5x at dwell = tau / 3, 1.3x at dwell = 3 tau).
+    pub fn undo(&self, measured: &[f64], feedforward: &[f64]) -> Vec<f64> {
+        let r = self.pixel_dwell_s / self.tau_s;
+        // mean of u over the second half of a dwell = (1 - c) e + c u0; u at its end =
+        // (1 - a) e + a u0.
+        let a = (-r).exp();
+        let c = (2.0 / r) * ((-r / 2.0).exp() - a);
+        if !(c.is_finite() && a.is_finite() && c < 1.0 - 1e-9) {
+            return measured.to_vec();
+        }
+        let mut u0 = 0.0;
+        let mut out = Vec::with_capacity(measured.len());
+        for (i, &m) in measured.iter().enumerate() {
+            let ff = feedforward
+                .get(i)
+                .or(feedforward.last())
+                .copied()
+                .unwrap_or(m);
+            let e = ((m - ff) - c * u0) / (1.0 - c);
+            u0 = (1.0 - a) * e + a * u0;
+            out.push(ff + e);
+        }
+        out
+    }
+}
+
 /// What the selector keeps between lines.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Selector {
     policy: Policy,
+    /// Scores against the measured lines with the ESC's lag undone, when the session knows it.
+    lag: Option<EscLag>,
+    /// Per target line: the mean served for it (the feedforward it was scanned with), kept
+    /// while a lag is known.
+    served_means: BTreeMap<u32, Vec<f64>>,
     /// Per target line: each candidate's prediction of it (the latest one made).
     pending: BTreeMap<u32, Vec<(Predictor, Vec<f64>)>>,
     /// Per candidate: (line, mean squared error) of its last scored lines, oldest first.
@@ -88,10 +139,12 @@ pub struct Selector {
 }
 
 impl Selector {
-    /// A fresh selector.
-    pub fn new(policy: Policy) -> Self {
+    /// A fresh selector; `lag`: score against lag-corrected lines.
+    pub fn new(policy: Policy, lag: Option<EscLag>) -> Self {
         Self {
             policy,
+            lag,
+            served_means: BTreeMap::new(),
             pending: BTreeMap::new(),
             scores: BTreeMap::new(),
             served: BTreeMap::new(),
@@ -112,8 +165,27 @@ impl Selector {
 
     /// Line `index` was measured: scores every candidate's prediction of it over the valid
     /// pixels (`valid` empty = all valid). Predictions of lines before it are dropped.
+    ///
+    /// With a lag, the score is against the line with the lag undone ([`EscLag::undo`]): the
+    /// feedforward it was scanned with is the mean last served for it, or for a line never
+    /// served (the scan's first), a constant at its first value (a scan starts with a spectrum
+    /// that locates the dip at its first pixel).
     pub fn observe(&mut self, index: u32, values: &[f64], valid: &[bool]) {
         let window = self.window();
+        let corrected;
+        let values = match self.lag {
+            Some(lag) => {
+                let ff = self
+                    .served_means
+                    .remove(&index)
+                    .filter(|f| f.len() == values.len())
+                    .unwrap_or_else(|| vec![values.first().copied().unwrap_or(0.0); values.len()]);
+                corrected = lag.undo(values, &ff);
+                self.served_means = self.served_means.split_off(&(index + 1));
+                corrected.as_slice()
+            }
+            None => values,
+        };
         if let Some(cands) = self.pending.remove(&index) {
             for (p, pred) in cands {
                 let (mut s, mut n) = (0.0, 0usize);
@@ -201,6 +273,9 @@ impl Selector {
             .map(|(_, v)| v.clone())
             .unwrap_or_else(|| cands[0].1.clone());
         *self.served.entry(pick).or_default() += 1;
+        if self.lag.is_some() {
+            self.served_means.insert(target, chosen.clone());
+        }
         self.pending.insert(target, cands);
         (chosen, pick)
     }
@@ -226,7 +301,7 @@ mod tests {
 
     #[test]
     fn the_gp_policy_always_serves_the_gp() {
-        let mut s = Selector::new(Policy::Gp);
+        let mut s = Selector::new(Policy::Gp, None);
         for k in 1..5u32 {
             let prev = line(k as f64, 3);
             let (m, p) = s.choose(k + 1, line(100.0, 3), Some(&prev), None);
@@ -240,10 +315,13 @@ mod tests {
 
     #[test]
     fn select_starts_with_the_previous_line_and_follows_the_best_recent_predictor() {
-        let mut s = Selector::new(Policy::Select {
-            lines: 2,
-            margin: 1.0,
-        });
+        let mut s = Selector::new(
+            Policy::Select {
+                lines: 2,
+                margin: 1.0,
+            },
+            None,
+        );
         // A surface rising by 1 a line; the GP predicts it exactly at first, then drifts away.
         let truth = |k: u32| line(k as f64, 4);
         let mut picks = Vec::new();
@@ -276,10 +354,13 @@ mod tests {
 
     #[test]
     fn invalid_pixels_do_not_count_and_stale_predictions_are_dropped() {
-        let mut s = Selector::new(Policy::Select {
-            lines: 3,
-            margin: 1.0,
-        });
+        let mut s = Selector::new(
+            Policy::Select {
+                lines: 3,
+                margin: 1.0,
+            },
+            None,
+        );
         let prev = vec![0.0, 0.0];
         s.choose(1, vec![0.0, 50.0], Some(&prev), None);
         s.choose(2, vec![9.0, 9.0], Some(&prev), None);
@@ -295,15 +376,108 @@ mod tests {
 
     #[test]
     fn the_window_forgets_old_lines() {
-        let mut s = Selector::new(Policy::Select {
-            lines: 1,
-            margin: 1.0,
-        });
+        let mut s = Selector::new(
+            Policy::Select {
+                lines: 1,
+                margin: 1.0,
+            },
+            None,
+        );
         let prev = vec![0.0];
         s.choose(1, vec![10.0], Some(&prev), None);
         s.observe(1, &[0.0], &[]);
         s.choose(2, vec![0.0], Some(&prev), None);
         s.observe(2, &[0.0], &[]);
         assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
+    }
+
+    /// The first-order model integrated finely (Euler, 2000 steps a dwell): what an ESC with
+    /// time constant `tau` measures on `truth` fed forward with `ff`.
+    fn lagged(truth: &[f64], ff: &[f64], dwell: f64, tau: f64) -> Vec<f64> {
+        let steps = 2000;
+        let dt = dwell / steps as f64;
+        let mut u = 0.0;
+        truth
+            .iter()
+            .zip(ff)
+            .map(|(t, f)| {
+                let (mut sum, mut n) = (0.0, 0);
+                for s in 0..steps {
+                    u += (t - f - u) * dt / tau;
+                    if s >= steps / 2 {
+                        sum += u;
+                        n += 1;
+                    }
+                }
+                f + sum / n as f64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn undoing_the_lag_recovers_the_line_the_esc_tracked() {
+        let truth: Vec<f64> = (0..48)
+            .map(|i| 0.02 * (i as f64 / 5.0).sin() + 0.01 * (i as f64 / 11.0).cos())
+            .collect();
+        let ff = vec![0.015; 48];
+        for (dwell, tau) in [(0.013, 0.04), (0.026, 0.04), (0.06, 0.04)] {
+            let lag = EscLag {
+                pixel_dwell_s: dwell,
+                tau_s: tau,
+            };
+            let m = lagged(&truth, &ff, dwell, tau);
+            let worst = |a: &[f64]| {
+                a.iter()
+                    .zip(&truth)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max)
+            };
+            let before = worst(&m);
+            let after = worst(&lag.undo(&m, &ff));
+            assert!(before > 1e-3, "dwell {dwell}: the lag shows ({before})");
+            assert!(after < 1e-4, "dwell {dwell}: undone to {after} V");
+        }
+    }
+
+    #[test]
+    fn with_the_lag_known_a_predictor_of_the_lagged_line_no_longer_wins_the_score() {
+        // Each line adds a ripple of period 6 pixels to the one before. The "GP" predicts
+        // exactly the line the ESC will measure when the previous line is fed forward: against
+        // the measured line it is perfect, against the truth it is off by the lag, 0.87 of the
+        // previous line's error (a first-order lag at dwell = tau / 3), which is not half.
+        let (dwell, tau) = (0.013, 0.04);
+        let truth = |k: u32| -> Vec<f64> {
+            (0..48)
+                .map(|i| 0.004 * k as f64 * (std::f64::consts::TAU * i as f64 / 6.0).sin())
+                .collect()
+        };
+        let run = |lag: Option<EscLag>| {
+            let mut s = Selector::new(
+                Policy::Select {
+                    lines: 2,
+                    margin: 0.5,
+                },
+                lag,
+            );
+            let mut picks = Vec::new();
+            for k in 0..3u32 {
+                let prev = truth(k);
+                let gp = lagged(&truth(k + 1), &prev, dwell, tau);
+                let (mean, p) = s.choose(k + 1, gp, Some(&prev), None);
+                picks.push(p);
+                s.observe(k + 1, &lagged(&truth(k + 1), &mean, dwell, tau), &[]);
+            }
+            (picks, s)
+        };
+        let (blind, _) = run(None);
+        assert_eq!(&blind[..2], &[Predictor::PreviousLine, Predictor::Gp]);
+        let (honest, s) = run(Some(EscLag {
+            pixel_dwell_s: dwell,
+            tau_s: tau,
+        }));
+        assert_eq!(honest, [Predictor::PreviousLine; 3]);
+        let ratio =
+            s.recent_mse(Predictor::Gp).unwrap() / s.recent_mse(Predictor::PreviousLine).unwrap();
+        assert!(ratio > 0.6 && ratio < 0.9, "{ratio}");
     }
 }

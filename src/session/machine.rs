@@ -82,7 +82,7 @@ impl Session {
     pub fn new(spec: SessionSpec) -> Result<Self, SessionError> {
         let checked = spec.checked()?;
         let now = SystemTime::now();
-        let selector = Selector::new(spec.feedforward);
+        let selector = Selector::new(spec.feedforward, spec.esc_lag);
         Ok(Self {
             spec,
             checked,

@@ -8,8 +8,8 @@ use faer::Mat;
 
 use super::error::{SessionError, invalid};
 use super::forecast::{
-    DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, FeedforwardPolicy, MAX_SELECTION_LINES,
-    Policy,
+    DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag, FeedforwardPolicy,
+    MAX_SELECTION_LINES, Policy,
 };
 use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
@@ -160,6 +160,11 @@ pub struct SessionConfig {
     /// Select: fraction of the previous line's recent error another predictor must beat; 0 =
     /// 0.5, else in (0, 1].
     pub selection_margin: f64,
+    /// Pixel dwell of the scan, s; with `esc_tau_s` the selector scores against lines with the
+    /// ESC's lag undone. 0 = unknown (both 0, or both > 0).
+    pub pixel_dwell_s: f64,
+    /// The ESC's time constant, s; 0 = unknown.
+    pub esc_tau_s: f64,
 }
 
 /// A prior on a named parameter (the name kept to echo the config back).
@@ -206,6 +211,8 @@ pub struct SessionSpec {
     pub label: String,
     /// How the next line's feedforward is made.
     pub feedforward: Policy,
+    /// The ESC's lag, when the client said it (`pixel_dwell_s`, `esc_tau_s`).
+    pub esc_lag: Option<EscLag>,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -373,6 +380,38 @@ fn check_feedforward(cfg: &SessionConfig) -> Result<Policy, SessionError> {
     })
 }
 
+/// Longest pixel dwell or ESC time constant accepted, s (an hour).
+const MAX_LAG_SECONDS: f64 = 3600.0;
+
+/// The ESC's lag of a config: both fields 0 (unknown) or both in (0, 3600] s; errors name the
+/// field.
+fn check_esc_lag(cfg: &SessionConfig) -> Result<Option<EscLag>, SessionError> {
+    let field = |name: &str, v: f64| {
+        if v == 0.0 || (v > 0.0 && v <= MAX_LAG_SECONDS) {
+            Ok(v)
+        } else {
+            Err(invalid(format!(
+                "config.{name} must be 0 (unknown) or in (0, {MAX_LAG_SECONDS}] s, got {v}"
+            )))
+        }
+    };
+    let dwell = field("pixel_dwell_s", cfg.pixel_dwell_s)?;
+    let tau = field("esc_tau_s", cfg.esc_tau_s)?;
+    match (dwell > 0.0, tau > 0.0) {
+        (true, true) => Ok(Some(EscLag {
+            pixel_dwell_s: dwell,
+            tau_s: tau,
+        })),
+        (false, false) => Ok(None),
+        (true, false) => Err(invalid(
+            "config.esc_tau_s must be > 0 when config.pixel_dwell_s is set".to_string(),
+        )),
+        (false, true) => Err(invalid(
+            "config.pixel_dwell_s must be > 0 when config.esc_tau_s is set".to_string(),
+        )),
+    }
+}
+
 impl SessionSpec {
     /// Validates a client's config and fills in every default. Errors name the field.
     pub fn new(
@@ -453,6 +492,7 @@ impl SessionSpec {
             sod,
             label: cfg.label.clone(),
             feedforward: check_feedforward(cfg)?,
+            esc_lag: check_esc_lag(cfg)?,
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
@@ -520,6 +560,8 @@ impl SessionSpec {
             feedforward: Some(feedforward),
             selection_lines,
             selection_margin,
+            pixel_dwell_s: self.esc_lag.map_or(0.0, |l| l.pixel_dwell_s),
+            esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
         }
     }
 }

@@ -313,6 +313,54 @@ fn feedforward_options_default_to_select_and_bad_values_name_the_field() {
     }
 }
 
+#[test]
+fn the_escs_lag_is_optional_both_or_neither_and_bad_values_name_the_field() {
+    assert_eq!(spec(&config(8, 6)).unwrap().esc_lag, None);
+    let mut c = config(8, 6);
+    c.pixel_dwell_s = 0.013;
+    c.esc_tau_s = 0.04;
+    let s = spec(&c).unwrap();
+    assert_eq!(
+        s.esc_lag,
+        Some(forecast::EscLag {
+            pixel_dwell_s: 0.013,
+            tau_s: 0.04
+        })
+    );
+    let echoed = s.to_config();
+    assert_eq!((echoed.pixel_dwell_s, echoed.esc_tau_s), (0.013, 0.04));
+    assert_eq!(spec(&echoed).unwrap(), s);
+    for v in [-0.01, f64::NAN, f64::INFINITY, 3601.0] {
+        let mut c = config(8, 6);
+        c.pixel_dwell_s = v;
+        c.esc_tau_s = 0.04;
+        assert!(
+            err_msg(spec(&c))
+                .starts_with("config.pixel_dwell_s must be 0 (unknown) or in (0, 3600]"),
+            "{v}"
+        );
+        let mut c = config(8, 6);
+        c.pixel_dwell_s = 0.013;
+        c.esc_tau_s = v;
+        assert!(
+            err_msg(spec(&c)).starts_with("config.esc_tau_s must be 0 (unknown) or in (0, 3600]"),
+            "{v}"
+        );
+    }
+    let mut c = config(8, 6);
+    c.pixel_dwell_s = 0.013;
+    assert_eq!(
+        err_msg(spec(&c)),
+        "config.esc_tau_s must be > 0 when config.pixel_dwell_s is set"
+    );
+    let mut c = config(8, 6);
+    c.esc_tau_s = 0.04;
+    assert_eq!(
+        err_msg(spec(&c)),
+        "config.pixel_dwell_s must be > 0 when config.esc_tau_s is set"
+    );
+}
+
 /// A surface that rises steeply for six lines and then stays flat: the GP extrapolates the
 /// rise past its end. Under the paper's policy every prediction is the GP's; under the
 /// default one, once the GP has mispredicted the measured lines more than the previous line,

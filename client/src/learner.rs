@@ -265,13 +265,26 @@ impl LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
-        let dwell = backward_s / grid.width.max(1) as f64;
-        if self.options.esc_lag && dwell > 0.0 && self.esc_tau_s > 0.0 {
+        if let Some((dwell, tau)) = esc_lag_fields(&self.options, grid, backward_s, self.esc_tau_s)
+        {
             config.pixel_dwell_s = dwell;
-            config.esc_tau_s = self.esc_tau_s;
+            config.esc_tau_s = tau;
         }
         config
     }
+}
+
+/// `(pixel_dwell_s, esc_tau_s)` to send, when `options.esc_lag` and both are known: the dwell
+/// is `backward_s / width` (forward and backward halves of a line take the same time).
+fn esc_lag_fields(
+    options: &LearnerOptions,
+    grid: &Grid,
+    backward_s: f64,
+    esc_tau_s: f64,
+) -> Option<(f64, f64)> {
+    let dwell = backward_s / grid.width.max(1) as f64;
+    (options.esc_lag && dwell > 0.0 && dwell.is_finite() && esc_tau_s > 0.0)
+        .then_some((dwell, esc_tau_s))
 }
 
 fn err(e: ClientError) -> FeedforwardError {
@@ -430,6 +443,24 @@ mod tests {
         let o: LearnerOptions =
             serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
         assert_eq!(o.noise_prior_dip_widths, None);
+    }
+
+    #[test]
+    fn the_pixel_dwell_and_the_escs_time_constant_are_sent_unless_turned_off() {
+        let grid = Grid {
+            width: 48,
+            height: 48,
+            pitch_x_nm: 0.1,
+            pitch_y_nm: 0.1,
+            origin_x_nm: 0.0,
+            origin_y_nm: 0.0,
+        };
+        let o = LearnerOptions::default();
+        let (dwell, tau) = esc_lag_fields(&o, &grid, 0.625, 0.04).unwrap();
+        assert!((dwell - 0.625 / 48.0).abs() < 1e-15 && tau == 0.04);
+        let off: LearnerOptions = serde_json::from_str(r#"{"esc_lag": false}"#).unwrap();
+        assert_eq!(esc_lag_fields(&off, &grid, 0.625, 0.04), None);
+        assert_eq!(esc_lag_fields(&o, &grid, 0.0, 0.04), None);
     }
 
     #[test]

@@ -103,6 +103,8 @@ def session_config(
     seed: int = 0,
     label: str = "",
     feedforward: str | None = None,
+    pixel_dwell_s: float = 0.0,
+    esc_tau_s: float = 0.0,
 ) -> Any:
     """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
 
@@ -127,6 +129,9 @@ def session_config(
         feedforward: ``"gp"`` (every prediction's mean is the GP's: the paper's method),
             ``"select"`` or None (the server's default, select: per line the GP, the previous
             line or linear extrapolation, whichever predicted the recent lines best).
+        pixel_dwell_s: The scan's pixel dwell, s, and ...
+        esc_tau_s: ... the ESC's time constant, s (both 0 = unknown, else both > 0): select then
+            scores its candidates against the measured lines with the ESC's lag undone.
 
     Raises:
         ValueError: An argument has an unknown name or a wrong shape (the message names it).
@@ -148,6 +153,8 @@ def session_config(
         active_lines=int(active_lines),
         inducing_ratio=float(inducing_ratio),
         max_evaluations=int(max_evaluations),
+        pixel_dwell_s=float(pixel_dwell_s),
+        esc_tau_s=float(esc_tau_s),
         seed=int(seed),
         label=label,
     )
@@ -357,6 +364,8 @@ class LinePrediction:
         variance: Predictive variance of the latent potential per pixel, V^2.
         noise_variance: sigma_n^2, V^2.
         fit: The fit behind a refined prediction (None for a provisional one).
+        predictor: What made ``mean``: ``"gp"``, ``"previous_line"`` or ``"linear"`` (the
+            server's select policy may serve another predictor than the GP).
     """
 
     target_line: int
@@ -368,6 +377,7 @@ class LinePrediction:
     model_version: int
     points_used: int
     fit: FitSummary | None
+    predictor: str = "gp"
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -383,6 +393,7 @@ class LinePrediction:
             p.model_version,
             p.points_used,
             FitSummary.from_proto(p.fit) if p.HasField("fit") and kind == "refined" else None,
+            _name(pb2.Predictor, p.predictor, "PREDICTOR_"),
             p,
         )
 

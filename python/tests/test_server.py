@@ -50,6 +50,7 @@ def test_example_scan(server):
         refined = [p for p in preds if p.kind == "refined"]
         assert [p.target_line for p in provisional] == list(range(1, LINES)), logged
         assert all(p.source_line + 1 == p.target_line for p in preds)
+        assert {p.predictor for p in preds} <= {"gp", "previous_line", "linear"}, [p.predictor for p in preds]
         assert refined, "no refined prediction arrived:\n" + "\n".join(logged)
         assert all(p.fit is not None and p.fit.evaluations > 0 for p in refined)
         assert all(p.fit is None for p in provisional)

@@ -121,6 +121,9 @@ impl EscLag {
     }
 }
 
+/// Lines whose lag-corrected values a selector keeps (more than any active set).
+pub const MAX_CORRECTED_LINES: u32 = 64;
+
 /// What the selector keeps between lines.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Selector {
@@ -130,10 +133,13 @@ pub struct Selector {
     /// Per target line: the mean served for it (the feedforward it was scanned with), kept
     /// while a lag is known.
     served_means: BTreeMap<u32, Vec<f64>>,
+    /// Per measured line (the last [`MAX_CORRECTED_LINES`]): the line with the lag undone.
+    corrected: BTreeMap<u32, Vec<f64>>,
     /// Per target line: each candidate's prediction of it (the latest one made).
     pending: BTreeMap<u32, Vec<(Predictor, Vec<f64>)>>,
-    /// Per candidate: (line, mean squared error) of its last scored lines, oldest first.
-    scores: BTreeMap<Predictor, Vec<(u32, f64)>>,
+    /// Per candidate: (line, mean squared error, largest absolute error) of its last scored
+    /// lines, oldest first.
+    scores: BTreeMap<Predictor, Vec<(u32, f64, f64)>>,
     /// Predictions served per predictor.
     served: BTreeMap<Predictor, u64>,
 }
@@ -145,6 +151,7 @@ impl Selector {
             policy,
             lag,
             served_means: BTreeMap::new(),
+            corrected: BTreeMap::new(),
             pending: BTreeMap::new(),
             scores: BTreeMap::new(),
             served: BTreeMap::new(),
@@ -175,23 +182,34 @@ impl Selector {
         let corrected;
         let values = match self.lag {
             Some(lag) => {
-                let ff = self
+                let served = self
                     .served_means
                     .remove(&index)
-                    .filter(|f| f.len() == values.len())
-                    .unwrap_or_else(|| vec![values.first().copied().unwrap_or(0.0); values.len()]);
+                    .filter(|f| f.len() == values.len());
+                let ff = served.clone().unwrap_or_else(|| {
+                    vec![values.first().copied().unwrap_or(0.0); values.len()]
+                });
                 corrected = lag.undo(values, &ff);
                 self.served_means = self.served_means.split_off(&(index + 1));
+                // A line never served (the first, scanned with a constant feedforward far from
+                // the surface) is kept as measured for training and extrapolation: its errors
+                // are beyond the first-order model (the ESC is slower outside +-w).
+                if served.is_some() {
+                    self.corrected.insert(index, corrected.clone());
+                }
+                let old = index.saturating_sub(MAX_CORRECTED_LINES);
+                self.corrected = self.corrected.split_off(&old);
                 corrected.as_slice()
             }
             None => values,
         };
         if let Some(cands) = self.pending.remove(&index) {
             for (p, pred) in cands {
-                let (mut s, mut n) = (0.0, 0usize);
+                let (mut s, mut n, mut worst) = (0.0, 0usize, 0.0_f64);
                 for (i, (a, b)) in pred.iter().zip(values).enumerate() {
                     if valid.get(i).copied().unwrap_or(true) && a.is_finite() && b.is_finite() {
                         s += (a - b).powi(2);
+                        worst = worst.max((a - b).abs());
                         n += 1;
                     }
                 }
@@ -199,8 +217,8 @@ impl Selector {
                     continue;
                 }
                 let v = self.scores.entry(p).or_default();
-                v.retain(|(l, _)| *l != index);
-                v.push((index, s / n as f64));
+                v.retain(|(l, _, _)| *l != index);
+                v.push((index, s / n as f64, worst));
                 let excess = v.len().saturating_sub(window);
                 v.drain(..excess);
             }
@@ -211,7 +229,22 @@ impl Selector {
     /// Mean squared one-line-ahead error of `p` over its scored window, V^2.
     pub fn recent_mse(&self, p: Predictor) -> Option<f64> {
         let v = self.scores.get(&p)?;
-        (!v.is_empty()).then(|| v.iter().map(|(_, e)| e).sum::<f64>() / v.len() as f64)
+        (!v.is_empty()).then(|| v.iter().map(|(_, e, _)| e).sum::<f64>() / v.len() as f64)
+    }
+
+    /// Mean over its scored window of `p`'s largest absolute one-line-ahead error on a line, V.
+    pub fn recent_worst(&self, p: Predictor) -> Option<f64> {
+        let v = self.scores.get(&p)?;
+        (!v.is_empty()).then(|| v.iter().map(|(_, _, w)| w).sum::<f64>() / v.len() as f64)
+    }
+
+    /// Line `index` with the ESC's lag undone, under SELECT with a known lag (what the GP
+    /// trains on and the simple predictors extrapolate); `None` otherwise (the measured line).
+    pub fn corrected(&self, index: u32) -> Option<&[f64]> {
+        match self.policy {
+            Policy::Select { .. } => self.corrected.get(&index).map(Vec::as_slice),
+            Policy::Gp => None,
+        }
     }
 
     /// Predictions served per predictor.
@@ -233,6 +266,16 @@ impl Selector {
         previous: Option<&[f64]>,
         before: Option<&[f64]>,
     ) -> (Vec<f64>, Predictor) {
+        // Under SELECT with a known lag, the simple predictors work on the lines with the lag
+        // undone: extrapolating the lag is the loop that loses the dip.
+        let source = target.checked_sub(1);
+        let previous = source.and_then(|k| self.corrected(k)).or(previous);
+        let before = source
+            .and_then(|k| k.checked_sub(1))
+            .and_then(|k| self.corrected(k))
+            .or(before);
+        let (previous, before) = (previous.map(<[f64]>::to_vec), before.map(<[f64]>::to_vec));
+        let (previous, before) = (previous.as_deref(), before.as_deref());
         let mut cands: Vec<(Predictor, Vec<f64>)> = vec![(Predictor::Gp, gp)];
         if let Some(prev) = previous.filter(|p| p.len() == cands[0].1.len()) {
             cands.push((Predictor::PreviousLine, prev.to_vec()));
@@ -258,8 +301,21 @@ impl Selector {
                     .iter()
                     .filter(|(p, _)| *p != Predictor::PreviousLine)
                     .min_by(|a, b| a.1.total_cmp(&b.1));
+                // The ESC loses the dip on the worst pixel, not on the RMS: with the lag known
+                // (short scan times, noisy corrected lines) a replacement must also not have
+                // been further off than the previous line on its worst pixels.
+                let no_worse_at_worst = |p: Predictor| {
+                    self.lag.is_none()
+                        || match (
+                            self.recent_worst(p),
+                            self.recent_worst(Predictor::PreviousLine),
+                        ) {
+                            (Some(w), Some(pw)) => w <= pw,
+                            _ => true,
+                        }
+                };
                 match (best, prev) {
-                    (Some((p, e)), Some(pe)) if *e < margin * pe => *p,
+                    (Some((p, e)), Some(pe)) if *e < margin * pe && no_worse_at_worst(*p) => *p,
                     (_, Some(_)) => Predictor::PreviousLine,
                     (Some((p, _)), None) => *p,
                     (None, None) if cands.len() > 1 => Predictor::PreviousLine,

@@ -210,7 +210,13 @@ impl Session {
         let mut ys = Vec::new();
         for k in self.active_lines() {
             let line = &self.lines[&k];
-            for (i, (&v, &ok)) in line.values.iter().zip(&line.valid).enumerate() {
+            // SELECT with the ESC's lag known trains on the line with the lag undone.
+            let values = self
+                .selector
+                .corrected(k)
+                .filter(|c| c.len() == line.values.len())
+                .unwrap_or(&line.values);
+            for (i, (&v, &ok)) in values.iter().zip(&line.valid).enumerate() {
                 if ok {
                     xs.push(g.position(i as u32, k));
                     ys.push(v);

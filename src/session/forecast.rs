@@ -186,9 +186,9 @@ impl Selector {
                     .served_means
                     .remove(&index)
                     .filter(|f| f.len() == values.len());
-                let ff = served.clone().unwrap_or_else(|| {
-                    vec![values.first().copied().unwrap_or(0.0); values.len()]
-                });
+                let ff = served
+                    .clone()
+                    .unwrap_or_else(|| vec![values.first().copied().unwrap_or(0.0); values.len()]);
                 corrected = lag.undo(values, &ff);
                 self.served_means = self.served_means.split_off(&(index + 1));
                 // A line never served (the first, scanned with a constant feedforward far from
@@ -535,5 +535,85 @@ mod tests {
         let ratio =
             s.recent_mse(Predictor::Gp).unwrap() / s.recent_mse(Predictor::PreviousLine).unwrap();
         assert!(ratio > 0.6 && ratio < 0.9, "{ratio}");
+    }
+
+    #[test]
+    fn with_the_lag_known_select_keeps_corrected_lines_but_not_the_unserved_first() {
+        let (dwell, tau) = (0.013, 0.04);
+        let lag = EscLag {
+            pixel_dwell_s: dwell,
+            tau_s: tau,
+        };
+        let truth = |k: u32| -> Vec<f64> {
+            (0..16)
+                .map(|i| 0.01 * k as f64 + 0.005 * (i as f64 / 3.0).sin())
+                .collect()
+        };
+        let select = Policy::Select {
+            lines: 2,
+            margin: 0.5,
+        };
+        for policy in [select, Policy::Gp] {
+            let mut s = Selector::new(policy, Some(lag));
+            // Line 0: scanned with a constant feedforward the server never served.
+            let m0 = lagged(&truth(0), &[truth(0)[0]; 16], dwell, tau);
+            s.observe(0, &m0, &[]);
+            assert_eq!(s.corrected(0), None);
+            let (mean, _) = s.choose(1, vec![9.0; 16], Some(&m0), None);
+            let m1 = lagged(&truth(1), &mean, dwell, tau);
+            s.observe(1, &m1, &[]);
+            match policy {
+                Policy::Gp => assert_eq!(s.corrected(1), None, "the paper's GP is untouched"),
+                Policy::Select { .. } => {
+                    let c = s.corrected(1).unwrap().to_vec();
+                    let off = c
+                        .iter()
+                        .zip(truth(1))
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
+                    assert!(off < 1e-4, "{off}");
+                    // The previous-line candidate of line 2 is the corrected line 1.
+                    let (mean, p) = s.choose(2, vec![9.0; 16], Some(&m1), Some(&m0));
+                    assert_eq!(p, Predictor::PreviousLine);
+                    assert_eq!(mean, c);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn with_the_lag_known_a_replacement_must_not_be_worse_on_its_worst_pixel() {
+        // Dwell >> tau: the lag is negligible and the corrected line is the measured one.
+        let lag = EscLag {
+            pixel_dwell_s: 1.0,
+            tau_s: 1e-4,
+        };
+        let run = |lag: Option<EscLag>| {
+            let mut s = Selector::new(
+                Policy::Select {
+                    lines: 2,
+                    margin: 0.5,
+                },
+                lag,
+            );
+            let mut picks = Vec::new();
+            for k in 0..4u32 {
+                let truth = vec![0.02 * (k + 1) as f64; 48];
+                // The previous line is 20 mV off everywhere; the GP is exact but 50 mV off on
+                // one pixel: an eighth of the MSE, 2.5 times the worst error.
+                let prev = vec![0.02 * k as f64; 48];
+                let mut gp = truth.clone();
+                gp[20] += 0.05;
+                let (_, p) = s.choose(k + 1, gp, Some(&prev), None);
+                picks.push(p);
+                s.observe(k + 1, &truth, &[]);
+            }
+            picks
+        };
+        assert_eq!(run(None)[1..], [Predictor::Gp; 3]);
+        // (Linear extrapolation is exact on this ramp and may serve once it has two lines.)
+        let honest = run(Some(lag));
+        assert!(!honest.contains(&Predictor::Gp), "{honest:?}");
+        assert_eq!(honest[..3], [Predictor::PreviousLine; 3]);
     }
 }

@@ -9,6 +9,11 @@
 //! lines. So the GP serves wherever it has recently been the best predictor, and the scan is never
 //! left with a GP that has been predicting worse than the previous line.
 //!
+//! When the session knows the pixel dwell and the ESC's time constant ([`EscLag`]), SELECT works
+//! on the measured lines with the ESC's lag undone: the scores are against them (honest
+//! one-line-ahead errors), the GP trains on them and the simple predictors extrapolate them, and
+//! a candidate replaces the previous line only if it was no worse on its worst pixels either.
+//!
 //! Pure: no I/O, no clocks, no transport types; the session calls [`Selector::observe`] per
 //! measured line and [`Selector::choose`] per prediction. `proto::convert` maps the enums.
 

@@ -127,6 +127,10 @@ pub struct LearnerOptions {
     pub selection_lines: u32,
     /// Fraction of the previous line's recent MSE another predictor must beat; 0 = default.
     pub selection_margin: f64,
+    /// Tell the server the pixel dwell and the ESC's time constant (`pixel_dwell_s`,
+    /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
+    /// Default true; false sends 0 (unknown), the behaviour before.
+    pub esc_lag: bool,
 }
 
 impl Default for LearnerOptions {
@@ -142,6 +146,7 @@ impl Default for LearnerOptions {
             feedforward: None,
             selection_lines: 0,
             selection_margin: 0.0,
+            esc_lag: true,
         }
     }
 }
@@ -230,6 +235,8 @@ pub struct LearnerFeedforward {
     /// Pixelwise streaming: every pixel goes to the learner as a one-pixel chunk, and its answer
     /// refreshes the feedforward of the pixels ahead (`fitc-pixel`).
     pub pixelwise: bool,
+    /// The ESC's time constant, s, sent with the pixel dwell when `options.esc_lag`.
+    pub esc_tau_s: f64,
     session: Option<LearnerSession>,
     outage: Option<Outage>,
     /// Times the stream was re-opened after a break.
@@ -323,6 +330,7 @@ impl LearnerFeedforward {
             dip_width_v: PlantConfig::default().dip_width_v,
             reconnect: scan_reconnect_policy(),
             pixelwise: false,
+            esc_tau_s: crate::esc::EscConfig::default().tau_esc_s,
             session: None,
             outage: None,
             reconnects: 0,
@@ -383,8 +391,9 @@ impl LearnerFeedforward {
         }
     }
 
-    /// The session config of a scan of `grid` tracking `dip`.
-    fn session_config(&self, grid: &Grid, dip: Dip) -> SessionConfig {
+    /// The session config of a scan of `grid` tracking `dip` with `backward_s` a line (the
+    /// pixel dwell is `backward_s / width`: forward and backward halves take the same time).
+    fn session_config(&self, grid: &Grid, dip: Dip, backward_s: f64) -> SessionConfig {
         let mut config = SessionConfig {
             grid: Some(GridGeometry {
                 pixels_per_line: grid.width as u32,
@@ -404,8 +413,26 @@ impl LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
+        if let Some((dwell, tau)) = esc_lag_fields(&self.options, grid, backward_s, self.esc_tau_s)
+        {
+            config.pixel_dwell_s = dwell;
+            config.esc_tau_s = tau;
+        }
         config
     }
+}
+
+/// `(pixel_dwell_s, esc_tau_s)` to send, when `options.esc_lag` and both are known: the dwell
+/// is `backward_s / width` (forward and backward halves of a line take the same time).
+fn esc_lag_fields(
+    options: &LearnerOptions,
+    grid: &Grid,
+    backward_s: f64,
+    esc_tau_s: f64,
+) -> Option<(f64, f64)> {
+    let dwell = backward_s / grid.width.max(1) as f64;
+    (options.esc_lag && dwell > 0.0 && dwell.is_finite() && esc_tau_s > 0.0)
+        .then_some((dwell, esc_tau_s))
 }
 
 fn err(e: ClientError) -> FeedforwardError {
@@ -422,7 +449,7 @@ impl Feedforward for LearnerFeedforward {
         self.backward_s = backward_s;
         self.pixel_s = backward_s / grid.width.max(1) as f64;
         self.width = grid.width;
-        let config = self.session_config(grid, dip);
+        let config = self.session_config(grid, dip, backward_s);
         let client = self.client.clone();
         let session = self.handle.block_on(async move {
             let mut s = LearnerSession::create(client, config).await?;
@@ -673,6 +700,24 @@ mod tests {
         let o: LearnerOptions =
             serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
         assert_eq!(o.noise_prior_dip_widths, None);
+    }
+
+    #[test]
+    fn the_pixel_dwell_and_the_escs_time_constant_are_sent_unless_turned_off() {
+        let grid = Grid {
+            width: 48,
+            height: 48,
+            pitch_x_nm: 0.1,
+            pitch_y_nm: 0.1,
+            origin_x_nm: 0.0,
+            origin_y_nm: 0.0,
+        };
+        let o = LearnerOptions::default();
+        let (dwell, tau) = esc_lag_fields(&o, &grid, 0.625, 0.04).unwrap();
+        assert!((dwell - 0.625 / 48.0).abs() < 1e-15 && tau == 0.04);
+        let off: LearnerOptions = serde_json::from_str(r#"{"esc_lag": false}"#).unwrap();
+        assert_eq!(esc_lag_fields(&off, &grid, 0.625, 0.04), None);
+        assert_eq!(esc_lag_fields(&o, &grid, 0.0, 0.04), None);
     }
 
     #[test]

@@ -86,6 +86,7 @@ impl Source {
         learner: Option<(LearnerClient, Handle)>,
         options: &LearnerOptions,
         plant: &PlantConfig,
+        esc_tau_s: f64,
         seed: u64,
         label: String,
     ) -> Result<Box<dyn Feedforward>, FeedforwardError> {
@@ -111,6 +112,7 @@ impl Source {
         f.options = self.learner_options(options);
         f.dip_width_v = plant.dip_width_v;
         f.pixelwise = self == Source::FitcPixel;
+        f.esc_tau_s = esc_tau_s;
         Ok(Box::new(f))
     }
 }
@@ -176,7 +178,7 @@ mod tests {
             Some(FeedforwardPolicy::Select)
         );
         assert_eq!(Source::Robust.method(), Some(proto::Method::Fitc));
-        let oracle = Source::Oracle.build(None, &d, &PlantConfig::default(), 1, "t".into());
+        let oracle = Source::Oracle.build(None, &d, &PlantConfig::default(), 0.04, 1, "t".into());
         assert!(matches!(oracle, Err(FeedforwardError::Config(_))));
     }
 
@@ -186,6 +188,7 @@ mod tests {
             None,
             &LearnerOptions::default(),
             &PlantConfig::default(),
+            0.04,
             1,
             "t".into(),
         );
@@ -196,6 +199,7 @@ mod tests {
                     None,
                     &LearnerOptions::default(),
                     &PlantConfig::default(),
+                    0.04,
                     1,
                     "t".into()
                 )

@@ -4,14 +4,16 @@
 //! # Layout
 //! Floors, bottom up; each module uses only the floors below it (no circles).
 //! - [`gp`]: pure maths, the `sqdm-gp` crate (`gp/`, faer + rand only, so Cargo enforces it):
-//!   kernels, exact GP, FITC, SSGPR, Kronecker, subset-of-data policies, the CG optimiser.
-//!   Matrices in, results out: no async, no I/O.
+//!   kernels, exact GP, FITC (and its pixel-by-pixel `IncrementalFitc`), SSGPR, Kronecker,
+//!   subset-of-data policies, the CG optimiser. Matrices in, results out: no async, no I/O.
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
 //!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),
 //!   `outcome` (predictions, line and fit outcomes, the `SessionInfo` view), `evolving` (the
 //!   evolving GP's scan-long set), `fit` (the fit job and applying it), `forecast` (the
 //!   feedforward policy: per line the GP, the previous line or linear extrapolation, by their
-//!   one-line-ahead errors), `machine` (the `Session`). No async, no I/O, no proto.
+//!   one-line-ahead errors, on lines with the ESC's lag undone when the client gave it),
+//!   `pixels` (the pixelwise path: chunks of a line in progress, a window sliding pixel by
+//!   pixel), `machine` (the `Session`). No async, no I/O, no proto.
 //! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
 //!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
 //!   adapter and the disk store).
@@ -35,7 +37,8 @@
 //! - [`server`]: `start(ServeConfig)` assembles gRPC (+ health, reflection) and HTTP; graceful
 //!   shutdown. `main.rs`: the `sqdm-learner serve` binary.
 //! - [`client`]: a typed async client (`LearnerSession`) over the generated one, for the
-//!   simulation, the load test and tests.
+//!   simulation, the load test and tests; it re-opens and resumes a session after a restart.
+//! - [`cli`]: what both binaries print when they fail (one paragraph, each cause once).
 #![warn(missing_docs)]
 
 pub mod auth;

@@ -14,7 +14,7 @@ use faer::{Mat, MatRef, Par};
 use super::error::{GpError, Result};
 use super::kernel::{SeKernel, se_and_noise};
 use super::linalg::{
-    LN_2PI, check_inputs, cholesky_with_jitter, col_ref, half_logdet, tenfold_jitters,
+    LN_2PI, check_data, check_inputs, cholesky_with_jitter, col_ref, half_logdet, tenfold_jitters,
 };
 use super::method::GpMethod;
 use super::minimize::{Objective, minimize_hyperparameters};
@@ -32,17 +32,10 @@ const MAX_JITTER_REL: f64 = 1e-4;
 /// Checks data and hyperparameters; returns the kernel and `sn^2`.
 fn setup(x: MatRef<'_, f64>, y: &[f64], hyp: &Hyperparameters) -> Result<(SeKernel, f64)> {
     let d = x.ncols();
-    if x.nrows() != y.len() || y.is_empty() {
-        return Err(GpError::InvalidInput(format!(
-            "x has {} rows, y has {} values",
-            x.nrows(),
-            y.len()
-        )));
+    if y.is_empty() {
+        return Err(GpError::InvalidInput("no training points".into()));
     }
-    check_inputs(x, d, "x")?;
-    if y.iter().any(|v| !v.is_finite()) {
-        return Err(GpError::InvalidInput("non-finite target".into()));
-    }
+    check_data(x, y, d)?;
     se_and_noise(hyp, d)
 }
 

@@ -48,6 +48,23 @@ pub(crate) fn col_ref(m: MatRef<'_, f64>, j: usize) -> &[f64] {
         .as_slice()
 }
 
+/// Checks training data: `x` is `y.len() x d` with finite entries, and `y` is finite (emptiness
+/// is the caller's to judge).
+pub(crate) fn check_data(x: MatRef<'_, f64>, y: &[f64], d: usize) -> Result<()> {
+    if x.nrows() != y.len() {
+        return Err(GpError::InvalidInput(format!(
+            "x has {} rows, y has {} values",
+            x.nrows(),
+            y.len()
+        )));
+    }
+    check_inputs(x, d, "x")?;
+    if y.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::InvalidInput("non-finite target".into()));
+    }
+    Ok(())
+}
+
 /// Checks that `x` is `n x d` with finite entries.
 pub(crate) fn check_inputs(x: MatRef<'_, f64>, d: usize, what: &str) -> Result<()> {
     if x.ncols() != d {

@@ -15,8 +15,8 @@ use super::posterior::{FitcFactor, FitcPosterior};
 use crate::error::{GpError, Result};
 use crate::kernel::{Jitter, SeKernel, se_and_noise};
 use crate::linalg::{
-    LN_2PI, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major, col_mut,
-    col_ref, half_logdet, tenfold_jitters,
+    LN_2PI, check_data, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major,
+    col_mut, col_ref, half_logdet, tenfold_jitters,
 };
 use crate::types::{Hyperparameters, PosteriorSummary};
 
@@ -247,20 +247,14 @@ impl FitcEvaluator {
         hyp: &Hyperparameters,
     ) -> Result<(Params, f64)> {
         let (n, d, m) = (x.nrows(), x.ncols(), z.nrows());
-        if n != y.len() || n == 0 {
-            return Err(GpError::InvalidInput(format!(
-                "x has {n} rows, y has {} values",
-                y.len()
-            )));
+        if n == 0 {
+            return Err(GpError::InvalidInput("no training points".into()));
         }
         if m == 0 {
             return Err(GpError::InvalidInput("no inducing inputs".into()));
         }
-        check_inputs(x, d, "x")?;
+        check_data(x, y, d)?;
         check_inputs(z, d, "inducing inputs")?;
-        if y.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::InvalidInput("non-finite target".into()));
-        }
         let (kern, sn2) = se_and_noise(hyp, d)?;
         let par = self.opts.par;
         let ws = &mut self.ws;

@@ -31,7 +31,7 @@ use faer::{Accum, Mat, MatRef, Par};
 use super::evaluator::FitcEvaluator;
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{check_inputs, col_mut, col_ref};
+use crate::linalg::{check_data, check_inputs, col_mut, col_ref};
 use crate::types::{Hyperparameters, Predictive};
 
 /// Options of an [`IncrementalFitc`].
@@ -233,17 +233,7 @@ impl IncrementalFitc {
     /// O(n m^2) factorisation instead of n updates). On error the window is empty.
     pub fn reset_window(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
         let d = self.z.ncols();
-        if x.nrows() != y.len() {
-            return Err(GpError::InvalidInput(format!(
-                "x has {} rows, y has {} values",
-                x.nrows(),
-                y.len()
-            )));
-        }
-        check_inputs(x, d, "x")?;
-        if y.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::InvalidInput("non-finite target".into()));
-        }
+        check_data(x, y, d)?;
         let skip = y.len().saturating_sub(self.capacity);
         self.window = (skip..y.len())
             .map(|i| Point {

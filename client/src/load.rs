@@ -232,10 +232,17 @@ pub fn check_loopback(url: &str, allow_remote: bool) -> Result<(), LoadError> {
 impl LoadConfig {
     /// Refuses settings the test cannot run with, naming the field.
     pub fn check(&self) -> Result<(), LoadError> {
-        if self.microscopes == 0 || !(self.duration_s > 0.0) || !(self.line_period_s > 0.0) {
-            return Err(LoadError::Config(
-                "microscopes, duration_s and line_period_s must be > 0".into(),
-            ));
+        // Named as the flags are (--microscopes, --duration, --line-period).
+        if self.microscopes == 0 {
+            return Err(LoadError::Config("microscopes must be >= 1, got 0".into()));
+        }
+        for (name, v) in [
+            ("duration", self.duration_s),
+            ("line period", self.line_period_s),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(LoadError::Config(format!("{name} must be > 0 s, got {v}")));
+            }
         }
         let b = self.budget();
         if !(b > 0.0 && b <= self.line_period_s) {
@@ -588,6 +595,27 @@ pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_setting_the_test_cannot_run_with_is_named() {
+        assert!(LoadConfig::default().check().is_ok());
+        let msg = |c: LoadConfig| c.check().unwrap_err().to_string();
+        let e = msg(LoadConfig {
+            microscopes: 0,
+            ..LoadConfig::default()
+        });
+        assert!(e.contains("microscopes must be >= 1, got 0"), "{e}");
+        let e = msg(LoadConfig {
+            line_period_s: f64::NAN,
+            ..LoadConfig::default()
+        });
+        assert!(e.contains("line period must be > 0 s, got NaN"), "{e}");
+        let e = msg(LoadConfig {
+            duration_s: -1.0,
+            ..LoadConfig::default()
+        });
+        assert!(e.contains("duration must be > 0 s, got -1"), "{e}");
+    }
 
     #[test]
     fn only_loopback_without_the_flag() {

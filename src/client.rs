@@ -142,6 +142,10 @@ fn status_is_transient(s: &tonic::Status) -> bool {
                 "goaway",
                 "transport error",
                 "error reading a body",
+                // hyper cancels a request whose connection died (seen re-opening the stream
+                // right after a server was killed): CANCELLED "operation was canceled".
+                "operation was canceled",
+                "connection closed",
             ]
             .iter()
             .any(|k| m.contains(k))
@@ -765,6 +769,7 @@ mod tests {
             tonic::Status::unavailable("no healthy upstream"),
             tonic::Status::internal("h2 protocol error: stream error received: unspecific"),
             tonic::Status::unknown("Received RST_STREAM with error code 2"),
+            tonic::Status::cancelled("operation was canceled"),
         ] {
             assert!(st(t.clone()).is_transient(), "{t:?}");
         }

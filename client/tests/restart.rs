@@ -64,6 +64,11 @@ fn wait_listening(addr: SocketAddr) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
+    // The learner source logs why it gives up on a reconnect; a failure shows it.
+    let _ = tracing_subscriber::fmt()
+        .with_test_writer()
+        .with_env_filter("sqdm_client=info")
+        .try_init();
     let bin = server_bin();
     let data = std::env::temp_dir().join(format!("sqdm-client-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);

@@ -15,16 +15,16 @@
 //!
 //! Run: `cargo bench --bench pixels`.
 
+#[path = "common/mod.rs"]
+mod common;
+
 use std::time::Instant;
 
-use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, ServeConfig};
 use sqdm_learner::session::{
     LineInput, PixelsInput, Session, SessionConfig, SessionDefaults, SessionSpec,
 };
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 
 const PPL: u32 = 200;
 const LINES: u32 = 60;
@@ -89,34 +89,7 @@ fn main() {
         }))
         .unwrap();
     let addr = srv.grpc_addr;
-    let (tx, mut rx) = rt.block_on(async {
-        let mut client = LearnerClient::connect(format!("http://{addr}"))
-            .await
-            .unwrap();
-        let created = client
-            .create_session(proto::CreateSessionRequest {
-                config: Some(config()),
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let (tx, req_rx) = mpsc::channel(4);
-        tx.send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Open(proto::OpenScan {
-                session_id: created.session_id,
-                token: created.token,
-            })),
-        })
-        .await
-        .unwrap();
-        let mut rx = client
-            .scan(ReceiverStream::new(req_rx))
-            .await
-            .unwrap()
-            .into_inner();
-        rx.message().await.unwrap().unwrap();
-        (tx, rx)
-    });
+    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config()));
     let send = |req: scan_request::Kind| {
         let tx = tx.clone();
         async move {

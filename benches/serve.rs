@@ -19,17 +19,17 @@
 //!
 //! Run: `cargo bench --bench serve` (env `SQDM_BENCH_LINES`, default 120 measured lines).
 
+#[path = "common/mod.rs"]
+mod common;
+
 use std::time::{Duration, Instant};
 
 use sqdm_learner::gp::model;
-use sqdm_learner::proto::learner_client::LearnerClient;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, ServeConfig};
 use sqdm_learner::session::{
     LineInput, LineOutcome, Session, SessionConfig, SessionDefaults, SessionSpec,
 };
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 
 const PPL: u32 = 200;
 const LINES: u32 = 200;
@@ -120,34 +120,7 @@ fn main() {
         }))
         .unwrap();
     let addr = srv.grpc_addr;
-    let (tx, mut rx, _opened) = rt.block_on(async {
-        let mut client = LearnerClient::connect(format!("http://{addr}"))
-            .await
-            .unwrap();
-        let created = client
-            .create_session(proto::CreateSessionRequest {
-                config: Some(config()),
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let (tx, req_rx) = mpsc::channel(4);
-        tx.send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Open(proto::OpenScan {
-                session_id: created.session_id,
-                token: created.token,
-            })),
-        })
-        .await
-        .unwrap();
-        let mut rx = client
-            .scan(ReceiverStream::new(req_rx))
-            .await
-            .unwrap()
-            .into_inner();
-        let opened = rx.message().await.unwrap().unwrap();
-        (tx, rx, opened)
-    });
+    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config()));
 
     let defaults = SessionDefaults::default();
     let cfg = SessionConfig::try_from(&config()).unwrap();

@@ -385,6 +385,7 @@ impl Optimised {
             evals: self.evals,
             elapsed: start.elapsed(),
             conditioning: self.finished.elapsed(),
+            factors_reused: false,
             deadline_hit: self.deadline_hit,
             converged: self.converged,
         }

@@ -550,6 +550,7 @@ impl GpMethod for Ssgpr {
                 evals: 0,
                 elapsed: start.elapsed(),
                 conditioning: start.elapsed(),
+                factors_reused: false,
                 deadline_hit: false,
                 converged: false,
             };
@@ -574,6 +575,7 @@ impl GpMethod for Ssgpr {
             evals: out.evals,
             elapsed: start.elapsed(),
             conditioning: finished.elapsed(),
+            factors_reused: false,
             deadline_hit: out.deadline_hit,
             converged: out.converged,
         };

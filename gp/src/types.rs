@@ -243,6 +243,10 @@ pub struct FitReport {
     /// The part of `elapsed` after the optimiser: conditioning on the fitted hyperparameters
     /// (what a caller budgeting a deadline must reserve after the last evaluation).
     pub conditioning: Duration,
+    /// The conditioning reused the factors of the optimiser's last evaluation (it was at the
+    /// fitted point), so `conditioning` was not a fresh factorisation: a caller estimating what
+    /// to reserve for one should skip this sample.
+    pub factors_reused: bool,
     /// The deadline stopped the optimiser.
     pub deadline_hit: bool,
     /// The optimiser stopped by its own convergence test rather than by the budget.

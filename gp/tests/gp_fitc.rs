@@ -819,3 +819,94 @@ fn anything_but_a_rigid_motion_at_equal_hyperparameters_conditions_afresh() {
         &f.predict(xs.as_ref()).unwrap(),
     );
 }
+
+/// A posterior at the point the evaluator last evaluated reuses that evaluation's factors (a
+/// deadline-bound fit's tail is then O(n m), not O(n m^2)) and equals a fresh conditioning bit
+/// for bit; at any other point, or on other data, it factors afresh.
+#[test]
+fn a_posterior_at_the_last_evaluated_point_reuses_its_factors_and_equals_a_fresh_one() {
+    let (x, y) = data(7, 60);
+    let z = inducing(7, 12);
+    let h = hyp(true);
+    let xs = Mat::from_fn(25, 2, |i, j| 0.2 * i as f64 + 0.1 * j as f64);
+    let mut ev = FitcEvaluator::default();
+    let mut g = vec![0.0; h.log_ell.len() + 3];
+    let f = ev
+        .nlml(x.as_ref(), &y, z.as_ref(), &h, Some(&mut g))
+        .unwrap();
+    let reused = ev.posterior(x.as_ref(), &y, z.as_ref(), &h, 0.0).unwrap();
+    assert!(ev.last_posterior_reused());
+    assert_eq!(reused.nlml().to_bits(), f.to_bits());
+    let fresh = FitcEvaluator::default()
+        .posterior(x.as_ref(), &y, z.as_ref(), &h, 0.0)
+        .unwrap();
+    let (a, b) = (
+        reused.predict(xs.as_ref()).unwrap(),
+        fresh.predict(xs.as_ref()).unwrap(),
+    );
+    for (p, q) in a.mean.iter().zip(&b.mean).chain(a.var.iter().zip(&b.var)) {
+        assert_eq!(p.to_bits(), q.to_bits(), "{p} vs {q}");
+    }
+    assert_eq!(reused.nlml().to_bits(), fresh.nlml().to_bits());
+
+    // Another point: a fresh factorisation, and it is that point's posterior.
+    let mut h2 = h.clone();
+    h2.log_sn += 0.25;
+    let other = ev.posterior(x.as_ref(), &y, z.as_ref(), &h2, 0.0).unwrap();
+    assert!(!ev.last_posterior_reused());
+    let want = FitcEvaluator::default()
+        .posterior(x.as_ref(), &y, z.as_ref(), &h2, 0.0)
+        .unwrap();
+    assert_eq!(other.nlml().to_bits(), want.nlml().to_bits());
+    assert_ne!(other.nlml().to_bits(), fresh.nlml().to_bits());
+    // Other data at the last point (one target moved): fresh too.
+    let mut y2 = y.clone();
+    y2[5] += 0.5;
+    ev.nlml(x.as_ref(), &y, z.as_ref(), &h, None).unwrap();
+    let moved = ev.posterior(x.as_ref(), &y2, z.as_ref(), &h, 0.0).unwrap();
+    assert!(!ev.last_posterior_reused());
+    assert_ne!(moved.nlml().to_bits(), fresh.nlml().to_bits());
+    // A failed evaluation leaves nothing to reuse.
+    let mut bad = h.clone();
+    bad.log_sn = f64::NAN;
+    assert!(ev.nlml(x.as_ref(), &y, z.as_ref(), &bad, None).is_err());
+    ev.posterior(x.as_ref(), &y, z.as_ref(), &h, 0.0).unwrap();
+    assert!(!ev.last_posterior_reused());
+}
+
+/// Whatever point the optimiser stops at, a FITC fit's posterior is the fresh conditioning at
+/// its hyperparameters, bit for bit, whether or not it reused the last evaluation's factors;
+/// with one evaluation (the start is the result) it always reuses them.
+#[test]
+fn a_fits_posterior_is_the_fresh_conditioning_at_its_hyperparameters() {
+    let data = gp_draw(26, 40);
+    let spec = ModelSpec::new(Method::Fitc).check().unwrap();
+    let init = gpm::initial_hyperparameters(&spec, &data).unwrap();
+    let xs = Mat::from_fn(15, 2, |i, j| 0.3 * i as f64 - 0.2 * j as f64);
+    let mut reused = Vec::new();
+    for max_evals in 1..=12 {
+        let budget = FitBudget {
+            max_evals,
+            deadline: None,
+        };
+        let (post, rep) = gpm::fit(&spec, &data, &init, &budget).unwrap();
+        let fresh = gpm::condition(&spec, &data, &rep.hyperparameters).unwrap();
+        let (a, b) = (
+            post.predict(xs.as_ref()).unwrap(),
+            fresh.predict(xs.as_ref()).unwrap(),
+        );
+        for (p, q) in a.mean.iter().zip(&b.mean).chain(a.var.iter().zip(&b.var)) {
+            assert_eq!(
+                p.to_bits(),
+                q.to_bits(),
+                "max_evals {max_evals}: {p} vs {q}"
+            );
+        }
+        assert_eq!(post.nlml().to_bits(), fresh.nlml().to_bits());
+        reused.push(rep.factors_reused);
+    }
+    assert!(
+        reused[0],
+        "one evaluation: the result is the evaluated start"
+    );
+}

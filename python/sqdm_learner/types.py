@@ -269,6 +269,10 @@ class SessionInfo:
             frequencies are :meth:`spectral_frequencies`. Empty (0, 2) for the other methods.
         last_fit: Its ``hyperparameters`` are the current model's.
         created_at, updated_at: Seconds since the Unix epoch.
+        refined_on_time, refined_late, refined_skipped, fits_shared: This session's refined
+            predictions by how they met their lines' deadlines: sent in time; ready too late and
+            withheld; not fitted (no evaluation fitted in the budget); fits cut to a fair share
+            of their window because other sessions' fits waited.
     """
 
     session_id: str
@@ -285,6 +289,10 @@ class SessionInfo:
     active_points: int
     active_first_line: int
     active_last_line: int
+    refined_on_time: int
+    refined_late: int
+    refined_skipped: int
+    fits_shared: int
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -305,6 +313,10 @@ class SessionInfo:
             s.active_points,
             s.active_first_line,
             s.active_last_line,
+            s.refined_on_time,
+            s.refined_late,
+            s.refined_skipped,
+            s.fits_shared,
             s,
         )
 

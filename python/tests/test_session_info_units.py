@@ -57,6 +57,8 @@ def scan(server, **cfg) -> tuple[sq.SessionInfo, sq.Prediction, np.ndarray, np.n
         s.close()
     # One model throughout: nothing changed between the two reads.
     assert info.model_version == pred.model_version == after.model_version == last.model_version
+    # Every line's refined prediction came, so each one counts as sent in time (budget 5 s).
+    assert (info.refined_on_time, info.refined_late, info.refined_skipped) == (SENT, 0, 0), info
     # Timestamps are seconds since the Unix epoch.
     assert t0 - 1.0 <= info.created_at <= info.updated_at <= t1 + 1.0, (t0, info.created_at, info.updated_at, t1)
     # The active set: lines active_first_line..active_last_line, every pixel valid.

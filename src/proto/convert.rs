@@ -407,6 +407,10 @@ impl From<&SessionInfo> for super::SessionInfo {
             active_last_line: i.model_lines.last().map_or(-1, |&l| l as i32),
             predictor_lines: named(&i.predictor_lines, |&n| n as f64),
             predictor_rms_error: named(&i.predictor_rms_error, |&e| e),
+            refined_on_time: i.timeliness.on_time,
+            refined_late: i.timeliness.late,
+            refined_skipped: i.timeliness.skipped,
+            fits_shared: i.timeliness.shared,
         }
     }
 }

@@ -1013,6 +1013,9 @@ mod tests {
             assert_eq!(f.evaluations, 0);
         }
         assert_eq!(slot.info().unwrap().timeliness.skipped, 1);
+        // GetSession carries the counters too, not only the HTTP view.
+        let wire = crate::proto::SessionInfo::from(&slot.info().unwrap());
+        assert_eq!((wire.refined_skipped, wire.refined_on_time), (1, 0));
         // The next line's provisional prediction carries why.
         let out = svc.receive_line(&slot, timed_line(1, 1.0), t0).unwrap();
         let LineOutcome::Predicted(p) = out else {
@@ -1098,6 +1101,8 @@ mod tests {
         );
         assert!(p.fit.evaluations >= 1);
         assert_eq!(slot.info().unwrap().timeliness.on_time, 1);
+        let wire = crate::proto::SessionInfo::from(&slot.info().unwrap());
+        assert_eq!((wire.refined_on_time, wire.refined_late), (1, 0));
         let text = svc.metrics().render();
         assert!(
             text.contains("sqdm_refined_predictions_total{outcome=\"on_time\"} 1"),

@@ -86,14 +86,27 @@ impl std::fmt::Debug for FitPool {
     }
 }
 
-/// Lowers the calling thread's CPU priority (Linux: a thread is a task `setpriority` takes by
-/// its id). Best effort: a failure leaves it at the normal priority.
+/// How much nicer than the server a fit worker runs.
+const FIT_NICENESS: i32 = 10;
+
+/// Lowers the calling thread's CPU priority to the server's nice value + 10 (at most 19), so an
+/// operator who runs the server at, say, nice -5 (systemd `Nice=`) raises both paths together and
+/// the fits stay 10 below the provisional path (Linux: a thread is a task `setpriority` takes by
+/// its id; it starts at the nice value of the thread that made the pool). Best effort: a failure
+/// leaves it as it was.
 fn lower_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take and return plain integers; no memory is shared.
+    // SAFETY: gettid, getpriority and setpriority take and return plain integers, and errno is
+    // this thread's; no memory is shared.
     unsafe {
         let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+        // -1 is a valid nice value: only errno tells a failure.
+        *libc::__errno_location() = 0;
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if now == -1 && *libc::__errno_location() != 0 {
+            return;
+        }
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, (now + FIT_NICENESS).min(19));
     }
 }
 
@@ -243,6 +256,36 @@ mod tests {
             std::thread::yield_now();
         }
         release
+    }
+
+    #[cfg(target_os = "linux")]
+    fn this_threads_nice() -> i32 {
+        // SAFETY: plain integers in and out.
+        unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::getpriority(libc::PRIO_PROCESS, tid)
+        }
+    }
+
+    /// Relative to the server's own priority, so an operator's `Nice=` moves both paths.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn workers_run_ten_nicer_than_the_thread_that_made_the_pool() {
+        let (tx, rx) = mpsc::channel();
+        let made = std::thread::spawn(move || {
+            // SAFETY: plain integers in and out; this thread only.
+            unsafe {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                libc::setpriority(libc::PRIO_PROCESS, tid, 3);
+            }
+            let base = this_threads_nice();
+            let pool = pool(1);
+            pool.submit(None, move |_| tx.send(this_threads_nice()).unwrap());
+            (base, rx.recv_timeout(Duration::from_secs(10)).unwrap())
+        });
+        let (base, worker) = made.join().unwrap();
+        assert_eq!(base, 3);
+        assert_eq!(worker, 13);
     }
 
     #[test]

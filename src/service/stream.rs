@@ -439,7 +439,13 @@ impl Service {
         }
         let t0 = Instant::now();
         let result = job.run();
-        self.finish_fit(slot, job, result, t0.elapsed(), deadline, shared);
+        let tail = costs.tail() + margin;
+        let plan = Planned {
+            deadline,
+            shared,
+            reserved: tail,
+        };
+        self.finish_fit(slot, job, result, t0.elapsed(), plan);
     }
 
     /// The fit could not buy one evaluation before its deadline: the provisional prediction
@@ -479,16 +485,24 @@ impl Service {
         job: FitJob,
         result: FitResult,
         took: Duration,
-        deadline: Option<Instant>,
-        shared: Option<String>,
+        plan: Planned,
     ) {
+        let Planned {
+            deadline,
+            shared,
+            reserved,
+        } = plan;
         let mut st = slot.lock();
         if st.closed {
             return;
         }
         let m = &self.inner.metrics;
         if let Ok((_, r)) = &result {
-            st.costs.conditioning.observe(r.conditioning);
+            // The reserve must cover a fresh factorisation: a reused one (the optimiser stopped
+            // at its last evaluated point) costs a fraction and is not a sample of it.
+            if !r.factors_reused {
+                st.costs.conditioning.observe(r.conditioning);
+            }
             if r.evals > 0 {
                 let optimiser = r.elapsed.saturating_sub(r.conditioning);
                 st.costs.evaluation.observe(optimiser / r.evals as u32);
@@ -497,6 +511,7 @@ impl Service {
         }
         // A share only cut the fit if its deadline stopped the optimiser.
         let cut = result.as_ref().is_ok_and(|(_, r)| r.deadline_hit);
+        let evals = result.as_ref().map_or(0, |(_, r)| r.evals);
         let t0 = Instant::now();
         let outcome = st.session.apply_fit(&job, result);
         if let FitOutcome::Failed(e) = &outcome {
@@ -509,6 +524,23 @@ impl Service {
                 st.session.mark_fit(FitStatus::Shared, why);
                 st.timeliness.shared += 1;
                 m.fits_shared.increment(1);
+            } else if cut && let Some(d) = deadline {
+                // Say why it stopped where it did: an evaluation is the optimiser's granularity.
+                let left = d.saturating_duration_since(self.inner.clock.now());
+                let ms = |d: Duration| d.as_secs_f64() * 1e3;
+                let eval = st.costs.evaluation();
+                st.session.mark_fit(
+                    FitStatus::Cut,
+                    format!(
+                        "stopped after {} evaluations, {:.1} ms before the deadline: the next \
+                         one (~{:.1} ms) would not have ended before the {:.1} ms reserved for \
+                         conditioning, prediction and the transport margin",
+                        evals,
+                        ms(left),
+                        ms(eval),
+                        ms(reserved)
+                    ),
+                );
             }
         }
         let failed = matches!(outcome, FitOutcome::Failed(_));
@@ -527,4 +559,14 @@ impl Service {
             self.save_model(slot, &st.session);
         }
     }
+}
+
+/// What a fit worker decided before running a fit.
+struct Planned {
+    /// The line's deadline.
+    deadline: Option<Instant>,
+    /// Why the fit got only a share of its window, if it did.
+    shared: Option<String>,
+    /// Reserved after the optimiser: conditioning, prediction and the transport margin.
+    reserved: Duration,
 }

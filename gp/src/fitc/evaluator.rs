@@ -149,6 +149,59 @@ pub struct FitcEvaluator {
     /// Numerical options.
     pub opts: FitcOptions,
     ws: FitcWorkspace,
+    /// What the workspace's factors were computed for.
+    last: Option<LastForward>,
+    reused: bool,
+}
+
+/// The inputs and NLML of the last successful forward pass. A fit's final conditioning is most
+/// often at the optimiser's last evaluated point, whose factors the workspace still holds (the
+/// gradient pass only reads them): [`FitcEvaluator::posterior`] then skips the O(n m^2)
+/// refactorisation, which is time a deadline-bound fit's tail would otherwise reserve.
+#[derive(Debug)]
+struct LastForward {
+    x: Mat<f64>,
+    y: Vec<f64>,
+    z: Mat<f64>,
+    hyp: (Vec<f64>, f64, f64, f64),
+    nlml: f64,
+}
+
+impl LastForward {
+    fn new(
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        h: &Hyperparameters,
+        nlml: f64,
+    ) -> Self {
+        Self {
+            x: x.to_owned(),
+            y: y.to_vec(),
+            z: z.to_owned(),
+            hyp: (h.log_ell.clone(), h.log_sf, h.log_sn, h.mean),
+            nlml,
+        }
+    }
+
+    /// Bitwise the same inputs (so the same factors).
+    fn is(&self, x: MatRef<'_, f64>, y: &[f64], z: MatRef<'_, f64>, h: &Hyperparameters) -> bool {
+        let same = |a: MatRef<'_, f64>, b: MatRef<'_, f64>| {
+            a.nrows() == b.nrows()
+                && a.ncols() == b.ncols()
+                && (0..a.ncols())
+                    .all(|j| (0..a.nrows()).all(|i| a[(i, j)].to_bits() == b[(i, j)].to_bits()))
+        };
+        let bits = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
+        };
+        let (ell, sf, sn, mean) = &self.hyp;
+        bits(ell, &h.log_ell)
+            && bits(&[*sf, *sn, *mean], &[h.log_sf, h.log_sn, h.mean])
+            && bits(&self.y, y)
+            && same(self.x.as_ref(), x)
+            && same(self.z.as_ref(), z)
+    }
 }
 
 /// The hyperparameters of one FITC evaluation, unpacked.
@@ -164,7 +217,14 @@ impl FitcEvaluator {
         Self {
             opts,
             ws: FitcWorkspace::default(),
+            last: None,
+            reused: false,
         }
+    }
+
+    /// Whether the last [`Self::posterior`] reused the factors of the evaluation before it.
+    pub fn last_posterior_reused(&self) -> bool {
+        self.reused
     }
 
     /// The jitter the last evaluation's `Kuu` factored with.
@@ -216,12 +276,19 @@ impl FitcEvaluator {
         z: MatRef<'_, f64>,
         hyp: &Hyperparameters,
     ) -> Result<(Params, f64)> {
+        self.last = None;
         #[cfg(target_arch = "x86_64")]
-        if has_avx2_fma() {
+        let out = if has_avx2_fma() {
             // SAFETY: the CPU supports the features `forward_avx2` is compiled for.
-            return unsafe { self.forward_avx2(x, y, z, hyp) };
-        }
-        self.forward_body(x, y, z, hyp)
+            unsafe { self.forward_avx2(x, y, z, hyp) }
+        } else {
+            self.forward_body(x, y, z, hyp)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let out = self.forward_body(x, y, z, hyp);
+        let out = out?;
+        self.last = Some(LastForward::new(x, y, z, hyp, out.1));
+        Ok(out)
     }
 
     /// [`Self::forward`] with our own elementwise loops compiled for AVX2 (faer dispatches its
@@ -575,7 +642,20 @@ impl FitcEvaluator {
     ) -> Result<FitcPosterior> {
         let (mut xs, mut zs) = (None, None);
         let (x, z) = (col_major(x, &mut xs), col_major(z, &mut zs));
-        let (p, nlml) = self.forward(x, y, z, hyp)?;
+        let cached = self
+            .last
+            .as_ref()
+            .filter(|l| l.is(x, y, z, hyp))
+            .map(|l| l.nlml);
+        self.reused = cached.is_some();
+        let (p, nlml) = match cached {
+            Some(nlml) => {
+                let (kern, sn2) = se_and_noise(hyp, x.ncols())?;
+                let mean = hyp.mean;
+                (Params { kern, sn2, mean }, nlml)
+            }
+            None => self.forward(x, y, z, hyp)?,
+        };
         let ws = &self.ws;
         let factor = FitcFactor {
             x: x.to_owned(),

@@ -245,7 +245,10 @@ impl GpMethod for Fitc {
         let post = obj
             .ev
             .posterior(data.x.as_ref(), &data.y, z.as_ref(), &opt.hyp, pn)?;
-        let report = opt.report(post.nlml(), start);
+        let report = FitReport {
+            factors_reused: obj.ev.last_posterior_reused(),
+            ..opt.report(post.nlml(), start)
+        };
         Ok((Box::new(post), report))
     }
 }

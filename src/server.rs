@@ -14,7 +14,7 @@ use thiserror::Error;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
@@ -28,6 +28,13 @@ use crate::session::SessionDefaults;
 use crate::store::{MemoryStore, Store};
 use crate::tls::TlsIdentity;
 
+/// The gRPC listener's connections with `TCP_NODELAY` set. `Server::tcp_nodelay` (on by default)
+/// only applies to sockets tonic binds itself, not to an incoming stream we hand it; without it a
+/// prediction (a few hundred bytes) could wait for the client's delayed ACK under Nagle: the
+/// ~40 ms provisional p99 the load test showed at R1, where the server's own p99 was <= 5 ms.
+fn grpc_incoming(listener: TcpListener) -> TcpIncoming {
+    TcpIncoming::from(listener).with_nodelay(Some(true))
+}
 /// The gRPC service name health reports on, besides "".
 pub const SERVICE_NAME: &str = "sqdm.learner.v1.Learner";
 
@@ -250,7 +257,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             .add_service(health_service)
             .add_service(reflection)
             .add_service(learner)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async move {
+            .serve_with_incoming_shutdown(grpc_incoming(grpc_listener), async move {
                 let _ = stop.wait_for(|v| *v).await;
             })
             .await;
@@ -366,6 +373,23 @@ pub fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Against Nagle's algorithm meeting a delayed ACK (a small prediction held for ~40 ms).
+    #[tokio::test]
+    async fn accepted_grpc_connections_have_tcp_nodelay_set() {
+        use tokio_stream::StreamExt;
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let raw = tokio::net::TcpStream::connect(addr).await.unwrap();
+        assert!(!raw.nodelay().unwrap(), "a plain socket starts with Nagle on");
+        let mut incoming = grpc_incoming(listener);
+        let accepted = tokio::time::timeout(Duration::from_secs(10), incoming.next())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        assert!(accepted.nodelay().unwrap());
+    }
 
     #[tokio::test]
     async fn a_taken_port_names_the_listener_the_flag_and_what_to_try() {

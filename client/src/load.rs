@@ -135,6 +135,12 @@ pub struct LoadReport {
     pub lines_per_second: f64,
     /// Provisional latency p50/p99/max, ms.
     pub provisional_ms: [f64; 3],
+    /// The server's own provisional latency over the measured lines (from its
+    /// `sqdm_provisional_latency_seconds` histogram: line received -> prediction handed to the
+    /// stream), p50 and p99 as the upper bounds of their buckets, ms; beside the client's figure
+    /// it tells the server's time from transport and client scheduling. `None` without
+    /// `metrics_addr` samples.
+    pub server_provisional_ms: Option<[f64; 2]>,
     /// Refined latency p50/p99/max (lines whose refined answer came), ms.
     pub refined_ms: [f64; 3],
     /// Lines whose refined prediction did not arrive within the budget (late + missing).
@@ -155,6 +161,9 @@ pub struct LoadReport {
     /// share) that still arrived more than 5 % of the budget early (time wasted without reason:
     /// the issue's target is 0).
     pub cut_early: u64,
+    /// The first few of those: slack and the server's `FitSummary.reason` (how far before the
+    /// deadline the fit stopped, and what the next evaluation would have cost).
+    pub cut_early_samples: Vec<String>,
     /// CG evaluations per refined prediction, mean and p50.
     pub evaluations_per_fit: [f64; 2],
     /// Refined predictions whose fit was cut to a fair share (the server was loaded).
@@ -190,6 +199,7 @@ struct Tally {
     missing: u64,
     shared: u64,
     cut_early: u64,
+    cut_early_samples: Vec<String>,
     reported_skipped: u64,
     reported_late: u64,
     errors: u64,
@@ -284,6 +294,18 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         None => None,
     };
     let start = Instant::now();
+    // The server's provisional histogram once every microscope is past its warm-up lines (their
+    // first conditionings are full ones), so its quantiles cover what the client's do.
+    let warm_total = (cfg.microscopes * cfg.warmup_lines) as u64;
+    let baseline = cfg.metrics_addr.map(|a| {
+        let tally = tally.clone();
+        tokio::spawn(async move {
+            while tally.lock().await.warmup < warm_total {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            scrape(a).await
+        })
+    });
     let end = start + Duration::from_secs_f64(cfg.duration_s.max(0.0));
     let mut tasks = Vec::new();
     for m in 0..cfg.microscopes {
@@ -305,10 +327,23 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         let _ = t.await;
     }
     let elapsed = start.elapsed().as_secs_f64();
-    let cpu1 = match cfg.metrics_addr {
-        Some(a) => server_cpu_seconds(a).await,
+    let after = match cfg.metrics_addr {
+        Some(a) => scrape(a).await,
         None => None,
     };
+    let cpu1 = after.as_deref().and_then(cpu_seconds);
+    let before = match baseline {
+        // A run that ended inside the warm-up never took its baseline.
+        Some(b) if b.is_finished() => b.await.ok().flatten(),
+        Some(b) => {
+            b.abort();
+            None
+        }
+        None => None,
+    };
+    let server_provisional = before
+        .zip(after)
+        .and_then(|(b, a)| server_provisional_bounds(&b, &a));
     let t = tally.lock().await;
     let q = |h: &Option<Histogram<u64>>| {
         h.as_ref()
@@ -346,7 +381,9 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
                 ]
             })
             .unwrap_or([0.0; 3]),
+        server_provisional_ms: server_provisional,
         cut_early: t.cut_early,
+        cut_early_samples: t.cut_early_samples.clone(),
         evaluations_per_fit: t
             .evals
             .as_ref()
@@ -529,6 +566,11 @@ async fn scan_image(
                             .is_some_and(|f| f.status() == proto::FitStatus::Cut);
                         if cut && slack > budget_d / 20 {
                             t.cut_early += 1;
+                            if t.cut_early_samples.len() < 5 {
+                                let why = r.prediction.fit.as_ref().map_or("", |f| &f.reason);
+                                let ms = slack.as_secs_f64() * 1e3;
+                                t.cut_early_samples.push(format!("slack {ms:.1} ms: {why}"));
+                            }
                         }
                     } else {
                         t.late += 1;
@@ -571,9 +613,8 @@ async fn line_step(
     session.answers(target, t_line, until).await
 }
 
-/// The server's `process_cpu_seconds_total` from its /metrics (plain HTTP/1.0 on `addr`);
-/// `None` if it cannot be read.
-pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
+/// The server's /metrics text (plain HTTP/1.0 on `addr`); `None` if it cannot be read.
+async fn scrape(addr: SocketAddr) -> Option<String> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let read = async {
         let mut s = tokio::net::TcpStream::connect(addr).await.ok()?;
@@ -582,9 +623,7 @@ pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
             .ok()?;
         let mut body = String::new();
         s.read_to_string(&mut body).await.ok()?;
-        body.lines()
-            .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
-            .and_then(|v| v.trim().parse().ok())
+        Some(body)
     };
     tokio::time::timeout(Duration::from_secs(5), read)
         .await
@@ -592,9 +631,86 @@ pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
         .flatten()
 }
 
+/// The server's `process_cpu_seconds_total` from its /metrics; `None` if it cannot be read.
+pub async fn server_cpu_seconds(addr: SocketAddr) -> Option<f64> {
+    cpu_seconds(&scrape(addr).await?)
+}
+
+fn cpu_seconds(metrics: &str) -> Option<f64> {
+    metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
+        .and_then(|v| v.trim().parse().ok())
+}
+
+/// `sqdm_provisional_latency_seconds`' cumulative buckets (upper bound s, count), in order.
+fn provisional_buckets(metrics: &str) -> Vec<(f64, u64)> {
+    metrics
+        .lines()
+        .filter_map(|l| l.strip_prefix("sqdm_provisional_latency_seconds_bucket{le=\""))
+        .filter_map(|l| {
+            let (le, rest) = l.split_once("\"}")?;
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().ok()?
+            };
+            Some((le, rest.trim().parse().ok()?))
+        })
+        .collect()
+}
+
+/// The server's own provisional latency (line received -> prediction handed to the stream)
+/// between two scrapes, as the upper bounds of the buckets holding its p50 and p99, ms; `None`
+/// without samples, or if the p99 lies past the last finite bucket.
+fn server_provisional_bounds(before: &str, after: &str) -> Option<[f64; 2]> {
+    let (b, a) = (provisional_buckets(before), provisional_buckets(after));
+    let diff: Vec<(f64, u64)> = a
+        .iter()
+        .map(|&(le, n)| {
+            let n0 = b.iter().find(|(l, _)| *l == le).map_or(0, |&(_, n)| n);
+            (le, n.saturating_sub(n0))
+        })
+        .collect();
+    let total = diff.last()?.1;
+    if total == 0 {
+        return None;
+    }
+    let bound = |q: f64| {
+        diff.iter()
+            .find(|&&(_, n)| n as f64 >= q * total as f64)
+            .map(|&(le, _)| le * 1e3)
+            .filter(|v| v.is_finite())
+    };
+    Some([bound(0.5)?, bound(0.99)?])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_servers_provisional_quantiles_come_from_the_histograms_difference() {
+        let text = |c: [u64; 4]| {
+            format!(
+                "# HELP sqdm_provisional_latency_seconds x\n\
+                 sqdm_provisional_latency_seconds_bucket{{le=\"0.001\"}} {}\n\
+                 sqdm_provisional_latency_seconds_bucket{{le=\"0.005\"}} {}\n\
+                 sqdm_provisional_latency_seconds_bucket{{le=\"0.01\"}} {}\n\
+                 sqdm_provisional_latency_seconds_bucket{{le=\"+Inf\"}} {}\n\
+                 process_cpu_seconds_total 12.5\n",
+                c[0], c[1], c[2], c[3]
+            )
+        };
+        // Before: 50 slow warm-up lines. Between: 100 lines, 60 <= 1 ms, 99 <= 5 ms, 100 <= 10 ms.
+        let before = text([0, 0, 0, 50]);
+        let after = text([60, 99, 100, 150]);
+        assert_eq!(cpu_seconds(&after), Some(12.5));
+        assert_eq!(server_provisional_bounds(&before, &after), Some([1.0, 5.0]));
+        // The warm-up lines alone would have put the p99 past the last finite bucket.
+        assert_eq!(server_provisional_bounds("", &after), None);
+        assert_eq!(server_provisional_bounds(&after, &after), None);
+    }
 
     #[test]
     fn a_setting_the_test_cannot_run_with_is_named() {

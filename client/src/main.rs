@@ -535,6 +535,12 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
     for e in &r.error_samples {
         println!("  error: {e}");
     }
+    if let Some([p50, p99]) = r.server_provisional_ms {
+        println!("server-side provisional p50/p99 <= {p50}/{p99} ms (histogram buckets)");
+    }
+    for c in &r.cut_early_samples {
+        println!("  cut early: {c}");
+    }
     if let Some(p) = &a.out {
         write_json(p, &r)?;
     }

@@ -113,6 +113,7 @@ fn main() {
             values: values(k),
             valid: Vec::new(),
             budget_seconds: 1.0,
+            feedforward: Vec::new(),
         };
         let checked = session.validate_line(l.clone(), &defaults).unwrap();
         session.accept_line(checked, Instant::now());

@@ -59,6 +59,7 @@ fn line(k: u32) -> proto::ScanLine {
             .collect(),
         valid: Vec::new(),
         budget_seconds: 27.0,
+        feedforward: Vec::new(),
     }
 }
 

@@ -19,6 +19,7 @@ fn line(k: u32) -> ScanLine {
         values: (0..200).map(|i| -1.0 + 1e-3 * f64::from(i + k)).collect(),
         valid: vec![true; 200],
         budget: Duration::from_secs(9),
+        feedforward: Vec::new(),
     }
 }
 

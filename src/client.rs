@@ -733,6 +733,7 @@ pub fn scan_line(line_index: u32, values: Vec<f64>, budget_seconds: f64) -> prot
         values,
         valid: vec![],
         budget_seconds,
+        feedforward: vec![],
     }
 }
 

@@ -205,6 +205,7 @@ mod tests {
             values: vec![k as f64],
             valid: vec![true],
             budget: Duration::from_secs(1),
+            feedforward: Vec::new(),
         };
         s.commit_line("a", &line(0)).unwrap();
         s.commit_line("a", &line(1)).unwrap();
@@ -228,6 +229,7 @@ mod tests {
             values: vec![1.0],
             valid: vec![true],
             budget: Duration::from_secs(1),
+            feedforward: Vec::new(),
         };
         s.commit_line("a", &line(0)).unwrap();
         s.commit_line("a", &line(1)).unwrap();

@@ -37,6 +37,7 @@ fn line(k: u32) -> proto::ScanLine {
             .collect(),
         valid: Vec::new(),
         budget_seconds: 1.0,
+        feedforward: Vec::new(),
     }
 }
 

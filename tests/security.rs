@@ -619,6 +619,11 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+         fit_budget_fraction: if small {
+            rng.random_range(-0.2..1.2)
+        } else {
+            wild(rng)
+        },
     }
 }
 
@@ -651,6 +656,11 @@ fn random_line(rng: &mut ChaCha8Rng, ppl: u32, lines: u32) -> proto::ScanLine {
                 .collect()
         },
         budget_seconds: if rng.random_bool(0.8) { 0.0 } else { wild(rng) },
+        feedforward: if rng.random_bool(0.8) {
+            Vec::new()
+        } else {
+            (0..rng.random_range(0..n + 2)).map(|_| wild(rng)).collect()
+        },
     }
 }
 

@@ -132,6 +132,7 @@ impl Scan {
             values,
             valid: Vec::new(),
             budget_seconds: 5.0,
+            feedforward: Vec::new(),
         })
         .await
     }
@@ -383,6 +384,7 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         values,
         valid,
         budget_seconds: 5.0,
+        feedforward: Vec::new(),
     };
     let mut with_nan = surface(0);
     with_nan[5] = f64::NAN;

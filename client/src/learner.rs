@@ -250,6 +250,9 @@ pub struct LearnerFeedforward {
     /// Chunks sent whose answer (a pixel prediction or an error: exactly one each, in order)
     /// has not been read yet.
     outstanding: usize,
+    /// The values this source last gave the scan and the line they were for: what the line
+    /// is scanned with (sent back with it as `ScanLine.feedforward`).
+    fed: Option<(usize, Vec<f64>)>,
 }
 
 /// The stream is broken since `since`; `gave_up` once the policy's deadline has passed.
@@ -339,6 +342,7 @@ impl LearnerFeedforward {
             width: 0,
             line_sent: None,
             outstanding: 0,
+            fed: None,
         }
     }
 
@@ -422,6 +426,23 @@ impl LearnerFeedforward {
     }
 }
 
+/// The feedforward line `line` (the last of `measured`) was scanned with, as the scan chose it
+/// (`scan.rs`): the values this source gave for it if they were a whole finite line, else the
+/// previous measured line (the scan's fallback); empty for line 0 (a constant the source never
+/// saw: the server's own rule).
+fn used_feedforward(fed: Option<&(usize, Vec<f64>)>, measured: &[Vec<f64>], width: usize) -> Vec<f64> {
+    let Some(line) = measured.len().checked_sub(1) else {
+        return Vec::new();
+    };
+    match fed {
+        Some((l, v)) if *l == line && v.len() == width && v.iter().all(|x| x.is_finite()) => {
+            v.clone()
+        }
+        _ if line > 0 => measured[line - 1].clone(),
+        _ => Vec::new(),
+    }
+}
+
 /// `(pixel_dwell_s, esc_tau_s)` to send, when `options.esc_lag` and both are known: the dwell
 /// is `backward_s / width` (forward and backward halves of a line take the same time).
 fn esc_lag_fields(
@@ -471,6 +492,7 @@ impl Feedforward for LearnerFeedforward {
             ));
         }
         let line = measured.len().saturating_sub(1);
+        let used = used_feedforward(self.fed.take().as_ref(), measured, self.width);
         let mut budget_s = backward_s;
         if self.outage.is_some() {
             match self.try_resume(measured, line, backward_s) {
@@ -494,11 +516,11 @@ impl Feedforward for LearnerFeedforward {
                     session.answers(line as u32 + 1, sent, deadline).await
                 })
             }
-            _ => self.handle.block_on(session.line_with_deadline(scan_line(
-                line as u32,
-                values,
-                budget_s,
-            ))),
+            _ => {
+                let mut l = scan_line(line as u32, values, budget_s);
+                l.feedforward = used;
+                self.handle.block_on(session.line_with_deadline(l))
+            }
         };
         let answers = match answers {
             Ok(a) => a,
@@ -568,6 +590,7 @@ impl Feedforward for LearnerFeedforward {
                 .map(|h| (h.name.clone(), h.value))
                 .collect();
         }
+        self.fed = Some((line + 1, p.mean.clone()));
         Ok(Prediction {
             values: Some(p.mean.clone()),
             kind: Some(kind),

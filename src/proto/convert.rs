@@ -188,6 +188,7 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            fit_budget_fraction: c.fit_budget_fraction,
         })
     }
 }
@@ -254,6 +255,7 @@ impl From<&SessionConfig> for super::SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            fit_budget_fraction: c.fit_budget_fraction,
         }
     }
 }
@@ -272,6 +274,7 @@ impl From<super::ScanLine> for LineInput {
             values: l.values,
             valid: l.valid,
             budget_seconds: l.budget_seconds,
+            feedforward: l.feedforward,
         }
     }
 }
@@ -283,6 +286,7 @@ impl From<&LineInput> for super::ScanLine {
             values: l.values.clone(),
             valid: l.valid.clone(),
             budget_seconds: l.budget_seconds,
+            feedforward: l.feedforward.clone(),
         }
     }
 }
@@ -500,6 +504,43 @@ mod tests {
     }
 
     #[test]
+    fn the_fit_budget_fraction_goes_through_the_wire_both_ways() {
+        let s = spec(&config()).unwrap();
+        assert_eq!(s.fit_budget_fraction, crate::session::DEFAULT_FIT_BUDGET_FRACTION);
+        let mut c = config();
+        c.fit_budget_fraction = 0.25;
+        let s = spec(&c).unwrap();
+        assert_eq!(s.fit_budget_fraction, 0.25);
+        let back = proto::SessionConfig::from(&s);
+        assert_eq!(back.fit_budget_fraction, 0.25);
+        assert_eq!(spec(&back).unwrap(), s);
+        c.fit_budget_fraction = 2.0;
+        match spec(&c) {
+            Err(SessionError::Invalid(m)) => assert!(m.starts_with("config.fit_budget_fraction")),
+            other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_lines_feedforward_goes_through_the_wire_both_ways() {
+        let l = proto::ScanLine {
+            line_index: 3,
+            values: vec![0.1, 0.2],
+            valid: vec![],
+            budget_seconds: 1.0,
+            feedforward: vec![0.15, 0.25],
+        };
+        let input = LineInput::from(l.clone());
+        assert_eq!(input.feedforward, vec![0.15, 0.25]);
+        assert_eq!(proto::ScanLine::from(&input), l);
+        let empty = LineInput::from(proto::ScanLine {
+            feedforward: vec![],
+            ..l
+        });
+        assert!(empty.feedforward.is_empty());
+    }
+
+    #[test]
     fn unknown_enum_values_name_the_field() {
         let msg = |c: &proto::SessionConfig| match SessionConfig::try_from(c) {
             Err(SessionError::Invalid(m)) => m,
@@ -563,6 +604,7 @@ mod tests {
                     values: vec![0.1; 8],
                     valid: Vec::new(),
                     budget_seconds: 0.0,
+                    feedforward: Vec::new(),
                 },
                 &SessionDefaults::default(),
             )

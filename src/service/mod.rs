@@ -721,6 +721,7 @@ mod tests {
                 .collect(),
             valid: Vec::new(),
             budget_seconds: 10.0,
+            feedforward: Vec::new(),
         }
     }
 

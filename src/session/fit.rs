@@ -2,7 +2,7 @@
 //! applying the result when it comes back.
 
 use std::sync::Arc;
-use std::time::SystemTime;
+use std::time::{Duration, Instant, SystemTime};
 
 use super::machine::Session;
 use super::outcome::{FitOutcome, FitStatus, FitSummary, PredictionKind};
@@ -27,6 +27,9 @@ pub struct FitJob {
     pub init: Hyperparameters,
     /// Evaluations and deadline.
     pub budget: FitBudget,
+    /// The session's own cap (`fit_budget_fraction` of the line's budget from its arrival) and
+    /// the line's budget: the optimiser stops at the cap if it comes before `budget.deadline`.
+    pub cap: Option<(Instant, Duration)>,
     /// `Session::data_version` the job saw; a newer one at the end means the data moved on.
     pub data_version: u64,
     /// The active-set line the job's inducing inputs were placed for.
@@ -41,12 +44,52 @@ pub struct FitJob {
 impl FitJob {
     /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
     pub fn run(&self) -> FitResult {
-        if self.preselected {
-            let (post, report) =
-                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &self.budget)?;
-            return Ok((Box::new(post), report));
+        let mut budget = self.budget.clone();
+        let capped = self.cap_binds();
+        if capped {
+            budget.deadline = self.cap.map(|(c, _)| c);
         }
-        model::fit(&self.spec, &self.data, &self.init, &self.budget)
+        let (post, mut report): (Box<dyn Posterior>, FitReport) = if self.preselected {
+            let (post, report) =
+                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &budget)?;
+            (Box::new(post), report)
+        } else {
+            model::fit(&self.spec, &self.data, &self.init, &budget)?
+        };
+        if capped {
+            // The session's own cap, not the line's deadline, stopped it: not a cut fit.
+            report.deadline_hit = false;
+        }
+        Ok((post, report))
+    }
+
+    /// Whether the session's cap comes before the deadline the optimiser was given.
+    pub fn cap_binds(&self) -> bool {
+        match (self.cap, self.budget.deadline) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some((c, _)), Some(d)) => c < d,
+        }
+    }
+
+    /// Why a fit with `report` ended before its evaluations ran out, if it did and neither the
+    /// line's deadline nor a shared pool cut it (the service says those).
+    fn early_end(&self, report: &FitReport) -> Option<String> {
+        if report.deadline_hit || report.evals >= self.budget.max_evals {
+            return None;
+        }
+        if report.converged {
+            return Some(format!("converged after {} evaluations", report.evals));
+        }
+        let (_, line_budget) = self.cap.filter(|_| self.cap_binds())?;
+        Some(format!(
+            "stopped after {} evaluations at the session's fit_budget_fraction: {:.1} ms of the \
+             line's {:.1} ms budget (warm-started fits gain little more; set \
+             fit_budget_fraction 1 or max_evaluations for the whole budget)",
+            report.evals,
+            report.elapsed.saturating_sub(report.conditioning).as_secs_f64() * 1e3,
+            line_budget.as_secs_f64() * 1e3
+        ))
     }
 }
 
@@ -67,6 +110,7 @@ impl Session {
                 max_evals: self.spec.max_evaluations as usize,
                 deadline: self.newest_deadline,
             },
+            cap: self.newest_cap,
             data_version: self.data_version,
             points_anchor: self.points_anchor,
             points_n: self.points_n,
@@ -110,6 +154,9 @@ impl Session {
         };
         let stale = self.is_stale(job);
         let mut summary = FitSummary::from_report(&report);
+        if let Some(why) = job.early_end(&report) {
+            summary.reason = why;
+        }
         let Some(newest) = self.newest else {
             // A job is only made once a line arrived; nothing to apply it to otherwise.
             return FitOutcome::Fitted(None);

@@ -179,10 +179,17 @@ impl Selector {
     /// pixels (`valid` empty = all valid). Predictions of lines before it are dropped.
     ///
     /// With a lag, the score is against the line with the lag undone ([`EscLag::undo`]): the
-    /// feedforward it was scanned with is the mean last served for it, or for a line never
-    /// served (the scan's first), a constant at its first value (a scan starts with a spectrum
-    /// that locates the dip at its first pixel).
-    pub fn observe(&mut self, index: u32, values: &[f64], valid: &[bool]) {
+    /// feedforward it was scanned with is `feedforward` if the client sent it (its own fallback
+    /// or an earlier prediction), else the mean last served for it, or for a line never served
+    /// (the scan's first), a constant at its first value (a scan starts with a spectrum that
+    /// locates the dip at its first pixel).
+    pub fn observe(
+        &mut self,
+        index: u32,
+        values: &[f64],
+        valid: &[bool],
+        feedforward: Option<&[f64]>,
+    ) {
         let window = self.window();
         let corrected;
         let values = match self.lag {
@@ -191,14 +198,18 @@ impl Selector {
                     .served_means
                     .remove(&index)
                     .filter(|f| f.len() == values.len());
-                let ff = served
-                    .clone()
-                    .unwrap_or_else(|| vec![values.first().copied().unwrap_or(0.0); values.len()]);
+                let sent = feedforward.filter(|f| f.len() == values.len());
+                let ff = match (sent, &served) {
+                    (Some(f), _) => f.to_vec(),
+                    (None, Some(f)) => f.clone(),
+                    (None, None) => vec![values.first().copied().unwrap_or(0.0); values.len()],
+                };
                 corrected = lag.undo(values, &ff);
                 self.served_means = self.served_means.split_off(&(index + 1));
                 // A line never served (the first, scanned with a constant feedforward far from
                 // the surface) is kept as measured for training and extrapolation: its errors
-                // are beyond the first-order model (the ESC is slower outside +-w).
+                // are beyond the first-order model (the ESC is slower outside +-w). The
+                // feedforward a client sends changes what is undone, not which lines are.
                 if served.is_some() {
                     self.corrected.insert(index, corrected.clone());
                 }
@@ -367,7 +378,7 @@ mod tests {
             let prev = line(k as f64, 3);
             let (m, p) = s.choose(k + 1, line(100.0, 3), Some(&prev), None);
             assert_eq!((m, p), (line(100.0, 3), Predictor::Gp));
-            s.observe(k + 1, &line(k as f64 + 1.0, 3), &[]);
+            s.observe(k + 1, &line(k as f64 + 1.0, 3), &[], None);
         }
         // It still scores: the view shows how far the GP was off.
         assert!(s.recent_mse(Predictor::Gp).unwrap() > 1e3);
@@ -400,7 +411,7 @@ mod tests {
                 Predictor::Gp => assert_eq!(m[0], target as f64 + gp_off),
                 Predictor::Linear => {}
             }
-            s.observe(target, &truth(target), &[]);
+            s.observe(target, &truth(target), &[], None);
         }
         assert_eq!(picks[0], Predictor::PreviousLine, "no score yet");
         // Line 1 scored: GP exact, previous off by 1 -> GP.
@@ -426,12 +437,12 @@ mod tests {
         s.choose(1, vec![0.0, 50.0], Some(&prev), None);
         s.choose(2, vec![9.0, 9.0], Some(&prev), None);
         // Pixel 1 invalid: the GP's 50 there is not held against it.
-        s.observe(1, &[0.0, 1.0], &[true, false]);
+        s.observe(1, &[0.0, 1.0], &[true, false], None);
         assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
         assert_eq!(s.recent_mse(Predictor::PreviousLine), Some(0.0));
         // Line 3 arrives before line 2 (a skipped line): line 2's predictions are gone.
-        s.observe(3, &[0.0, 0.0], &[]);
-        s.observe(2, &[0.0, 0.0], &[]);
+        s.observe(3, &[0.0, 0.0], &[], None);
+        s.observe(2, &[0.0, 0.0], &[], None);
         assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
     }
 
@@ -446,9 +457,9 @@ mod tests {
         );
         let prev = vec![0.0];
         s.choose(1, vec![10.0], Some(&prev), None);
-        s.observe(1, &[0.0], &[]);
+        s.observe(1, &[0.0], &[], None);
         s.choose(2, vec![0.0], Some(&prev), None);
-        s.observe(2, &[0.0], &[]);
+        s.observe(2, &[0.0], &[], None);
         assert_eq!(s.recent_mse(Predictor::Gp), Some(0.0));
     }
 
@@ -526,7 +537,7 @@ mod tests {
                 let gp = lagged(&truth(k + 1), &prev, dwell, tau);
                 let (mean, p) = s.choose(k + 1, gp, Some(&prev), None);
                 picks.push(p);
-                s.observe(k + 1, &lagged(&truth(k + 1), &mean, dwell, tau), &[]);
+                s.observe(k + 1, &lagged(&truth(k + 1), &mean, dwell, tau), &[], None);
             }
             (picks, s)
         };
@@ -540,6 +551,47 @@ mod tests {
         let ratio =
             s.recent_mse(Predictor::Gp).unwrap() / s.recent_mse(Predictor::PreviousLine).unwrap();
         assert!(ratio > 0.6 && ratio < 0.9, "{ratio}");
+    }
+
+    /// The client scanned line 1 with its own feedforward (a fallback, or a provisional
+    /// prediction when the refined one came late), not the mean served last: sent with the
+    /// line, the correction undoes the lag with it and recovers the true line; without it the
+    /// served mean gives a wrong line.
+    #[test]
+    fn with_the_lag_known_the_feedforward_the_client_sent_is_the_one_undone() {
+        let (dwell, tau) = (0.013, 0.04);
+        let lag = EscLag {
+            pixel_dwell_s: dwell,
+            tau_s: tau,
+        };
+        let truth: Vec<f64> = (0..16)
+            .map(|i| 0.01 + 0.005 * (i as f64 / 3.0).sin())
+            .collect();
+        let select = Policy::Select {
+            lines: 2,
+            margin: 0.5,
+        };
+        let off = |c: &[f64]| {
+            c.iter()
+                .zip(&truth)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        };
+        // Served: 5 mV above the truth; really used: the truth shifted 8 mV down.
+        let served: Vec<f64> = truth.iter().map(|v| v + 0.005).collect();
+        let used: Vec<f64> = truth.iter().map(|v| v - 0.008).collect();
+        let measured = lagged(&truth, &used, dwell, tau);
+        let corrected = |sent: Option<&[f64]>| {
+            let mut s = Selector::new(select, Some(lag));
+            s.observe(0, &truth, &[], None);
+            s.choose(1, served.clone(), Some(&truth), None);
+            s.observe(1, &measured, &[], sent);
+            s.corrected(1).unwrap().to_vec()
+        };
+        assert!(off(&corrected(Some(&used))) < 1e-4);
+        assert!(off(&corrected(None)) > 1e-3);
+        // A sent line of the wrong length is ignored (the session refuses it before).
+        assert_eq!(corrected(Some(&used[..3])), corrected(None));
     }
 
     #[test]
@@ -562,11 +614,11 @@ mod tests {
             let mut s = Selector::new(policy, Some(lag));
             // Line 0: scanned with a constant feedforward the server never served.
             let m0 = lagged(&truth(0), &[truth(0)[0]; 16], dwell, tau);
-            s.observe(0, &m0, &[]);
+            s.observe(0, &m0, &[], None);
             assert_eq!(s.corrected(0), None);
             let (mean, _) = s.choose(1, vec![9.0; 16], Some(&m0), None);
             let m1 = lagged(&truth(1), &mean, dwell, tau);
-            s.observe(1, &m1, &[]);
+            s.observe(1, &m1, &[], None);
             match policy {
                 Policy::Gp => assert_eq!(s.corrected(1), None, "the paper's GP is untouched"),
                 Policy::Select { .. } => {
@@ -611,7 +663,7 @@ mod tests {
                 gp[20] += 0.05;
                 let (_, p) = s.choose(k + 1, gp, Some(&prev), None);
                 picks.push(p);
-                s.observe(k + 1, &truth, &[]);
+                s.observe(k + 1, &truth, &[], None);
             }
             picks
         };

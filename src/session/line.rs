@@ -20,6 +20,8 @@ pub struct LineInput {
     pub valid: Vec<bool>,
     /// Fit budget, seconds; 0 = the server's default.
     pub budget_seconds: f64,
+    /// The feedforward the line was scanned with, V per pixel; empty = the mean last served.
+    pub feedforward: Vec<f64>,
 }
 
 /// One received forward-scan line, validated.
@@ -33,6 +35,10 @@ pub struct ScanLine {
     pub valid: Vec<bool>,
     /// Fit budget (the backward-scan time).
     pub budget: Duration,
+    /// The feedforward the client says it scanned the line with (finite, one per pixel), or
+    /// empty: the mean the server last served for it. Not persisted (only the lag correction of
+    /// the live session uses it).
+    pub feedforward: Vec<f64>,
 }
 
 /// Largest |V| a line may carry. A dip position is a bias voltage, a few volts in any SQDM;
@@ -91,10 +97,27 @@ pub fn check_line(
             line.budget_seconds
         )));
     };
+    if !line.feedforward.is_empty() && line.feedforward.len() != n {
+        return Err(invalid(format!(
+            "line.feedforward has {} entries, expected 0 (the served mean) or {n}",
+            line.feedforward.len()
+        )));
+    }
+    if let Some(i) = line
+        .feedforward
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > MAX_ABS_VOLTS)
+    {
+        return Err(invalid(format!(
+            "line.feedforward[{i}] is {:e}, must be finite and within [-{MAX_ABS_VOLTS}, {MAX_ABS_VOLTS}] V",
+            line.feedforward[i]
+        )));
+    }
     Ok(ScanLine {
         index: line.index,
         values: line.values,
         valid,
         budget,
+        feedforward: line.feedforward,
     })
 }

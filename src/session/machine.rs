@@ -11,7 +11,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::time::{Instant, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 use faer::Mat;
 
@@ -49,6 +49,9 @@ pub struct Session {
     pub(super) newest: Option<u32>,
     /// When the newest line arrived and its budget: the fit deadline.
     pub(super) newest_deadline: Option<Instant>,
+    /// The newest line's arrival plus `fit_budget_fraction` of its budget (`None` for a
+    /// fraction of 1): where the session's own cap stops the optimiser.
+    pub(super) newest_cap: Option<(Instant, Duration)>,
     pub(super) hyp: Option<Hyperparameters>,
     /// Lowest line of the active set the learned point set (FITC inducing inputs) was placed for.
     pub(super) points_anchor: Option<u32>,
@@ -92,6 +95,7 @@ impl Session {
             lines: BTreeMap::new(),
             newest: None,
             newest_deadline: None,
+            newest_cap: None,
             hyp: None,
             points_anchor: None,
             points_n: 0,
@@ -345,9 +349,16 @@ impl Session {
     /// prediction is the exact GP on that set.
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
-        self.selector.observe(index, &line.values, &line.valid);
+        let feedforward = (!line.feedforward.is_empty()).then_some(line.feedforward.as_slice());
+        self.selector
+            .observe(index, &line.values, &line.valid, feedforward);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.newest_deadline = Some(arrived + line.budget);
+        let fraction = self.spec.fit_budget_fraction;
+        self.newest_cap = (fraction < 1.0).then(|| {
+            let share = line.budget.mul_f64(fraction);
+            (arrived + share, line.budget)
+        });
         let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
         self.data_version += 1;

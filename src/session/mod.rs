@@ -35,7 +35,7 @@ pub use outcome::{
 };
 pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
 pub use spec::{
-    Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
+    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
     SessionConfig, SessionDefaults, SessionSpec, SodConfig,
 };
 

@@ -166,6 +166,7 @@ impl Session {
                 values,
                 valid,
                 budget_seconds: chunk.budget_seconds,
+                feedforward: Vec::new(),
             }
         });
         let prediction = if chunk.no_prediction {

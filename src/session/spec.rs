@@ -174,7 +174,16 @@ pub struct SessionConfig {
     pub pixel_dwell_s: f64,
     /// The ESC's time constant, s; 0 = unknown.
     pub esc_tau_s: f64,
+    /// Share of each line's budget a fit's optimiser may use, from the line's arrival; 0 = the
+    /// default ([`DEFAULT_FIT_BUDGET_FRACTION`] under SELECT with `max_evaluations` 0, else 1).
+    pub fit_budget_fraction: f64,
 }
+
+/// The default share of a line's budget a SELECT session's fit may use when the client left
+/// `max_evaluations` to the server: warm-started fits need only a few evaluations
+/// (`docs/feedforward-robustness.md`, "Compute per line"), so the rest of the budget is left
+/// free (the target: compute within 10 % of the backward scan).
+pub const DEFAULT_FIT_BUDGET_FRACTION: f64 = 0.05;
 
 /// Default transport margin: loopback or a LAN delivers a prediction in well under this.
 pub const DEFAULT_TRANSPORT_MARGIN: Duration = Duration::from_millis(5);
@@ -229,6 +238,8 @@ pub struct SessionSpec {
     pub transport_margin: Duration,
     /// The ESC's lag, when the client said it (`pixel_dwell_s`, `esc_tau_s`).
     pub esc_lag: Option<EscLag>,
+    /// Share of each line's budget a fit's optimiser may use, in (0, 1]; 1 = the whole budget.
+    pub fit_budget_fraction: f64,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -441,6 +452,22 @@ fn check_esc_lag(cfg: &SessionConfig) -> Result<Option<EscLag>, SessionError> {
     }
 }
 
+/// The fit budget fraction of a config: 0 = the default (a cap only for a SELECT session whose
+/// client left `max_evaluations` to the server, so the paper's settings and an explicit
+/// evaluation budget keep fits that use the whole line budget), else in (0, 1].
+fn check_fit_budget_fraction(cfg: &SessionConfig, policy: Policy) -> Result<f64, SessionError> {
+    match cfg.fit_budget_fraction {
+        0.0 if matches!(policy, Policy::Select { .. }) && cfg.max_evaluations == 0 => {
+            Ok(DEFAULT_FIT_BUDGET_FRACTION)
+        }
+        0.0 => Ok(1.0),
+        f if f > 0.0 && f <= 1.0 => Ok(f),
+        f => Err(invalid(format!(
+            "config.fit_budget_fraction must be 0 (default) or in (0, 1], got {f}"
+        ))),
+    }
+}
+
 impl SessionSpec {
     /// Validates a client's config and fills in every default. Errors name the field.
     pub fn new(
@@ -501,6 +528,7 @@ impl SessionSpec {
                 cfg.label.len()
             )));
         }
+        let feedforward = check_feedforward(cfg)?;
         let spec = Self {
             grid,
             dip: cfg.dip,
@@ -520,7 +548,8 @@ impl SessionSpec {
             seed: cfg.seed,
             sod,
             label: cfg.label.clone(),
-            feedforward: check_feedforward(cfg)?,
+            feedforward,
+            fit_budget_fraction: check_fit_budget_fraction(cfg, feedforward)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
         };
@@ -593,6 +622,7 @@ impl SessionSpec {
             transport_margin_seconds: Some(self.transport_margin.as_secs_f64()),
             pixel_dwell_s: self.esc_lag.map_or(0.0, |l| l.pixel_dwell_s),
             esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
+            fit_budget_fraction: self.fit_budget_fraction,
         }
     }
 }

@@ -161,6 +161,7 @@ fn line(index: u32, values: Vec<f64>) -> LineInput {
         values,
         valid: Vec::new(),
         budget_seconds: 0.0,
+        feedforward: Vec::new(),
     }
 }
 
@@ -1090,4 +1091,98 @@ fn pixel_memory_is_bounded_by_the_window() {
     // Once the window is full the footprint no longer grows with the scan.
     let full = &sizes[5..];
     assert!(full.iter().all(|&b| b == full[0]), "{sizes:?}");
+}
+
+/// `fit_budget_fraction`: a default cap only for SELECT with the evaluations left to the
+/// server; the paper's GP policy and an explicit `max_evaluations` keep the whole budget; an
+/// explicit fraction is kept; bad values name the field.
+#[test]
+fn the_fit_budget_fraction_defaults_by_policy_and_bad_values_name_the_field() {
+    let s = spec(&config(8, 6)).unwrap();
+    assert_eq!(s.fit_budget_fraction, DEFAULT_FIT_BUDGET_FRACTION);
+    // The echo (max_evaluations filled in) keeps the cap.
+    assert_eq!(spec(&s.to_config()).unwrap(), s);
+    let mut c = config(8, 6);
+    c.feedforward = Some(FeedforwardPolicy::Gp);
+    assert_eq!(spec(&c).unwrap().fit_budget_fraction, 1.0);
+    let mut c = config(8, 6);
+    c.max_evaluations = 100;
+    assert_eq!(spec(&c).unwrap().fit_budget_fraction, 1.0);
+    c.fit_budget_fraction = 0.2;
+    let s = spec(&c).unwrap();
+    assert_eq!(s.fit_budget_fraction, 0.2);
+    assert_eq!(s.to_config().fit_budget_fraction, 0.2);
+    for v in [-0.1, 1.5, f64::NAN, f64::INFINITY] {
+        let mut c = config(8, 6);
+        c.fit_budget_fraction = v;
+        assert!(
+            err_msg(spec(&c)).starts_with("config.fit_budget_fraction must be 0 (default) or in (0, 1]"),
+            "{v}"
+        );
+    }
+}
+
+/// A line whose budget mostly passed already: the session's cap (arrival + fraction x budget)
+/// stops the optimiser before its first evaluation and the summary says why; with the cap off
+/// (an explicit `max_evaluations`), the same fit runs its evaluations and is not capped.
+#[test]
+fn a_fit_stopped_by_the_budget_fraction_says_why_and_an_explicit_budget_is_not_capped() {
+    let run = |max_evaluations: u32| {
+        let mut c = config(8, 6);
+        c.max_evaluations = max_evaluations;
+        let mut s = Session::new(spec(&c).unwrap()).unwrap();
+        // Arrived 10 s ago with a 100 s budget: a 5 % cap ended 5 s ago, the deadline is ahead.
+        let arrived = Instant::now() - std::time::Duration::from_secs(10);
+        for k in 0..3 {
+            let mut l = line(k, wave(k, 8));
+            l.budget_seconds = 100.0;
+            let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+            s.accept_line(l, arrived);
+        }
+        let job = s.fit_job().unwrap();
+        let r = job.run();
+        refined(s.apply_fit(&job, r));
+        s.last_fit().clone()
+    };
+    let capped = run(0);
+    assert_eq!(capped.evaluations, 0, "{capped:?}");
+    assert!(!capped.deadline_hit);
+    assert_eq!(capped.status, FitStatus::Complete);
+    assert!(
+        capped.reason.contains("fit_budget_fraction"),
+        "{}",
+        capped.reason
+    );
+    let explicit = run(8);
+    assert!(explicit.evaluations > 1, "{explicit:?}");
+    assert!(
+        !explicit.reason.contains("fit_budget_fraction"),
+        "{}",
+        explicit.reason
+    );
+}
+
+/// A line's `feedforward` must be empty or one finite value per pixel; errors name the field.
+#[test]
+fn a_lines_feedforward_is_optional_and_bad_values_name_the_field() {
+    let s = session(4, 6);
+    let mut l = line(0, vec![0.1; 4]);
+    l.feedforward = vec![0.1; 4];
+    assert_eq!(
+        s.validate_line(l, &SessionDefaults::default())
+            .unwrap()
+            .feedforward,
+        vec![0.1; 4]
+    );
+    let mut l = line(0, vec![0.1; 4]);
+    l.feedforward = vec![0.1; 3];
+    assert_eq!(
+        line_err(&s, l),
+        "line.feedforward has 3 entries, expected 0 (the served mean) or 4"
+    );
+    for v in [f64::NAN, f64::INFINITY, 1e3] {
+        let mut l = line(0, vec![0.1; 4]);
+        l.feedforward = vec![0.1, 0.1, v, 0.1];
+        assert!(line_err(&s, l).starts_with("line.feedforward[2] is"), "{v}");
+    }
 }

@@ -433,6 +433,7 @@ mod tests {
             values: vec![x, -x, f64::MIN_POSITIVE, 1e300],
             valid: vec![true, false, true, true],
             budget: Duration::from_nanos(1_234_567_891),
+            feedforward: Vec::new(),
         }
     }
 
@@ -581,6 +582,7 @@ mod tests {
                 .collect(),
             valid: (0..8).map(|i| i != 3 || k != 1).collect(),
             budget: Duration::from_nanos(1_234_567_891),
+            feedforward: Vec::new(),
         }
     }
 

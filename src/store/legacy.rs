@@ -65,6 +65,7 @@ pub(super) fn decode_line(b: &[u8]) -> Option<ScanLine> {
         values,
         valid,
         budget,
+        feedforward: Vec::new(),
     })
 }
 
@@ -135,6 +136,7 @@ mod tests {
                 values: vec![1.0],
                 valid: vec![true],
                 budget: Duration::from_secs(1),
+                feedforward: Vec::new(),
             })
         );
         b[12] = 0xff; // the value count

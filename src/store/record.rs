@@ -85,6 +85,7 @@ impl From<LineRecord> for ScanLine {
             values: r.values,
             valid: r.valid,
             budget: Duration::from_nanos(r.budget_nanos),
+            feedforward: Vec::new(),
         }
     }
 }

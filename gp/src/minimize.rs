@@ -58,6 +58,8 @@ pub struct MinimizeOutcome {
     pub converged: bool,
     /// The deadline stopped it.
     pub deadline_hit: bool,
+    /// The best f after each evaluation (the first is f at `x0`): what each evaluation gained.
+    pub trace: Vec<f64>,
 }
 
 /// Don't re-evaluate within 0.1 of the limit of the current bracket.
@@ -102,6 +104,8 @@ struct Evaluator<'a, O: Objective + ?Sized> {
     gt: Vec<f64>,
     best_x: Vec<f64>,
     best_f: f64,
+    /// The best f after each evaluation.
+    trace: Vec<f64>,
 }
 
 impl<O: Objective + ?Sized> Evaluator<'_, O> {
@@ -125,9 +129,13 @@ impl<O: Objective + ?Sized> Evaluator<'_, O> {
                     self.best_f = f;
                     self.best_x.copy_from_slice(&self.xt);
                 }
+                self.trace.push(self.best_f);
                 Trial::Ok(f)
             }
-            _ => Trial::Failed,
+            _ => {
+                self.trace.push(self.best_f);
+                Trial::Failed
+            }
         }
     }
 }
@@ -175,6 +183,7 @@ pub fn minimize<O: Objective + ?Sized>(
         gt: vec![0.0; n],
         best_x: x0.to_vec(),
         best_f: f0,
+        trace: vec![f0],
     };
     let mut out = MinimizeOutcome {
         x: Vec::new(),
@@ -183,9 +192,11 @@ pub fn minimize<O: Objective + ?Sized>(
         line_searches: 0,
         converged: false,
         deadline_hit: false,
+        trace: Vec::new(),
     };
     let finish = |ev: Evaluator<'_, O>, mut out: MinimizeOutcome| {
         out.evals = ev.evals;
+        out.trace = ev.trace;
         out.x = ev.best_x;
         out.f = ev.best_f;
         Ok(out)
@@ -371,6 +382,8 @@ pub(crate) struct Optimised {
     pub evals: usize,
     pub converged: bool,
     pub deadline_hit: bool,
+    /// The best NLML after each evaluation.
+    pub trace: Vec<f64>,
     /// When the optimiser returned: what follows until the report is the final conditioning.
     pub finished: Instant,
 }
@@ -387,6 +400,7 @@ impl Optimised {
             conditioning: self.finished.elapsed(),
             deadline_hit: self.deadline_hit,
             converged: self.converged,
+            nlml_trace: self.trace,
         }
     }
 }
@@ -410,6 +424,7 @@ pub(crate) fn minimize_hyperparameters<O: Objective>(
             evals: 0,
             converged: false,
             deadline_hit: expired,
+            trace: Vec::new(),
             finished: Instant::now(),
         });
     }
@@ -428,6 +443,7 @@ pub(crate) fn minimize_hyperparameters<O: Objective>(
         evals: out.evals,
         converged: out.converged,
         deadline_hit: out.deadline_hit,
+        trace: out.trace,
         finished: Instant::now(),
     })
 }

@@ -552,6 +552,7 @@ impl GpMethod for Ssgpr {
                 conditioning: start.elapsed(),
                 deadline_hit: false,
                 converged: false,
+                nlml_trace: Vec::new(),
             };
             return Ok((Box::new(post), report));
         }
@@ -576,6 +577,7 @@ impl GpMethod for Ssgpr {
             conditioning: finished.elapsed(),
             deadline_hit: out.deadline_hit,
             converged: out.converged,
+            nlml_trace: out.trace,
         };
         Ok((Box::new(post), report))
     }

@@ -247,6 +247,9 @@ pub struct FitReport {
     pub deadline_hit: bool,
     /// The optimiser stopped by its own convergence test rather than by the budget.
     pub converged: bool,
+    /// The best NLML (+ -log prior) after each evaluation, the first at the warm start: what
+    /// each evaluation gained (empty when nothing was evaluated).
+    pub nlml_trace: Vec<f64>,
 }
 
 /// Predictive distribution at test points.

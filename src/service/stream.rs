@@ -494,6 +494,21 @@ impl Service {
                 st.costs.evaluation.observe(optimiser / r.evals as u32);
             }
             m.fit_evaluations.record(r.evals as f64);
+            // What each evaluation gained (`RUST_LOG=sqdm_fit=debug`): the evidence for how
+            // much of a line's budget a warm-started fit needs.
+            tracing::debug!(
+                target: "sqdm_fit",
+                session = %slot.id(),
+                line = st.session.newest_line(),
+                evals = r.evals,
+                converged = r.converged,
+                deadline_hit = r.deadline_hit,
+                capped = job.cap_binds(),
+                optimiser_ms = r.elapsed.saturating_sub(r.conditioning).as_secs_f64() * 1e3,
+                conditioning_ms = r.conditioning.as_secs_f64() * 1e3,
+                trace = ?r.nlml_trace,
+                "fit"
+            );
         }
         // A share only cut the fit if its deadline stopped the optimiser.
         let cut = result.as_ref().is_ok_and(|(_, r)| r.deadline_hit);

@@ -624,6 +624,11 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        selection_linear_margin: if small {
+            rng.random_range(-0.2..1.2)
+        } else {
+            wild(rng)
+        },
     }
 }
 

@@ -131,6 +131,12 @@ pub struct LearnerOptions {
     /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
     /// Default true; false sends 0 (unknown), the behaviour before.
     pub esc_lag: bool,
+    /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
+    /// default (a cap of 0.05 under SELECT when `max_evaluations` is 0, else the whole budget).
+    pub fit_budget_fraction: f64,
+    /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
+    /// (`selection_linear_margin`); 0 = the server's default.
+    pub selection_linear_margin: f64,
 }
 
 impl Default for LearnerOptions {
@@ -147,6 +153,8 @@ impl Default for LearnerOptions {
             selection_lines: 0,
             selection_margin: 0.0,
             esc_lag: true,
+            fit_budget_fraction: 0.0,
+            selection_linear_margin: 0.0,
         }
     }
 }
@@ -187,6 +195,8 @@ impl LearnerOptions {
         ) as i32;
         c.selection_lines = self.selection_lines;
         c.selection_margin = self.selection_margin;
+        c.fit_budget_fraction = self.fit_budget_fraction;
+        c.selection_linear_margin = self.selection_linear_margin;
         if let Some((sn, std)) = self.noise_prior_for(dip_width_v) {
             c.priors.push(proto::Prior {
                 parameter: "log_sn".into(),

@@ -189,6 +189,7 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
             fit_budget_fraction: c.fit_budget_fraction,
+            selection_linear_margin: c.selection_linear_margin,
         })
     }
 }
@@ -256,6 +257,7 @@ impl From<&SessionConfig> for super::SessionConfig {
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
             fit_budget_fraction: c.fit_budget_fraction,
+            selection_linear_margin: c.selection_linear_margin,
         }
     }
 }

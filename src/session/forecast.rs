@@ -74,6 +74,9 @@ pub enum Policy {
 /// predictors, so the previous line is left only for a predictor with half its recent MSE.
 pub const DEFAULT_SELECTION_MARGIN: f64 = 0.5;
 
+/// Default of `selection_linear_margin` (TUNING).
+pub const DEFAULT_LINEAR_MARGIN: f64 = 1.0;
+
 /// Default of `selection_lines`: two lines react within a line to a GP that starts to drift and
 /// still average out one unlucky line.
 pub const DEFAULT_SELECTION_LINES: u32 = 2;
@@ -147,6 +150,9 @@ pub struct Selector {
     scores: BTreeMap<Predictor, Vec<(u32, f64, f64)>>,
     /// Predictions served per predictor.
     served: BTreeMap<Predictor, u64>,
+    /// Linear extrapolation is the replacement candidate over the GP only below this fraction
+    /// of the GP's recent error.
+    linear_margin: f64,
 }
 
 impl Selector {
@@ -160,7 +166,15 @@ impl Selector {
             pending: BTreeMap::new(),
             scores: BTreeMap::new(),
             served: BTreeMap::new(),
+            linear_margin: 1.0,
         }
+    }
+
+    /// The same with linear extrapolation chosen over the GP only below `margin` times the GP's
+    /// recent error (1: the smaller error wins).
+    pub fn with_linear_margin(mut self, margin: f64) -> Self {
+        self.linear_margin = margin;
+        self
     }
 
     /// The policy.
@@ -313,10 +327,15 @@ impl Selector {
                     .iter()
                     .find(|(p, _)| *p == Predictor::PreviousLine)
                     .map(|(_, e)| *e);
-                let best = scored
-                    .iter()
-                    .filter(|(p, _)| *p != Predictor::PreviousLine)
-                    .min_by(|a, b| a.1.total_cmp(&b.1));
+                // The GP or linear extrapolation; linear only if clearly better than the GP
+                // (smooth surfaces: the GP extrapolates better, a 2-line score is noisy).
+                let gp_e = scored.iter().find(|(p, _)| *p == Predictor::Gp);
+                let lin_e = scored.iter().find(|(p, _)| *p == Predictor::Linear);
+                let best = match (gp_e, lin_e) {
+                    (Some(g), Some(l)) if l.1 < self.linear_margin * g.1 => Some(l),
+                    (Some(g), _) => Some(g),
+                    (None, l) => l,
+                };
                 // The ESC loses the dip on the worst pixel, not on the RMS: with the lag known
                 // (short scan times, noisy corrected lines) a replacement must also not have
                 // been further off than the previous line on its worst pixels.

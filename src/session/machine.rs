@@ -88,7 +88,8 @@ impl Session {
     pub fn new(spec: SessionSpec) -> Result<Self, SessionError> {
         let checked = spec.checked()?;
         let now = SystemTime::now();
-        let selector = Selector::new(spec.feedforward, spec.esc_lag);
+        let selector = Selector::new(spec.feedforward, spec.esc_lag)
+            .with_linear_margin(spec.selection_linear_margin);
         Ok(Self {
             spec,
             checked,

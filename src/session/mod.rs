@@ -26,7 +26,7 @@ pub mod spec;
 
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
-pub use forecast::{EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
+pub use forecast::{DEFAULT_LINEAR_MARGIN, EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
 pub use line::{LineInput, ScanLine, check_line};
 pub use machine::{Session, predict_with};
 pub use outcome::{

@@ -8,7 +8,7 @@ use faer::Mat;
 
 use super::error::{SessionError, invalid};
 use super::forecast::{
-    DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag, FeedforwardPolicy,
+    DEFAULT_LINEAR_MARGIN, DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag, FeedforwardPolicy,
     MAX_SELECTION_LINES, Policy,
 };
 use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
@@ -177,6 +177,9 @@ pub struct SessionConfig {
     /// Share of each line's budget a fit's optimiser may use, from the line's arrival; 0 = the
     /// default ([`DEFAULT_FIT_BUDGET_FRACTION`] under SELECT with `max_evaluations` 0, else 1).
     pub fit_budget_fraction: f64,
+    /// Select: fraction of the GP's recent error linear extrapolation must beat to be chosen
+    /// over it; 0 = [`DEFAULT_LINEAR_MARGIN`], else in (0, 1].
+    pub selection_linear_margin: f64,
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left
@@ -240,6 +243,9 @@ pub struct SessionSpec {
     pub esc_lag: Option<EscLag>,
     /// Share of each line's budget a fit's optimiser may use, in (0, 1]; 1 = the whole budget.
     pub fit_budget_fraction: f64,
+    /// Select: linear extrapolation replaces the GP only below this fraction of its recent
+    /// error, in (0, 1].
+    pub selection_linear_margin: f64,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -468,6 +474,16 @@ fn check_fit_budget_fraction(cfg: &SessionConfig, policy: Policy) -> Result<f64,
     }
 }
 
+fn check_linear_margin(v: f64) -> Result<f64, SessionError> {
+    match v {
+        0.0 => Ok(DEFAULT_LINEAR_MARGIN),
+        m if m > 0.0 && m <= 1.0 => Ok(m),
+        m => Err(invalid(format!(
+            "config.selection_linear_margin must be 0 (default) or in (0, 1], got {m}"
+        ))),
+    }
+}
+
 impl SessionSpec {
     /// Validates a client's config and fills in every default. Errors name the field.
     pub fn new(
@@ -550,6 +566,7 @@ impl SessionSpec {
             label: cfg.label.clone(),
             feedforward,
             fit_budget_fraction: check_fit_budget_fraction(cfg, feedforward)?,
+            selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
         };
@@ -623,6 +640,7 @@ impl SessionSpec {
             pixel_dwell_s: self.esc_lag.map_or(0.0, |l| l.pixel_dwell_s),
             esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
             fit_budget_fraction: self.fit_budget_fraction,
+            selection_linear_margin: self.selection_linear_margin,
         }
     }
 }

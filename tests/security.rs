@@ -619,7 +619,7 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
-         fit_budget_fraction: if small {
+        fit_budget_fraction: if small {
             rng.random_range(-0.2..1.2)
         } else {
             wild(rng)

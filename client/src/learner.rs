@@ -132,7 +132,7 @@ pub struct LearnerOptions {
     /// Default true; false sends 0 (unknown), the behaviour before.
     pub esc_lag: bool,
     /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
-    /// default (a cap of 0.05 under SELECT when `max_evaluations` is 0, else the whole budget).
+    /// default (a cap of 0.03 under SELECT when `max_evaluations` is 0, else the whole budget).
     pub fit_budget_fraction: f64,
     /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
     /// (`selection_linear_margin`); 0 = the server's default.
@@ -440,7 +440,11 @@ impl LearnerFeedforward {
 /// (`scan.rs`): the values this source gave for it if they were a whole finite line, else the
 /// previous measured line (the scan's fallback); empty for line 0 (a constant the source never
 /// saw: the server's own rule).
-fn used_feedforward(fed: Option<&(usize, Vec<f64>)>, measured: &[Vec<f64>], width: usize) -> Vec<f64> {
+fn used_feedforward(
+    fed: Option<&(usize, Vec<f64>)>,
+    measured: &[Vec<f64>],
+    width: usize,
+) -> Vec<f64> {
     let Some(line) = measured.len().checked_sub(1) else {
         return Vec::new();
     };

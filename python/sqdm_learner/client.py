@@ -347,6 +347,7 @@ class ScanStream:
         *,
         valid: npt.ArrayLike | None = None,
         budget_seconds: float = 0.0,
+        feedforward: npt.ArrayLike | None = None,
     ) -> None:
         """Sends one completed forward-scan line.
 
@@ -355,9 +356,13 @@ class ScanStream:
             values: V per pixel, volts, ``pixels_per_line`` finite values.
             valid: Optional bools, False where the value is not to be trusted.
             budget_seconds: Time the server may spend refitting for this line (0 = default).
+            feedforward: Optional: the feedforward the line was really scanned with, V per
+                pixel (your own fallback, or a prediction other than the one served last); the
+                server's lag correction then undoes that one. None = the mean it served.
 
         Raises:
-            ValueError: Non-finite values, or ``valid`` of a different length (checked here;
+            ValueError: Non-finite values, or ``valid`` or ``feedforward`` of a different
+                length (checked here;
                 the server checks the count against the grid).
             ScanClosed: The stream was closed or cannot be resumed.
         """
@@ -368,6 +373,11 @@ class ScanStream:
             if ok.shape != v.shape:
                 raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
             line.valid.extend(ok.tolist())
+        if feedforward is not None:
+            ff = finite_values(feedforward, "feedforward")
+            if ff.shape != v.shape:
+                raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
+            line.feedforward.extend(ff.tolist())
         with self._lock:
             if self._closing:
                 raise errors.ScanClosed("send_line on a closed ScanStream")

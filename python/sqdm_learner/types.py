@@ -105,6 +105,8 @@ def session_config(
     feedforward: str | None = None,
     pixel_dwell_s: float = 0.0,
     esc_tau_s: float = 0.0,
+    fit_budget_fraction: float = 0.0,
+    selection_linear_margin: float = 0.0,
 ) -> Any:
     """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
 
@@ -132,6 +134,11 @@ def session_config(
         pixel_dwell_s: The scan's pixel dwell, s, and ...
         esc_tau_s: ... the ESC's time constant, s (both 0 = unknown, else both > 0): select then
             scores its candidates against the measured lines with the ESC's lag undone.
+        fit_budget_fraction: Share of each line's ``budget_seconds`` a fit may use, in (0, 1];
+            0 = the server's default (0.03 under select when ``max_evaluations`` is 0, else 1:
+            the whole budget). Set 1, or ``max_evaluations``, for fits that use the budget.
+        selection_linear_margin: Select: linear extrapolation is chosen over the GP only below
+            this fraction of the GP's recent error, in (0, 1]; 0 = the server's default.
 
     Raises:
         ValueError: An argument has an unknown name or a wrong shape (the message names it).
@@ -155,6 +162,8 @@ def session_config(
         max_evaluations=int(max_evaluations),
         pixel_dwell_s=float(pixel_dwell_s),
         esc_tau_s=float(esc_tau_s),
+        fit_budget_fraction=float(fit_budget_fraction),
+        selection_linear_margin=float(selection_linear_margin),
         seed=int(seed),
         label=label,
     )

@@ -113,6 +113,8 @@ def test_bad_line_is_reported_and_stream_survives(server):
                 stream.send_line(1, np.where(np.arange(PIXELS) == 3, np.nan, image[1]))
             with pytest.raises(ValueError, match="valid"):
                 stream.send_line(1, image[1], valid=[True] * 3)
+            with pytest.raises(ValueError, match="feedforward"):
+                stream.send_line(1, image[1], feedforward=image[0][:-1])
         s.close()
 
 
@@ -125,6 +127,14 @@ def test_bad_config_is_invalid_argument_naming_the_field(server):
         sq.session_config(PIXELS, LINES, 2.5, method="kriging")
     with pytest.raises(ValueError, match="inducing_inputs"):
         sq.session_config(PIXELS, LINES, 2.5, inducing_inputs=[1.0, 2.0, 3.0])
+    with sq.Client(server.grpc_addr) as client:
+        for field in ("fit_budget_fraction", "selection_linear_margin"):
+            with pytest.raises(sq.InvalidArgument) as e:
+                client.create_session(sq.session_config(PIXELS, LINES, 2.5, **{field: 1.5}))
+            assert field in e.value.details
+        c = sq.session_config(PIXELS, LINES, 2.5, fit_budget_fraction=0.2, selection_linear_margin=0.6)
+        assert (c.fit_budget_fraction, c.selection_linear_margin) == (0.2, 0.6)
+        client.create_session(c).close()
 
 
 def test_predict_takes_and_returns_numpy(server):

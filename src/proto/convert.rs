@@ -508,7 +508,10 @@ mod tests {
     #[test]
     fn the_fit_budget_fraction_goes_through_the_wire_both_ways() {
         let s = spec(&config()).unwrap();
-        assert_eq!(s.fit_budget_fraction, crate::session::DEFAULT_FIT_BUDGET_FRACTION);
+        assert_eq!(
+            s.fit_budget_fraction,
+            crate::session::DEFAULT_FIT_BUDGET_FRACTION
+        );
         let mut c = config();
         c.fit_budget_fraction = 0.25;
         let s = spec(&c).unwrap();

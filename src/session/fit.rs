@@ -87,7 +87,11 @@ impl FitJob {
              line's {:.1} ms budget (warm-started fits gain little more; set \
              fit_budget_fraction 1 or max_evaluations for the whole budget)",
             report.evals,
-            report.elapsed.saturating_sub(report.conditioning).as_secs_f64() * 1e3,
+            report
+                .elapsed
+                .saturating_sub(report.conditioning)
+                .as_secs_f64()
+                * 1e3,
             line_budget.as_secs_f64() * 1e3
         ))
     }

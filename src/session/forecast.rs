@@ -74,8 +74,10 @@ pub enum Policy {
 /// predictors, so the previous line is left only for a predictor with half its recent MSE.
 pub const DEFAULT_SELECTION_MARGIN: f64 = 0.5;
 
-/// Default of `selection_linear_margin` (TUNING).
-pub const DEFAULT_LINEAR_MARGIN: f64 = 1.0;
+/// Default of `selection_linear_margin`: on the development seeds (79, 103-106, 60-240 s) 0.4
+/// gave 0.97x the MSE of 1 (the smaller recent error wins) and two more completing scans, 0.7
+/// 0.95x and one more; R1 V- at 5 min then reaches nMSE < 1e-5 (`docs/feedforward-robustness.md`).
+pub const DEFAULT_LINEAR_MARGIN: f64 = 0.4;
 
 /// Default of `selection_lines`: two lines react within a line to a GP that starts to drift and
 /// still average out one unlucky line.
@@ -570,6 +572,36 @@ mod tests {
         let ratio =
             s.recent_mse(Predictor::Gp).unwrap() / s.recent_mse(Predictor::PreviousLine).unwrap();
         assert!(ratio > 0.6 && ratio < 0.9, "{ratio}");
+    }
+
+    /// Linear extrapolation 0.64x the GP's recent MSE: chosen over the GP with the margin 1 (the
+    /// smaller error wins), not with a margin of 0.4; the previous line (far worse) loses to both.
+    #[test]
+    fn linear_extrapolation_replaces_the_gp_only_below_the_linear_margin() {
+        let truth = |k: u32| vec![0.001 * f64::from(k * k); 4];
+        let run = |linear_margin: f64| {
+            let mut s = Selector::new(
+                Policy::Select {
+                    lines: 2,
+                    margin: 0.5,
+                },
+                None,
+            )
+            .with_linear_margin(linear_margin);
+            let mut picks = Vec::new();
+            for k in 2..10 {
+                let gp: Vec<f64> = truth(k).iter().map(|v| v + 0.0025).collect();
+                let (_, p) = s.choose(k, gp, Some(&truth(k - 1)), Some(&truth(k - 2)));
+                picks.push(p);
+                s.observe(k, &truth(k), &[], None);
+            }
+            let ratio =
+                s.recent_mse(Predictor::Linear).unwrap() / s.recent_mse(Predictor::Gp).unwrap();
+            assert!((ratio - 0.64).abs() < 1e-9, "{ratio}");
+            *picks.last().unwrap()
+        };
+        assert_eq!(run(1.0), Predictor::Linear);
+        assert_eq!(run(0.4), Predictor::Gp);
     }
 
     /// The client scanned line 1 with its own feedforward (a fallback, or a provisional

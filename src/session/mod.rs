@@ -35,8 +35,8 @@ pub use outcome::{
 };
 pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
 pub use spec::{
-    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
-    SessionConfig, SessionDefaults, SessionSpec, SodConfig,
+    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES,
+    NamedPrior, PriorConfig, SessionConfig, SessionDefaults, SessionSpec, SodConfig,
 };
 
 #[cfg(test)]

@@ -8,8 +8,8 @@ use faer::Mat;
 
 use super::error::{SessionError, invalid};
 use super::forecast::{
-    DEFAULT_LINEAR_MARGIN, DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag, FeedforwardPolicy,
-    MAX_SELECTION_LINES, Policy,
+    DEFAULT_LINEAR_MARGIN, DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag,
+    FeedforwardPolicy, MAX_SELECTION_LINES, Policy,
 };
 use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
@@ -183,10 +183,12 @@ pub struct SessionConfig {
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left
-/// `max_evaluations` to the server: warm-started fits need only a few evaluations
-/// (`docs/feedforward-robustness.md`, "Compute per line"), so the rest of the budget is left
-/// free (the target: compute within 10 % of the backward scan).
-pub const DEFAULT_FIT_BUDGET_FRACTION: f64 = 0.05;
+/// `max_evaluations` to the server. Measured on the development seeds at 60 and 90 s
+/// (`docs/feedforward-robustness.md`, "Compute per line"): a warm-started fit gains a median
+/// ~2 nats, most of it in its first evaluations; 0.05 of the budget gave the MSE of fits using
+/// the whole budget, 0.02 1.05x; the refined prediction arrives some 20-50 ms after the fit under
+/// load, so 0.03 keeps a line's compute within 10 % of the backward scan.
+pub const DEFAULT_FIT_BUDGET_FRACTION: f64 = 0.03;
 
 /// Default transport margin: loopback or a LAN delivers a prediction in well under this.
 pub const DEFAULT_TRANSPORT_MARGIN: Duration = Duration::from_millis(5);

@@ -1116,7 +1116,8 @@ fn the_fit_budget_fraction_defaults_by_policy_and_bad_values_name_the_field() {
         let mut c = config(8, 6);
         c.fit_budget_fraction = v;
         assert!(
-            err_msg(spec(&c)).starts_with("config.fit_budget_fraction must be 0 (default) or in (0, 1]"),
+            err_msg(spec(&c))
+                .starts_with("config.fit_budget_fraction must be 0 (default) or in (0, 1]"),
             "{v}"
         );
     }
@@ -1184,5 +1185,25 @@ fn a_lines_feedforward_is_optional_and_bad_values_name_the_field() {
         let mut l = line(0, vec![0.1; 4]);
         l.feedforward = vec![0.1, 0.1, v, 0.1];
         assert!(line_err(&s, l).starts_with("line.feedforward[2] is"), "{v}");
+    }
+}
+
+#[test]
+fn the_linear_margin_defaults_and_bad_values_name_the_field() {
+    let s = spec(&config(8, 6)).unwrap();
+    assert_eq!(s.selection_linear_margin, DEFAULT_LINEAR_MARGIN);
+    let mut c = config(8, 6);
+    c.selection_linear_margin = 1.0;
+    let s = spec(&c).unwrap();
+    assert_eq!(s.selection_linear_margin, 1.0);
+    assert_eq!(spec(&s.to_config()).unwrap(), s);
+    for v in [-0.1, 1.01, f64::NAN] {
+        let mut c = config(8, 6);
+        c.selection_linear_margin = v;
+        assert!(
+            err_msg(spec(&c))
+                .starts_with("config.selection_linear_margin must be 0 (default) or in (0, 1]"),
+            "{v}"
+        );
     }
 }

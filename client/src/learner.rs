@@ -739,6 +739,25 @@ mod tests {
         assert_eq!(o.noise_prior_dip_widths, None);
     }
 
+    /// The feedforward sent back with line k is what the scan used for it: this source's
+    /// prediction of line k if it was a whole finite line, else the scan's fallback (line k - 1);
+    /// nothing for line 0 (the server's own rule) or for a prediction of another line.
+    #[test]
+    fn the_feedforward_sent_with_a_line_is_the_one_the_scan_used() {
+        let measured = vec![vec![0.1, 0.2], vec![0.3, 0.4], vec![0.5, 0.6]];
+        assert!(used_feedforward(None, &measured[..1], 2).is_empty());
+        let fed = (2, vec![0.45, 0.55]);
+        assert_eq!(used_feedforward(Some(&fed), &measured, 2), vec![0.45, 0.55]);
+        // No prediction (the learner was unreachable), or one for another line: the fallback.
+        assert_eq!(used_feedforward(None, &measured, 2), measured[1]);
+        let other = (1, vec![0.45, 0.55]);
+        assert_eq!(used_feedforward(Some(&other), &measured, 2), measured[1]);
+        // A prediction the scan refused (wrong length, not finite): the fallback too.
+        for bad in [vec![0.45], vec![0.45, f64::NAN]] {
+            assert_eq!(used_feedforward(Some(&(2, bad)), &measured, 2), measured[1]);
+        }
+    }
+
     #[test]
     fn the_pixel_dwell_and_the_escs_time_constant_are_sent_unless_turned_off() {
         let grid = Grid {

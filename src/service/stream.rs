@@ -503,7 +503,7 @@ impl Service {
                 evals = r.evals,
                 converged = r.converged,
                 deadline_hit = r.deadline_hit,
-                capped = job.cap_binds(),
+                capped = job.cap.is_some(),
                 optimiser_ms = r.elapsed.saturating_sub(r.conditioning).as_secs_f64() * 1e3,
                 conditioning_ms = r.conditioning.as_secs_f64() * 1e3,
                 trace = ?r.nlml_trace,

@@ -27,9 +27,11 @@ pub struct FitJob {
     pub init: Hyperparameters,
     /// Evaluations and deadline.
     pub budget: FitBudget,
-    /// The session's own cap (`fit_budget_fraction` of the line's budget from its arrival) and
-    /// the line's budget: the optimiser stops at the cap if it comes before `budget.deadline`.
-    pub cap: Option<(Instant, Duration)>,
+    /// The session's own cap (`fit_budget_fraction` of the line's budget) and the line's
+    /// budget: the optimiser stops that long after the fit starts, if before `budget.deadline`.
+    /// Counted from the start, not the line's arrival, so a fit queued behind other sessions'
+    /// fits still gets its share.
+    pub cap: Option<(Duration, Duration)>,
     /// `Session::data_version` the job saw; a newer one at the end means the data moved on.
     pub data_version: u64,
     /// The active-set line the job's inducing inputs were placed for.
@@ -45,9 +47,14 @@ impl FitJob {
     /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
     pub fn run(&self) -> FitResult {
         let mut budget = self.budget.clone();
-        let capped = self.cap_binds();
+        let cap_at = self.cap.map(|(share, _)| Instant::now() + share);
+        let capped = match (cap_at, budget.deadline) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(c), Some(d)) => c < d,
+        };
         if capped {
-            budget.deadline = self.cap.map(|(c, _)| c);
+            budget.deadline = cap_at;
         }
         let (post, mut report): (Box<dyn Posterior>, FitReport) = if self.preselected {
             let (post, report) =
@@ -63,17 +70,9 @@ impl FitJob {
         Ok((post, report))
     }
 
-    /// Whether the session's cap comes before the deadline the optimiser was given.
-    pub fn cap_binds(&self) -> bool {
-        match (self.cap, self.budget.deadline) {
-            (None, _) => false,
-            (Some(_), None) => true,
-            (Some((c, _)), Some(d)) => c < d,
-        }
-    }
-
     /// Why a fit with `report` ended before its evaluations ran out, if it did and neither the
-    /// line's deadline nor a shared pool cut it (the service says those).
+    /// line's deadline nor a shared pool cut it (the service says those). Not converged, not
+    /// cut and evaluations left: only the session's cap stops the optimiser so ([`Self::run`]).
     fn early_end(&self, report: &FitReport) -> Option<String> {
         if report.deadline_hit || report.evals >= self.budget.max_evals {
             return None;
@@ -81,7 +80,7 @@ impl FitJob {
         if report.converged {
             return Some(format!("converged after {} evaluations", report.evals));
         }
-        let (_, line_budget) = self.cap.filter(|_| self.cap_binds())?;
+        let (_, line_budget) = self.cap?;
         Some(format!(
             "stopped after {} evaluations at the session's fit_budget_fraction: {:.1} ms of the \
              line's {:.1} ms budget (warm-started fits gain little more; set \

@@ -49,9 +49,9 @@ pub struct Session {
     pub(super) newest: Option<u32>,
     /// When the newest line arrived and its budget: the fit deadline.
     pub(super) newest_deadline: Option<Instant>,
-    /// The newest line's arrival plus `fit_budget_fraction` of its budget (`None` for a
-    /// fraction of 1): where the session's own cap stops the optimiser.
-    pub(super) newest_cap: Option<(Instant, Duration)>,
+    /// `fit_budget_fraction` of the newest line's budget, and the budget (`None` for a
+    /// fraction of 1): how long the session's own cap lets a fit's optimiser run.
+    pub(super) newest_cap: Option<(Duration, Duration)>,
     pub(super) hyp: Option<Hyperparameters>,
     /// Lowest line of the active set the learned point set (FITC inducing inputs) was placed for.
     pub(super) points_anchor: Option<u32>,
@@ -356,10 +356,7 @@ impl Session {
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.newest_deadline = Some(arrived + line.budget);
         let fraction = self.spec.fit_budget_fraction;
-        self.newest_cap = (fraction < 1.0).then(|| {
-            let share = line.budget.mul_f64(fraction);
-            (arrived + share, line.budget)
-        });
+        self.newest_cap = (fraction < 1.0).then(|| (line.budget.mul_f64(fraction), line.budget));
         let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
         self.data_version += 1;

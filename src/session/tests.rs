@@ -1123,30 +1123,29 @@ fn the_fit_budget_fraction_defaults_by_policy_and_bad_values_name_the_field() {
     }
 }
 
-/// A line whose budget mostly passed already: the session's cap (arrival + fraction x budget)
-/// stops the optimiser before its first evaluation and the summary says why; with the cap off
-/// (an explicit `max_evaluations`), the same fit runs its evaluations and is not capped.
+/// A cap of 1e-6 of a 1 s budget: the optimiser stops at once (at most the warm start is
+/// evaluated) and the summary says why; with the cap off (an explicit `max_evaluations`), the same fit runs
+/// its evaluations and is not capped.
 #[test]
 fn a_fit_stopped_by_the_budget_fraction_says_why_and_an_explicit_budget_is_not_capped() {
-    let run = |max_evaluations: u32| {
+    let run = |max_evaluations: u32, fraction: f64| {
         let mut c = config(8, 6);
         c.max_evaluations = max_evaluations;
+        c.fit_budget_fraction = fraction;
         let mut s = Session::new(spec(&c).unwrap()).unwrap();
-        // Arrived 10 s ago with a 100 s budget: a 5 % cap ended 5 s ago, the deadline is ahead.
-        let arrived = Instant::now() - std::time::Duration::from_secs(10);
         for k in 0..3 {
             let mut l = line(k, wave(k, 8));
-            l.budget_seconds = 100.0;
+            l.budget_seconds = 1.0;
             let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
-            s.accept_line(l, arrived);
+            s.accept_line(l, Instant::now());
         }
         let job = s.fit_job().unwrap();
         let r = job.run();
         refined(s.apply_fit(&job, r));
         s.last_fit().clone()
     };
-    let capped = run(0);
-    assert_eq!(capped.evaluations, 0, "{capped:?}");
+    let capped = run(8, 1e-6);
+    assert!(capped.evaluations <= 1, "{capped:?}");
     assert!(!capped.deadline_hit);
     assert_eq!(capped.status, FitStatus::Complete);
     assert!(
@@ -1154,7 +1153,7 @@ fn a_fit_stopped_by_the_budget_fraction_says_why_and_an_explicit_budget_is_not_c
         "{}",
         capped.reason
     );
-    let explicit = run(8);
+    let explicit = run(8, 0.0);
     assert!(explicit.evaluations > 1, "{explicit:?}");
     assert!(
         !explicit.reason.contains("fit_budget_fraction"),

@@ -174,7 +174,7 @@ pub struct SessionConfig {
     pub pixel_dwell_s: f64,
     /// The ESC's time constant, s; 0 = unknown.
     pub esc_tau_s: f64,
-    /// Share of each line's budget a fit's optimiser may use, from the line's arrival; 0 = the
+    /// Share of each line's budget a fit's optimiser may run from its start; 0 = the
     /// default ([`DEFAULT_FIT_BUDGET_FRACTION`] under SELECT with `max_evaluations` 0, else 1).
     pub fit_budget_fraction: f64,
     /// Select: fraction of the GP's recent error linear extrapolation must beat to be chosen

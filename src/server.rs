@@ -250,9 +250,12 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
             .add_service(health_service)
             .add_service(reflection)
             .add_service(learner)
-            .serve_with_incoming_shutdown(nodelay(TcpListenerStream::new(grpc_listener)), async move {
-                let _ = stop.wait_for(|v| *v).await;
-            })
+            .serve_with_incoming_shutdown(
+                nodelay(TcpListenerStream::new(grpc_listener)),
+                async move {
+                    let _ = stop.wait_for(|v| *v).await;
+                },
+            )
             .await;
         if let Err(e) = result {
             tracing::error!("gRPC server failed: {e}");
@@ -363,6 +366,21 @@ pub fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()
     })
 }
 
+/// Accepted gRPC connections with Nagle's algorithm off: a refined prediction is a small write
+/// right after the provisional one, and with Nagle on it waited for the client's delayed ACK
+/// (~40 ms on Linux: a line's refined prediction arrived 44 ms after the line when the fit took
+/// 20). `Server::tcp_nodelay` only applies to listeners tonic binds itself.
+fn nodelay(
+    incoming: TcpListenerStream,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    incoming.map(|conn| {
+        let conn = conn?;
+        conn.set_nodelay(true)?;
+        Ok(conn)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -387,19 +405,4 @@ mod tests {
             "{e}"
         );
     }
-}
-
-/// Accepted gRPC connections with Nagle's algorithm off: a refined prediction is a small write
-/// right after the provisional one, and with Nagle on it waited for the client's delayed ACK
-/// (~40 ms on Linux: a line's refined prediction arrived 44 ms after the line when the fit took
-/// 20). `Server::tcp_nodelay` only applies to listeners tonic binds itself.
-fn nodelay(
-    incoming: TcpListenerStream,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use tokio_stream::StreamExt;
-    incoming.map(|conn| {
-        let conn = conn?;
-        conn.set_nodelay(true)?;
-        Ok(conn)
-    })
 }

@@ -46,7 +46,7 @@ pub struct FitJob {
 impl FitJob {
     /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
     pub fn run(&self) -> FitResult {
-        let mut budget = self.budget.clone();
+        let mut budget = self.budget;
         let cap_at = self.cap.map(|(share, _)| Instant::now() + share);
         let capped = match (cap_at, budget.deadline) {
             (None, _) => false,

@@ -186,8 +186,8 @@ pub struct SessionConfig {
 /// `max_evaluations` to the server. Measured on the development seeds at 60 and 90 s
 /// (`docs/feedforward-robustness.md`, "Compute per line"): a warm-started fit gains a median
 /// ~2 nats, most of it in its first evaluations; 0.05 of the budget gave the MSE of fits using
-/// the whole budget, 0.02 1.05x; the refined prediction arrives some 20-50 ms after the fit under
-/// load, so 0.03 keeps a line's compute within 10 % of the backward scan.
+/// the whole budget, 0.02 1.05x. 0.03 was chosen while a 40 ms Nagle delay (since fixed) came
+/// on top of every fit; it keeps a line's compute at ~3 % of the backward scan.
 pub const DEFAULT_FIT_BUDGET_FRACTION: f64 = 0.03;
 
 /// Default transport margin: loopback or a LAN delivers a prediction in well under this.

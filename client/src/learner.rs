@@ -131,6 +131,12 @@ pub struct LearnerOptions {
     /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
     /// Default true; false sends 0 (unknown), the behaviour before.
     pub esc_lag: bool,
+    /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
+    /// default (a cap of 0.03 under SELECT when `max_evaluations` is 0, else the whole budget).
+    pub fit_budget_fraction: f64,
+    /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
+    /// (`selection_linear_margin`); 0 = the server's default.
+    pub selection_linear_margin: f64,
 }
 
 impl Default for LearnerOptions {
@@ -147,6 +153,8 @@ impl Default for LearnerOptions {
             selection_lines: 0,
             selection_margin: 0.0,
             esc_lag: true,
+            fit_budget_fraction: 0.0,
+            selection_linear_margin: 0.0,
         }
     }
 }
@@ -187,6 +195,8 @@ impl LearnerOptions {
         ) as i32;
         c.selection_lines = self.selection_lines;
         c.selection_margin = self.selection_margin;
+        c.fit_budget_fraction = self.fit_budget_fraction;
+        c.selection_linear_margin = self.selection_linear_margin;
         if let Some((sn, std)) = self.noise_prior_for(dip_width_v) {
             c.priors.push(proto::Prior {
                 parameter: "log_sn".into(),
@@ -250,6 +260,9 @@ pub struct LearnerFeedforward {
     /// Chunks sent whose answer (a pixel prediction or an error: exactly one each, in order)
     /// has not been read yet.
     outstanding: usize,
+    /// The values this source last gave the scan and the line they were for: what the line
+    /// is scanned with (sent back with it as `ScanLine.feedforward`).
+    fed: Option<(usize, Vec<f64>)>,
 }
 
 /// The stream is broken since `since`; `gave_up` once the policy's deadline has passed.
@@ -339,6 +352,7 @@ impl LearnerFeedforward {
             width: 0,
             line_sent: None,
             outstanding: 0,
+            fed: None,
         }
     }
 
@@ -422,6 +436,27 @@ impl LearnerFeedforward {
     }
 }
 
+/// The feedforward line `line` (the last of `measured`) was scanned with, as the scan chose it
+/// (`scan.rs`): the values this source gave for it if they were a whole finite line, else the
+/// previous measured line (the scan's fallback); empty for line 0 (a constant the source never
+/// saw: the server's own rule).
+fn used_feedforward(
+    fed: Option<&(usize, Vec<f64>)>,
+    measured: &[Vec<f64>],
+    width: usize,
+) -> Vec<f64> {
+    let Some(line) = measured.len().checked_sub(1) else {
+        return Vec::new();
+    };
+    match fed {
+        Some((l, v)) if *l == line && v.len() == width && v.iter().all(|x| x.is_finite()) => {
+            v.clone()
+        }
+        _ if line > 0 => measured[line - 1].clone(),
+        _ => Vec::new(),
+    }
+}
+
 /// `(pixel_dwell_s, esc_tau_s)` to send, when `options.esc_lag` and both are known: the dwell
 /// is `backward_s / width` (forward and backward halves of a line take the same time).
 fn esc_lag_fields(
@@ -471,6 +506,7 @@ impl Feedforward for LearnerFeedforward {
             ));
         }
         let line = measured.len().saturating_sub(1);
+        let used = used_feedforward(self.fed.take().as_ref(), measured, self.width);
         let mut budget_s = backward_s;
         if self.outage.is_some() {
             match self.try_resume(measured, line, backward_s) {
@@ -494,11 +530,11 @@ impl Feedforward for LearnerFeedforward {
                     session.answers(line as u32 + 1, sent, deadline).await
                 })
             }
-            _ => self.handle.block_on(session.line_with_deadline(scan_line(
-                line as u32,
-                values,
-                budget_s,
-            ))),
+            _ => {
+                let mut l = scan_line(line as u32, values, budget_s);
+                l.feedforward = used;
+                self.handle.block_on(session.line_with_deadline(l))
+            }
         };
         let answers = match answers {
             Ok(a) => a,
@@ -568,6 +604,7 @@ impl Feedforward for LearnerFeedforward {
                 .map(|h| (h.name.clone(), h.value))
                 .collect();
         }
+        self.fed = Some((line + 1, p.mean.clone()));
         Ok(Prediction {
             values: Some(p.mean.clone()),
             kind: Some(kind),
@@ -700,6 +737,25 @@ mod tests {
         let o: LearnerOptions =
             serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
         assert_eq!(o.noise_prior_dip_widths, None);
+    }
+
+    /// The feedforward sent back with line k is what the scan used for it: this source's
+    /// prediction of line k if it was a whole finite line, else the scan's fallback (line k - 1);
+    /// nothing for line 0 (the server's own rule) or for a prediction of another line.
+    #[test]
+    fn the_feedforward_sent_with_a_line_is_the_one_the_scan_used() {
+        let measured = vec![vec![0.1, 0.2], vec![0.3, 0.4], vec![0.5, 0.6]];
+        assert!(used_feedforward(None, &measured[..1], 2).is_empty());
+        let fed = (2, vec![0.45, 0.55]);
+        assert_eq!(used_feedforward(Some(&fed), &measured, 2), vec![0.45, 0.55]);
+        // No prediction (the learner was unreachable), or one for another line: the fallback.
+        assert_eq!(used_feedforward(None, &measured, 2), measured[1]);
+        let other = (1, vec![0.45, 0.55]);
+        assert_eq!(used_feedforward(Some(&other), &measured, 2), measured[1]);
+        // A prediction the scan refused (wrong length, not finite): the fallback too.
+        for bad in [vec![0.45], vec![0.45, f64::NAN]] {
+            assert_eq!(used_feedforward(Some(&(2, bad)), &measured, 2), measured[1]);
+        }
     }
 
     #[test]

@@ -553,6 +553,7 @@ impl GpMethod for Ssgpr {
                 factors_reused: false,
                 deadline_hit: false,
                 converged: false,
+                nlml_trace: Vec::new(),
             };
             return Ok((Box::new(post), report));
         }
@@ -578,6 +579,7 @@ impl GpMethod for Ssgpr {
             factors_reused: false,
             deadline_hit: out.deadline_hit,
             converged: out.converged,
+            nlml_trace: out.trace,
         };
         Ok((Box::new(post), report))
     }

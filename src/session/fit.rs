@@ -2,7 +2,7 @@
 //! applying the result when it comes back.
 
 use std::sync::Arc;
-use std::time::SystemTime;
+use std::time::{Duration, Instant, SystemTime};
 
 use super::machine::Session;
 use super::outcome::{FitOutcome, FitStatus, FitSummary, PredictionKind};
@@ -27,6 +27,11 @@ pub struct FitJob {
     pub init: Hyperparameters,
     /// Evaluations and deadline.
     pub budget: FitBudget,
+    /// The session's own cap (`fit_budget_fraction` of the line's budget) and the line's
+    /// budget: the optimiser stops that long after the fit starts, if before `budget.deadline`.
+    /// Counted from the start, not the line's arrival, so a fit queued behind other sessions'
+    /// fits still gets its share.
+    pub cap: Option<(Duration, Duration)>,
     /// `Session::data_version` the job saw; a newer one at the end means the data moved on.
     pub data_version: u64,
     /// The active-set line the job's inducing inputs were placed for.
@@ -41,12 +46,53 @@ pub struct FitJob {
 impl FitJob {
     /// Runs the fit (blocking, CPU-bound: call it from a fit worker thread).
     pub fn run(&self) -> FitResult {
-        if self.preselected {
-            let (post, report) =
-                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &self.budget)?;
-            return Ok((Box::new(post), report));
+        let mut budget = self.budget;
+        let cap_at = self.cap.map(|(share, _)| Instant::now() + share);
+        let capped = match (cap_at, budget.deadline) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(c), Some(d)) => c < d,
+        };
+        if capped {
+            budget.deadline = cap_at;
         }
-        model::fit(&self.spec, &self.data, &self.init, &self.budget)
+        let (post, mut report): (Box<dyn Posterior>, FitReport) = if self.preselected {
+            let (post, report) =
+                sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &budget)?;
+            (Box::new(post), report)
+        } else {
+            model::fit(&self.spec, &self.data, &self.init, &budget)?
+        };
+        if capped {
+            // The session's own cap, not the line's deadline, stopped it: not a cut fit.
+            report.deadline_hit = false;
+        }
+        Ok((post, report))
+    }
+
+    /// Why a fit with `report` ended before its evaluations ran out, if it did and neither the
+    /// line's deadline nor a shared pool cut it (the service says those). Not converged, not
+    /// cut and evaluations left: only the session's cap stops the optimiser so ([`Self::run`]).
+    fn early_end(&self, report: &FitReport) -> Option<String> {
+        if report.deadline_hit || report.evals >= self.budget.max_evals {
+            return None;
+        }
+        if report.converged {
+            return Some(format!("converged after {} evaluations", report.evals));
+        }
+        let (_, line_budget) = self.cap?;
+        Some(format!(
+            "stopped after {} evaluations at the session's fit_budget_fraction: {:.1} ms of the \
+             line's {:.1} ms budget (warm-started fits gain little more; set \
+             fit_budget_fraction 1 or max_evaluations for the whole budget)",
+            report.evals,
+            report
+                .elapsed
+                .saturating_sub(report.conditioning)
+                .as_secs_f64()
+                * 1e3,
+            line_budget.as_secs_f64() * 1e3
+        ))
     }
 }
 
@@ -67,6 +113,7 @@ impl Session {
                 max_evals: self.spec.max_evaluations as usize,
                 deadline: self.newest_deadline,
             },
+            cap: self.newest_cap,
             data_version: self.data_version,
             points_anchor: self.points_anchor,
             points_n: self.points_n,
@@ -110,6 +157,9 @@ impl Session {
         };
         let stale = self.is_stale(job);
         let mut summary = FitSummary::from_report(&report);
+        if let Some(why) = job.early_end(&report) {
+            summary.reason = why;
+        }
         let Some(newest) = self.newest else {
             // A job is only made once a line arrived; nothing to apply it to otherwise.
             return FitOutcome::Fitted(None);

@@ -11,7 +11,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::time::{Instant, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 use faer::Mat;
 
@@ -49,6 +49,9 @@ pub struct Session {
     pub(super) newest: Option<u32>,
     /// When the newest line arrived and its budget: the fit deadline.
     pub(super) newest_deadline: Option<Instant>,
+    /// `fit_budget_fraction` of the newest line's budget, and the budget (`None` for a
+    /// fraction of 1): how long the session's own cap lets a fit's optimiser run.
+    pub(super) newest_cap: Option<(Duration, Duration)>,
     pub(super) hyp: Option<Hyperparameters>,
     /// Lowest line of the active set the learned point set (FITC inducing inputs) was placed for.
     pub(super) points_anchor: Option<u32>,
@@ -85,13 +88,15 @@ impl Session {
     pub fn new(spec: SessionSpec) -> Result<Self, SessionError> {
         let checked = spec.checked()?;
         let now = SystemTime::now();
-        let selector = Selector::new(spec.feedforward, spec.esc_lag);
+        let selector = Selector::new(spec.feedforward, spec.esc_lag)
+            .with_linear_margin(spec.selection_linear_margin);
         Ok(Self {
             spec,
             checked,
             lines: BTreeMap::new(),
             newest: None,
             newest_deadline: None,
+            newest_cap: None,
             hyp: None,
             points_anchor: None,
             points_n: 0,
@@ -345,9 +350,13 @@ impl Session {
     /// prediction is the exact GP on that set.
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
-        self.selector.observe(index, &line.values, &line.valid);
+        let feedforward = (!line.feedforward.is_empty()).then_some(line.feedforward.as_slice());
+        self.selector
+            .observe(index, &line.values, &line.valid, feedforward);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.newest_deadline = Some(arrived + line.budget);
+        let fraction = self.spec.fit_budget_fraction;
+        self.newest_cap = (fraction < 1.0).then(|| (line.budget.mul_f64(fraction), line.budget));
         let rescan = self.lines.insert(index, line).is_some();
         self.newest = Some(index);
         self.data_version += 1;

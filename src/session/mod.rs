@@ -26,7 +26,7 @@ pub mod spec;
 
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
-pub use forecast::{EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
+pub use forecast::{DEFAULT_LINEAR_MARGIN, EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
 pub use line::{LineInput, ScanLine, check_line};
 pub use machine::{Session, predict_with};
 pub use outcome::{
@@ -35,8 +35,8 @@ pub use outcome::{
 };
 pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
 pub use spec::{
-    Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES, NamedPrior, PriorConfig,
-    SessionConfig, SessionDefaults, SessionSpec, SodConfig,
+    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES,
+    NamedPrior, PriorConfig, SessionConfig, SessionDefaults, SessionSpec, SodConfig,
 };
 
 #[cfg(test)]

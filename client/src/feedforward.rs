@@ -111,14 +111,16 @@ pub trait Feedforward: Send {
     fn is_pixelwise(&self) -> bool {
         false
     }
-    /// Pixelwise sources: pixel `pixel` of line `line` was measured as `value`. `Some` refreshes
-    /// the feedforward of the pixels ahead on this line; `None` (line-wise sources, or no answer
-    /// within the pixel dwell) leaves the last prediction in use.
+    /// Pixelwise sources: pixel `pixel` of line `line` was measured as `value` with V_FF
+    /// `feedforward` (the learner undoes the ESC's lag with it). `Some` refreshes the feedforward
+    /// of the pixels ahead on this line; `None` (line-wise sources, or no answer within the pixel
+    /// dwell) leaves the last prediction in use.
     fn pixel_measured(
         &mut self,
         _line: usize,
         _pixel: usize,
         _value: f64,
+        _feedforward: f64,
     ) -> Result<Option<PixelAnswer>, FeedforwardError> {
         Ok(None)
     }

@@ -588,6 +588,7 @@ impl Feedforward for LearnerFeedforward {
         line: usize,
         pixel: usize,
         value: f64,
+        feedforward: f64,
     ) -> Result<Option<PixelAnswer>, FeedforwardError> {
         // While the learner is unreachable, pixels wait for the stream to come back with their
         // line (resent by `try_resume`).
@@ -603,6 +604,11 @@ impl Feedforward for LearnerFeedforward {
             first_pixel: pixel as u32,
             values: vec![value],
             budget_seconds: self.backward_s,
+            feedforward: if self.options.esc_lag {
+                vec![feedforward]
+            } else {
+                Vec::new()
+            },
             ..Default::default()
         };
         let sent = Instant::now();

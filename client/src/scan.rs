@@ -292,7 +292,9 @@ pub fn run_scan(
                 // last pixel completes the line). An answer refreshes the pixels ahead from the
                 // moment it arrives, its latency taken from the next pixel's dwell; a late one
                 // (more than a dwell, or none) leaves the last prediction in use.
-                let answer = ff.pixel_measured(line, i, values[i])?;
+                // V_FF at the end of the dwell: an answer that came in its first half set the
+                // V_FF of the half the value averages.
+                let answer = ff.pixel_measured(line, i, values[i], v_ff)?;
                 if line > 0 && i + 1 < w {
                     match answer {
                         Some(a)
@@ -401,6 +403,7 @@ mod tests {
             &mut self,
             line: usize,
             pixel: usize,
+            _: f64,
             _: f64,
         ) -> Result<Option<PixelAnswer>, FeedforwardError> {
             let w = self.width;

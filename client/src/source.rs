@@ -47,6 +47,9 @@ pub enum Source {
     /// FITC streamed pixel by pixel (issue 13): each line starts with line-wise FITC's
     /// prediction, and after every pixel the learner's answer refreshes the pixels ahead.
     FitcPixel,
+    /// `fitc-pixel` on the robust default: each line starts with the server's selected
+    /// prediction (`robust`), and the pixel answers refresh the pixels ahead.
+    RobustPixel,
 }
 
 impl Source {
@@ -59,7 +62,9 @@ impl Source {
     pub fn method(self) -> Option<proto::Method> {
         Some(match self {
             Source::None | Source::Previous | Source::Linear | Source::Oracle => return None,
-            Source::Fitc | Source::Robust | Source::FitcPixel => proto::Method::Fitc,
+            Source::Fitc | Source::Robust | Source::FitcPixel | Source::RobustPixel => {
+                proto::Method::Fitc
+            }
             Source::Ssgpr => proto::Method::Ssgpr,
             Source::Exact => proto::Method::Exact,
             Source::SodSw => proto::Method::SodSlidingWindow,
@@ -74,7 +79,7 @@ impl Source {
     /// the server's default.
     pub fn learner_options(self, options: &LearnerOptions) -> LearnerOptions {
         let mut o = options.clone();
-        if self != Source::Robust && o.feedforward.is_none() {
+        if !matches!(self, Source::Robust | Source::RobustPixel) && o.feedforward.is_none() {
             o.feedforward = Some(FeedforwardPolicy::Gp);
         }
         o
@@ -111,7 +116,7 @@ impl Source {
         let mut f = LearnerFeedforward::new(client, handle, method, seed, label);
         f.options = self.learner_options(options);
         f.dip_width_v = plant.dip_width_v;
-        f.pixelwise = self == Source::FitcPixel;
+        f.pixelwise = matches!(self, Source::FitcPixel | Source::RobustPixel);
         f.esc_tau_s = esc_tau_s;
         Ok(Box::new(f))
     }
@@ -153,7 +158,8 @@ mod tests {
                 "kronecker",
                 "oracle",
                 "robust",
-                "fitc-pixel"
+                "fitc-pixel",
+                "robust-pixel"
             ]
         );
     }
@@ -163,7 +169,7 @@ mod tests {
         let d = LearnerOptions::default();
         for &s in Source::all() {
             let want = match (s, s.method()) {
-                (Source::Robust, _) => None,
+                (Source::Robust | Source::RobustPixel, _) => None,
                 (_, Some(_)) => Some(FeedforwardPolicy::Gp),
                 (_, None) => continue,
             };

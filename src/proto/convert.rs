@@ -296,6 +296,7 @@ impl From<super::ScanPixels> for PixelsInput {
             valid: c.valid,
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
+            feedforward: c.feedforward,
         }
     }
 }
@@ -309,6 +310,7 @@ impl From<&PixelsInput> for super::ScanPixels {
             valid: c.valid.clone(),
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
+            feedforward: c.feedforward.clone(),
         }
     }
 }

@@ -231,6 +231,14 @@ impl Selector {
         self.pending = self.pending.split_off(&(index + 1));
     }
 
+    /// Line `index` was scanned with `feedforward` (the pixel path's refreshed V_FF, sent by
+    /// the client), not with the mean last served for it: [`Self::observe`] undoes the lag with it.
+    pub fn feedforward_used(&mut self, index: u32, feedforward: Vec<f64>) {
+        if self.lag.is_some() {
+            self.served_means.insert(index, feedforward);
+        }
+    }
+
     /// Mean squared one-line-ahead error of `p` over its scored window, V^2.
     pub fn recent_mse(&self, p: Predictor) -> Option<f64> {
         let v = self.scores.get(&p)?;

@@ -207,6 +207,18 @@ impl Session {
         v
     }
 
+    /// What stored line `k` trains on: with the ESC's lag undone where it was (by the pixel
+    /// path, with the feedforward the client sent; or under SELECT with the mean served),
+    /// else as measured. Panics if `k` is not stored.
+    pub(super) fn training_values(&self, k: u32) -> &[f64] {
+        let line = &self.lines[&k];
+        self.pixels
+            .corrected_line(k)
+            .or_else(|| self.selector.corrected(k))
+            .filter(|c| c.len() == line.values.len())
+            .unwrap_or(&line.values)
+    }
+
     /// The training data: the valid pixels of the active set. `None` if there is none.
     pub fn active_dataset(&self) -> Option<Dataset> {
         let g = &self.spec.grid;
@@ -214,13 +226,7 @@ impl Session {
         let mut ys = Vec::new();
         for k in self.active_lines() {
             let line = &self.lines[&k];
-            // SELECT with the ESC's lag known trains on the line with the lag undone.
-            let values = self
-                .selector
-                .corrected(k)
-                .filter(|c| c.len() == line.values.len())
-                .unwrap_or(&line.values);
-            for (i, (&v, &ok)) in values.iter().zip(&line.valid).enumerate() {
+            for (i, (&v, &ok)) in self.training_values(k).iter().zip(&line.valid).enumerate() {
                 if ok {
                     xs.push(g.position(i as u32, k));
                     ys.push(v);
@@ -372,7 +378,7 @@ impl Session {
             self.last_fit.failure = format!("conditioning on line {index} failed: {e}");
         }
         if let Some(l) = &pixel_line {
-            self.pixels_after_line(l);
+            self.pixels_after_line(l, rescan);
         }
         if target >= self.spec.grid.lines {
             return LineOutcome::EndOfGrid {

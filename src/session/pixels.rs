@@ -41,6 +41,9 @@ pub struct PixelsInput {
     pub no_prediction: bool,
     /// Fit budget of the line if this chunk completes it, seconds; 0 = the server's default.
     pub budget_seconds: f64,
+    /// V_FF each pixel was measured with (empty, or one per value; every chunk of a line or
+    /// none): with the ESC's lag known the pixel path trains on the values with the lag undone.
+    pub feedforward: Vec<f64>,
 }
 
 /// The pixel path's answer to a chunk: the rest of the line in progress and the next line.
@@ -78,11 +81,31 @@ pub struct PixelsOutcome {
     pub completed: Option<LineInput>,
 }
 
+/// The line in progress on the pixel path.
+#[derive(Debug)]
+struct LineInProgress {
+    index: u32,
+    values: Vec<f64>,
+    valid: Vec<bool>,
+    /// V_FF per pixel so far, when the client sends it (every chunk of the line or none).
+    feedforward: Option<Vec<f64>>,
+    /// What the pixel model trains on: `values` with the ESC's lag undone when `corrected`,
+    /// else `values`.
+    train: Vec<f64>,
+    /// The session knows the lag and the feedforward, and served a prediction before the line
+    /// started (the scan's first line is scanned at a constant the server never saw, beyond the
+    /// first-order model: it stays as measured, as on the line path).
+    corrected: bool,
+}
+
 /// The pixel path's state in a session.
 #[derive(Debug, Default)]
 pub(crate) struct PixelState {
-    /// The line in progress: index, values and flags so far.
-    line: Option<(u32, Vec<f64>, Vec<bool>)>,
+    /// The line in progress.
+    line: Option<LineInProgress>,
+    /// Lines completed by chunks with the ESC's lag undone pixel by pixel (the newest
+    /// `active_lines + 2`): the line path trains on them too.
+    corrected: std::collections::BTreeMap<u32, Vec<f64>>,
     inc: Option<IncrementalFitc>,
     /// The hyperparameters `inc` conditions at.
     inc_hyp: Option<Hyperparameters>,
@@ -102,13 +125,21 @@ impl PixelState {
         self.chunks > 0 || self.line.is_some() || self.completed.is_some()
     }
 
-    /// Bytes the pixel path holds (window, factors, tracked set, the line in progress).
+    /// Bytes the pixel path holds (window, factors, tracked set, the line in progress, the
+    /// corrected lines).
     pub(crate) fn memory_bytes(&self) -> usize {
         self.inc.as_ref().map_or(0, |i| i.memory_bytes())
-            + self
-                .line
-                .as_ref()
-                .map_or(0, |(_, v, f)| v.len() * 8 + f.len())
+            + self.line.as_ref().map_or(0, |l| {
+                (l.values.len() + l.train.len() + l.feedforward.as_ref().map_or(0, Vec::len)) * 8
+                    + l.valid.len()
+            })
+            + self.corrected.values().map(|v| v.len() * 8).sum::<usize>()
+    }
+
+    /// Line `index` with the ESC's lag undone by the pixel path, if it came in as chunks with
+    /// its feedforward and the lag is known.
+    pub(crate) fn corrected_line(&self, index: u32) -> Option<&[f64]> {
+        self.corrected.get(&index).map(Vec::as_slice)
     }
 }
 
@@ -133,21 +164,49 @@ impl Session {
         } else {
             chunk.valid
         };
+        let starting = self.pixels.line.is_none();
+        if starting {
+            let with_ff = !chunk.feedforward.is_empty();
+            self.pixels.line = Some(LineInProgress {
+                index,
+                values: Vec::with_capacity(n),
+                valid: Vec::with_capacity(n),
+                feedforward: with_ff.then(|| Vec::with_capacity(n)),
+                train: Vec::with_capacity(n),
+                corrected: with_ff && self.spec.esc_lag.is_some() && self.posterior.is_some(),
+            });
+        }
         // The incremental model first (built on the pixels before this chunk, refactored if the
-        // hyperparameters moved), then the chunk, pixel by pixel.
+        // hyperparameters moved), then the chunk, pixel by pixel. A rescanned line's old pixels
+        // leave the window when its first chunk comes (the window is rebuilt without them).
         let mut model = self.sync_incremental();
+        if starting && self.lines.contains_key(&index) && model.is_ok() {
+            model = self.rebuild_window();
+        }
         self.pixels.chunks += 1;
-        let (_, values, flags) = self
-            .pixels
-            .line
-            .get_or_insert_with(|| (index, Vec::with_capacity(n), Vec::with_capacity(n)));
-        values.extend_from_slice(&chunk.values);
-        flags.extend_from_slice(&valid);
-        let filled = values.len();
+        let lag = self.spec.esc_lag;
+        let line = self.pixels.line.as_mut().expect("line in progress");
+        line.values.extend_from_slice(&chunk.values);
+        line.valid.extend_from_slice(&valid);
+        match (&mut line.feedforward, lag) {
+            (Some(ff), Some(lag)) if line.corrected => {
+                ff.extend_from_slice(&chunk.feedforward);
+                // The undo is causal: the pixels before this chunk come out as they did.
+                let undone = lag.undo(&line.values, ff);
+                line.train.extend_from_slice(&undone[first..]);
+            }
+            (ff, _) => {
+                if let Some(ff) = ff {
+                    ff.extend_from_slice(&chunk.feedforward);
+                }
+                line.train.extend_from_slice(&chunk.values);
+            }
+        }
+        let filled = line.values.len();
         if model.is_ok()
             && let Some(inc) = self.pixels.inc.as_mut()
         {
-            for (k, (&v, &ok)) in chunk.values.iter().zip(&valid).enumerate() {
+            for (k, (&v, &ok)) in line.train[first..].iter().zip(&valid).enumerate() {
                 if ok {
                     let (x, y) = g.position((first + k) as u32, index);
                     if let Err(e) = inc.push(&[x, y], v) {
@@ -159,12 +218,25 @@ impl Session {
         }
         self.updated_at = std::time::SystemTime::now();
         let completed = (filled == n).then(|| {
-            let (i, values, valid) = self.pixels.line.take().expect("line in progress");
-            self.pixels.completed = Some(i);
+            let l = self.pixels.line.take().expect("line in progress");
+            self.pixels.completed = Some(l.index);
+            if l.corrected {
+                self.pixels.corrected.insert(l.index, l.train);
+                let keep = self.spec.active_lines as usize + 2;
+                while self.pixels.corrected.len() > keep {
+                    self.pixels.corrected.pop_first();
+                }
+                if let Some(ff) = l.feedforward {
+                    // SELECT scores the line against its lag undone with what was really used.
+                    self.selector.feedforward_used(l.index, ff);
+                }
+            } else {
+                self.pixels.corrected.remove(&l.index);
+            }
             LineInput {
-                index: i,
-                values,
-                valid,
+                index: l.index,
+                values: l.values,
+                valid: l.valid,
                 budget_seconds: chunk.budget_seconds,
             }
         });
@@ -184,7 +256,7 @@ impl Session {
         self.pixels
             .line
             .as_ref()
-            .map(|(i, v, _)| (*i, v.len() as u32))
+            .map(|l| (l.index, l.values.len() as u32))
     }
 
     /// Whether the pixel path is in use (a chunk was received).
@@ -209,24 +281,37 @@ impl Session {
 
     /// Called by the line path for every accepted line: a line that did not come in as chunks
     /// (a `line` message) joins the pixel window too, and replaces a partial line of its index.
-    pub(super) fn pixels_after_line(&mut self, line: &ScanLine) {
-        if self.pixels.completed.take() == Some(line.index) {
-            // Its pixels are in the window already; only the hyperparameters may have moved.
-            let _ = self.sync_incremental();
-            return;
+    /// After a rescan (`rescan`: the index was stored before) the window is rebuilt from the
+    /// active lines, so the line's old pixels are not in it twice.
+    pub(super) fn pixels_after_line(&mut self, line: &ScanLine, rescan: bool) {
+        let by_chunks = self.pixels.completed.take() == Some(line.index);
+        if !by_chunks {
+            // Measured values: a correction from an earlier scan of the line no longer holds.
+            self.pixels.corrected.remove(&line.index);
         }
         if self
             .pixels
             .line
             .as_ref()
-            .is_some_and(|(i, _, _)| *i == line.index)
+            .is_some_and(|l| l.index == line.index)
         {
             self.pixels.line = None;
         }
         let had = self.pixels.inc.is_some();
-        let _ = self.sync_incremental();
+        let synced = self.sync_incremental();
         if !had {
             return; // built just now from the active lines, this one included
+        }
+        if rescan {
+            if synced.is_ok() {
+                // A GP failure here leaves the window as it was; the next chunk resyncs.
+                let _ = self.rebuild_window();
+            }
+            return;
+        }
+        if by_chunks {
+            // Its pixels are in the window already; only the hyperparameters may have moved.
+            return;
         }
         let g = self.spec.grid;
         if let Some(inc) = self.pixels.inc.as_mut() {
@@ -265,22 +350,22 @@ impl Session {
                 c.first_pixel
             )));
         }
-        match &self.pixels.line {
-            Some((i, _, _)) if *i != c.line_index => {
+        match self.pixels.line.as_ref().map(|l| (l.index, &l.values)) {
+            Some((i, _)) if i != c.line_index => {
                 return Err(invalid(format!(
                     "pixels.line_index is {}, but line {i} is in progress: finish it (or send it \
                      as a `line`) first",
                     c.line_index
                 )));
             }
-            Some((_, v, _)) if (c.first_pixel as usize) < v.len() => {
+            Some((_, v)) if (c.first_pixel as usize) < v.len() => {
                 return Err(invalid(format!(
                     "pixels.first_pixel {} overlaps pixels already received (the line has {})",
                     c.first_pixel,
                     v.len()
                 )));
             }
-            Some((_, v, _)) if c.first_pixel as usize > v.len() => {
+            Some((_, v)) if c.first_pixel as usize > v.len() => {
                 return Err(invalid(format!(
                     "pixels.first_pixel {} is out of order: expected {}",
                     c.first_pixel,
@@ -312,6 +397,38 @@ impl Session {
                 "pixels.valid has {} entries, expected 0 (all valid) or {} (one per value)",
                 c.valid.len(),
                 c.values.len()
+            )));
+        }
+        if !c.feedforward.is_empty() && c.feedforward.len() != c.values.len() {
+            return Err(invalid(format!(
+                "pixels.feedforward has {} entries, expected 0 (not sent) or {} (one per value)",
+                c.feedforward.len(),
+                c.values.len()
+            )));
+        }
+        if let Some(i) = c
+            .feedforward
+            .iter()
+            .position(|v| !v.is_finite() || v.abs() > MAX_ABS_VOLTS)
+        {
+            return Err(invalid(format!(
+                "pixels.feedforward[{i}] is {:e} V: it must be finite and within [-{MAX_ABS_VOLTS}, \
+                 {MAX_ABS_VOLTS}] V",
+                c.feedforward[i]
+            )));
+        }
+        if let Some(l) = &self.pixels.line
+            && l.feedforward.is_some() == c.feedforward.is_empty()
+        {
+            return Err(invalid(format!(
+                "pixels.feedforward: send it on every chunk of line {} or on none (its earlier \
+                 chunks {} it)",
+                l.index,
+                if l.feedforward.is_some() {
+                    "had"
+                } else {
+                    "did not have"
+                }
             )));
         }
         if !(0.0..=86_400.0).contains(&c.budget_seconds) {
@@ -365,32 +482,56 @@ impl Session {
             let cap = (self.spec.active_lines * g.pixels_per_line) as usize;
             let mut inc =
                 IncrementalFitc::new(&hyp, z.as_ref(), cap, IncrementalOptions::default())?;
-            let mut pts: Vec<([f64; 2], f64)> = Vec::new();
-            for k in self.active_lines() {
-                let l = &self.lines[&k];
-                for (i, (&v, &ok)) in l.values.iter().zip(&l.valid).enumerate() {
-                    if ok {
-                        let (x, y) = g.position(i as u32, k);
-                        pts.push(([x, y], v));
-                    }
-                }
-            }
-            if let Some((k, vals, flags)) = &self.pixels.line {
-                for (i, (&v, &ok)) in vals.iter().zip(flags).enumerate() {
-                    if ok {
-                        let (x, y) = g.position(i as u32, *k);
-                        pts.push(([x, y], v));
-                    }
-                }
-            }
-            let skip = pts.len().saturating_sub(cap);
-            let x = Mat::from_fn(pts.len() - skip, 2, |i, j| pts[skip + i].0[j]);
-            let y: Vec<f64> = pts[skip..].iter().map(|p| p.1).collect();
+            let (x, y) = self.window_points(cap);
             inc.reset_window(x.as_ref(), &y)?;
             self.pixels.inc = Some(inc);
             self.pixels.tracked = None;
         }
         self.pixels.inc_hyp = Some(hyp);
+        Ok(())
+    }
+
+    /// The window as a fresh build would have it, oldest first: the valid pixels of the active
+    /// lines (their training values) but the one in progress, then the line in progress so far;
+    /// at most the last `cap`.
+    fn window_points(&self, cap: usize) -> (Mat<f64>, Vec<f64>) {
+        let g = self.spec.grid;
+        let current = self.pixels.line.as_ref();
+        let mut pts: Vec<([f64; 2], f64)> = Vec::new();
+        for k in self.active_lines() {
+            if current.is_some_and(|l| l.index == k) {
+                continue;
+            }
+            let l = &self.lines[&k];
+            for (i, (&v, &ok)) in self.training_values(k).iter().zip(&l.valid).enumerate() {
+                if ok {
+                    let (x, y) = g.position(i as u32, k);
+                    pts.push(([x, y], v));
+                }
+            }
+        }
+        if let Some(l) = current {
+            for (i, (&v, &ok)) in l.train.iter().zip(&l.valid).enumerate() {
+                if ok {
+                    let (x, y) = g.position(i as u32, l.index);
+                    pts.push(([x, y], v));
+                }
+            }
+        }
+        let skip = pts.len().saturating_sub(cap);
+        let x = Mat::from_fn(pts.len() - skip, 2, |i, j| pts[skip + i].0[j]);
+        (x, pts[skip..].iter().map(|p| p.1).collect())
+    }
+
+    /// Conditions the pixel model afresh on [`Self::window_points`] (after a rescan).
+    fn rebuild_window(&mut self) -> Result<(), SessionError> {
+        let Some(cap) = self.pixels.inc.as_ref().map(IncrementalFitc::capacity) else {
+            return Ok(());
+        };
+        let (x, y) = self.window_points(cap);
+        let inc = self.pixels.inc.as_mut().expect("checked");
+        inc.reset_window(x.as_ref(), &y)?;
+        self.pixels.tracked = None;
         Ok(())
     }
 

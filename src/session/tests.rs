@@ -1091,3 +1091,169 @@ fn pixel_memory_is_bounded_by_the_window() {
     let full = &sizes[5..];
     assert!(full.iter().all(|&b| b == full[0]), "{sizes:?}");
 }
+
+/// Streams line `k` of `v` pixel by pixel (with `ff` per pixel if given) and hands the
+/// completed line to the line path; returns the last chunk's prediction.
+fn stream_line(s: &mut Session, k: u32, v: &[f64], ff: Option<&[f64]>) -> Option<PixelPrediction> {
+    let mut last = None;
+    for i in 0..v.len() {
+        let mut c = chunk(k, i as u32, vec![v[i]]);
+        if let Some(ff) = ff {
+            c.feedforward = vec![ff[i]];
+        }
+        let out = pixels(s, c).unwrap();
+        last = out.prediction.and_then(Result::ok);
+        if let Some(l) = out.completed {
+            let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+            s.accept_line(l, Instant::now());
+        }
+    }
+    last
+}
+
+#[test]
+fn pixel_feedforward_is_checked_and_names_the_field() {
+    let mut s = pixel_session(6, 4, 2);
+    accept(&mut s, 0, wave(0, 6), Vec::new());
+    let mut c = chunk(1, 0, vec![0.1, 0.2]);
+    c.feedforward = vec![0.1];
+    assert_eq!(
+        pixel_err(&mut s, c),
+        "pixels.feedforward has 1 entries, expected 0 (not sent) or 2 (one per value)"
+    );
+    let mut c = chunk(1, 0, vec![0.1]);
+    c.feedforward = vec![f64::NAN];
+    assert!(pixel_err(&mut s, c).starts_with("pixels.feedforward[0] is NaN V"));
+    let mut c = chunk(1, 0, vec![0.1]);
+    c.feedforward = vec![500.0];
+    assert!(pixel_err(&mut s, c).starts_with("pixels.feedforward[0] is 5e2 V"));
+    assert_eq!(s.line_in_progress(), None, "nothing stored");
+    let mut c = chunk(1, 0, vec![0.1]);
+    c.feedforward = vec![0.1];
+    pixels(&mut s, c).unwrap();
+    // Every chunk of a line or none.
+    assert_eq!(
+        pixel_err(&mut s, chunk(1, 1, vec![0.2])),
+        "pixels.feedforward: send it on every chunk of line 1 or on none (its earlier chunks had it)"
+    );
+    assert_eq!(s.line_in_progress(), Some((1, 1)));
+}
+
+#[test]
+fn with_the_lag_known_the_pixel_path_trains_on_values_with_the_lag_undone() {
+    let (ppl, active) = (10u32, 3u32);
+    let mut c = config(ppl, 8);
+    c.optimize = Some(false);
+    c.active_lines = active;
+    // The paper's GP policy: the correction on the pixel path does not depend on SELECT.
+    c.feedforward = Some(FeedforwardPolicy::Gp);
+    c.pixel_dwell_s = 0.013;
+    c.esc_tau_s = 0.04;
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    let lag = s.spec().esc_lag.unwrap();
+    let g = s.spec().grid;
+    let cap = (ppl * active) as usize;
+    let mut window = Vec::new();
+    // Line 0 by chunks with a feedforward: no prediction was served before it, so it stays
+    // as measured.
+    let v0 = wave(0, ppl);
+    stream_line(&mut s, 0, &v0, Some(&vec![v0[0]; ppl as usize]));
+    for (i, &y) in v0.iter().enumerate() {
+        window.push((g.position(i as u32, 0), y, true));
+    }
+    assert_eq!(s.training_dataset().unwrap().y, v0);
+    // Lines 1 and 2 with a feedforward off the line: the window and the training data are the
+    // measured values with the lag undone by that feedforward.
+    let mut worst = 0.0f64;
+    for k in 1..3u32 {
+        let v = wave(k, ppl);
+        let ff: Vec<f64> = v.iter().map(|x| x - 0.05 + 0.01 * x.sin()).collect();
+        let undone = lag.undo(&v, &ff);
+        assert!(undone.iter().zip(&v).any(|(a, b)| (a - b).abs() > 1e-3));
+        for i in 0..ppl as usize {
+            let mut ch = chunk(k, i as u32, vec![v[i]]);
+            ch.feedforward = vec![ff[i]];
+            let out = pixels(&mut s, ch).unwrap();
+            window.push((g.position(i as u32, k), undone[i], true));
+            let p = out.prediction.unwrap().unwrap();
+            let xs: Vec<(f64, f64)> = (i as u32 + 1..ppl).map(|q| g.position(q, k)).collect();
+            let want = fresh_prediction(&s, &window, cap, &xs);
+            for (a, b) in p.current_mean.iter().zip(&want.mean) {
+                worst = worst.max((a - b).abs());
+            }
+            if let Some(l) = out.completed {
+                assert_eq!(l.values, v, "the line is stored as measured");
+                let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+                s.accept_line(l, Instant::now());
+            }
+        }
+        assert_eq!(s.lines()[&k].values, v);
+    }
+    assert!(worst < 1e-9, "pixel path vs fresh conditioning: {worst:e}");
+    // The line path trains on the corrected lines too.
+    let y = s.training_dataset().unwrap().y;
+    let n = ppl as usize;
+    assert_eq!(&y[..n], v0.as_slice());
+    for k in 1..3usize {
+        let w = &window[k * n..(k + 1) * n];
+        assert!(
+            y[k * n..(k + 1) * n]
+                .iter()
+                .zip(w)
+                .all(|(a, b)| (a - b.1).abs() < 1e-12)
+        );
+    }
+    // A line without a feedforward trains as measured; a `line` message for a corrected line
+    // replaces its correction.
+    let v3 = wave(3, ppl);
+    stream_line(&mut s, 3, &v3, None);
+    accept(&mut s, 2, wave(2, ppl), Vec::new());
+    let y = s.training_dataset().unwrap().y;
+    assert_eq!(&y[y.len() - n..], wave(2, ppl).as_slice());
+}
+
+#[test]
+fn a_rescanned_lines_old_pixels_leave_the_window() {
+    let (ppl, active) = (8u32, 3u32);
+    let mut s = pixel_session(ppl, 10, active);
+    let g = s.spec().grid;
+    let cap = (ppl * active) as usize;
+    for k in 0..4u32 {
+        stream_line(&mut s, k, &wave(k, ppl), None);
+    }
+    assert_eq!(s.pixel_window_points(), cap);
+    // Line 3 again, by chunks, with other values: the window is lines 1, 2 and the new line 3
+    // so far, never the old line 3.
+    let v3: Vec<f64> = wave(3, ppl).iter().map(|x| x + 0.3).collect();
+    let mut worst = 0.0f64;
+    for i in 0..ppl as usize {
+        let out = pixels(&mut s, chunk(3, i as u32, vec![v3[i]])).unwrap();
+        let mut window = Vec::new();
+        for k in 1..3u32 {
+            for (q, &y) in wave(k, ppl).iter().enumerate() {
+                window.push((g.position(q as u32, k), y, true));
+            }
+        }
+        for (q, &y) in v3.iter().enumerate().take(i + 1) {
+            window.push((g.position(q as u32, 3), y, true));
+        }
+        assert_eq!(s.pixel_window_points(), window.len());
+        let p = out.prediction.unwrap().unwrap();
+        let xs: Vec<(f64, f64)> = (0..ppl).map(|q| g.position(q, 4)).collect();
+        let want = fresh_prediction(&s, &window, cap, &xs);
+        for (a, b) in p.next_mean.iter().zip(&want.mean) {
+            worst = worst.max((a - b).abs());
+        }
+        if let Some(l) = out.completed {
+            let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+            s.accept_line(l, Instant::now());
+        }
+    }
+    assert!(worst < 1e-9, "{worst:e}");
+    assert_eq!(s.pixel_window_points(), cap);
+    // An older line rescanned with a `line` message: the window follows the line path's active
+    // set (the lines up to it), each pixel once.
+    accept(&mut s, 1, wave(1, ppl), Vec::new());
+    assert_eq!(s.active_lines(), vec![0, 1]);
+    assert_eq!(s.pixel_window_points(), 2 * ppl as usize);
+}

@@ -297,25 +297,37 @@ impl Session {
         {
             self.pixels.line = None;
         }
+        // The tracked set (this line's rest and the next line) is done with: not refreshed by
+        // the refactor below, and the next line's is made here, off the pixel path.
+        if let Some(inc) = self.pixels.inc.as_mut() {
+            inc.untrack();
+        }
+        self.pixels.tracked = None;
         let had = self.pixels.inc.is_some();
         let synced = self.sync_incremental();
-        if !had {
-            return; // built just now from the active lines, this one included
+        if had && rescan && synced.is_ok() {
+            // A GP failure here leaves the window as it was; the next chunk resyncs.
+            let _ = self.rebuild_window();
+        } else if had && !by_chunks && !rescan {
+            self.push_line(line);
         }
-        if rescan {
-            if synced.is_ok() {
-                // A GP failure here leaves the window as it was; the next chunk resyncs.
-                let _ = self.rebuild_window();
-            }
-            return;
+        // Its pixels are in the window already (by chunks, or built just now); only the
+        // hyperparameters may have moved.
+        let next = line.index + 1;
+        if next < self.spec.grid.lines && self.pixels.inc.is_some() {
+            let _ = self.track_line(next);
         }
-        if by_chunks {
-            // Its pixels are in the window already; only the hyperparameters may have moved.
-            return;
-        }
+    }
+
+    /// A `line` message's valid pixels into the window.
+    fn push_line(&mut self, line: &ScanLine) {
         let g = self.spec.grid;
+        let values = match self.lines.get(&line.index) {
+            Some(_) => self.training_values(line.index).to_vec(),
+            None => line.values.clone(),
+        };
         if let Some(inc) = self.pixels.inc.as_mut() {
-            for (k, (&v, &ok)) in line.values.iter().zip(&line.valid).enumerate() {
+            for (k, (&v, &ok)) in values.iter().zip(&line.valid).enumerate() {
                 if ok {
                     let (x, y) = g.position(k as u32, line.index);
                     // A GP failure here leaves the previous window; the next chunk resyncs.
@@ -535,21 +547,32 @@ impl Session {
         Ok(())
     }
 
+    /// Tracks line `index` and the next one (the pixel path's test set while `index` is
+    /// scanned): O(m^2 ns), done by the line path when the line before ends.
+    fn track_line(&mut self, index: u32) -> Result<(), SessionError> {
+        let g = self.spec.grid;
+        let n = g.pixels_per_line as usize;
+        let inc = self.pixels.inc.as_mut().ok_or(SessionError::NoModel)?;
+        let rows = if index + 1 < g.lines { 2 * n } else { n };
+        let xs = Mat::from_fn(rows, 2, |r, j| {
+            let (x, y) = g.position((r % n) as u32, index + (r / n) as u32);
+            if j == 0 { x } else { y }
+        });
+        inc.track(xs.as_ref())?;
+        self.pixels.tracked = Some(index);
+        Ok(())
+    }
+
     /// The rest of line `index` from pixel `from` and the next line, from the tracked set.
     fn pixel_prediction(&mut self, index: u32, from: u32) -> Result<PixelPrediction, SessionError> {
         let g = self.spec.grid;
         let n = g.pixels_per_line as usize;
         let next = (index + 1 < g.lines).then_some(index + 1);
-        let inc = self.pixels.inc.as_mut().ok_or(SessionError::NoModel)?;
-        if self.pixels.tracked != Some(index) || inc.tracked_inputs().is_none() {
-            let rows = if next.is_some() { 2 * n } else { n };
-            let xs = Mat::from_fn(rows, 2, |r, j| {
-                let (x, y) = g.position((r % n) as u32, index + (r / n) as u32);
-                if j == 0 { x } else { y }
-            });
-            inc.track(xs.as_ref())?;
-            self.pixels.tracked = Some(index);
+        let tracked = self.pixels.inc.as_ref().and_then(|i| i.tracked_inputs());
+        if self.pixels.tracked != Some(index) || tracked.is_none() {
+            self.track_line(index)?;
         }
+        let inc = self.pixels.inc.as_mut().ok_or(SessionError::NoModel)?;
         let cur = inc.predict_tracked(from as usize..n)?;
         let nxt = match next {
             Some(_) => Some(inc.predict_tracked(n..2 * n)?),

@@ -16,8 +16,12 @@
 //! update, or a pivot below 1 (every Schur complement of `A >= I` is at least 1) also refactors.
 //!
 //! A *tracked* test set (the rest of a scan line and the next line) keeps `T = Luu^-1 Ks`, the
-//! Nyström part `k** - |t_j|^2` and `q_j = t_j^T A^-1 t_j` up to date by Sherman–Morrison at
-//! O(m ns) per rank-one change, so its variances cost no O(m^2 ns) solve per pixel.
+//! Nyström part `k** - |t_j|^2`, `q_j = t_j^T A^-1 t_j` and the means `t_j^T A^-1 b` up to
+//! date by Woodbury at O(m ns) per change, so its predictions cost no solve per pixel.
+//!
+//! A pixel in with the oldest out is one rank-two change (`+w_new w_new^T - w_old w_old^T`):
+//! one triangular solve with two right-hand sides, one pass of faer's update over `La`, where
+//! two rank-one changes read the m x m factor (larger than the cache at m = 333) twice as often.
 
 use std::collections::VecDeque;
 
@@ -83,6 +87,8 @@ struct Factor {
     la: Mat<f64>,
     /// `sum_i v_i r_i / g_i`.
     b: Vec<f64>,
+    /// `A^-1 b`, kept while a test set is tracked (its means are `mean + t_j^T alpha`).
+    alpha: Option<Vec<f64>>,
 }
 
 /// The tracked test set.
@@ -95,6 +101,8 @@ struct Tracked {
     nystrom: Vec<f64>,
     /// `t_j^T A^-1 t_j`.
     q: Vec<f64>,
+    /// `t_j^T A^-1 b` (the mean less the constant).
+    m: Vec<f64>,
 }
 
 /// FITC conditioned on a sliding window of at most `capacity` points, updated one point at a
@@ -220,6 +228,7 @@ impl IncrementalFitc {
             t: Mat::zeros(0, 0),
             nystrom: Vec::new(),
             q: Vec::new(),
+            m: Vec::new(),
         });
         next.generation = self.generation;
         next.counts = self.counts;
@@ -285,19 +294,18 @@ impl IncrementalFitc {
         let point = self.point(&f.luu, x, y);
         self.window.push_back(point);
         let last = self.window.len() - 1;
-        if !self.rank_one(last, 1.0) {
+        // In with the oldest out: one rank-two change.
+        let ok = if self.window.len() > self.capacity {
+            self.rank_change(&[(last, 1.0), (0, -1.0)])
+        } else {
+            self.rank_change(&[(last, 1.0)])
+        };
+        if !ok {
             self.trim();
             self.counts.fallback += 1;
             return self.rebuild();
         }
-        if self.window.len() > self.capacity {
-            if !self.rank_one(0, -1.0) {
-                self.trim();
-                self.counts.fallback += 1;
-                return self.rebuild();
-            }
-            self.window.pop_front();
-        }
+        self.trim();
         if self.updates >= self.opts.max_updates {
             self.counts.stability += 1;
             return self.rebuild();
@@ -310,7 +318,7 @@ impl IncrementalFitc {
         if self.window.is_empty() {
             return Ok(());
         }
-        if self.factor.is_none() || !self.rank_one(0, -1.0) {
+        if self.factor.is_none() || !self.rank_change(&[(0, -1.0)]) {
             self.window.pop_front();
             if self.factor.is_some() {
                 self.counts.fallback += 1;
@@ -361,9 +369,14 @@ impl IncrementalFitc {
             t: Mat::zeros(0, 0),
             nystrom: Vec::new(),
             q: Vec::new(),
+            m: Vec::new(),
         };
-        if let Some(f) = self.factor.as_ref() {
-            self.fill_tracked(f, &mut tracked);
+        if let Some(mut f) = self.factor.take() {
+            if f.alpha.is_none() {
+                f.alpha = Some(alpha_of(&f));
+            }
+            self.fill_tracked(&f, &mut tracked);
+            self.factor = Some(f);
         }
         self.tracked = Some(tracked);
         Ok(())
@@ -386,17 +399,12 @@ impl IncrementalFitc {
                 tr.xs.nrows()
             )));
         }
-        let Some(f) = self.factor.as_ref() else {
+        if self.factor.is_none() {
             return self.prior(range.len());
-        };
-        // alpha' = A^-1 b, mean_j = mean + t_j^T alpha'.
-        let mut a = Mat::from_fn(f.b.len(), 1, |i, _| f.b[i]);
-        solve_lower_triangular_in_place(f.la.as_ref(), a.as_mut(), Par::Seq);
-        solve_upper_triangular_in_place(f.la.transpose(), a.as_mut(), Par::Seq);
-        let alpha = col_ref(a.as_ref(), 0);
-        let mean = range
-            .clone()
-            .map(|j| self.hyp.mean + dot(col_ref(tr.t.as_ref(), j), alpha))
+        }
+        let mean = tr.m[range.clone()]
+            .iter()
+            .map(|m| self.hyp.mean + m)
             .collect();
         let var = range.map(|j| (tr.nystrom[j] + tr.q[j]).max(0.0)).collect();
         Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
@@ -418,13 +426,24 @@ impl IncrementalFitc {
         }
     }
 
+    /// The point's `v` and `g`; a tracked test input (the pixel the scan predicted before it
+    /// came) already has its `v = Luu^-1 k_u(x)` as a column of `T`.
     fn point(&self, luu: &Mat<f64>, x: &[f64], y: f64) -> Point {
-        let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
-        let mut v = Mat::zeros(self.z.nrows(), 1);
-        self.kern
-            .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
-        solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
-        let v = col_ref(v.as_ref(), 0).to_vec();
+        let tracked = self.tracked.as_ref().and_then(|tr| {
+            let d = x.len();
+            (0..tr.xs.nrows())
+                .find(|&j| (0..d).all(|c| tr.xs[(j, c)] == x[c]))
+                .filter(|_| tr.t.ncols() == tr.xs.nrows())
+                .map(|j| col_ref(tr.t.as_ref(), j).to_vec())
+        });
+        let v = tracked.unwrap_or_else(|| {
+            let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
+            let mut v = Mat::zeros(self.z.nrows(), 1);
+            self.kern
+                .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
+            solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
+            col_ref(v.as_ref(), 0).to_vec()
+        });
         let g = (self.kern.sf2 - sq(&v)).max(0.0) + self.sn2;
         Point {
             x: x.to_vec(),
@@ -434,54 +453,130 @@ impl IncrementalFitc {
         }
     }
 
-    /// `La La^T += sign w w^T` and `b += sign v r / g` for window point `i`, with the tracked
-    /// set's `q` by Sherman–Morrison. `false` if the result would not be positive definite (the
-    /// caller refactors; `La` may then be clobbered).
-    fn rank_one(&mut self, i: usize, sign: f64) -> bool {
-        let f = self.factor.as_mut().expect("rank_one needs a factor");
-        let pt = &self.window[i];
-        let m = pt.v.len();
-        let sc = 1.0 / pt.g.sqrt();
-        let need_p = sign < 0.0 || self.tracked.is_some();
-        if need_p {
-            // p = La^-1 w, h = A^-1 w; den = 1 + sign |p|^2.
-            let mut p = Mat::from_fn(m, 1, |k, _| pt.v[k] * sc);
+    /// `La La^T += sum_c sign_c w_c w_c^T` and `b += sum_c sign_c v_c r_c / g_c` for the
+    /// window points `changes` (one, or an add then a drop), in one pass of faer's update over
+    /// `La`, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
+    /// positive definite (the caller refactors; `La` may then be clobbered).
+    #[allow(clippy::needless_range_loop)] // 2 x 2 algebra reads best by index
+    fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
+        let f = self.factor.as_mut().expect("rank_change needs a factor");
+        let r = changes.len();
+        debug_assert!((1..=2).contains(&r));
+        let m = f.luu.nrows();
+        let scale: Vec<f64> = changes
+            .iter()
+            .map(|&(i, _)| 1.0 / self.window[i].g.sqrt())
+            .collect();
+        let mut w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].v[k] * scale[c]);
+        // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
+        let rho: Vec<f64> = changes
+            .iter()
+            .zip(&scale)
+            .map(|(&(i, _), sc)| (self.window[i].y - self.hyp.mean) * sc)
+            .collect();
+        let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
+        let tracking = self.tracked.is_some() && f.alpha.is_some();
+        if tracking || sign.iter().any(|s| *s < 0.0) {
+            // P = La^-1 W; its Gram matrix is W^T A^-1 W.
+            let mut p = w.clone();
             solve_lower_triangular_in_place(f.la.as_ref(), p.as_mut(), Par::Seq);
-            let den = 1.0 + sign * sq(col_ref(p.as_ref(), 0));
+            let gram = |a: usize, b: usize| dot(col_ref(p.as_ref(), a), col_ref(p.as_ref(), b));
+            let mut g = [[0.0; 2]; 2];
+            for a in 0..r {
+                for b in 0..r {
+                    g[a][b] = gram(a, b);
+                }
+            }
+            // The factor stays positive definite: a lone drop needs 1 - |p|^2 > tol; a drop
+            // after an add, 1 - w2^T (A + w1 w1^T)^-1 w2 > tol.
+            let den = match (r, sign[0] < 0.0) {
+                (1, true) => 1.0 - g[0][0],
+                (1, false) => 1.0 + g[0][0],
+                _ => 1.0 - (g[1][1] - g[0][1] * g[0][1] / (1.0 + g[0][0])),
+            };
             if !(den.is_finite() && den > self.opts.downdate_tol) {
                 return false;
             }
-            if let Some(tr) = self.tracked.as_mut() {
-                solve_upper_triangular_in_place(f.la.transpose(), p.as_mut(), Par::Seq);
-                // c = T^T h (ns).
-                let mut c = Mat::zeros(tr.t.ncols(), 1);
+            if tracking {
+                let tr = self.tracked.as_mut().expect("tracking");
+                let alpha = f.alpha.as_mut().expect("tracking");
+                // H = A^-1 W; C = S + G (S = diag(sign) = S^-1); A'^-1 = A^-1 - H C^-1 H^T.
+                let mut h = p;
+                solve_upper_triangular_in_place(f.la.transpose(), h.as_mut(), Par::Seq);
+                let mut c = [[0.0, 0.0], [0.0, 1.0]];
+                for a in 0..r {
+                    for b in 0..r {
+                        c[a][b] = g[a][b] + if a == b { sign[a] } else { 0.0 };
+                    }
+                }
+                let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
+                if !(det.is_finite() && det != 0.0) {
+                    return false;
+                }
+                let ci = [
+                    [c[1][1] / det, -c[0][1] / det],
+                    [-c[1][0] / det, c[0][0] / det],
+                ];
+                // alpha' = alpha + H kappa, kappa = S rho - C^-1 (W^T alpha + G S rho).
+                let mut srho = [0.0; 2];
+                for a in 0..r {
+                    srho[a] = sign[a] * rho[a];
+                }
+                let mut u = [0.0; 2];
+                for a in 0..r {
+                    u[a] = dot(col_ref(w.as_ref(), a), alpha);
+                    for b in 0..r {
+                        u[a] += g[a][b] * srho[b];
+                    }
+                }
+                let mut kappa = [0.0; 2];
+                for a in 0..r {
+                    kappa[a] = srho[a] - (0..r).map(|b| ci[a][b] * u[b]).sum::<f64>();
+                }
+                for (k, al) in alpha.iter_mut().enumerate() {
+                    *al += (0..r).map(|a| h[(k, a)] * kappa[a]).sum::<f64>();
+                }
+                // E = T^T H (ns x r): the means move by E kappa, q by E C^-1 E^T.
+                let mut e = Mat::zeros(tr.t.ncols(), r);
                 matmul(
-                    c.as_mut(),
+                    e.as_mut(),
                     Accum::Replace,
                     tr.t.transpose(),
-                    p.as_ref(),
+                    h.as_ref(),
                     1.0,
                     Par::Seq,
                 );
-                for (q, c) in tr.q.iter_mut().zip(col_ref(c.as_ref(), 0)) {
-                    *q -= sign * c * c / den;
+                for j in 0..tr.q.len() {
+                    let mut ej = [0.0; 2];
+                    for a in 0..r {
+                        ej[a] = e[(j, a)];
+                    }
+                    let mut quad = 0.0;
+                    for a in 0..r {
+                        for b in 0..r {
+                            quad += ej[a] * ci[a][b] * ej[b];
+                        }
+                    }
+                    tr.q[j] -= quad;
+                    tr.m[j] += (0..r).map(|a| ej[a] * kappa[a]).sum::<f64>();
                 }
             }
         }
-        let mut w = Mat::from_fn(m, 1, |k, _| pt.v[k] * sc);
-        let mut alpha = faer::Col::from_fn(1, |_| sign);
-        if rank_r_update_clobber(f.la.as_mut(), w.as_mut(), alpha.as_diagonal_mut()).is_err() {
+        let mut diag = faer::Col::from_fn(r, |c| sign[c]);
+        if rank_r_update_clobber(f.la.as_mut(), w.as_mut(), diag.as_diagonal_mut()).is_err() {
             return false;
         }
         // `is_nan` too: a NaN pivot fails every comparison.
         if (0..m).any(|k| f.la[(k, k)].is_nan() || f.la[(k, k)] < 1.0 - 1e-8) {
             return false;
         }
-        let c = sign * (pt.y - self.hyp.mean) / pt.g;
-        for (bk, vk) in f.b.iter_mut().zip(&pt.v) {
-            *bk += vk * c;
+        for (c, &(i, _)) in changes.iter().enumerate() {
+            let coef = sign[c] * rho[c] * scale[c];
+            for (bk, vk) in f.b.iter_mut().zip(&self.window[i].v) {
+                *bk += vk * coef;
+            }
         }
-        self.updates += 1;
+        self.updates += r;
         true
     }
 
@@ -520,12 +615,14 @@ impl IncrementalFitc {
                 *bk += vk * c;
             }
         }
-        let f = Factor {
+        let mut f = Factor {
             luu: fac.luu.clone(),
             la: fac.la.clone(),
             b,
+            alpha: None,
         };
         if let Some(mut tr) = self.tracked.take() {
+            f.alpha = Some(alpha_of(&f));
             self.fill_tracked(&f, &mut tr);
             self.tracked = Some(tr);
         }
@@ -546,8 +643,29 @@ impl IncrementalFitc {
         let mut u = t.clone();
         solve_lower_triangular_in_place(f.la.as_ref(), u.as_mut(), Par::Seq);
         tr.q = (0..ns).map(|j| sq(col_ref(u.as_ref(), j))).collect();
+        let alpha = f.alpha.as_deref().expect("alpha while tracking");
+        tr.m = (0..ns)
+            .map(|j| dot(col_ref(t.as_ref(), j), alpha))
+            .collect();
         tr.t = t;
     }
+
+    /// Stops tracking (a scan line ended: a set no one asks for is not refreshed on the way to
+    /// the next [`Self::track`]).
+    pub fn untrack(&mut self) {
+        self.tracked = None;
+        if let Some(f) = self.factor.as_mut() {
+            f.alpha = None;
+        }
+    }
+}
+
+/// `A^-1 b` from the factor: two triangular solves.
+fn alpha_of(f: &Factor) -> Vec<f64> {
+    let mut a = Mat::from_fn(f.b.len(), 1, |i, _| f.b[i]);
+    solve_lower_triangular_in_place(f.la.as_ref(), a.as_mut(), Par::Seq);
+    solve_upper_triangular_in_place(f.la.transpose(), a.as_mut(), Par::Seq);
+    col_ref(a.as_ref(), 0).to_vec()
 }
 
 fn sq(a: &[f64]) -> f64 {

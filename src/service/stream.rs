@@ -526,5 +526,17 @@ impl Service {
         if !failed {
             self.save_model(slot, &st.session);
         }
+        // The pixel model at the new hyperparameters, conditioned here without the lock and
+        // swapped in, so no chunk pays for the refactor.
+        let rebuild = st.session.pixel_rebuild_job();
+        drop(st);
+        if let Some(job) = rebuild {
+            let built = job.run();
+            let mut st = slot.lock();
+            if !st.closed {
+                let swapped = st.session.install_pixel_rebuild(built);
+                tracing::debug!(session = %slot.id(), swapped, "pixel model rebuilt after a fit");
+            }
+        }
     }
 }

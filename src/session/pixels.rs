@@ -117,6 +117,60 @@ pub(crate) struct PixelState {
     bucket: Option<(f64, Instant)>,
     /// Chunks and refactorisations so far.
     pub(crate) chunks: u64,
+    /// Bumped whenever the window is replaced (built, rebuilt, a failed push): a rebuild made
+    /// off the lock for an older epoch is not swapped in.
+    epoch: u64,
+    /// Points pushed into the window in this epoch (a rebuild replays the ones after its copy).
+    pushed: u64,
+    /// A [`PixelRebuild`] for the session's hyperparameters is on its way: until it is swapped
+    /// in, chunks go on with the model they have instead of refactoring on the pixel path.
+    rebuild_pending: bool,
+}
+
+/// The pixel model conditioned afresh at new hyperparameters (after a fit), made from a copy of
+/// the window so the O(n m^2) factorisation runs without the session's lock
+/// ([`Session::pixel_rebuild_job`], [`PixelRebuild::run`], [`Session::install_pixel_rebuild`]).
+#[derive(Debug)]
+pub struct PixelRebuild {
+    hyp: Hyperparameters,
+    epoch: u64,
+    pushed: u64,
+    tracked: Option<u32>,
+    inc: Result<IncrementalFitc, SessionError>,
+    /// Inputs of the rebuild, consumed by `run`.
+    input: Option<RebuildInput>,
+}
+
+#[derive(Debug)]
+struct RebuildInput {
+    z: Mat<f64>,
+    x: Mat<f64>,
+    y: Vec<f64>,
+    tracked_xs: Option<Mat<f64>>,
+    cap: usize,
+}
+
+impl PixelRebuild {
+    /// Conditions the copied window at the new hyperparameters (and tracks the copied test
+    /// set): CPU-bound, call it off the session's lock.
+    pub fn run(mut self) -> Self {
+        if let Some(i) = self.input.take() {
+            self.inc = (|| {
+                let mut inc = IncrementalFitc::new(
+                    &self.hyp,
+                    i.z.as_ref(),
+                    i.cap,
+                    IncrementalOptions::default(),
+                )?;
+                inc.reset_window(i.x.as_ref(), &i.y)?;
+                if let Some(xs) = &i.tracked_xs {
+                    inc.track(xs.as_ref())?;
+                }
+                Ok(inc)
+            })();
+        }
+        self
+    }
 }
 
 impl PixelState {
@@ -179,7 +233,7 @@ impl Session {
         // The incremental model first (built on the pixels before this chunk, refactored if the
         // hyperparameters moved), then the chunk, pixel by pixel. A rescanned line's old pixels
         // leave the window when its first chunk comes (the window is rebuilt without them).
-        let mut model = self.sync_incremental();
+        let mut model = self.sync_incremental(false);
         if starting && self.lines.contains_key(&index) && model.is_ok() {
             model = self.rebuild_window();
         }
@@ -209,7 +263,9 @@ impl Session {
             for (k, (&v, &ok)) in line.train[first..].iter().zip(&valid).enumerate() {
                 if ok {
                     let (x, y) = g.position((first + k) as u32, index);
+                    self.pixels.pushed += 1;
                     if let Err(e) = inc.push(&[x, y], v) {
+                        self.pixels.epoch += 1;
                         model = Err(e.into());
                         break;
                     }
@@ -304,7 +360,7 @@ impl Session {
         }
         self.pixels.tracked = None;
         let had = self.pixels.inc.is_some();
-        let synced = self.sync_incremental();
+        let synced = self.sync_incremental(true);
         if had && rescan && synced.is_ok() {
             // A GP failure here leaves the window as it was; the next chunk resyncs.
             let _ = self.rebuild_window();
@@ -330,8 +386,11 @@ impl Session {
             for (k, (&v, &ok)) in values.iter().zip(&line.valid).enumerate() {
                 if ok {
                     let (x, y) = g.position(k as u32, line.index);
+                    self.pixels.pushed += 1;
                     // A GP failure here leaves the previous window; the next chunk resyncs.
-                    let _ = inc.push(&[x, y], v);
+                    if inc.push(&[x, y], v).is_err() {
+                        self.pixels.epoch += 1;
+                    }
                 }
             }
         }
@@ -477,8 +536,12 @@ impl Session {
 
     /// Brings the incremental posterior to the session's hyperparameters: built on the active
     /// lines' valid pixels (plus the line in progress) the first time, refactored when they
-    /// changed. `NoModel` before the session has hyperparameters.
-    fn sync_incremental(&mut self) -> Result<(), SessionError> {
+    /// changed. `NoModel` before the session has hyperparameters. Unless `force`, a model with a
+    /// rebuild on its way stays as it is (the pixel path does not pay for the refactor).
+    fn sync_incremental(&mut self, force: bool) -> Result<(), SessionError> {
+        if !force && self.pixels.rebuild_pending && self.pixels.inc.is_some() {
+            return Ok(());
+        }
         let hyp = self.hyp.clone().ok_or(SessionError::NoModel)?;
         let z = match (&self.checked.fixed_inducing, &hyp.points) {
             (Some(z), _) | (None, Some(z)) => z.clone(),
@@ -487,6 +550,9 @@ impl Session {
         if self.pixels.inc_hyp.as_ref() == Some(&hyp) && self.pixels.inc.is_some() {
             return Ok(());
         }
+        self.pixels.rebuild_pending = false;
+        self.pixels.epoch += 1;
+        self.pixels.pushed = 0;
         if let Some(inc) = self.pixels.inc.as_mut() {
             inc.set_hyperparameters(&hyp, z.as_ref())?;
         } else {
@@ -542,9 +608,80 @@ impl Session {
         };
         let (x, y) = self.window_points(cap);
         let inc = self.pixels.inc.as_mut().expect("checked");
+        self.pixels.epoch += 1;
+        self.pixels.pushed = 0;
         inc.reset_window(x.as_ref(), &y)?;
         self.pixels.tracked = None;
         Ok(())
+    }
+
+    /// After a fit moved the hyperparameters: a copy of the pixel window to condition afresh
+    /// at them off the lock ([`PixelRebuild::run`]), so that no chunk pays for it. `None` if the
+    /// pixel path is not in use or already at them. Chunks meanwhile use the model they have.
+    pub fn pixel_rebuild_job(&mut self) -> Option<PixelRebuild> {
+        let inc = self.pixels.inc.as_ref()?;
+        let hyp = self.hyp.clone()?;
+        if self.pixels.inc_hyp.as_ref() == Some(&hyp) {
+            return None;
+        }
+        let z = match (&self.checked.fixed_inducing, &hyp.points) {
+            (Some(z), _) | (None, Some(z)) => z.clone(),
+            (None, None) => return None,
+        };
+        let (x, y) = inc.window();
+        self.pixels.rebuild_pending = true;
+        Some(PixelRebuild {
+            hyp,
+            epoch: self.pixels.epoch,
+            pushed: self.pixels.pushed,
+            tracked: self.pixels.tracked,
+            inc: Err(SessionError::NoModel),
+            input: Some(RebuildInput {
+                z: z.as_ref().to_owned(),
+                x,
+                y,
+                tracked_xs: inc.tracked_inputs().map(|t| t.to_owned()),
+                cap: inc.capacity(),
+            }),
+        })
+    }
+
+    /// Swaps in a rebuilt pixel model: the points pushed since its copy are replayed on it
+    /// (O(m^2) each). Discarded (`false`) if the session moved on meanwhile (other
+    /// hyperparameters, a replaced window, a refactor the line path did); a later chunk or line
+    /// then refactors as before.
+    pub fn install_pixel_rebuild(&mut self, rebuilt: PixelRebuild) -> bool {
+        let current = self.pixels.inc.as_ref();
+        let fits = self.hyp.as_ref() == Some(&rebuilt.hyp)
+            && self.pixels.inc_hyp.as_ref() != Some(&rebuilt.hyp)
+            && self.pixels.epoch == rebuilt.epoch
+            && current.is_some_and(|c| {
+                (self.pixels.pushed - rebuilt.pushed) as usize <= c.len().min(c.capacity())
+            });
+        let Some(mut inc) = rebuilt.inc.ok().filter(|_| fits) else {
+            self.pixels.rebuild_pending = false;
+            return false;
+        };
+        let old = self.pixels.inc.as_ref().expect("checked");
+        let (x, y) = old.window();
+        let replay = (self.pixels.pushed - rebuilt.pushed) as usize;
+        for i in y.len() - replay..y.len() {
+            if inc.push(&[x[(i, 0)], x[(i, 1)]], y[i]).is_err() {
+                self.pixels.rebuild_pending = false;
+                return false;
+            }
+        }
+        if self.pixels.tracked != rebuilt.tracked {
+            inc.untrack();
+        }
+        inc.carry_counts(old);
+        self.pixels.inc = Some(inc);
+        if self.pixels.tracked != rebuilt.tracked {
+            self.pixels.tracked = None;
+        }
+        self.pixels.inc_hyp = Some(rebuilt.hyp);
+        self.pixels.rebuild_pending = false;
+        true
     }
 
     /// Tracks line `index` and the next one (the pixel path's test set while `index` is

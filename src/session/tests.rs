@@ -1257,3 +1257,70 @@ fn a_rescanned_lines_old_pixels_leave_the_window() {
     assert_eq!(s.active_lines(), vec![0, 1]);
     assert_eq!(s.pixel_window_points(), 2 * ppl as usize);
 }
+
+#[test]
+fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
+    let (ppl, active) = (10u32, 3u32);
+    let mut c = config(ppl, 10);
+    c.active_lines = active;
+    c.max_evaluations = 8;
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    let g = s.spec().grid;
+    let cap = (ppl * active) as usize;
+    let mut window = Vec::new();
+    for k in 0..3u32 {
+        let v = wave(k, ppl);
+        stream_line(&mut s, k, &v, None);
+        for (i, &y) in v.iter().enumerate() {
+            window.push((g.position(i as u32, k), y, true));
+        }
+    }
+    let job = s.fit_job().expect("a fit");
+    let result = job.run();
+    s.apply_fit(&job, result);
+    let before = s.pixel_refactors().unwrap();
+    let rebuild = s.pixel_rebuild_job().expect("new hyperparameters");
+    assert!(
+        s.pixel_rebuild_job().is_some(),
+        "one per fit, while pending"
+    );
+    // Chunks while it is on its way: answered by the model they had, no refactor.
+    let v = wave(3, ppl);
+    for i in 0..4usize {
+        pixels(&mut s, chunk(3, i as u32, vec![v[i]])).unwrap();
+        window.push((g.position(i as u32, 3), v[i], true));
+    }
+    assert_eq!(s.pixel_refactors().unwrap(), before);
+    assert!(s.install_pixel_rebuild(rebuild.run()));
+    assert_eq!(s.pixel_refactors().unwrap().requested, before.requested + 1);
+    // The swapped-in model is the fitted one on the window, the 4 chunks replayed on it.
+    let out = pixels(&mut s, chunk(3, 4, vec![v[4]])).unwrap();
+    window.push((g.position(4, 3), v[4], true));
+    assert_eq!(s.pixel_refactors().unwrap().requested, before.requested + 1);
+    let p = out.prediction.unwrap().unwrap();
+    let xs: Vec<(f64, f64)> = (5..ppl).map(|q| g.position(q, 3)).collect();
+    let want = fresh_prediction(&s, &window, cap, &xs);
+    for (a, b) in p.current_mean.iter().zip(&want.mean) {
+        assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+    }
+    // A rebuild overtaken by the line path (a line completed: it refactored itself) is not
+    // swapped in.
+    let job = s.fit_job().expect("a fit");
+    let mut h = s.hyperparameters().unwrap().clone();
+    h.log_sf += 0.1;
+    let report = crate::gp::model::FitReport {
+        hyperparameters: h,
+        ..job.run().unwrap().1
+    };
+    let post = job.run().unwrap().0;
+    s.apply_fit(&job, Ok((post, report)));
+    let stale = s.pixel_rebuild_job().expect("new hyperparameters");
+    for i in 5..ppl as usize {
+        let out = pixels(&mut s, chunk(3, i as u32, vec![v[i]])).unwrap();
+        if let Some(l) = out.completed {
+            let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+            s.accept_line(l, Instant::now());
+        }
+    }
+    assert!(!s.install_pixel_rebuild(stale.run()));
+}

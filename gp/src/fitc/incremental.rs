@@ -650,6 +650,14 @@ impl IncrementalFitc {
         tr.t = t;
     }
 
+    /// Takes over `old`'s refactorisation counts and generation, plus one requested
+    /// refactorisation (this model was conditioned afresh in its place, at new hyperparameters).
+    pub fn carry_counts(&mut self, old: &Self) {
+        self.counts = old.counts;
+        self.counts.requested += 1;
+        self.generation = old.generation + 1;
+    }
+
     /// Stops tracking (a scan line ended: a set no one asks for is not refreshed on the way to
     /// the next [`Self::track`]).
     pub fn untrack(&mut self) {

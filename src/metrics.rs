@@ -9,6 +9,11 @@ use metrics::{Counter, Gauge, Histogram, Key, Label, Level, Metadata, Recorder};
 use metrics_exporter_prometheus::{BuildError, Matcher, PrometheusBuilder, PrometheusRecorder};
 
 /// Buckets of the provisional latency, seconds: the target is <= 5 ms p50.
+/// Pixel chunk -> prediction: tens of microseconds to the pixel dwell (milliseconds).
+const PIXEL_BUCKETS: &[f64] = &[
+    5e-5, 1e-4, 2e-4, 3e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1,
+];
+
 const LATENCY_BUCKETS: &[f64] = &[
     0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0,
 ];
@@ -66,6 +71,13 @@ pub mod names {
     pub const FIT_QUEUE: &str = "sqdm_fit_queue_length";
     /// Histogram: time a fit waited for a worker, seconds.
     pub const FIT_QUEUE_WAIT: &str = "sqdm_fit_queue_wait_seconds";
+    /// Histogram: pixel chunk received -> its pixel prediction sent, seconds.
+    pub const PIXEL_LATENCY: &str = "sqdm_pixel_latency_seconds";
+    /// Counter: pixel chunks received (bad ones included).
+    pub const PIXEL_CHUNKS: &str = "sqdm_pixel_chunks_total";
+    /// Counter: pixel models rebuilt after a fit off the pixel path, label `outcome`
+    /// (swapped: in use; discarded: the session had moved on).
+    pub const PIXEL_REBUILDS: &str = "sqdm_pixel_rebuilds_total";
     /// Counter (rendered at scrape time from /proc): CPU time of the process, seconds.
     pub const PROCESS_CPU: &str = "process_cpu_seconds_total";
     /// Gauge (rendered at scrape time from /proc): resident memory, bytes.
@@ -128,6 +140,19 @@ const HELP: &[(&str, &str)] = &[
     ),
     (names::FIT_QUEUE, "Fits waiting for a fit worker."),
     (
+        names::PIXEL_LATENCY,
+        "Seconds from a pixel chunk's arrival to its pixel prediction being sent.",
+    ),
+    (
+        names::PIXEL_CHUNKS,
+        "Pixel chunks received on Scan streams, bad ones included.",
+    ),
+    (
+        names::PIXEL_REBUILDS,
+        "Pixel models conditioned afresh after a fit off the pixel path, by outcome (swapped, \
+         discarded).",
+    ),
+    (
         names::FIT_QUEUE_WAIT,
         "Seconds a fit waited for a fit worker.",
     ),
@@ -161,6 +186,10 @@ pub struct Metrics {
     pub fit_queue: Gauge,
     /// Queue wait of a fit.
     pub fit_queue_wait: Histogram,
+    /// Pixel chunk -> pixel prediction.
+    pub pixel_latency: Histogram,
+    /// Pixel chunks received.
+    pub pixel_chunks: Counter,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -181,6 +210,7 @@ impl Metrics {
             .set_buckets_for_metric(Matcher::Full(names::REFINED_SLACK.into()), SLACK_BUCKETS)?
             .set_buckets_for_metric(Matcher::Full(names::FIT_EVALUATIONS.into()), EVAL_BUCKETS)?
             .set_buckets_for_metric(Matcher::Full(names::FIT_QUEUE_WAIT.into()), WAIT_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(names::PIXEL_LATENCY.into()), PIXEL_BUCKETS)?
             .build_recorder();
         let recorder = Arc::new(recorder);
         let r = &*recorder;
@@ -207,6 +237,8 @@ impl Metrics {
             fits_shared: r.register_counter(&Key::from_name(names::FITS_SHARED), &META),
             fit_queue: r.register_gauge(&Key::from_name(names::FIT_QUEUE), &META),
             fit_queue_wait: r.register_histogram(&Key::from_name(names::FIT_QUEUE_WAIT), &META),
+            pixel_latency: r.register_histogram(&Key::from_name(names::PIXEL_LATENCY), &META),
+            pixel_chunks: r.register_counter(&Key::from_name(names::PIXEL_CHUNKS), &META),
             recorder,
         })
     }
@@ -230,6 +262,12 @@ impl Metrics {
     pub fn fit(&self, outcome: &'static str, took: Duration) {
         self.fit_duration.record(took.as_secs_f64());
         self.count(names::FITS, "outcome", outcome);
+    }
+
+    /// Counts one pixel model rebuilt after a fit: `swapped` in, or discarded.
+    pub fn pixel_rebuild(&self, swapped: bool) {
+        let outcome = if swapped { "swapped" } else { "discarded" };
+        self.count(names::PIXEL_REBUILDS, "outcome", outcome);
     }
 
     /// Counts one prediction sent whose mean `predictor` made.
@@ -343,7 +381,18 @@ mod tests {
         m.fit("ok", Duration::from_millis(5));
         m.conditioning(true);
         m.predictor(crate::session::Predictor::Gp);
+        m.pixel_latency.record(2e-4);
+        m.pixel_chunks.increment(1);
+        m.pixel_rebuild(true);
         let text = m.render();
+        assert!(
+            text.contains("sqdm_pixel_latency_seconds_bucket{le=\"0.0002\"} 1"),
+            "{text}"
+        );
+        assert!(
+            text.contains("sqdm_pixel_rebuilds_total{outcome=\"swapped\"} 1"),
+            "{text}"
+        );
         let mut seen = 0;
         for line in text.lines().filter(|l| l.starts_with("# TYPE ")) {
             let name = line.split_whitespace().nth(2).unwrap();

@@ -210,6 +210,7 @@ impl Service {
         tx: &Subscriber,
     ) -> bool {
         let index = chunk.line_index;
+        self.metrics().pixel_chunks.increment(1);
         let outcome = {
             slot.touch();
             let mut st = slot.lock();
@@ -235,6 +236,7 @@ impl Service {
                 return tx.send(event).await.is_ok();
             }
         };
+        let predicted = matches!(outcome.prediction, Some(Ok(_)));
         let event = match outcome.prediction {
             None => None,
             Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
@@ -258,6 +260,11 @@ impl Service {
             && tx.send(event).await.is_err()
         {
             return false;
+        }
+        if predicted {
+            self.metrics()
+                .pixel_latency
+                .record(arrived.elapsed().as_secs_f64());
         }
         match outcome.completed {
             Some(line) => self.stream_line(slot, line, arrived, tx).await,
@@ -535,6 +542,7 @@ impl Service {
             let mut st = slot.lock();
             if !st.closed {
                 let swapped = st.session.install_pixel_rebuild(built);
+                self.inner.metrics.pixel_rebuild(swapped);
                 tracing::debug!(session = %slot.id(), swapped, "pixel model rebuilt after a fit");
             }
         }

@@ -44,6 +44,7 @@ from .types import (
     LastLineStored,
     LinePrediction,
     LineRejected,
+    PixelPrediction,
     Prediction,
     Resumed,
     ScanEvent,
@@ -59,7 +60,7 @@ PROTO_SHA256: str = _source.PROTO_SHA256
 __all__ = [
     "AFFINITY_HEADER", "NO_RECONNECT", "PROTO_SHA256", "AlreadyExists", "Client", "DeadlineExceeded",
     "FailedPrecondition", "FitSummary", "Grid", "Hyperparameters", "InvalidArgument", "LastLineStored",
-    "LinePrediction", "LineRejected", "NotFound", "OutOfRange", "PermissionDenied", "Prediction",
+    "LinePrediction", "LineRejected", "NotFound", "OutOfRange", "PermissionDenied", "PixelPrediction", "Prediction",
     "ReconnectFailed", "ReconnectPolicy", "ResourceExhausted", "ResponseTimeout", "Resumed", "RpcError",
     "ScanClosed", "ScanEvent", "ScanStream", "Session", "SessionInfo", "SessionSummary", "SqdmError",
     "Unauthenticated", "Unavailable", "pb2", "pb2_grpc", "session_config",

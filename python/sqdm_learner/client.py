@@ -22,6 +22,7 @@ from .types import (
     LastLineStored,
     LinePrediction,
     LineRejected,
+    PixelPrediction,
     Prediction,
     Resumed,
     ScanEvent,
@@ -293,9 +294,9 @@ class _Connection:
 class ScanStream:
     """The Scan stream of a session, resumed transparently when it breaks.
 
-    Lines go out with :meth:`send_line`; responses come back as events from :meth:`next`:
-    :class:`LinePrediction`, :class:`LineRejected`, :class:`LastLineStored`, and
-    :class:`Resumed` after a reconnection.
+    Lines go out with :meth:`send_line`, partial lines with :meth:`send_pixels`; responses come
+    back as events from :meth:`next`: :class:`LinePrediction`, :class:`PixelPrediction`,
+    :class:`LineRejected`, :class:`LastLineStored`, and :class:`Resumed` after a reconnection.
 
     Reconnect and resume: when the stream fails with UNAVAILABLE, is reset in transit, or is
     ended by the server (a server shutting down ends streams with OK; the session survives if
@@ -377,6 +378,70 @@ class ScanStream:
                 self._conn.requests.put(pb2.ScanRequest(line=line))
             # else: reconnecting; the resume sends it.
 
+    def send_pixels(
+        self,
+        line_index: int,
+        first_pixel: int,
+        values: npt.ArrayLike,
+        *,
+        valid: npt.ArrayLike | None = None,
+        feedforward: npt.ArrayLike | None = None,
+        no_prediction: bool = False,
+        budget_seconds: float = 0.0,
+    ) -> None:
+        """Sends a chunk of the line being scanned (any size down to one pixel), answered by a
+        :class:`PixelPrediction` (unless ``no_prediction``) or a :class:`LineRejected`. The chunk
+        that completes its line then goes on as a line would (provisional, then refined
+        :class:`LinePrediction`).
+
+        Args:
+            line_index: The line in progress (a new line starts at pixel 0).
+            first_pixel: Where the previous chunk of the line ended (no gap, no overlap).
+            values: V per pixel, volts, finite.
+            valid: Optional bools, one per value.
+            feedforward: Optional V_FF each pixel was measured with, one per value, on every
+                chunk of the line or on none: with the ESC's lag known
+                (``session_config(pixel_dwell_s=, esc_tau_s=)``) the server undoes the lag with it.
+            no_prediction: Store the chunk without an answer.
+            budget_seconds: The line's fit budget if this chunk completes it (0 = default).
+
+        Chunks are not resent after a reconnection (a line completed by chunks is: the server
+        acknowledges it like a line). Raises ValueError for non-finite values or mismatched
+        lengths (checked here), ScanClosed when the stream is closed.
+        """
+        v = finite_values(values)
+        chunk = pb2.ScanPixels(line_index=int(line_index), first_pixel=int(first_pixel), values=v.tolist(),
+                               no_prediction=bool(no_prediction), budget_seconds=float(budget_seconds))
+        if valid is not None:
+            ok = np.asarray(valid, dtype=bool)
+            if ok.shape != v.shape:
+                raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
+            chunk.valid.extend(ok.tolist())
+        if feedforward is not None:
+            ff = finite_values(feedforward, "feedforward")
+            if ff.shape != v.shape:
+                raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
+            chunk.feedforward.extend(ff.tolist())
+        with self._lock:
+            if self._closing:
+                raise errors.ScanClosed("send_pixels on a closed ScanStream")
+            if self._conn is not None:
+                self._conn.requests.put(pb2.ScanRequest(pixels=chunk))
+
+    def next_pixel_prediction(self, *, timeout: float = 10.0,
+                              on_other: Callable[[ScanEvent], None] | None = None) -> PixelPrediction:
+        """The next :class:`PixelPrediction` within ``timeout`` seconds; a :class:`LineRejected`
+        raises ValueError with the server's message; other events go to ``on_other``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            ev = self.next(max(0.0, deadline - time.monotonic()))
+            if isinstance(ev, PixelPrediction):
+                return ev
+            if isinstance(ev, LineRejected):
+                raise ValueError(f"chunk of line {ev.line_index} rejected ({ev.code.name}): {ev.message}")
+            if on_other is not None:
+                on_other(ev)
+
     def next(self, timeout: float) -> ScanEvent:
         """The next event.
 
@@ -447,6 +512,8 @@ class ScanStream:
                     rej = LineRejected.from_proto(resp.error)
                     self._ack(rej.line_index)
                     ev = rej
+                elif kind == "pixel_prediction":
+                    ev = PixelPrediction.from_proto(resp.pixel_prediction)
                 elif kind == "last_line":
                     ll = resp.last_line
                     ev = LastLineStored(ll.line_index, ll.lines_received, ll.model_version)

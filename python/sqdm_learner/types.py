@@ -451,7 +451,53 @@ class Resumed:
     reason: str
 
 
-ScanEvent = LinePrediction | LineRejected | LastLineStored | Resumed
+@dataclass(frozen=True)
+class PixelPrediction:
+    """The answer to a pixel chunk: the rest of the line in progress and the next line.
+
+    Attributes:
+        line_index: The line in progress.
+        first_pixel: The pixel ``current_mean[0]`` is for (the pixels received so far).
+        current_mean: Mean of pixels ``first_pixel..pixels_per_line`` of the line, volts.
+        current_variance: Their latent variance, V^2.
+        next_line: The next line, or None at the grid's last line.
+        next_mean: Its mean per pixel (empty without a next line), volts.
+        next_variance: Its latent variance, V^2.
+        noise_variance: sigma_n^2, V^2.
+        model_version: The session's model version.
+        points_used: Pixels in the window the prediction is conditioned on.
+    """
+
+    line_index: int
+    first_pixel: int
+    current_mean: np.ndarray
+    current_variance: np.ndarray
+    next_line: int | None
+    next_mean: np.ndarray
+    next_variance: np.ndarray
+    noise_variance: float
+    model_version: int
+    points_used: int
+    raw: Any = field(repr=False, compare=False, default=None)
+
+    @classmethod
+    def from_proto(cls, p: Any) -> "PixelPrediction":
+        return cls(
+            p.line_index,
+            p.first_pixel,
+            np.asarray(p.current_mean, dtype=np.float64),
+            np.asarray(p.current_variance, dtype=np.float64),
+            p.next_line if p.has_next_line else None,
+            np.asarray(p.next_mean, dtype=np.float64),
+            np.asarray(p.next_variance, dtype=np.float64),
+            p.noise_variance,
+            p.model_version,
+            p.points_used,
+            p,
+        )
+
+
+ScanEvent = LinePrediction | LineRejected | LastLineStored | Resumed | PixelPrediction
 
 
 def finite_values(values: npt.ArrayLike, arg: str = "values") -> np.ndarray:

@@ -1066,6 +1066,24 @@ async fn pixel_chunks_are_answered_and_a_completed_line_goes_on_as_a_line() {
     let p = scan.pixel_prediction(2).await;
     assert!(p.model_version >= refined.model_version);
     assert_eq!(p.points_used as usize, 2 * PPL as usize + 1);
+    // Every chunk counted (line 0's too), and each pixel prediction's latency recorded.
+    let (_, _, text) = http_get(srv.http_addr, "/metrics").await.unwrap();
+    let text = String::from_utf8(text).unwrap();
+    let answered = (1..).scan(0usize, |f, k| {
+        *f += k;
+        Some(*f)
+    });
+    let chunks_line1 = answered.take_while(|&f| f < PPL as usize).count() + 1;
+    assert_eq!(
+        metric(&text, "sqdm_pixel_chunks_total "),
+        (chunks_line1 + 2) as f64,
+        "{text}"
+    );
+    assert_eq!(
+        metric(&text, "sqdm_pixel_latency_seconds_count "),
+        (chunks_line1 + 1) as f64,
+        "{text}"
+    );
     srv.shutdown().await;
 }
 

@@ -1286,9 +1286,9 @@ fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
     );
     // Chunks while it is on its way: answered by the model they had, no refactor.
     let v = wave(3, ppl);
-    for i in 0..4usize {
-        pixels(&mut s, chunk(3, i as u32, vec![v[i]])).unwrap();
-        window.push((g.position(i as u32, 3), v[i], true));
+    for (i, &y) in v.iter().enumerate().take(4) {
+        pixels(&mut s, chunk(3, i as u32, vec![y])).unwrap();
+        window.push((g.position(i as u32, 3), y, true));
     }
     assert_eq!(s.pixel_refactors().unwrap(), before);
     assert!(s.install_pixel_rebuild(rebuild.run()));
@@ -1315,8 +1315,8 @@ fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
     let post = job.run().unwrap().0;
     s.apply_fit(&job, Ok((post, report)));
     let stale = s.pixel_rebuild_job().expect("new hyperparameters");
-    for i in 5..ppl as usize {
-        let out = pixels(&mut s, chunk(3, i as u32, vec![v[i]])).unwrap();
+    for (i, &y) in v.iter().enumerate().skip(5) {
+        let out = pixels(&mut s, chunk(3, i as u32, vec![y])).unwrap();
         if let Some(l) = out.completed {
             let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
             s.accept_line(l, Instant::now());

@@ -368,7 +368,14 @@ impl Session {
             self.push_line(line);
         }
         // Its pixels are in the window already (by chunks, or built just now); only the
-        // hyperparameters may have moved.
+        // hyperparameters may have moved. If the next line would reach the stability bound on
+        // the pixel path (fixed inducing inputs: nothing else refactors), refactor here.
+        let per_line = 2 * self.spec.grid.pixels_per_line as usize;
+        if let Some(inc) = self.pixels.inc.as_mut()
+            && inc.updates_since_refactor() + per_line >= IncrementalOptions::default().max_updates
+        {
+            let _ = inc.refactor();
+        }
         let next = line.index + 1;
         if next < self.spec.grid.lines && self.pixels.inc.is_some() {
             let _ = self.track_line(next);

@@ -1324,3 +1324,23 @@ fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
     }
     assert!(!s.install_pixel_rebuild(stale.run()));
 }
+
+#[test]
+fn with_fixed_inducing_inputs_the_stability_refactor_is_the_line_paths() {
+    // 250-pixel lines: 500 rank-one changes a line, the bound (2000) within 4 lines.
+    let ppl = 250u32;
+    let mut c = config(ppl, 12);
+    c.optimize = Some(false);
+    c.active_lines = 2;
+    c.inducing_inputs = (0..20)
+        .map(|i| (10.0 + 12.5 * f64::from(i), -5.0 + 2.0 * f64::from(i % 3)))
+        .collect();
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    accept(&mut s, 0, wave(0, ppl), Vec::new());
+    for k in 1..10u32 {
+        stream_line(&mut s, k, &wave(k, ppl), None);
+    }
+    let r = s.pixel_refactors().unwrap();
+    assert_eq!(r.stability, 0, "{r:?}");
+    assert!(r.requested >= 2, "{r:?}");
+}

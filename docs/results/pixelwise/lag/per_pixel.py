@@ -25,7 +25,9 @@ def load(d):
 
 
 def source(d):
-    return "-".join(d.split("-")[3:-1])
+    # random-SEED-DIP-SOURCE-TIME or r1-DIP-SOURCE-TIME
+    parts = d.split("-")
+    return "-".join(parts[2 if parts[0] in ("r1", "r2") else 3:-1])
 
 
 tot = collections.defaultdict(lambda: [0, 0, 0.0, 0, 0])
@@ -54,7 +56,8 @@ for pix, base in [("fitc-pixel", "fitc"), ("robust-pixel", "robust"), ("fitc-pix
         if source(d) != pix:
             continue
         parts = d.split("-")
-        a, b = load(d), load("-".join(parts[:3] + [base, parts[-1]]))
+        k = 2 if parts[0] in ("r1", "r2") else 3
+        a, b = load(d), load("-".join(parts[:k] + [base, parts[-1]]))
         if not a or not b:
             continue
         other = {ln["line"]: ln for ln in b["lines"]}

@@ -116,6 +116,38 @@ def test_bad_line_is_reported_and_stream_survives(server):
         s.close()
 
 
+def test_pixels_streamed_one_by_one_are_answered_and_the_last_completes_the_line(server):
+    with sq.Client(server.grpc_addr) as client:
+        # The pixel dwell and the ESC's time constant: the feedforward sent per pixel is used.
+        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False, feedforward="gp",
+                                                    pixel_dwell_s=0.013, esc_tau_s=0.04))
+        image = example.synthetic_surface(PIXELS, LINES, 2.5, seed=5)
+        with s.scan() as stream:
+            stream.send_line(0, image[0])
+            stream.next_prediction(kind="provisional", target_line=1, timeout=10)
+            for i in range(PIXELS):
+                stream.send_pixels(1, i, image[1][i:i + 1], feedforward=image[1][i:i + 1] - 0.01)
+                p = stream.next_pixel_prediction(timeout=10)
+                assert isinstance(p, sq.PixelPrediction)
+                assert (p.line_index, p.first_pixel) == (1, i + 1)
+                assert p.current_mean.shape == (PIXELS - i - 1,) and p.current_mean.dtype == np.float64
+                assert p.next_line == 2 and p.next_mean.shape == (PIXELS,)
+                assert np.all(p.current_variance >= 0) and np.all(np.isfinite(p.next_mean))
+                assert p.points_used == PIXELS + i + 1
+            # The chunk that completed line 1 goes on as a line.
+            prov = stream.next_prediction(kind="provisional", target_line=2, timeout=10)
+            assert prov.source_line == 1
+            # A bad chunk is rejected naming the field; the stream goes on.
+            stream.send_pixels(2, 3, [image[2][3]])
+            with pytest.raises(ValueError, match="first_pixel"):
+                stream.next_pixel_prediction(timeout=10)
+            stream.send_pixels(2, 0, image[2][:4])
+            assert stream.next_pixel_prediction(timeout=10).first_pixel == 4
+            with pytest.raises(ValueError, match="feedforward"):
+                stream.send_pixels(2, 4, [0.1, 0.2], feedforward=[0.1])
+        s.close()
+
+
 def test_bad_config_is_invalid_argument_naming_the_field(server):
     with sq.Client(server.grpc_addr) as client:
         with pytest.raises(sq.InvalidArgument) as e:
@@ -419,34 +451,3 @@ def test_every_call_of_a_session_carries_one_affinity_key_and_the_api_key():
     assert keys1 != keys2, "two sessions must not share an affinity key"
     assert {a for _, _, a in seen} == {"Bearer secret"}, seen
 
-
-def test_pixels_streamed_one_by_one_are_answered_and_the_last_completes_the_line(server):
-    with sq.Client(server.grpc_addr) as client:
-        # The pixel dwell and the ESC's time constant: the feedforward sent per pixel is used.
-        s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False, feedforward="gp",
-                                                    pixel_dwell_s=0.013, esc_tau_s=0.04))
-        image = example.synthetic_surface(PIXELS, LINES, 2.5, seed=5)
-        with s.scan() as stream:
-            stream.send_line(0, image[0])
-            stream.next_prediction(kind="provisional", target_line=1, timeout=10)
-            for i in range(PIXELS):
-                stream.send_pixels(1, i, image[1][i:i + 1], feedforward=image[1][i:i + 1] - 0.01)
-                p = stream.next_pixel_prediction(timeout=10)
-                assert isinstance(p, sq.PixelPrediction)
-                assert (p.line_index, p.first_pixel) == (1, i + 1)
-                assert p.current_mean.shape == (PIXELS - i - 1,) and p.current_mean.dtype == np.float64
-                assert p.next_line == 2 and p.next_mean.shape == (PIXELS,)
-                assert np.all(p.current_variance >= 0) and np.all(np.isfinite(p.next_mean))
-                assert p.points_used == PIXELS + i + 1
-            # The chunk that completed line 1 goes on as a line.
-            prov = stream.next_prediction(kind="provisional", target_line=2, timeout=10)
-            assert prov.source_line == 1
-            # A bad chunk is rejected naming the field; the stream goes on.
-            stream.send_pixels(2, 3, [image[2][3]])
-            with pytest.raises(ValueError, match="first_pixel"):
-                stream.next_pixel_prediction(timeout=10)
-            stream.send_pixels(2, 0, image[2][:4])
-            assert stream.next_pixel_prediction(timeout=10).first_pixel == 4
-            with pytest.raises(ValueError, match="feedforward"):
-                stream.send_pixels(2, 4, [0.1, 0.2], feedforward=[0.1])
-        s.close()

@@ -156,13 +156,7 @@ impl PixelRebuild {
     pub fn run(mut self) -> Self {
         if let Some(i) = self.input.take() {
             self.inc = (|| {
-                let mut inc = IncrementalFitc::new(
-                    &self.hyp,
-                    i.z.as_ref(),
-                    i.cap,
-                    IncrementalOptions::default(),
-                )?;
-                inc.reset_window(i.x.as_ref(), &i.y)?;
+                let mut inc = conditioned(&self.hyp, i.z.as_ref(), i.cap, i.x.as_ref(), &i.y)?;
                 if let Some(xs) = &i.tracked_xs {
                     inc.track(xs.as_ref())?;
                 }
@@ -550,10 +544,7 @@ impl Session {
             return Ok(());
         }
         let hyp = self.hyp.clone().ok_or(SessionError::NoModel)?;
-        let z = match (&self.checked.fixed_inducing, &hyp.points) {
-            (Some(z), _) | (None, Some(z)) => z.clone(),
-            (None, None) => return Err(SessionError::NoModel),
-        };
+        let z = self.inducing_of(&hyp).ok_or(SessionError::NoModel)?;
         if self.pixels.inc_hyp.as_ref() == Some(&hyp) && self.pixels.inc.is_some() {
             return Ok(());
         }
@@ -565,15 +556,21 @@ impl Session {
         } else {
             let g = self.spec.grid;
             let cap = (self.spec.active_lines * g.pixels_per_line) as usize;
-            let mut inc =
-                IncrementalFitc::new(&hyp, z.as_ref(), cap, IncrementalOptions::default())?;
             let (x, y) = self.window_points(cap);
-            inc.reset_window(x.as_ref(), &y)?;
-            self.pixels.inc = Some(inc);
+            self.pixels.inc = Some(conditioned(&hyp, z.as_ref(), cap, x.as_ref(), &y)?);
             self.pixels.tracked = None;
         }
         self.pixels.inc_hyp = Some(hyp);
         Ok(())
+    }
+
+    /// The pixel model's inducing inputs at `hyp`: the session's fixed ones, or the learned.
+    fn inducing_of(&self, hyp: &Hyperparameters) -> Option<Mat<f64>> {
+        self.checked
+            .fixed_inducing
+            .as_ref()
+            .or(hyp.points.as_ref())
+            .cloned()
     }
 
     /// The window as a fresh build would have it, oldest first: the valid pixels of the active
@@ -631,10 +628,7 @@ impl Session {
         if self.pixels.inc_hyp.as_ref() == Some(&hyp) {
             return None;
         }
-        let z = match (&self.checked.fixed_inducing, &hyp.points) {
-            (Some(z), _) | (None, Some(z)) => z.clone(),
-            (None, None) => return None,
-        };
+        let z = self.inducing_of(&hyp)?;
         let (x, y) = inc.window();
         self.pixels.rebuild_pending = true;
         Some(PixelRebuild {
@@ -741,4 +735,17 @@ impl Session {
             points_used,
         })
     }
+}
+
+/// A pixel model at `hyp` and `z` with a window of `cap`, conditioned on `(x, y)`.
+fn conditioned(
+    hyp: &Hyperparameters,
+    z: faer::MatRef<'_, f64>,
+    cap: usize,
+    x: faer::MatRef<'_, f64>,
+    y: &[f64],
+) -> Result<IncrementalFitc, SessionError> {
+    let mut inc = IncrementalFitc::new(hyp, z, cap, IncrementalOptions::default())?;
+    inc.reset_window(x, y)?;
+    Ok(inc)
 }

@@ -381,7 +381,10 @@ mod tests {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let raw = tokio::net::TcpStream::connect(addr).await.unwrap();
-        assert!(!raw.nodelay().unwrap(), "a plain socket starts with Nagle on");
+        assert!(
+            !raw.nodelay().unwrap(),
+            "a plain socket starts with Nagle on"
+        );
         let mut incoming = grpc_incoming(listener);
         let accepted = tokio::time::timeout(Duration::from_secs(10), incoming.next())
             .await

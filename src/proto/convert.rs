@@ -302,6 +302,7 @@ impl From<super::ScanPixels> for PixelsInput {
             valid: c.valid,
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
+            feedforward: c.feedforward,
         }
     }
 }
@@ -315,6 +316,7 @@ impl From<&PixelsInput> for super::ScanPixels {
             valid: c.valid.clone(),
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
+            feedforward: c.feedforward.clone(),
         }
     }
 }

@@ -210,6 +210,7 @@ impl Service {
         tx: &Subscriber,
     ) -> bool {
         let index = chunk.line_index;
+        self.metrics().pixel_chunks.increment(1);
         let outcome = {
             slot.touch();
             let mut st = slot.lock();
@@ -235,6 +236,7 @@ impl Service {
                 return tx.send(event).await.is_ok();
             }
         };
+        let predicted = matches!(outcome.prediction, Some(Ok(_)));
         let event = match outcome.prediction {
             None => None,
             Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
@@ -258,6 +260,11 @@ impl Service {
             && tx.send(event).await.is_err()
         {
             return false;
+        }
+        if predicted {
+            self.metrics()
+                .pixel_latency
+                .record(arrived.elapsed().as_secs_f64());
         }
         match outcome.completed {
             Some(line) => self.stream_line(slot, line, arrived, tx).await,
@@ -572,6 +579,19 @@ impl Service {
         // After the send: the store's write is not on the deadline's path.
         if !failed {
             self.save_model(slot, &st.session);
+        }
+        // The pixel model at the new hyperparameters, conditioned here without the lock and
+        // swapped in, so no chunk pays for the refactor.
+        let rebuild = st.session.pixel_rebuild_job();
+        drop(st);
+        if let Some(job) = rebuild {
+            let built = job.run();
+            let mut st = slot.lock();
+            if !st.closed {
+                let swapped = st.session.install_pixel_rebuild(built);
+                self.inner.metrics.pixel_rebuild(swapped);
+                tracing::debug!(session = %slot.id(), swapped, "pixel model rebuilt after a fit");
+            }
         }
     }
 }

@@ -9,7 +9,10 @@
 # lines so the active set is full), or `probe`: issue 14's one-session probe (200 px lines every
 # 2 s, budget 1.0 s, 100 evaluations, no warm-up). NICE (default 0) is the server's nice value, as
 # systemd's Nice= sets it (deploy/systemd sets -5; below 0 needs root); its fit workers run 10
-# nicer. DURATION (s, default 150) is each run's length.
+# nicer. DURATION (s, default 150) is each run's length. MAX_EVALUATIONS, if set, is sent with
+# every session of the r1/r2 runs: an explicit count also lifts a SELECT session's default
+# fit_budget_fraction cap, so `MAX_EVALUATIONS=100` gives fits the whole backward scan (the
+# heaviest load); unset, sessions take the server's defaults.
 # The 1-minute load average before each run is in its row: on a shared machine it is the first
 # thing to read next to a latency.
 set -euo pipefail
@@ -29,14 +32,15 @@ stop_server() { [ -n "$server" ] && kill "$server" 2>/dev/null && wait "$server"
 trap stop_server EXIT
 table="$OUT/table.md"
 [ -s "$table" ] || {
-    echo "| size | fit threads | server nice | microscopes | load avg | on time | late / missing (skipped, withheld) | cut > 5 % early | CG evals per fit mean / p50 | provisional p50 / p99 / max ms | server-side provisional p50 / p99 ms | slack p50 / min ms | server CPU ms per line | errors |"
-    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    echo "| size | max evaluations sent | fit threads | server nice | microscopes | load avg | on time | late / missing (skipped, withheld) | cut > 5 % early | CG evals per fit mean / p50 | provisional p50 / p99 / max ms | server-side provisional p50 / p99 ms | slack p50 / min ms | server CPU ms per line | errors |"
+    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 } > "$table"
 for spec in "$@"; do
     IFS=: read -r preset n threads nice_v <<< "$spec"
     nice_v=${nice_v:-0}
     case $preset in
-        r1|r2) args=(--preset "$preset" --warmup-lines 5 --duration "$DURATION") ;;
+        r1|r2) args=(--preset "$preset" --warmup-lines 5 --duration "$DURATION"
+                     ${MAX_EVALUATIONS:+--max-evaluations "$MAX_EVALUATIONS"}) ;;
         probe) args=(--pixels 200 --line-period 2 --budget 1.0 --max-evaluations 100 --duration 60) ;;
         *) echo "capacity: unknown preset '$preset' in '$spec' (r1, r2 or probe)" >&2; exit 2 ;;
     esac
@@ -64,7 +68,8 @@ s = r.get("slack_ms") or [float("nan")] * 3
 sp = r.get("server_provisional_ms")
 sp = "-" if sp is None else f"<= {sp[0]:g} / <= {sp[1]:g}"
 cpu = r.get("server_cpu_ms_per_line")
-print(f"| {preset.upper() if preset != 'probe' else 'probe'} | {threads} | {nice} | {r['config']['microscopes']} | {load} "
+mx = r['config'].get('max_evaluations') or 'default'
+print(f"| {preset.upper() if preset != 'probe' else 'probe'} | {mx} | {threads} | {nice} | {r['config']['microscopes']} | {load} "
       f"| {on}/{pred} ({pct:.1f} %) | {r['refined_late']} / {r['refined_missing']} "
       f"({r['reported_skipped']}, {r['reported_late']}) | {r['cut_early']} | {e[0]:.1f} / {e[1]:.0f} "
       f"| {p[0]:.1f} / {p[1]:.1f} / {p[2]:.1f} | {sp} | {s[0]:.0f} / {s[1]:.1f} "

@@ -203,10 +203,10 @@ note "HEALTHCHECK command of deploy/Dockerfile, on loopback"
 record "HEALTHCHECK passes on /healthz 200, fails on 503 and no server" $?
 
 # --- the scripts themselves ---------------------------------------------------------------------
-note "shellcheck -x scripts/validate-deploy.sh scripts/test-python-client.sh scripts/test-gsf-interop.sh scripts/test-envoy.sh scripts/pinned-venv.sh scripts/test-all"
+note "shellcheck -x scripts/validate-deploy.sh scripts/test-python-client.sh scripts/test-gsf-interop.sh scripts/test-envoy.sh scripts/pinned-venv.sh scripts/test-all scripts/capacity.sh"
 "$VENV/bin/shellcheck" --version | sed -n 2p
 "$VENV/bin/shellcheck" -x "$ROOT/scripts/validate-deploy.sh" "$ROOT/scripts/test-python-client.sh" \
-    "$ROOT/scripts/test-gsf-interop.sh" "$ROOT/scripts/test-envoy.sh" "$ROOT/scripts/pinned-venv.sh" "$ROOT/scripts/test-all" && echo "no findings"
+    "$ROOT/scripts/test-gsf-interop.sh" "$ROOT/scripts/test-envoy.sh" "$ROOT/scripts/pinned-venv.sh" "$ROOT/scripts/test-all" "$ROOT/scripts/capacity.sh" && echo "no findings"
 record "shellcheck of the deploy and client-test scripts" $?
 
 # --- summary -----------------------------------------------------------------------------------

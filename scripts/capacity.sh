@@ -44,7 +44,7 @@ for spec in "$@"; do
         probe) args=(--pixels 200 --line-period 2 --budget 1.0 --max-evaluations 100 --duration 60) ;;
         *) echo "capacity: unknown preset '$preset' in '$spec' (r1, r2 or probe)" >&2; exit 2 ;;
     esac
-    name="$preset-$n-$threads-nice$nice_v"
+    name="$preset-$n-$threads-nice$nice_v-evals${MAX_EVALUATIONS:-default}"
     nice -n "$nice_v" "$BIN/sqdm-learner" serve --grpc-addr "$GRPC" --http-addr "$HTTP" \
         --fit-threads "$threads" > "$OUT/$name.server.log" 2>&1 &
     server=$!

@@ -291,6 +291,22 @@ class _Connection:
         self.requests.put(_END)
 
 
+
+def _add_per_pixel(msg: Any, v: np.ndarray, valid: npt.ArrayLike | None,
+                   feedforward: npt.ArrayLike | None) -> None:
+    """Adds the optional per-pixel ``valid`` flags and ``feedforward`` to a ScanLine or ScanPixels
+    message, each checked to have one entry per value (and the feedforward to be finite)."""
+    if valid is not None:
+        ok = np.asarray(valid, dtype=bool)
+        if ok.shape != v.shape:
+            raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
+        msg.valid.extend(ok.tolist())
+    if feedforward is not None:
+        ff = finite_values(feedforward, "feedforward")
+        if ff.shape != v.shape:
+            raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
+        msg.feedforward.extend(ff.tolist())
+
 class ScanStream:
     """The Scan stream of a session, resumed transparently when it breaks.
 
@@ -369,16 +385,7 @@ class ScanStream:
         """
         v = finite_values(values)
         line = pb2.ScanLine(line_index=int(line_index), values=v.tolist(), budget_seconds=float(budget_seconds))
-        if valid is not None:
-            ok = np.asarray(valid, dtype=bool)
-            if ok.shape != v.shape:
-                raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
-            line.valid.extend(ok.tolist())
-        if feedforward is not None:
-            ff = finite_values(feedforward, "feedforward")
-            if ff.shape != v.shape:
-                raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
-            line.feedforward.extend(ff.tolist())
+        _add_per_pixel(line, v, valid, feedforward)
         with self._lock:
             if self._closing:
                 raise errors.ScanClosed("send_line on a closed ScanStream")
@@ -422,16 +429,7 @@ class ScanStream:
         v = finite_values(values)
         chunk = pb2.ScanPixels(line_index=int(line_index), first_pixel=int(first_pixel), values=v.tolist(),
                                no_prediction=bool(no_prediction), budget_seconds=float(budget_seconds))
-        if valid is not None:
-            ok = np.asarray(valid, dtype=bool)
-            if ok.shape != v.shape:
-                raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
-            chunk.valid.extend(ok.tolist())
-        if feedforward is not None:
-            ff = finite_values(feedforward, "feedforward")
-            if ff.shape != v.shape:
-                raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
-            chunk.feedforward.extend(ff.tolist())
+        _add_per_pixel(chunk, v, valid, feedforward)
         with self._lock:
             if self._closing:
                 raise errors.ScanClosed("send_pixels on a closed ScanStream")

@@ -97,22 +97,7 @@ pub fn check_line(
             line.budget_seconds
         )));
     };
-    if !line.feedforward.is_empty() && line.feedforward.len() != n {
-        return Err(invalid(format!(
-            "line.feedforward has {} entries, expected 0 (the served mean) or {n}",
-            line.feedforward.len()
-        )));
-    }
-    if let Some(i) = line
-        .feedforward
-        .iter()
-        .position(|v| !v.is_finite() || v.abs() > MAX_ABS_VOLTS)
-    {
-        return Err(invalid(format!(
-            "line.feedforward[{i}] is {:e}, must be finite and within [-{MAX_ABS_VOLTS}, {MAX_ABS_VOLTS}] V",
-            line.feedforward[i]
-        )));
-    }
+    check_feedforward("line.feedforward", &line.feedforward, n, "the served mean")?;
     Ok(ScanLine {
         index: line.index,
         values: line.values,
@@ -120,4 +105,32 @@ pub fn check_line(
         budget,
         feedforward: line.feedforward,
     })
+}
+
+/// A line's or a chunk's optional feedforward (the V_FF each pixel was measured with): empty
+/// (`empty_means` says what the server then uses) or one finite value per value, within the
+/// physical range; errors name `field`.
+pub(super) fn check_feedforward(
+    field: &str,
+    ff: &[f64],
+    n: usize,
+    empty_means: &str,
+) -> Result<(), SessionError> {
+    if !ff.is_empty() && ff.len() != n {
+        return Err(invalid(format!(
+            "{field} has {} entries, expected 0 ({empty_means}) or {n} (one per value)",
+            ff.len()
+        )));
+    }
+    if let Some(i) = ff
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > MAX_ABS_VOLTS)
+    {
+        return Err(invalid(format!(
+            "{field}[{i}] is {:e} V: it must be finite and within [-{MAX_ABS_VOLTS}, \
+             {MAX_ABS_VOLTS}] V",
+            ff[i]
+        )));
+    }
+    Ok(())
 }

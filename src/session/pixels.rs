@@ -20,7 +20,7 @@ use std::time::Instant;
 use faer::Mat;
 
 use super::error::{SessionError, invalid};
-use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine};
+use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine, check_feedforward};
 use super::machine::Session;
 use super::spec::SessionDefaults;
 use crate::gp::fitc::{IncrementalFitc, IncrementalOptions};
@@ -472,24 +472,12 @@ impl Session {
                 c.values.len()
             )));
         }
-        if !c.feedforward.is_empty() && c.feedforward.len() != c.values.len() {
-            return Err(invalid(format!(
-                "pixels.feedforward has {} entries, expected 0 (not sent) or {} (one per value)",
-                c.feedforward.len(),
-                c.values.len()
-            )));
-        }
-        if let Some(i) = c
-            .feedforward
-            .iter()
-            .position(|v| !v.is_finite() || v.abs() > MAX_ABS_VOLTS)
-        {
-            return Err(invalid(format!(
-                "pixels.feedforward[{i}] is {:e} V: it must be finite and within [-{MAX_ABS_VOLTS}, \
-                 {MAX_ABS_VOLTS}] V",
-                c.feedforward[i]
-            )));
-        }
+        check_feedforward(
+            "pixels.feedforward",
+            &c.feedforward,
+            c.values.len(),
+            "not sent",
+        )?;
         if let Some(l) = &self.pixels.line
             && l.feedforward.is_some() == c.feedforward.is_empty()
         {

@@ -1178,7 +1178,7 @@ fn a_lines_feedforward_is_optional_and_bad_values_name_the_field() {
     l.feedforward = vec![0.1; 3];
     assert_eq!(
         line_err(&s, l),
-        "line.feedforward has 3 entries, expected 0 (the served mean) or 4"
+        "line.feedforward has 3 entries, expected 0 (the served mean) or 4 (one per value)"
     );
     for v in [f64::NAN, f64::INFINITY, 1e3] {
         let mut l = line(0, vec![0.1; 4]);

@@ -18,6 +18,8 @@
 #[path = "common/mod.rs"]
 mod common;
 
+use common::{PPL, config, quantile, surface};
+
 use std::time::Instant;
 
 use sqdm_learner::proto::{self, scan_request, scan_response};
@@ -26,52 +28,13 @@ use sqdm_learner::session::{
     LineInput, PixelsInput, Session, SessionConfig, SessionDefaults, SessionSpec,
 };
 
-const PPL: u32 = 200;
 const LINES: u32 = 60;
 const WARM_LINES: u32 = 5;
-
-fn surface(x: f64, y: f64) -> f64 {
-    let bumps = [
-        (40.0, 50.0, 0.3, 18.0),
-        (120.0, 90.0, -0.25, 25.0),
-        (160.0, 150.0, 0.2, 15.0),
-        (70.0, 170.0, 0.15, 20.0),
-    ];
-    -1.0 + 0.001 * y
-        + bumps
-            .iter()
-            .map(|&(cx, cy, a, w): &(f64, f64, f64, f64)| {
-                a * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * w * w)).exp()
-            })
-            .sum::<f64>()
-}
 
 fn values(k: u32) -> Vec<f64> {
     (0..PPL)
         .map(|i| surface(f64::from(i), f64::from(k)))
         .collect()
-}
-
-fn config() -> proto::SessionConfig {
-    proto::SessionConfig {
-        grid: Some(proto::GridGeometry {
-            pixels_per_line: PPL,
-            lines: LINES,
-            pitch_x: 1.0,
-            pitch_y: 1.0,
-            origin_x: 0.0,
-            origin_y: 0.0,
-        }),
-        method: proto::Method::Fitc as i32,
-        optimize: Some(false),
-        ..Default::default()
-    }
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    v[i]
 }
 
 fn main() {
@@ -89,7 +52,7 @@ fn main() {
         }))
         .unwrap();
     let addr = srv.grpc_addr;
-    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config()));
+    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config(LINES)));
     let send = |req: scan_request::Kind| {
         let tx = tx.clone();
         async move {
@@ -103,7 +66,7 @@ fn main() {
         max_chunks_per_second: 0.0,
         ..SessionDefaults::default()
     };
-    let cfg = SessionConfig::try_from(&config()).unwrap();
+    let cfg = SessionConfig::try_from(&config(LINES)).unwrap();
     let spec = SessionSpec::new(Some(&cfg), &defaults).unwrap();
     let mut session = Session::new(spec).unwrap();
 

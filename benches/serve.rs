@@ -22,6 +22,8 @@
 #[path = "common/mod.rs"]
 mod common;
 
+use common::{PPL, config, quantile, surface};
+
 use std::time::{Duration, Instant};
 
 use sqdm_learner::gp::model;
@@ -31,25 +33,8 @@ use sqdm_learner::session::{
     LineInput, LineOutcome, Session, SessionConfig, SessionDefaults, SessionSpec,
 };
 
-const PPL: u32 = 200;
 const LINES: u32 = 200;
 const WARMUP: u32 = 5;
-
-fn surface(x: f64, y: f64) -> f64 {
-    let bumps = [
-        (40.0, 50.0, 0.3, 18.0),
-        (120.0, 90.0, -0.25, 25.0),
-        (160.0, 150.0, 0.2, 15.0),
-        (70.0, 170.0, 0.15, 20.0),
-    ];
-    -1.0 + 0.001 * y
-        + bumps
-            .iter()
-            .map(|&(cx, cy, a, w): &(f64, f64, f64, f64)| {
-                a * (-((x - cx).powi(2) + (y - cy).powi(2)) / (2.0 * w * w)).exp()
-            })
-            .sum::<f64>()
-}
 
 fn line(k: u32) -> proto::ScanLine {
     proto::ScanLine {
@@ -61,28 +46,6 @@ fn line(k: u32) -> proto::ScanLine {
         budget_seconds: 27.0,
         feedforward: Vec::new(),
     }
-}
-
-fn config() -> proto::SessionConfig {
-    proto::SessionConfig {
-        grid: Some(proto::GridGeometry {
-            pixels_per_line: PPL,
-            lines: LINES,
-            pitch_x: 1.0,
-            pitch_y: 1.0,
-            origin_x: 0.0,
-            origin_y: 0.0,
-        }),
-        method: proto::Method::Fitc as i32,
-        optimize: Some(false),
-        ..Default::default()
-    }
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    v[i]
 }
 
 fn ms(d: Duration) -> f64 {
@@ -121,10 +84,10 @@ fn main() {
         }))
         .unwrap();
     let addr = srv.grpc_addr;
-    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config()));
+    let (tx, mut rx) = rt.block_on(common::open_scan(addr, config(LINES)));
 
     let defaults = SessionDefaults::default();
-    let cfg = SessionConfig::try_from(&config()).unwrap();
+    let cfg = SessionConfig::try_from(&config(LINES)).unwrap();
     let spec = SessionSpec::new(Some(&cfg), &defaults).unwrap();
     let mut session = Session::new(spec.clone()).unwrap();
     let checked = spec.model_spec().check().unwrap();

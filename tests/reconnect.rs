@@ -3,7 +3,7 @@
 //! the same address; the session re-opens its Scan stream with bounded backoff, resends the
 //! lines after `ScanOpened.lines_received`, and the scan finishes with every line held.
 
-use std::net::{SocketAddr, TcpListener};
+use std::net::SocketAddr;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -34,16 +34,13 @@ fn config() -> proto::SessionConfig {
     }
 }
 
-fn free_addr() -> SocketAddr {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free loopback port")
-}
-
-/// The real binary on `addr` and `data_dir`, once it logs that it serves.
-async fn start(addr: SocketAddr, data_dir: &Path) -> tokio::process::Child {
+/// The real binary on `data_dir`, once it logs that it serves, and its gRPC address: on the
+/// first start a port of its choosing (one the test picked and released could be taken by
+/// another test's server before it binds), on a restart `addr` again.
+async fn start(addr: Option<SocketAddr>, data_dir: &Path) -> (tokio::process::Child, SocketAddr) {
+    let grpc = addr.map_or_else(|| "127.0.0.1:0".to_owned(), |a| a.to_string());
     let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
-        .args(["serve", "--grpc-addr", &addr.to_string()])
+        .args(["serve", "--grpc-addr", &grpc])
         .args(["--http-addr", "127.0.0.1:0", "--log-format", "json"])
         .args(["--fit-threads", "1", "--replica-id", "r0"])
         .arg("--data-dir")
@@ -53,18 +50,19 @@ async fn start(addr: SocketAddr, data_dir: &Path) -> tokio::process::Child {
         .spawn()
         .expect("the binary starts");
     let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    loop {
+    let grpc = loop {
         let l = tokio::time::timeout(WAIT, lines.next_line())
             .await
             .expect("a log line in time")
             .unwrap()
             .expect("the binary logs that it serves");
-        if l.contains("sqdm-learner serving") {
-            break;
+        let v: serde_json::Value = serde_json::from_str(&l).expect("JSON logs");
+        if v["fields"]["message"] == "sqdm-learner serving" {
+            break v["fields"]["grpc_addr"].as_str().unwrap().parse().unwrap();
         }
-    }
+    };
     tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-    child
+    (child, grpc)
 }
 
 /// Waits for the provisional prediction of `target`.
@@ -81,8 +79,7 @@ async fn ack(s: &mut LearnerSession, target: u32) -> Result<(), ClientError> {
 async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir() {
     let dir = std::env::temp_dir().join(format!("sqdm-reconnect-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let addr = free_addr();
-    let mut server = start(addr, &dir).await;
+    let (mut server, addr) = start(None, &dir).await;
     let url = format!("http://{addr}");
     let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config())
         .await
@@ -122,7 +119,7 @@ async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir
         let dir = dir.clone();
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_millis(500)).await;
-            start(addr, &dir).await
+            start(Some(addr), &dir).await.0
         })
     };
     let opened = s.resume(&ReconnectPolicy::default(), &sent).await.unwrap();

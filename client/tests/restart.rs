@@ -8,10 +8,11 @@
 //! --workspace` builds (the learner crate's own integration tests need it); `SQDM_LEARNER_BIN`
 //! names another.
 
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 use sqdm_client::esc::EscConfig;
@@ -42,23 +43,81 @@ fn server_bin() -> PathBuf {
     bin
 }
 
-fn start(bin: &Path, addr: SocketAddr, data: &Path) -> Child {
-    Command::new(bin)
-        .args(["serve", "--grpc-addr", &addr.to_string()])
-        .args(["--http-addr", "127.0.0.1:0", "--fit-threads", "1"])
-        .arg("--data-dir")
-        .arg(data)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("the server binary starts")
+/// One run of the server binary. It picks its own port on the first start (a port chosen by the
+/// test and released before the server binds it can be taken by the other test's server in
+/// between) and says which in its JSON "serving" log line; a restart reuses that address.
+/// Everything the binary writes is kept, so a failure can show it.
+struct Learner {
+    child: Child,
+    log: Arc<Mutex<String>>,
 }
 
-fn wait_listening(addr: SocketAddr) {
-    let end = Instant::now() + Duration::from_secs(30);
-    while TcpStream::connect_timeout(&addr, Duration::from_millis(200)).is_err() {
-        assert!(Instant::now() < end, "the server does not listen on {addr}");
-        std::thread::sleep(Duration::from_millis(50));
+impl Learner {
+    fn start(
+        bin: &Path,
+        addr: Option<SocketAddr>,
+        data: &Path,
+    ) -> (Self, mpsc::Receiver<SocketAddr>) {
+        let grpc = addr.map_or_else(|| "127.0.0.1:0".to_owned(), |a| a.to_string());
+        let mut child = Command::new(bin)
+            .args(["serve", "--grpc-addr", &grpc, "--log-format", "json"])
+            .args(["--http-addr", "127.0.0.1:0", "--fit-threads", "1"])
+            .arg("--data-dir")
+            .arg(data)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("the server binary starts");
+        let log = Arc::new(Mutex::new(String::new()));
+        let (serving, rx) = mpsc::channel();
+        let out = BufReader::new(child.stdout.take().unwrap());
+        let err = BufReader::new(child.stderr.take().unwrap());
+        let sink = log.clone();
+        std::thread::spawn(move || {
+            for l in out.lines().map_while(Result::ok) {
+                let v: serde_json::Value = serde_json::from_str(&l).unwrap_or_default();
+                if v["fields"]["message"] == "sqdm-learner serving"
+                    && let Some(a) = v["fields"]["grpc_addr"]
+                        .as_str()
+                        .and_then(|a| a.parse().ok())
+                {
+                    let _ = serving.send(a);
+                }
+                sink.lock().unwrap().push_str(&format!("{l}\n"));
+            }
+        });
+        let sink = log.clone();
+        std::thread::spawn(move || {
+            for l in err.lines().map_while(Result::ok) {
+                sink.lock().unwrap().push_str(&format!("stderr: {l}\n"));
+            }
+        });
+        (Self { child, log }, rx)
+    }
+
+    /// Starts the binary on a port of its choosing and waits until it serves there.
+    fn serving(bin: &Path, data: &Path) -> (Self, SocketAddr) {
+        let (mut s, rx) = Self::start(bin, None, data);
+        match rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(addr) => (s, addr),
+            Err(_) => {
+                let status = s.child.try_wait();
+                panic!(
+                    "the server does not serve ({status:?}); it wrote:\n{}",
+                    s.log()
+                );
+            }
+        }
+    }
+
+    fn log(&self) -> String {
+        self.log.lock().unwrap().clone()
+    }
+
+    /// SIGKILL to its PID.
+    fn kill(&mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
     }
 }
 
@@ -72,14 +131,17 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let bin = server_bin();
     let data = std::env::temp_dir().join(format!("sqdm-client-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
-    let addr = TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .unwrap();
-    let server = Arc::new(Mutex::new(Some(start(&bin, addr, &data))));
-    wait_listening(addr);
+    let (first, addr) = Learner::serving(&bin, &data);
+    let logs = Arc::new(Mutex::new(vec![first.log.clone()]));
+    let server = Arc::new(Mutex::new(Some(first)));
     let client = sqdm_learner::client::connect(&format!("http://{addr}"))
         .await
-        .unwrap();
+        .unwrap_or_else(|e| {
+            panic!(
+                "{e}; the server wrote:\n{}",
+                server.lock().unwrap().as_ref().unwrap().log()
+            )
+        });
 
     let cfg = SurfaceConfig {
         kind: SurfaceKind::R1,
@@ -103,23 +165,37 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
         learner: Default::default(),
     };
     // Killed after line 6, back after line 9 (the progress callback runs between lines).
-    let (srv, b, d) = (server.clone(), bin.clone(), data.clone());
+    let (srv, b, d, l) = (server.clone(), bin.clone(), data.clone(), logs.clone());
     let (report, outcome) = run_job(surface.clone(), job, Some(client), move |done, _| {
         let mut g = srv.lock().unwrap();
         if done == 6 {
-            let mut c = g.take().expect("running");
-            c.kill().unwrap(); // SIGKILL to its PID
-            c.wait().unwrap();
+            g.take().expect("running").kill();
         } else if done == 9 {
-            *g = Some(start(&b, addr, &d));
+            // Not waited for: the scan's reconnect finds it when it serves.
+            let (s, _) = Learner::start(&b, Some(addr), &d);
+            l.lock().unwrap().push(s.log.clone());
+            *g = Some(s);
         }
     })
     .await
     .unwrap();
+    // What both runs of the binary wrote, for the assertions' messages.
+    let wrote = || {
+        let runs = logs.lock().unwrap();
+        runs.iter()
+            .map(|r| r.lock().unwrap().clone())
+            .collect::<Vec<_>>()
+            .join("--- restarted ---\n")
+    };
 
     let lines = &report.lines;
     let kinds: Vec<_> = lines.iter().map(|l| l.ff_kind).collect();
-    assert!(report.completed, "{:?} {kinds:?}", report.aborted);
+    assert!(
+        report.completed,
+        "{:?} {kinds:?}; the server wrote:\n{}",
+        report.aborted,
+        wrote()
+    );
     let down: Vec<usize> = lines
         .iter()
         .filter(|l| l.learner.as_ref().is_some_and(|s| s.learner_unavailable))
@@ -139,7 +215,8 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
         lines[last_down + 1..]
             .iter()
             .any(|l| matches!(l.ff_kind, FfKind::Refined | FfKind::Provisional)),
-        "after the restart the learner predicts again (down: {down:?})"
+        "after the restart the learner predicts again (down: {down:?}); the server wrote:\n{}",
+        wrote()
     );
     let sum = report.learner_summary.as_ref().unwrap();
     assert_eq!(sum.unavailable, down.len());
@@ -156,9 +233,8 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let marked = csv.lines().filter(|l| l.ends_with(",true")).count();
     assert_eq!(marked, down.len(), "{csv}");
 
-    if let Some(mut c) = server.lock().unwrap().take() {
-        c.kill().unwrap();
-        c.wait().unwrap();
+    if let Some(mut s) = server.lock().unwrap().take() {
+        s.kill();
     }
     let _ = std::fs::remove_dir_all(&data);
 }
@@ -168,14 +244,10 @@ async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
     let bin = server_bin();
     let data = std::env::temp_dir().join(format!("sqdm-load-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
-    let addr = TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .unwrap();
-    let mut server = start(&bin, addr, &data);
-    wait_listening(addr);
+    let (mut server, addr) = Learner::serving(&bin, &data);
     let client = sqdm_learner::client::connect(&format!("http://{addr}"))
         .await
-        .unwrap();
+        .unwrap_or_else(|e| panic!("{e}; the server wrote:\n{}", server.log()));
     // 40 lines of 0.25 s: every image outlasts the 6 s run, so each microscope keeps one
     // session through the restart.
     let cfg = sqdm_client::load::LoadConfig {
@@ -187,10 +259,9 @@ async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
     };
     let run = tokio::spawn(sqdm_client::load::run(client, cfg));
     tokio::time::sleep(Duration::from_secs(2)).await;
-    server.kill().unwrap(); // SIGKILL to its PID
-    server.wait().unwrap();
+    server.kill();
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let mut server = start(&bin, addr, &data);
+    let (mut server, _) = Learner::start(&bin, Some(addr), &data);
     let r = run.await.unwrap().unwrap();
     eprintln!("{r:?}");
     // One break per microscope, each resumed: no new session, no failed CreateSession.
@@ -202,7 +273,6 @@ async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
     );
     // At most 2 x 8 lines fit before the kill: the rest came after the restart.
     assert!(r.lines >= 24, "{r:?}");
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     let _ = std::fs::remove_dir_all(&data);
 }

@@ -4,6 +4,8 @@
 //! `NLML = 1/2 (y - c)^T al + sum log diag L + n/2 log 2 pi`, and for a kernel parameter
 //! `dNLML/dtheta = 1/2 <K^-1 - al al^T, dK/dtheta>` (Rasmussen & Williams eq. 5.9).
 
+pub mod incremental;
+
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
@@ -24,6 +26,8 @@ use super::types::{
     Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
     Predictive,
 };
+
+pub use incremental::IncrementalExact;
 
 /// The exact GP only adds jitter when `K + sn^2 I` fails to factor (tiny sn, duplicate inputs):
 /// first `1e-10 sf^2`, tenfold up to this fraction of `sf^2`. The gradient ignores it.

@@ -25,6 +25,8 @@
 //! d/ds_rk   = (d/dW)_rk / ell_k,    d/dlog ell_k = -sum_r (d/dW)_rk W_rk
 //! ```
 
+pub mod incremental;
+
 use std::time::Instant;
 
 use faer::linalg::matmul::matmul;
@@ -48,6 +50,8 @@ use super::types::{
     Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
     Predictive,
 };
+
+pub use incremental::IncrementalSsgpr;
 
 /// Random draws of the spectral points tried by [`initial_hyperparameters`] (the reference
 /// implementation's initialisation keeps the best NLML of several draws).

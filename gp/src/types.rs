@@ -331,3 +331,34 @@ pub trait Posterior: Send + Sync + std::fmt::Debug {
         None
     }
 }
+
+/// Options of the incremental (sliding-window) posteriors: FITC's, SSGPR's and the exact GP's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IncrementalOptions {
+    /// Rank-one changes (an add is one, a drop another) after which the window is conditioned
+    /// afresh. At R2 a refactorisation costs about as much as a few hundred updates, so a bound
+    /// of a few thousand keeps its amortised cost small while rounding stays near 1e-12.
+    pub max_updates: usize,
+    /// A downdate whose `1 - |La^-1 w|^2` is at most this refactors instead.
+    pub downdate_tol: f64,
+}
+
+impl Default for IncrementalOptions {
+    fn default() -> Self {
+        Self {
+            max_updates: 2000,
+            downdate_tol: 1e-10,
+        }
+    }
+}
+
+/// Why the last refactorisation happened (counted, for the metrics and the tests).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RefactorCounts {
+    /// After [`IncrementalOptions::max_updates`] rank-one changes.
+    pub stability: u64,
+    /// A downdate that would have lost positive definiteness (or a failed update).
+    pub fallback: u64,
+    /// New hyperparameters or inducing inputs, or an explicit `refactor`.
+    pub requested: u64,
+}

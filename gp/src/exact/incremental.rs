@@ -1,0 +1,569 @@
+//! An incremental exact GP over a sliding window of points at fixed hyperparameters: the pixel
+//! path of the sliding-window subset of data (SoD).
+//!
+//! With `K + (sn^2 + jitter) I = L L^T` over the window (oldest first) and `u = L^-1 (y - c)`,
+//! predictions are `c + (L^-1 k*)^T u` and `sf^2 - |L^-1 k*|^2` (as [`super::ExactPosterior`]).
+//! Appending a point grows `L` by one row (`l = L^-1 k`, pivot `sqrt(k** + sn^2 + jitter -
+//! |l|^2)`, as [`super::ExactPosterior::updated`]), O(n^2); dropping the oldest leaves
+//! `L22 L22^T + l21 l21^T` to factor, a rank-one *update* by Givens rotations `G`
+//! (`[L22, l21] G = [L', 0]`), O(n^2). That never loses definiteness; an appended pivot that
+//! is mostly rounding (a near-duplicate input at tiny noise) refactors from the window instead,
+//! with jitter as a fresh conditioning would pick. So do
+//! [`IncrementalOptions::max_updates`] rank-one changes and new hyperparameters.
+//!
+//! The factor lives in a square store a little larger than the window: the active block slides
+//! down the diagonal as the oldest point leaves (no O(n^2) copy per pixel) and is moved back
+//! to the corner once every `slack` drops.
+//!
+//! A *tracked* test set keeps `V = L^-1 K(X, xs)` (stored transposed, one contiguous column per
+//! window point): an append adds a row `(k(x, xs) - V^T l) / pivot`, a drop applies the same
+//! rotations to the rows of `[V_2..; V_1]` (since `K(X_2.., xs) = [L22, l21] [V_2..; V_1]`), and
+//! `u` the same way; O(n ns) per change. A tracked prediction is then O(n) per point, no solve.
+
+use std::collections::VecDeque;
+
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::{Accum, Mat, MatRef, Par};
+
+use super::factor;
+use crate::error::{GpError, Result};
+use crate::kernel::{SeKernel, se_and_noise};
+use crate::linalg::{check_data, check_inputs, col_mut, col_ref};
+use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
+
+/// The tracked test set.
+#[derive(Debug, Clone)]
+struct Tracked {
+    xs: Mat<f64>,
+    /// `V^T` (ns x store size): column `off + i` is row `i` of `L^-1 K(X, xs)`; empty while not
+    /// filled.
+    vt: Mat<f64>,
+}
+
+/// The exact GP conditioned on a sliding window of at most `capacity` points, updated one
+/// point at a time in O(n^2) (plus O(n ns) for a tracked test set).
+#[derive(Debug, Clone)]
+pub struct IncrementalExact {
+    hyp: Hyperparameters,
+    kern: SeKernel,
+    sn2: f64,
+    d: usize,
+    capacity: usize,
+    opts: IncrementalOptions,
+    window: VecDeque<(Vec<f64>, f64)>,
+    /// Lower factor in `store[off..off + n, off..off + n]`, zeros above its diagonal; 0 x 0 while
+    /// nothing is factored.
+    store: Mat<f64>,
+    off: usize,
+    /// The jitter of the last refactorisation (kept by the updates).
+    jitter: f64,
+    /// `L^-1 (y - c)` at `u[off..off + n]`.
+    u: Vec<f64>,
+    tracked: Option<Tracked>,
+    updates: usize,
+    generation: u64,
+    counts: RefactorCounts,
+}
+
+impl IncrementalExact {
+    /// An empty window of at most `capacity` points of dimension `d` for the exact GP at `hyp`
+    /// (`hyp.points` is ignored). Predictions of an empty window are the prior.
+    pub fn new(
+        hyp: &Hyperparameters,
+        d: usize,
+        capacity: usize,
+        opts: IncrementalOptions,
+    ) -> Result<Self> {
+        if capacity == 0 || d == 0 {
+            return Err(GpError::InvalidInput(format!(
+                "window capacity {capacity}, input dimension {d}: both must be > 0"
+            )));
+        }
+        let (kern, sn2) = se_and_noise(hyp, d)?;
+        Ok(Self {
+            hyp: Hyperparameters {
+                points: None,
+                ..hyp.clone()
+            },
+            kern,
+            sn2,
+            d,
+            capacity,
+            opts,
+            window: VecDeque::with_capacity(capacity + 1),
+            store: Mat::zeros(0, 0),
+            off: 0,
+            jitter: 0.0,
+            u: Vec::new(),
+            tracked: None,
+            updates: 0,
+            generation: 0,
+            counts: RefactorCounts::default(),
+        })
+    }
+
+    /// Points in the window.
+    pub fn len(&self) -> usize {
+        self.window.len()
+    }
+
+    /// Whether the window is empty.
+    pub fn is_empty(&self) -> bool {
+        self.window.is_empty()
+    }
+
+    /// The most points the window holds.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// The hyperparameters in use (without points).
+    pub fn hyperparameters(&self) -> &Hyperparameters {
+        &self.hyp
+    }
+
+    /// Rank-one changes (appends and drops) since the last refactorisation.
+    pub fn updates_since_refactor(&self) -> usize {
+        self.updates
+    }
+
+    /// Refactorisations so far, by cause (`fallback`: an appended pivot too small).
+    pub fn refactors(&self) -> RefactorCounts {
+        self.counts
+    }
+
+    /// Increments on every refactorisation.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// The window's points (oldest first) as `(x, y)`: what a fresh conditioning would use.
+    pub fn window(&self) -> (Mat<f64>, Vec<f64>) {
+        let x = Mat::from_fn(self.window.len(), self.d, |i, j| self.window[i].0[j]);
+        (x, self.window.iter().map(|p| p.1).collect())
+    }
+
+    /// Bytes held by the window, the factor store and the tracked set: O(capacity^2 +
+    /// capacity ns).
+    pub fn memory_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f64>();
+        let points =
+            self.window.len() * ((self.d + 1) * f + std::mem::size_of::<(Vec<f64>, f64)>());
+        let s = self.store.nrows();
+        let tracked = self.tracked.as_ref().map_or(0, |t| {
+            (t.xs.nrows() * self.d + t.vt.nrows() * t.vt.ncols()) * f
+        });
+        points + (s * s + self.u.len()) * f + tracked
+    }
+
+    /// New hyperparameters after a fit: the window is conditioned afresh on them. On error
+    /// nothing changes.
+    pub fn set_hyperparameters(&mut self, hyp: &Hyperparameters) -> Result<()> {
+        let mut next = Self::new(hyp, self.d, self.capacity, self.opts)?;
+        next.window = self.window.clone();
+        next.tracked = self.tracked.as_ref().map(|t| Tracked {
+            xs: t.xs.clone(),
+            vt: Mat::zeros(0, 0),
+        });
+        next.generation = self.generation;
+        next.counts = self.counts;
+        next.rebuild()?;
+        next.counts.requested += 1;
+        *self = next;
+        Ok(())
+    }
+
+    /// Replaces the window by the last `capacity` rows of `(x, y)` and conditions it afresh. On
+    /// error the window is empty.
+    pub fn reset_window(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
+        check_data(x, y, self.d)?;
+        let skip = y.len().saturating_sub(self.capacity);
+        self.window = (skip..y.len())
+            .map(|i| ((0..self.d).map(|j| x[(i, j)]).collect(), y[i]))
+            .collect();
+        let r = self.rebuild();
+        if r.is_err() {
+            self.window.clear();
+            self.unfactor();
+        }
+        self.counts.requested += 1;
+        r
+    }
+
+    /// Conditions the window afresh (same hyperparameters).
+    pub fn refactor(&mut self) -> Result<()> {
+        self.rebuild()?;
+        self.counts.requested += 1;
+        Ok(())
+    }
+
+    /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
+    /// non-finite value or a wrong dimension without changing anything.
+    pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
+        if x.len() != self.d {
+            return Err(GpError::InvalidInput(format!(
+                "point has {} coordinates, expected {}",
+                x.len(),
+                self.d
+            )));
+        }
+        if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
+            return Err(GpError::InvalidInput("non-finite point".into()));
+        }
+        if !self.factored() {
+            self.window.push_back((x.to_vec(), y));
+            self.trim();
+            return self.rebuild();
+        }
+        let appended = self.append(x, y);
+        self.window.push_back((x.to_vec(), y));
+        if !appended {
+            self.trim();
+            self.counts.fallback += 1;
+            return self.rebuild();
+        }
+        if self.window.len() > self.capacity {
+            self.drop_oldest();
+        }
+        if self.updates >= self.opts.max_updates {
+            self.counts.stability += 1;
+            return self.rebuild();
+        }
+        Ok(())
+    }
+
+    /// Drops the oldest point (no-op on an empty window).
+    pub fn pop_oldest(&mut self) -> Result<()> {
+        match self.window.len() {
+            0 => Ok(()),
+            1 => {
+                self.window.clear();
+                self.rebuild()
+            }
+            _ if self.factored() => {
+                self.drop_oldest();
+                Ok(())
+            }
+            _ => {
+                self.window.pop_front();
+                self.rebuild()
+            }
+        }
+    }
+
+    /// Mean and latent variance at `xs` (ns x d) from the current factor: O(n^2 ns).
+    pub fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
+        check_inputs(xs, self.d, "test inputs")?;
+        let ns = xs.nrows();
+        if !self.factored() {
+            return self.prior(ns);
+        }
+        let (x, _) = self.window();
+        let n = x.nrows();
+        let mut v = self.kern.cross(x.as_ref(), xs);
+        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
+        let u = &self.u[self.off..self.off + n];
+        let (mut mean, mut var) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
+        for j in 0..ns {
+            let c = col_ref(v.as_ref(), j);
+            mean.push(self.hyp.mean + dot(c, u));
+            var.push((self.kern.sf2 - sq(c)).max(0.0));
+        }
+        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
+    }
+
+    /// Tracks `xs` (ns x d): [`Self::predict_tracked`] then answers for any range of its rows
+    /// in O(n |range|) after an O(n ns) update per change. Replaces the previous set.
+    pub fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
+        check_inputs(xs, self.d, "test inputs")?;
+        let mut tr = Tracked {
+            xs: xs.to_owned(),
+            vt: Mat::zeros(0, 0),
+        };
+        if self.factored() {
+            self.fill_tracked(&mut tr);
+        }
+        self.tracked = Some(tr);
+        Ok(())
+    }
+
+    /// The tracked test inputs, if any.
+    pub fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
+        self.tracked.as_ref().map(|t| t.xs.as_ref())
+    }
+
+    /// Mean and latent variance at rows `range` of the tracked set: O(n |range|).
+    pub fn predict_tracked(&self, range: std::ops::Range<usize>) -> Result<Predictive> {
+        let tr = self
+            .tracked
+            .as_ref()
+            .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
+        if range.start > range.end || range.end > tr.xs.nrows() {
+            return Err(GpError::InvalidInput(format!(
+                "rows {range:?} of a tracked set of {}",
+                tr.xs.nrows()
+            )));
+        }
+        if !self.factored() {
+            return self.prior(range.len());
+        }
+        let n = self.window.len();
+        let mut mean = vec![0.0; range.len()];
+        let mut q = vec![0.0; range.len()];
+        for i in 0..n {
+            let col = &col_ref(tr.vt.as_ref(), self.off + i)[range.clone()];
+            let ui = self.u[self.off + i];
+            for ((m, qq), v) in mean.iter_mut().zip(q.iter_mut()).zip(col) {
+                *m += v * ui;
+                *qq += v * v;
+            }
+        }
+        let mean = mean.into_iter().map(|m| self.hyp.mean + m).collect();
+        let var = q
+            .into_iter()
+            .map(|q| (self.kern.sf2 - q).max(0.0))
+            .collect();
+        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
+    }
+
+    /// Takes over `old`'s refactorisation counts and generation, plus one requested
+    /// refactorisation (this model was conditioned afresh in its place).
+    pub fn carry_counts(&mut self, old: &Self) {
+        self.counts = old.counts;
+        self.counts.requested += 1;
+        self.generation = old.generation + 1;
+    }
+
+    /// Stops tracking (a set no one asks for is not updated on the way to the next `track`).
+    pub fn untrack(&mut self) {
+        self.tracked = None;
+    }
+
+    fn factored(&self) -> bool {
+        self.store.nrows() > 0 && !self.window.is_empty()
+    }
+
+    fn unfactor(&mut self) {
+        self.store = Mat::zeros(0, 0);
+        self.u.clear();
+        self.off = 0;
+        if let Some(tr) = self.tracked.as_mut() {
+            tr.vt = Mat::zeros(0, 0);
+        }
+    }
+
+    /// The active block of the factor.
+    fn l(&self) -> MatRef<'_, f64> {
+        let n = self.window.len();
+        self.store.as_ref().submatrix(self.off, self.off, n, n)
+    }
+
+    fn prior(&self, ns: usize) -> Result<Predictive> {
+        Predictive::checked(
+            vec![self.hyp.mean; ns],
+            vec![self.kern.sf2; ns],
+            self.sn2,
+            "incremental exact prior",
+        )
+    }
+
+    fn trim(&mut self) {
+        while self.window.len() > self.capacity {
+            self.window.pop_front();
+        }
+    }
+
+    /// Size of the factor store: the window plus room for `slack` drops before the block is
+    /// moved back to the corner.
+    fn store_size(&self) -> usize {
+        self.capacity + (self.capacity / 8).max(8)
+    }
+
+    /// Appends `(x, y)` to the factor (the window not yet): `false` if the new pivot is not
+    /// safely positive (nothing changed then).
+    fn append(&mut self, x: &[f64], y: f64) -> bool {
+        let n = self.window.len();
+        if self.off + n + 1 > self.store.nrows() {
+            self.compact();
+        }
+        let o = self.off;
+        let (xw, _) = self.window();
+        let xm = Mat::from_fn(1, self.d, |_, j| x[j]);
+        let mut l = self.kern.cross(xw.as_ref(), xm.as_ref());
+        solve_lower_triangular_in_place(self.l(), l.as_mut(), Par::Seq);
+        let lv = col_ref(l.as_ref(), 0);
+        let d2 = self.kern.sf2 + self.sn2 + self.jitter - sq(lv);
+        // Below this (or NaN) the pivot is mostly rounding: refactor instead.
+        let scale = self.kern.sf2 + self.sn2;
+        if d2.is_nan() || d2 <= self.opts.downdate_tol * scale {
+            return false;
+        }
+        let piv = d2.sqrt();
+        for (j, &lj) in lv.iter().enumerate() {
+            self.store[(o + n, o + j)] = lj;
+            self.store[(o + j, o + n)] = 0.0;
+        }
+        self.store[(o + n, o + n)] = piv;
+        let r = y - self.hyp.mean;
+        self.u[o + n] = (r - dot(lv, &self.u[o..o + n])) / piv;
+        if let Some(tr) = self.tracked.as_mut().filter(|t| t.vt.ncols() > 0) {
+            // New row of V: (k(x, xs) - V^T l) / pivot.
+            let ns = tr.xs.nrows();
+            let mut row = self.kern.cross(tr.xs.as_ref(), xm.as_ref());
+            matmul(
+                row.as_mut(),
+                Accum::Add,
+                tr.vt.as_ref().subcols(o, n),
+                l.as_ref(),
+                -1.0,
+                Par::Seq,
+            );
+            let dst = col_mut(tr.vt.as_mut(), o + n);
+            for (t, s) in dst.iter_mut().zip(col_ref(row.as_ref(), 0)).take(ns) {
+                *t = s / piv;
+            }
+        }
+        self.updates += 1;
+        true
+    }
+
+    /// Drops the oldest point: the trailing block takes the rank-one update by its column
+    /// below the pivot, by Givens rotations applied to `V` and `u` too. Needs a factored
+    /// window of at least two points.
+    fn drop_oldest(&mut self) {
+        let n = self.window.len();
+        let o = self.off;
+        let mut v: Vec<f64> = (1..n).map(|i| self.store[(o + i, o)]).collect();
+        let mut ue = self.u[o];
+        let mut tracked = self.tracked.as_mut().filter(|t| t.vt.ncols() > 0);
+        let mut ve: Vec<f64> = tracked
+            .as_ref()
+            .map(|t| col_ref(t.vt.as_ref(), o).to_vec())
+            .unwrap_or_default();
+        for k in 0..n - 1 {
+            let kk = o + 1 + k;
+            let lkk = self.store[(kk, kk)];
+            let r = lkk.hypot(v[k]);
+            let (c, s) = (lkk / r, v[k] / r);
+            self.store[(kk, kk)] = r;
+            let col = &mut col_mut(self.store.as_mut(), kk)[kk + 1..o + n];
+            for (li, vi) in col.iter_mut().zip(&mut v[k + 1..]) {
+                let (a, b) = (*li, *vi);
+                *li = c * a + s * b;
+                *vi = c * b - s * a;
+            }
+            let a = self.u[kk];
+            self.u[kk] = c * a + s * ue;
+            ue = c * ue - s * a;
+            if let Some(tr) = tracked.as_mut() {
+                for (t, e) in col_mut(tr.vt.as_mut(), kk).iter_mut().zip(&mut ve) {
+                    let (a, b) = (*t, *e);
+                    *t = c * a + s * b;
+                    *e = c * b - s * a;
+                }
+            }
+        }
+        // The dropped point's row and column leave the block.
+        for i in 0..n {
+            self.store[(o + i, o)] = 0.0;
+        }
+        self.off += 1;
+        self.window.pop_front();
+        self.updates += 1;
+    }
+
+    /// Moves the active block back to the store's corner (columns in increasing order: a
+    /// destination column is never a source column still to be read).
+    fn compact(&mut self) {
+        let (n, o) = (self.window.len(), self.off);
+        if o == 0 {
+            return;
+        }
+        for j in 0..n {
+            for i in 0..n {
+                self.store[(i, j)] = self.store[(o + i, o + j)];
+            }
+        }
+        for j in n..self.store.ncols() {
+            col_mut(self.store.as_mut(), j).fill(0.0);
+        }
+        for j in 0..n {
+            for i in n..self.store.nrows() {
+                self.store[(i, j)] = 0.0;
+            }
+        }
+        self.u.copy_within(o..o + n, 0);
+        if let Some(tr) = self.tracked.as_mut().filter(|t| t.vt.ncols() > 0) {
+            for j in 0..n {
+                let src = col_ref(tr.vt.as_ref(), o + j).to_vec();
+                col_mut(tr.vt.as_mut(), j).copy_from_slice(&src);
+            }
+        }
+        self.off = 0;
+    }
+
+    /// Conditions the window afresh with the exact GP's own factorisation (the fresh
+    /// conditioning's code path, its jitter included) and refills the tracked set. On error the
+    /// window stays and the factor is dropped (predictions are the prior until the next
+    /// successful rebuild).
+    fn rebuild(&mut self) -> Result<()> {
+        self.generation += 1;
+        self.updates = 0;
+        if self.window.is_empty() {
+            self.unfactor();
+            return Ok(());
+        }
+        let (x, y) = self.window();
+        let f = match factor(x.as_ref(), &y, &self.hyp) {
+            Ok(f) => f,
+            Err(e) => {
+                self.unfactor();
+                return Err(e);
+            }
+        };
+        let n = y.len();
+        let s = self.store_size();
+        if self.store.nrows() != s {
+            self.store = Mat::zeros(s, s);
+        } else {
+            self.store.fill(0.0);
+        }
+        self.store
+            .as_mut()
+            .submatrix_mut(0, 0, n, n)
+            .copy_from(&f.l);
+        self.off = 0;
+        self.jitter = f.jitter;
+        let mut u = Mat::from_fn(n, 1, |i, _| y[i] - self.hyp.mean);
+        solve_lower_triangular_in_place(f.l.as_ref(), u.as_mut(), Par::Seq);
+        self.u = vec![0.0; s];
+        self.u[..n].copy_from_slice(col_ref(u.as_ref(), 0));
+        if let Some(mut tr) = self.tracked.take() {
+            self.fill_tracked(&mut tr);
+            self.tracked = Some(tr);
+        }
+        Ok(())
+    }
+
+    /// `V^T` of the tracked set from scratch: O(n^2 ns).
+    fn fill_tracked(&self, tr: &mut Tracked) {
+        let (x, _) = self.window();
+        let n = x.nrows();
+        let mut v = self.kern.cross(x.as_ref(), tr.xs.as_ref());
+        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
+        let mut vt = Mat::zeros(tr.xs.nrows(), self.store.nrows());
+        vt.as_mut()
+            .subcols_mut(self.off, n)
+            .copy_from(v.transpose());
+        tr.vt = vt;
+    }
+}
+
+fn sq(a: &[f64]) -> f64 {
+    a.iter().map(|t| t * t).sum()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}

@@ -144,18 +144,7 @@ pub struct SessionView {
     pub refined: BTreeMap<&'static str, u64>,
 }
 
-/// The API's name of a GP method.
-pub fn method_name(m: Method) -> &'static str {
-    match m {
-        Method::Fitc => "METHOD_FITC",
-        Method::Ssgpr => "METHOD_SSGPR",
-        Method::Exact => "METHOD_EXACT",
-        Method::SodSlidingWindow => "METHOD_SOD_SLIDING_WINDOW",
-        Method::SodEvolving => "METHOD_SOD_EVOLVING",
-        Method::SodClustered => "METHOD_SOD_CLUSTERED",
-        Method::Kronecker => "METHOD_KRONECKER",
-    }
-}
+pub use crate::session::spec::method_name;
 
 /// The API's name of a dip.
 pub fn dip_name(d: Dip) -> &'static str {

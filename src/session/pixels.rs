@@ -1,6 +1,10 @@
 //! The pixel path: partial lines (chunks of pixels, down to one) as the tip measures them, each
-//! answered from an incremental FITC posterior ([`crate::gp::fitc::IncrementalFitc`]) whose
-//! window is the last `active_lines` lines' worth of valid pixels, sliding pixel by pixel.
+//! answered from an incremental posterior over a window of the last `active_lines` lines' worth
+//! of valid pixels, sliding pixel by pixel: [`crate::gp::fitc::IncrementalFitc`] for FITC,
+//! [`crate::gp::ssgpr::IncrementalSsgpr`] for SSGPR, [`crate::gp::exact::IncrementalExact`] for
+//! the sliding-window SoD (its window `sod.active_size` points when set). The other methods have
+//! no sliding window to update (the exact GP on all points, the evolving and clustered subsets,
+//! Kronecker on a full grid): their chunks are refused.
 //!
 //! The pixel path never waits for a fit: it conditions at the session's current hyperparameters
 //! and inducing inputs, and when those change (a fit ended, or a completed line slid the learned
@@ -23,8 +27,143 @@ use super::error::{SessionError, invalid};
 use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine, check_feedforward};
 use super::machine::Session;
 use super::spec::SessionDefaults;
-use crate::gp::fitc::{IncrementalFitc, IncrementalOptions};
-use crate::gp::model::{Hyperparameters, Method};
+use super::spec::method_name;
+use crate::gp::exact::IncrementalExact;
+use crate::gp::fitc::{IncrementalFitc, IncrementalOptions, RefactorCounts};
+use crate::gp::model::{Hyperparameters, Method, Predictive};
+use crate::gp::ssgpr::IncrementalSsgpr;
+
+/// The methods with a pixel path, as the API names them (for the error that refuses the rest).
+const PIXEL_METHODS: &str = "METHOD_FITC, METHOD_SSGPR or METHOD_SOD_SLIDING_WINDOW";
+
+/// The pixel path's incremental posterior, by the session's method (an enum, not a trait
+/// object: three known models, and `carry_counts` needs two of the same kind).
+#[derive(Debug, Clone)]
+pub(crate) enum PixelModel {
+    /// FITC at fixed inducing inputs.
+    Fitc(IncrementalFitc),
+    /// SSGPR at fixed spectral points.
+    Ssgpr(IncrementalSsgpr),
+    /// The exact GP on the sliding window (SoD).
+    Sod(IncrementalExact),
+}
+
+/// Calls the same method on whichever model it is.
+macro_rules! each {
+    ($model:expr, $m:ident => $e:expr) => {
+        match $model {
+            PixelModel::Fitc($m) => $e,
+            PixelModel::Ssgpr($m) => $e,
+            PixelModel::Sod($m) => $e,
+        }
+    };
+}
+
+impl PixelModel {
+    /// An empty model of `method` at `hyp` with a window of `cap` (`z`: FITC's inducing inputs).
+    /// `Invalid` for a method without a pixel path.
+    fn new(
+        method: Method,
+        hyp: &Hyperparameters,
+        z: Option<faer::MatRef<'_, f64>>,
+        cap: usize,
+    ) -> Result<Self, SessionError> {
+        let opts = IncrementalOptions::default();
+        Ok(match (method, z) {
+            (Method::Fitc, Some(z)) => Self::Fitc(IncrementalFitc::new(hyp, z, cap, opts)?),
+            (Method::Fitc, None) => return Err(SessionError::NoModel),
+            (Method::Ssgpr, _) => Self::Ssgpr(IncrementalSsgpr::new(hyp, cap, opts)?),
+            (Method::SodSlidingWindow, _) => Self::Sod(IncrementalExact::new(hyp, 2, cap, opts)?),
+            (m, _) => return Err(no_pixel_path(m)),
+        })
+    }
+
+    fn len(&self) -> usize {
+        each!(self, m => m.len())
+    }
+
+    fn capacity(&self) -> usize {
+        each!(self, m => m.capacity())
+    }
+
+    fn window(&self) -> (Mat<f64>, Vec<f64>) {
+        each!(self, m => m.window())
+    }
+
+    fn memory_bytes(&self) -> usize {
+        each!(self, m => m.memory_bytes())
+    }
+
+    fn refactors(&self) -> RefactorCounts {
+        each!(self, m => m.refactors())
+    }
+
+    fn updates_since_refactor(&self) -> usize {
+        each!(self, m => m.updates_since_refactor())
+    }
+
+    fn push(&mut self, x: &[f64], y: f64) -> crate::gp::Result<()> {
+        each!(self, m => m.push(x, y))
+    }
+
+    fn refactor(&mut self) -> crate::gp::Result<()> {
+        each!(self, m => m.refactor())
+    }
+
+    fn reset_window(&mut self, x: faer::MatRef<'_, f64>, y: &[f64]) -> crate::gp::Result<()> {
+        each!(self, m => m.reset_window(x, y))
+    }
+
+    fn track(&mut self, xs: faer::MatRef<'_, f64>) -> crate::gp::Result<()> {
+        each!(self, m => m.track(xs))
+    }
+
+    fn tracked_inputs(&self) -> Option<faer::MatRef<'_, f64>> {
+        each!(self, m => m.tracked_inputs())
+    }
+
+    fn predict_tracked(&self, range: std::ops::Range<usize>) -> crate::gp::Result<Predictive> {
+        each!(self, m => m.predict_tracked(range))
+    }
+
+    fn untrack(&mut self) {
+        each!(self, m => m.untrack())
+    }
+
+    /// New hyperparameters (and FITC's inducing inputs `z`): the window conditioned afresh.
+    fn set_hyperparameters(
+        &mut self,
+        hyp: &Hyperparameters,
+        z: Option<faer::MatRef<'_, f64>>,
+    ) -> Result<(), SessionError> {
+        match (self, z) {
+            (Self::Fitc(m), Some(z)) => m.set_hyperparameters(hyp, z)?,
+            (Self::Fitc(_), None) => return Err(SessionError::NoModel),
+            (Self::Ssgpr(m), _) => m.set_hyperparameters(hyp)?,
+            (Self::Sod(m), _) => m.set_hyperparameters(hyp)?,
+        }
+        Ok(())
+    }
+
+    /// Takes over `old`'s refactorisation counts (a model of the same kind).
+    fn carry_counts(&mut self, old: &Self) {
+        match (self, old) {
+            (Self::Fitc(a), Self::Fitc(b)) => a.carry_counts(b),
+            (Self::Ssgpr(a), Self::Ssgpr(b)) => a.carry_counts(b),
+            (Self::Sod(a), Self::Sod(b)) => a.carry_counts(b),
+            _ => {}
+        }
+    }
+}
+
+/// The error for a chunk on a session whose method has no pixel path.
+fn no_pixel_path(m: Method) -> SessionError {
+    invalid(format!(
+        "pixels: the pixel path needs config.method {PIXEL_METHODS} (an incremental posterior \
+         over a sliding window), this session uses {}",
+        method_name(m)
+    ))
+}
 
 /// A chunk of pixels as a transport decoded it, unchecked.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -106,7 +245,7 @@ pub(crate) struct PixelState {
     /// Lines completed by chunks with the ESC's lag undone pixel by pixel (the newest
     /// `active_lines + 2`): the line path trains on them too.
     corrected: std::collections::BTreeMap<u32, Vec<f64>>,
-    inc: Option<IncrementalFitc>,
+    inc: Option<PixelModel>,
     /// The hyperparameters `inc` conditions at.
     inc_hyp: Option<Hyperparameters>,
     /// The line the tracked test set is for.
@@ -136,14 +275,16 @@ pub struct PixelRebuild {
     epoch: u64,
     pushed: u64,
     tracked: Option<u32>,
-    inc: Result<IncrementalFitc, SessionError>,
+    inc: Result<PixelModel, SessionError>,
     /// Inputs of the rebuild, consumed by `run`.
     input: Option<RebuildInput>,
 }
 
 #[derive(Debug)]
 struct RebuildInput {
-    z: Mat<f64>,
+    method: Method,
+    /// FITC's inducing inputs.
+    z: Option<Mat<f64>>,
     x: Mat<f64>,
     y: Vec<f64>,
     tracked_xs: Option<Mat<f64>>,
@@ -156,7 +297,8 @@ impl PixelRebuild {
     pub fn run(mut self) -> Self {
         if let Some(i) = self.input.take() {
             self.inc = (|| {
-                let mut inc = conditioned(&self.hyp, i.z.as_ref(), i.cap, i.x.as_ref(), &i.y)?;
+                let z = i.z.as_ref().map(Mat::as_ref);
+                let mut inc = conditioned(i.method, &self.hyp, z, i.cap, i.x.as_ref(), &i.y)?;
                 if let Some(xs) = &i.tracked_xs {
                     inc.track(xs.as_ref())?;
                 }
@@ -326,7 +468,7 @@ impl Session {
     }
 
     /// Refactorisations of the pixel path's model so far (`None` if it is not in use).
-    pub fn pixel_refactors(&self) -> Option<crate::gp::fitc::RefactorCounts> {
+    pub fn pixel_refactors(&self) -> Option<RefactorCounts> {
         self.pixels.inc.as_ref().map(|i| i.refactors())
     }
 
@@ -400,11 +542,11 @@ impl Session {
 
     fn check_chunk(&self, c: &PixelsInput) -> Result<(), SessionError> {
         let g = &self.spec.grid;
-        if self.spec.method != Method::Fitc {
-            return Err(invalid(format!(
-                "pixels: the pixel path needs config.method METHOD_FITC, this session uses {:?}",
-                self.spec.method
-            )));
+        if !matches!(
+            self.spec.method,
+            Method::Fitc | Method::Ssgpr | Method::SodSlidingWindow
+        ) {
+            return Err(no_pixel_path(self.spec.method));
         }
         if c.line_index >= g.lines {
             return Err(invalid(format!(
@@ -533,7 +675,7 @@ impl Session {
             return Ok(());
         }
         let hyp = self.hyp.clone().ok_or(SessionError::NoModel)?;
-        let z = self.inducing_of(&hyp).ok_or(SessionError::NoModel)?;
+        let z = self.inducing_of(&hyp)?;
         if self.pixels.inc_hyp.as_ref() == Some(&hyp) && self.pixels.inc.is_some() {
             return Ok(());
         }
@@ -541,25 +683,42 @@ impl Session {
         self.pixels.epoch += 1;
         self.pixels.pushed = 0;
         if let Some(inc) = self.pixels.inc.as_mut() {
-            inc.set_hyperparameters(&hyp, z.as_ref())?;
+            inc.set_hyperparameters(&hyp, z.as_ref().map(Mat::as_ref))?;
         } else {
-            let g = self.spec.grid;
-            let cap = (self.spec.active_lines * g.pixels_per_line) as usize;
+            let cap = self.pixel_capacity();
             let (x, y) = self.window_points(cap);
-            self.pixels.inc = Some(conditioned(&hyp, z.as_ref(), cap, x.as_ref(), &y)?);
+            let z = z.as_ref().map(Mat::as_ref);
+            let method = self.spec.method;
+            self.pixels.inc = Some(conditioned(method, &hyp, z, cap, x.as_ref(), &y)?);
             self.pixels.tracked = None;
         }
         self.pixels.inc_hyp = Some(hyp);
         Ok(())
     }
 
-    /// The pixel model's inducing inputs at `hyp`: the session's fixed ones, or the learned.
-    fn inducing_of(&self, hyp: &Hyperparameters) -> Option<Mat<f64>> {
+    /// FITC's inducing inputs at `hyp`: the session's fixed ones, or the learned (`NoModel`
+    /// without either). `None` for the other methods (SSGPR's spectral points are in `hyp`).
+    fn inducing_of(&self, hyp: &Hyperparameters) -> Result<Option<Mat<f64>>, SessionError> {
+        if self.spec.method != Method::Fitc {
+            return Ok(None);
+        }
         self.checked
             .fixed_inducing
             .as_ref()
             .or(hyp.points.as_ref())
             .cloned()
+            .map(Some)
+            .ok_or(SessionError::NoModel)
+    }
+
+    /// Points in the pixel window: `active_lines` lines' worth, or for the sliding-window SoD
+    /// `sod.active_size` when set (the evolving GP's rule).
+    fn pixel_capacity(&self) -> usize {
+        let lines = (self.spec.active_lines * self.spec.grid.pixels_per_line) as usize;
+        match (self.spec.method, self.spec.sod.active_size) {
+            (Method::SodSlidingWindow, n) if n > 0 => n,
+            _ => lines,
+        }
     }
 
     /// The window as a fresh build would have it, oldest first: the valid pixels of the active
@@ -596,7 +755,7 @@ impl Session {
 
     /// Conditions the pixel model afresh on [`Self::window_points`] (after a rescan).
     fn rebuild_window(&mut self) -> Result<(), SessionError> {
-        let Some(cap) = self.pixels.inc.as_ref().map(IncrementalFitc::capacity) else {
+        let Some(cap) = self.pixels.inc.as_ref().map(PixelModel::capacity) else {
             return Ok(());
         };
         let (x, y) = self.window_points(cap);
@@ -617,7 +776,7 @@ impl Session {
         if self.pixels.inc_hyp.as_ref() == Some(&hyp) {
             return None;
         }
-        let z = self.inducing_of(&hyp)?;
+        let z = self.inducing_of(&hyp).ok()?;
         let (x, y) = inc.window();
         self.pixels.rebuild_pending = true;
         Some(PixelRebuild {
@@ -627,7 +786,8 @@ impl Session {
             tracked: self.pixels.tracked,
             inc: Err(SessionError::NoModel),
             input: Some(RebuildInput {
-                z: z.as_ref().to_owned(),
+                method: self.spec.method,
+                z,
                 x,
                 y,
                 tracked_xs: inc.tracked_inputs().map(|t| t.to_owned()),
@@ -726,15 +886,17 @@ impl Session {
     }
 }
 
-/// A pixel model at `hyp` and `z` with a window of `cap`, conditioned on `(x, y)`.
+/// A pixel model of `method` at `hyp` (and FITC's `z`) with a window of `cap`, conditioned on
+/// `(x, y)`.
 fn conditioned(
+    method: Method,
     hyp: &Hyperparameters,
-    z: faer::MatRef<'_, f64>,
+    z: Option<faer::MatRef<'_, f64>>,
     cap: usize,
     x: faer::MatRef<'_, f64>,
     y: &[f64],
-) -> Result<IncrementalFitc, SessionError> {
-    let mut inc = IncrementalFitc::new(hyp, z, cap, IncrementalOptions::default())?;
+) -> Result<PixelModel, SessionError> {
+    let mut inc = PixelModel::new(method, hyp, z, cap)?;
     inc.reset_window(x, y)?;
     Ok(inc)
 }

@@ -999,7 +999,8 @@ fn bad_chunks_name_the_field_and_store_nothing() {
         pixel_err(&mut t, chunk(0, 2, vec![0.3])),
         "pixels.first_pixel must be 0 to start line 0, got 2"
     );
-    // Only FITC has a pixel path.
+    // The exact GP on all points has no pixel path (see also
+    // methods_without_a_pixel_path_refuse_chunks_naming_the_ones_that_work).
     let mut c = config(6, 4);
     c.method = Some(Method::Exact);
     let mut e = Session::new(spec(&c).unwrap()).unwrap();
@@ -1458,4 +1459,165 @@ fn with_fixed_inducing_inputs_the_stability_refactor_is_the_line_paths() {
     let r = s.pixel_refactors().unwrap();
     assert_eq!(r.stability, 0, "{r:?}");
     assert!(r.requested >= 2, "{r:?}");
+}
+
+/// A fresh conditioning of the session's method at its hyperparameters on the last `cap` valid
+/// pixels of `measured`, predicting at `xs`: SSGPR's posterior, or the exact GP's for the
+/// sliding-window SoD.
+fn fresh_of_method(
+    s: &Session,
+    measured: &[((f64, f64), f64, bool)],
+    cap: usize,
+    xs: &[(f64, f64)],
+) -> model::Predictive {
+    let ok: Vec<_> = measured.iter().filter(|m| m.2).collect();
+    let ok = &ok[ok.len().saturating_sub(cap)..];
+    let x = faer::Mat::from_fn(
+        ok.len(),
+        2,
+        |i, j| if j == 0 { ok[i].0.0 } else { ok[i].0.1 },
+    );
+    let y: Vec<f64> = ok.iter().map(|m| m.1).collect();
+    let h = s.hyperparameters().unwrap();
+    let priors = crate::gp::prior::Priors::default();
+    let post: Box<dyn model::Posterior> = match s.spec().method {
+        Method::Ssgpr => Box::new(
+            crate::gp::ssgpr::SsgprPosterior::new(&model::Dataset { x, y }, h, &priors).unwrap(),
+        ),
+        Method::SodSlidingWindow => Box::new(
+            crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap(),
+        ),
+        m => panic!("no fresh conditioning for {m:?} here"),
+    };
+    predict_with(post.as_ref(), xs).unwrap()
+}
+
+/// Streams lines 2..6 in chunks of 1-3 pixels (pixel 5 of each invalid) on a session of
+/// `method` (lines 0-1 as `line`s; a fit and its off-path rebuild after line 3) and returns the
+/// worst gap between the pixel predictions and a fresh conditioning on the window.
+fn pixel_path_against_fresh(method: Method, sod_active_size: u32) -> (Session, f64) {
+    let (ppl, active) = (12u32, 3u32);
+    let mut c = config(ppl, 8);
+    c.method = Some(method);
+    c.active_lines = active;
+    c.max_evaluations = 6;
+    if sod_active_size > 0 {
+        c.sod = Some(SodConfig {
+            active_size: sod_active_size,
+            ..Default::default()
+        });
+    }
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    let g = s.spec().grid;
+    let cap = if sod_active_size > 0 {
+        sod_active_size as usize
+    } else {
+        (ppl * active) as usize
+    };
+    let mut measured = Vec::new();
+    for k in 0..2 {
+        let v = wave(k, ppl);
+        for (i, &y) in v.iter().enumerate() {
+            measured.push((g.position(i as u32, k), y, true));
+        }
+        accept(&mut s, k, v, Vec::new());
+    }
+    let mut worst = 0.0f64;
+    let mut rebuilt = false;
+    for k in 2..6u32 {
+        let v = wave(k, ppl);
+        let (mut i, mut size) = (0usize, 1);
+        while i < ppl as usize {
+            let end = (i + size).min(ppl as usize);
+            let mut ch = chunk(k, i as u32, v[i..end].to_vec());
+            ch.valid = (i..end).map(|p| p != 5).collect();
+            for (p, &y) in v.iter().enumerate().take(end).skip(i) {
+                measured.push((g.position(p as u32, k), y, p != 5));
+            }
+            let out = pixels(&mut s, ch).unwrap();
+            let p = out.prediction.unwrap().unwrap();
+            assert_eq!((p.line_index, p.first_pixel), (k, end as u32));
+            assert_eq!(p.next_mean.len(), ppl as usize);
+            assert_eq!(
+                s.pixel_window_points(),
+                measured.iter().filter(|m| m.2).count().min(cap)
+            );
+            let xs: Vec<(f64, f64)> = (end as u32..ppl)
+                .map(|q| g.position(q, k))
+                .chain((0..ppl).map(|q| g.position(q, k + 1)))
+                .collect();
+            let want = fresh_of_method(&s, &measured, cap, &xs);
+            let got_mean = p.current_mean.iter().chain(&p.next_mean);
+            let got_var = p.current_variance.iter().chain(&p.next_variance);
+            for (a, b) in got_mean.zip(&want.mean).chain(got_var.zip(&want.var)) {
+                assert!(a.is_finite() && b.is_finite());
+                worst = worst.max((a - b).abs());
+            }
+            if let Some(l) = out.completed {
+                let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+                assert!(matches!(
+                    s.accept_line(l, Instant::now()),
+                    LineOutcome::Predicted(_)
+                ));
+                if k == 3 {
+                    // A fit, its pixel model rebuilt off the pixel path and swapped in.
+                    let job = s.fit_job().expect("a fit");
+                    let result = job.run();
+                    s.apply_fit(&job, result);
+                    let before = s.pixel_refactors().unwrap();
+                    let rebuild = s.pixel_rebuild_job().expect("new hyperparameters");
+                    assert!(s.install_pixel_rebuild(rebuild.run()));
+                    assert_eq!(s.pixel_refactors().unwrap().requested, before.requested + 1);
+                    rebuilt = true;
+                }
+            }
+            i = end;
+            size = size % 3 + 1;
+        }
+    }
+    assert!(rebuilt);
+    (s, worst)
+}
+
+#[test]
+fn ssgpr_pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
+    let (s, worst) = pixel_path_against_fresh(Method::Ssgpr, 0);
+    assert!(worst < 1e-9, "SSGPR pixel path vs fresh conditioning: {worst:e}");
+    assert!(s.pixel_memory_bytes() > 0);
+}
+
+#[test]
+fn sod_pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
+    let (_, worst) = pixel_path_against_fresh(Method::SodSlidingWindow, 0);
+    assert!(worst < 1e-9, "SoD pixel path vs fresh conditioning: {worst:e}");
+    // With `sod.active_size` the window is that many points.
+    let (s, worst) = pixel_path_against_fresh(Method::SodSlidingWindow, 20);
+    assert!(worst < 1e-9, "SoD (20 points) vs fresh conditioning: {worst:e}");
+    assert_eq!(s.pixel_window_points(), 20);
+}
+
+#[test]
+fn methods_without_a_pixel_path_refuse_chunks_naming_the_ones_that_work() {
+    for m in [
+        Method::Exact,
+        Method::SodEvolving,
+        Method::SodClustered,
+        Method::Kronecker,
+    ] {
+        let mut c = config(6, 4);
+        c.method = Some(m);
+        let mut e = Session::new(spec(&c).unwrap()).unwrap();
+        accept(&mut e, 0, wave(0, 6), Vec::new());
+        let msg = pixel_err(&mut e, chunk(1, 0, vec![0.3]));
+        assert_eq!(
+            msg,
+            format!(
+                "pixels: the pixel path needs config.method METHOD_FITC, METHOD_SSGPR or \
+                 METHOD_SOD_SLIDING_WINDOW (an incremental posterior over a sliding window), \
+                 this session uses {}",
+                spec::method_name(m)
+            )
+        );
+        assert_eq!(e.line_in_progress(), None);
+    }
 }

@@ -12,7 +12,6 @@ use axum::response::{IntoResponse, Json, Response};
 use axum::routing::get;
 use serde::Serialize;
 
-use crate::gp::model::Method;
 use crate::service::Service;
 use crate::session::{
     Dip, FitSummary, Policy, Predictor, SessionInfo, SessionState, epoch_seconds,
@@ -301,6 +300,7 @@ pub fn scan_field(id: &str, session: &crate::session::Session) -> crate::gsf::Gs
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gp::model::Method;
     use crate::proto;
 
     /// The JSON view spells every enum as the gRPC API does.

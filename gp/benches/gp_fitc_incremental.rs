@@ -4,15 +4,21 @@
 //! Also the service's case: the tracked rest-of-line + next-line prediction after a pixel.
 //!
 //! Criterion groups first, then a summary of wall and thread-CPU p50/p99 over many pixels and
-//! the ratio. `GP_FITC_INC_BENCH=summary` runs only the summary.
+//! the ratio. `GP_FITC_INC_BENCH=summary` runs only the summary. The summary also covers the
+//! other two pixel models at the same size: SSGPR (`IncrementalSsgpr`, m = 333 spectral points,
+//! the session's default ratio 1/3, i.e. 666 features) and the sliding-window exact GP
+//! (`IncrementalExact`, n = 1000), each against its own fresh conditioning in the same run.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::Criterion;
 use faer::Mat;
+use sqdm_gp::exact::{ExactPosterior, IncrementalExact};
 use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, IncrementalOptions, evenly_spread_subset};
-use sqdm_gp::model::{Hyperparameters, Posterior};
+use sqdm_gp::model::{Dataset, Hyperparameters, Posterior};
+use sqdm_gp::prior::Priors;
+use sqdm_gp::ssgpr::{IncrementalSsgpr, SsgprPosterior};
 
 const WIDTH: usize = 200;
 const LINES: usize = 5;
@@ -177,6 +183,134 @@ fn summary() {
     );
 }
 
+/// A full window of pixels `0..n`: its inputs and values.
+fn window_data() -> (Mat<f64>, Vec<f64>, usize) {
+    let n = WIDTH * LINES;
+    let x = Mat::from_fn(n, 2, |i, j| pos(i)[j]);
+    let y = (0..n).map(|i| surface(pos(i)[0], pos(i)[1])).collect();
+    (x, y, n)
+}
+
+/// SSGPR's hyperparameters with `M` spectral points drawn from a fixed seed (N(0, I), as the
+/// method's initialisation draws them).
+fn ssgpr_hyp() -> Hyperparameters {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    Hyperparameters {
+        points: Some(Mat::from_fn(M, 2, |_, _| StandardNormal.sample(&mut rng))),
+        ..hyp()
+    }
+}
+
+fn print_row(name: &str, w: &[Duration], c: &[Duration]) {
+    println!(
+        "R2 {name}: wall p50 {:.1} us p99 {:.1} us | thread cpu p50 {:.1} us p99 {:.1} us ({} samples)",
+        pct(w, 0.5),
+        pct(w, 0.99),
+        pct(c, 0.5),
+        pct(c, 0.99),
+        w.len()
+    );
+}
+
+/// The SSGPR and sliding-window exact pixel models: pixel in (oldest out) + next pixel
+/// predicted, the tracked rest-of-line + next-line answer, and the fresh conditioning + predict.
+fn summary_ssgpr_sod() {
+    let (x, y, n) = window_data();
+    let opts = IncrementalOptions::default();
+    let h = ssgpr_hyp();
+    let mut inc = IncrementalSsgpr::new(&h, n, opts).expect("model");
+    inc.reset_window(x.as_ref(), &y).expect("window");
+    let (w_inc, c_inc) = samples(1000, |i| {
+        let p = pos(n + i);
+        inc.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
+    });
+    let refactors = inc.refactors();
+    let mut inc2 = IncrementalSsgpr::new(&h, n, opts).expect("model");
+    inc2.reset_window(x.as_ref(), &y).expect("window");
+    let mut line = usize::MAX;
+    let (w_tr, c_tr) = samples(600, |i| {
+        let k = n + i;
+        if k / WIDTH != line {
+            line = k / WIDTH;
+            inc2.track(rest_and_next(k).as_ref()).expect("track");
+        }
+        let p = pos(k);
+        inc2.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(
+            inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
+                .expect("tracked"),
+        );
+    });
+    let (w_fr, c_fr) = samples(20, |i| {
+        let post = SsgprPosterior::new(
+            &Dataset {
+                x: x.clone(),
+                y: y.clone(),
+            },
+            &h,
+            &Priors::default(),
+        )
+        .expect("fresh");
+        black_box(post.predict(one(n + i).as_ref()).expect("predict"));
+    });
+    print_row("ssgpr_incremental_update_predict_next", &w_inc, &c_inc);
+    print_row(
+        "ssgpr_incremental_update_predict_tracked_rest_and_next",
+        &w_tr,
+        &c_tr,
+    );
+    print_row("ssgpr_fresh_condition_predict_next", &w_fr, &c_fr);
+    println!(
+        "R2 SSGPR ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: {refactors:?}; memory with the tracked set {} KiB",
+        pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
+        inc2.memory_bytes() / 1024
+    );
+
+    let mut inc = IncrementalExact::new(&hyp(), 2, n, opts).expect("model");
+    inc.reset_window(x.as_ref(), &y).expect("window");
+    let (w_inc, c_inc) = samples(1000, |i| {
+        let p = pos(n + i);
+        inc.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
+    });
+    let refactors = inc.refactors();
+    let mut inc2 = IncrementalExact::new(&hyp(), 2, n, opts).expect("model");
+    inc2.reset_window(x.as_ref(), &y).expect("window");
+    let mut line = usize::MAX;
+    let (w_tr, c_tr) = samples(600, |i| {
+        let k = n + i;
+        if k / WIDTH != line {
+            line = k / WIDTH;
+            inc2.track(rest_and_next(k).as_ref()).expect("track");
+        }
+        let p = pos(k);
+        inc2.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(
+            inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
+                .expect("tracked"),
+        );
+    });
+    let (w_fr, c_fr) = samples(20, |i| {
+        let post = ExactPosterior::new(x.as_ref(), &y, &hyp(), &Priors::default()).expect("fresh");
+        black_box(post.predict(one(n + i).as_ref()).expect("predict"));
+    });
+    print_row("sod_incremental_update_predict_next", &w_inc, &c_inc);
+    print_row(
+        "sod_incremental_update_predict_tracked_rest_and_next",
+        &w_tr,
+        &c_tr,
+    );
+    print_row("sod_fresh_condition_predict_next", &w_fr, &c_fr);
+    println!(
+        "R2 SoD ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: {refactors:?}; memory with the tracked set {} KiB",
+        pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
+        inc2.memory_bytes() / 1024
+    );
+}
+
 fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("R2_pixel");
     group.sample_size(20);
@@ -203,4 +337,5 @@ fn main() {
         c.final_summary();
     }
     summary();
+    summary_ssgpr_sod();
 }

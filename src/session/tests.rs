@@ -1484,9 +1484,9 @@ fn fresh_of_method(
         Method::Ssgpr => Box::new(
             crate::gp::ssgpr::SsgprPosterior::new(&model::Dataset { x, y }, h, &priors).unwrap(),
         ),
-        Method::SodSlidingWindow => Box::new(
-            crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap(),
-        ),
+        Method::SodSlidingWindow => {
+            Box::new(crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap())
+        }
         m => panic!("no fresh conditioning for {m:?} here"),
     };
     predict_with(post.as_ref(), xs).unwrap()
@@ -1582,17 +1582,26 @@ fn pixel_path_against_fresh(method: Method, sod_active_size: u32) -> (Session, f
 #[test]
 fn ssgpr_pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
     let (s, worst) = pixel_path_against_fresh(Method::Ssgpr, 0);
-    assert!(worst < 1e-9, "SSGPR pixel path vs fresh conditioning: {worst:e}");
+    assert!(
+        worst < 1e-9,
+        "SSGPR pixel path vs fresh conditioning: {worst:e}"
+    );
     assert!(s.pixel_memory_bytes() > 0);
 }
 
 #[test]
 fn sod_pixel_predictions_equal_a_fresh_conditioning_on_the_pixel_window() {
     let (_, worst) = pixel_path_against_fresh(Method::SodSlidingWindow, 0);
-    assert!(worst < 1e-9, "SoD pixel path vs fresh conditioning: {worst:e}");
+    assert!(
+        worst < 1e-9,
+        "SoD pixel path vs fresh conditioning: {worst:e}"
+    );
     // With `sod.active_size` the window is that many points.
     let (s, worst) = pixel_path_against_fresh(Method::SodSlidingWindow, 20);
-    assert!(worst < 1e-9, "SoD (20 points) vs fresh conditioning: {worst:e}");
+    assert!(
+        worst < 1e-9,
+        "SoD (20 points) vs fresh conditioning: {worst:e}"
+    );
     assert_eq!(s.pixel_window_points(), 20);
 }
 

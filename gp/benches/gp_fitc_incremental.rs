@@ -150,9 +150,10 @@ fn summary() {
     });
     // Fresh conditioning of the same window, 40 pixels.
     let (inc3, n3) = setup(usize::MAX);
-    let mut ev = FitcEvaluator::default();
+    // A new evaluator per sample: one kept across samples would see the same window again and
+    // reuse its factors (`FitcEvaluator::posterior`'s cache), measuring no conditioning at all.
     let (w_fr, c_fr) = samples(40, |i| {
-        black_box(fresh(&mut ev, &inc3, n3 + i));
+        black_box(fresh(&mut FitcEvaluator::default(), &inc3, n3 + i));
     });
     for (name, w, c) in [
         ("incremental_update_predict_next", &w_inc, &c_inc),
@@ -323,9 +324,8 @@ fn bench(c: &mut Criterion) {
         })
     });
     let (inc3, n3) = setup(usize::MAX);
-    let mut ev = FitcEvaluator::default();
     group.bench_function("fresh_condition_predict_next", |b| {
-        b.iter(|| black_box(fresh(&mut ev, &inc3, n3)))
+        b.iter(|| black_box(fresh(&mut FitcEvaluator::default(), &inc3, n3)))
     });
     group.finish();
 }

@@ -123,7 +123,9 @@ pub struct SodConfig {
     pub std_threshold: f64,
     /// Clusters of the clustered SoD.
     pub clusters: u32,
-    /// Capacity of the evolving active set; 0 = `active_lines x pixels_per_line`.
+    /// Capacity of the evolving active set, and of the sliding window (the line path's and
+    /// the pixel path's); 0 = `active_lines x pixels_per_line` (the line path's sliding window:
+    /// two lines' worth of the active set).
     pub active_size: u32,
 }
 

@@ -4,7 +4,8 @@
 //! # Layout
 //! Floors, bottom up; each module uses only the floors below it (no circles).
 //! - [`gp`]: pure maths, the `sqdm-gp` crate (`gp/`, faer + rand only, so Cargo enforces it):
-//!   kernels, exact GP, FITC (and its pixel-by-pixel `IncrementalFitc`), SSGPR, Kronecker,
+//!   kernels, exact GP, FITC, SSGPR (each with its pixel-by-pixel sliding window:
+//!   `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
 //!   subset-of-data policies, the CG optimiser. Matrices in, results out: no async, no I/O.
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
 //!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),

@@ -1630,3 +1630,33 @@ fn methods_without_a_pixel_path_refuse_chunks_naming_the_ones_that_work() {
         assert_eq!(e.line_in_progress(), None);
     }
 }
+
+#[test]
+fn ssgpr_and_sod_pixel_memory_is_bounded_by_the_window() {
+    for method in [Method::Ssgpr, Method::SodSlidingWindow] {
+        let ppl = 20u32;
+        let mut c = config(ppl, 40);
+        c.method = Some(method);
+        c.optimize = Some(false);
+        c.active_lines = 3;
+        let mut s = Session::new(spec(&c).unwrap()).unwrap();
+        accept(&mut s, 0, wave(0, ppl), Vec::new());
+        let mut sizes = Vec::new();
+        for k in 1..30u32 {
+            let v = wave(k, ppl);
+            for i in 0..ppl {
+                let out = pixels(&mut s, chunk(k, i, vec![v[i as usize]])).unwrap();
+                assert!(out.prediction.unwrap().is_ok());
+                if let Some(l) = out.completed {
+                    let l = s.validate_line(l, &SessionDefaults::default()).unwrap();
+                    s.accept_line(l, Instant::now());
+                }
+            }
+            sizes.push(s.pixel_memory_bytes());
+            assert!(s.pixel_window_points() <= (3 * ppl) as usize);
+        }
+        let full = &sizes[5..];
+        assert!(full.iter().all(|&b| b == full[0]), "{method:?}: {sizes:?}");
+        assert!(full[0] > 0);
+    }
+}

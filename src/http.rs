@@ -12,7 +12,6 @@ use axum::response::{IntoResponse, Json, Response};
 use axum::routing::get;
 use serde::Serialize;
 
-use crate::gp::model::Method;
 use crate::service::Service;
 use crate::session::{
     Dip, FitSummary, Policy, Predictor, SessionInfo, SessionState, epoch_seconds,
@@ -144,18 +143,7 @@ pub struct SessionView {
     pub refined: BTreeMap<&'static str, u64>,
 }
 
-/// The API's name of a GP method.
-pub fn method_name(m: Method) -> &'static str {
-    match m {
-        Method::Fitc => "METHOD_FITC",
-        Method::Ssgpr => "METHOD_SSGPR",
-        Method::Exact => "METHOD_EXACT",
-        Method::SodSlidingWindow => "METHOD_SOD_SLIDING_WINDOW",
-        Method::SodEvolving => "METHOD_SOD_EVOLVING",
-        Method::SodClustered => "METHOD_SOD_CLUSTERED",
-        Method::Kronecker => "METHOD_KRONECKER",
-    }
-}
+pub use crate::session::spec::method_name;
 
 /// The API's name of a dip.
 pub fn dip_name(d: Dip) -> &'static str {
@@ -312,6 +300,7 @@ pub fn scan_field(id: &str, session: &crate::session::Session) -> crate::gsf::Gs
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gp::model::Method;
     use crate::proto;
 
     /// The JSON view spells every enum as the gRPC API does.

@@ -123,7 +123,9 @@ pub struct SodConfig {
     pub std_threshold: f64,
     /// Clusters of the clustered SoD.
     pub clusters: u32,
-    /// Capacity of the evolving active set; 0 = `active_lines x pixels_per_line`.
+    /// Capacity of the evolving active set, and of the sliding window (the line path's and
+    /// the pixel path's); 0 = `active_lines x pixels_per_line` (the line path's sliding window:
+    /// two lines' worth of the active set).
     pub active_size: u32,
 }
 
@@ -644,5 +646,18 @@ impl SessionSpec {
             fit_budget_fraction: self.fit_budget_fraction,
             selection_linear_margin: self.selection_linear_margin,
         }
+    }
+}
+
+/// The API's name of a GP method.
+pub fn method_name(m: Method) -> &'static str {
+    match m {
+        Method::Fitc => "METHOD_FITC",
+        Method::Ssgpr => "METHOD_SSGPR",
+        Method::Exact => "METHOD_EXACT",
+        Method::SodSlidingWindow => "METHOD_SOD_SLIDING_WINDOW",
+        Method::SodEvolving => "METHOD_SOD_EVOLVING",
+        Method::SodClustered => "METHOD_SOD_CLUSTERED",
+        Method::Kronecker => "METHOD_KRONECKER",
     }
 }

@@ -1089,6 +1089,77 @@ async fn pixel_chunks_are_answered_and_a_completed_line_goes_on_as_a_line() {
     srv.shutdown().await;
 }
 
+/// SSGPR and the sliding-window SoD answer chunks over the wire as FITC does; a method without
+/// a pixel path answers one with INVALID_ARGUMENT naming `config.method`, and the stream goes on.
+#[tokio::test]
+async fn ssgpr_and_sod_sessions_answer_pixel_chunks_and_kronecker_refuses_them() {
+    let srv = start(Limits::default()).await;
+    let mut client = LearnerClient::new(channel(&srv).await);
+    let s = Surface::a();
+    for method in [proto::Method::Ssgpr, proto::Method::SodSlidingWindow] {
+        let config = proto::SessionConfig {
+            method: method as i32,
+            ..pixelwise_config()
+        };
+        let (id, token) = create(&mut client, config).await;
+        let (mut scan, _) = Scan::open(&mut client, &id, &token).await.unwrap();
+        scan.send(0, s.line(0)).await;
+        scan.provisional(0).await;
+        let line = s.line(1);
+        for k in 0..PPL as usize {
+            scan.send_pixels(1, k as u32, vec![line[k]]).await;
+            let p = scan.pixel_prediction(1).await;
+            assert_eq!(
+                (p.line_index, p.first_pixel),
+                (1, k as u32 + 1),
+                "{method:?}"
+            );
+            assert_eq!(p.current_mean.len(), PPL as usize - k - 1, "{method:?}");
+            assert_eq!((p.next_line, p.next_mean.len()), (2, PPL as usize));
+            assert!(
+                p.current_mean
+                    .iter()
+                    .chain(&p.next_mean)
+                    .all(|v| v.is_finite())
+                    && p.current_variance
+                        .iter()
+                        .chain(&p.next_variance)
+                        .all(|&v| v >= 0.0),
+                "{method:?} pixel {k}: {p:?}"
+            );
+            // Measured 1e-3 to 2e-2 V (SSGPR) and 1e-3 to 2e-3 V (SoD) on this surface.
+            if k + 1 >= 8 && k + 1 < PPL as usize {
+                let e = rms(&p.current_mean, &line[k + 1..]);
+                assert!(e < 0.05, "{method:?} pixel {k}: rest-of-line rms {e}");
+            }
+        }
+        // The completing pixel's line goes on as a line.
+        assert_eq!(scan.provisional(1).await.mean.len(), PPL as usize);
+        let info = common::get_session(&mut client, &id, &token).await.unwrap();
+        assert_eq!(info.lines_received, 2, "{method:?}");
+    }
+    let config = proto::SessionConfig {
+        method: proto::Method::Kronecker as i32,
+        ..pixelwise_config()
+    };
+    let (id, token) = create(&mut client, config).await;
+    let (mut scan, _) = Scan::open(&mut client, &id, &token).await.unwrap();
+    scan.send(0, s.line(0)).await;
+    scan.provisional(0).await;
+    scan.send_pixels(1, 0, s.line(1)[..1].to_vec()).await;
+    let e = scan.error().await;
+    assert_eq!(e.code, Code::InvalidArgument as u32);
+    assert!(
+        e.message.contains("config.method") && e.message.contains("METHOD_KRONECKER"),
+        "{}",
+        e.message
+    );
+    // The stream goes on: the next line is still taken.
+    scan.send(1, s.line(1)).await;
+    scan.provisional(1).await;
+    srv.shutdown().await;
+}
+
 #[tokio::test]
 async fn bad_chunks_get_an_error_naming_the_field_and_the_stream_goes_on() {
     let srv = start(Limits::default()).await;

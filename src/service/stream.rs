@@ -121,8 +121,9 @@ impl Service {
     /// a lost pixel or a refit in between makes the next one a full conditioning after all.
     fn expects_cheap_line(&self, slot: &Slot) -> bool {
         let st = slot.lock();
-        // A session on the pixel path refactors its pixel model on every line (the inducing
-        // inputs slid): O(n m^2), not cheap.
+        // A FITC session on the pixel path refactors its pixel model on every line (the inducing
+        // inputs slid): O(n m^2), not cheap. SSGPR's and SoD's pixel models do not, but they
+        // are counted the same: a guess that errs towards the expensive side only.
         st.session.last_conditioning_reused() == Some(true) && !st.session.pixel_path_in_use()
     }
 

@@ -161,6 +161,140 @@ pub(crate) fn half_logdet(l: MatRef<'_, f64>) -> f64 {
     (0..l.nrows()).map(|i| l[(i, i)].ln()).sum()
 }
 
+/// `range` as rows of a tracked test set of `rows` (what every incremental model's
+/// `predict_tracked` takes), or the error naming both.
+pub(crate) fn check_tracked_range(range: &std::ops::Range<usize>, rows: usize) -> Result<()> {
+    if range.start > range.end || range.end > rows {
+        return Err(GpError::InvalidInput(format!(
+            "rows {range:?} of a tracked set of {rows}"
+        )));
+    }
+    Ok(())
+}
+
+/// `a . b`.
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// A tracked test set an incremental model carries through [`rank_change`] by Woodbury, so
+/// its predictions need no solve: `t` holds one column per test point (its features, without
+/// `A^-1`), `q_j = t_j^T A^-1 t_j` and `mean_j = t_j^T weights`, `weights = A^-1 b`.
+pub(crate) struct TrackedChange<'a> {
+    pub weights: &'a mut [f64],
+    pub t: MatRef<'a, f64>,
+    pub q: &'a mut [f64],
+    pub mean: &'a mut [f64],
+}
+
+/// `L L^T += W S W^T` for one or two columns `w` with signs `sign` (+1 adds a point, -1 drops
+/// one), in one pass of faer's update, where `rho` is each column's target term
+/// (`b += W S rho`, which the caller applies). With `tracked`, its weights, `q` and means move
+/// to the new `A` and `b` in O(m ns). `false` if the result would not be positive definite by
+/// `tol` (a lone drop needs `1 - w^T A^-1 w > tol`; a drop after an add, the same against the
+/// added-to `A`) or faer's update fails: the caller refactors (`l` may then be clobbered). The
+/// pivots are not checked here (the floor is the model's).
+#[allow(clippy::needless_range_loop)] // 2 x 2 algebra reads best by index
+pub(crate) fn rank_change(
+    mut l: MatMut<'_, f64>,
+    mut w: Mat<f64>,
+    sign: &[f64],
+    rho: &[f64],
+    tol: f64,
+    tracked: Option<TrackedChange<'_>>,
+) -> bool {
+    use faer::linalg::cholesky::llt::update::rank_r_update_clobber;
+    use faer::linalg::matmul::matmul;
+    use faer::linalg::triangular_solve::{
+        solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+    };
+    let r = w.ncols();
+    debug_assert!((1..=2).contains(&r) && sign.len() == r && rho.len() == r);
+    if tracked.is_some() || sign.iter().any(|s| *s < 0.0) {
+        // P = L^-1 W; its Gram matrix is W^T A^-1 W.
+        let mut p = w.clone();
+        solve_lower_triangular_in_place(l.as_ref(), p.as_mut(), Par::Seq);
+        let mut g = [[0.0; 2]; 2];
+        for a in 0..r {
+            for b in 0..r {
+                g[a][b] = dot(col_ref(p.as_ref(), a), col_ref(p.as_ref(), b));
+            }
+        }
+        let den = match (r, sign[0] < 0.0) {
+            (1, true) => 1.0 - g[0][0],
+            (1, false) => 1.0 + g[0][0],
+            _ => 1.0 - (g[1][1] - g[0][1] * g[0][1] / (1.0 + g[0][0])),
+        };
+        if !(den.is_finite() && den > tol) {
+            return false;
+        }
+        if let Some(tr) = tracked {
+            // H = A^-1 W; C = S + G (S = diag(sign) = S^-1); A'^-1 = A^-1 - H C^-1 H^T.
+            let mut h = p;
+            solve_upper_triangular_in_place(l.as_ref().transpose(), h.as_mut(), Par::Seq);
+            let mut c = [[0.0, 0.0], [0.0, 1.0]];
+            for a in 0..r {
+                for b in 0..r {
+                    c[a][b] = g[a][b] + if a == b { sign[a] } else { 0.0 };
+                }
+            }
+            let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
+            if !(det.is_finite() && det != 0.0) {
+                return false;
+            }
+            let ci = [
+                [c[1][1] / det, -c[0][1] / det],
+                [-c[1][0] / det, c[0][0] / det],
+            ];
+            // weights' = weights + H kappa, kappa = S rho - C^-1 (W^T weights + G S rho).
+            let mut srho = [0.0; 2];
+            for a in 0..r {
+                srho[a] = sign[a] * rho[a];
+            }
+            let mut u = [0.0; 2];
+            for a in 0..r {
+                u[a] = dot(col_ref(w.as_ref(), a), tr.weights);
+                for b in 0..r {
+                    u[a] += g[a][b] * srho[b];
+                }
+            }
+            let mut kappa = [0.0; 2];
+            for a in 0..r {
+                kappa[a] = srho[a] - (0..r).map(|b| ci[a][b] * u[b]).sum::<f64>();
+            }
+            for (k, wk) in tr.weights.iter_mut().enumerate() {
+                *wk += (0..r).map(|a| h[(k, a)] * kappa[a]).sum::<f64>();
+            }
+            // E = T^T H (ns x r): the means move by E kappa, q by E C^-1 E^T.
+            let mut e = Mat::zeros(tr.t.ncols(), r);
+            matmul(
+                e.as_mut(),
+                faer::Accum::Replace,
+                tr.t.transpose(),
+                h.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+            for j in 0..tr.q.len() {
+                let mut ej = [0.0; 2];
+                for a in 0..r {
+                    ej[a] = e[(j, a)];
+                }
+                let mut quad = 0.0;
+                for a in 0..r {
+                    for b in 0..r {
+                        quad += ej[a] * ci[a][b] * ej[b];
+                    }
+                }
+                tr.q[j] -= quad;
+                tr.mean[j] += (0..r).map(|a| ej[a] * kappa[a]).sum::<f64>();
+            }
+        }
+    }
+    let mut diag = faer::Col::from_fn(r, |c| sign[c]);
+    rank_r_update_clobber(l.rb_mut(), w.as_mut(), diag.as_diagonal_mut()).is_ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -29,7 +29,7 @@ use faer::{Accum, Mat, MatRef, Par};
 use super::factor;
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{check_data, check_inputs, col_mut, col_ref};
+use crate::linalg::{check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot};
 use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
 
 /// The tracked test set.
@@ -299,12 +299,7 @@ impl IncrementalExact {
             .tracked
             .as_ref()
             .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
-        if range.start > range.end || range.end > tr.xs.nrows() {
-            return Err(GpError::InvalidInput(format!(
-                "rows {range:?} of a tracked set of {}",
-                tr.xs.nrows()
-            )));
-        }
+        check_tracked_range(&range, tr.xs.nrows())?;
         if !self.factored() {
             return self.prior(range.len());
         }
@@ -562,8 +557,4 @@ impl IncrementalExact {
 
 fn sq(a: &[f64]) -> f64 {
     a.iter().map(|t| t * t).sum()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }

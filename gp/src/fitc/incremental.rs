@@ -25,17 +25,18 @@
 
 use std::collections::VecDeque;
 
-use faer::linalg::cholesky::llt::update::rank_r_update_clobber;
-use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Mat, MatRef, Par};
 
 use super::evaluator::FitcEvaluator;
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{check_data, check_inputs, col_mut, col_ref};
+use crate::linalg::{
+    TrackedChange, check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot,
+    rank_change,
+};
 use crate::types::{Hyperparameters, Predictive};
 pub use crate::types::{IncrementalOptions, RefactorCounts};
 
@@ -363,12 +364,7 @@ impl IncrementalFitc {
             .tracked
             .as_ref()
             .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
-        if range.start > range.end || range.end > tr.xs.nrows() {
-            return Err(GpError::InvalidInput(format!(
-                "rows {range:?} of a tracked set of {}",
-                tr.xs.nrows()
-            )));
-        }
+        check_tracked_range(&range, tr.xs.nrows())?;
         if self.factor.is_none() {
             return self.prior(range.len());
         }
@@ -427,7 +423,6 @@ impl IncrementalFitc {
     /// window points `changes` (one, or an add then a drop), in one pass of faer's update over
     /// `La`, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
     /// positive definite (the caller refactors; `La` may then be clobbered).
-    #[allow(clippy::needless_range_loop)] // 2 x 2 algebra reads best by index
     fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
         let f = self.factor.as_mut().expect("rank_change needs a factor");
         let r = changes.len();
@@ -437,7 +432,7 @@ impl IncrementalFitc {
             .iter()
             .map(|&(i, _)| 1.0 / self.window[i].g.sqrt())
             .collect();
-        let mut w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].v[k] * scale[c]);
+        let w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].v[k] * scale[c]);
         // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
         let rho: Vec<f64> = changes
             .iter()
@@ -445,95 +440,17 @@ impl IncrementalFitc {
             .map(|(&(i, _), sc)| (self.window[i].y - self.hyp.mean) * sc)
             .collect();
         let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
-        let tracking = self.tracked.is_some() && f.alpha.is_some();
-        if tracking || sign.iter().any(|s| *s < 0.0) {
-            // P = La^-1 W; its Gram matrix is W^T A^-1 W.
-            let mut p = w.clone();
-            solve_lower_triangular_in_place(f.la.as_ref(), p.as_mut(), Par::Seq);
-            let gram = |a: usize, b: usize| dot(col_ref(p.as_ref(), a), col_ref(p.as_ref(), b));
-            let mut g = [[0.0; 2]; 2];
-            for a in 0..r {
-                for b in 0..r {
-                    g[a][b] = gram(a, b);
-                }
-            }
-            // The factor stays positive definite: a lone drop needs 1 - |p|^2 > tol; a drop
-            // after an add, 1 - w2^T (A + w1 w1^T)^-1 w2 > tol.
-            let den = match (r, sign[0] < 0.0) {
-                (1, true) => 1.0 - g[0][0],
-                (1, false) => 1.0 + g[0][0],
-                _ => 1.0 - (g[1][1] - g[0][1] * g[0][1] / (1.0 + g[0][0])),
-            };
-            if !(den.is_finite() && den > self.opts.downdate_tol) {
-                return false;
-            }
-            if tracking {
-                let tr = self.tracked.as_mut().expect("tracking");
-                let alpha = f.alpha.as_mut().expect("tracking");
-                // H = A^-1 W; C = S + G (S = diag(sign) = S^-1); A'^-1 = A^-1 - H C^-1 H^T.
-                let mut h = p;
-                solve_upper_triangular_in_place(f.la.transpose(), h.as_mut(), Par::Seq);
-                let mut c = [[0.0, 0.0], [0.0, 1.0]];
-                for a in 0..r {
-                    for b in 0..r {
-                        c[a][b] = g[a][b] + if a == b { sign[a] } else { 0.0 };
-                    }
-                }
-                let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
-                if !(det.is_finite() && det != 0.0) {
-                    return false;
-                }
-                let ci = [
-                    [c[1][1] / det, -c[0][1] / det],
-                    [-c[1][0] / det, c[0][0] / det],
-                ];
-                // alpha' = alpha + H kappa, kappa = S rho - C^-1 (W^T alpha + G S rho).
-                let mut srho = [0.0; 2];
-                for a in 0..r {
-                    srho[a] = sign[a] * rho[a];
-                }
-                let mut u = [0.0; 2];
-                for a in 0..r {
-                    u[a] = dot(col_ref(w.as_ref(), a), alpha);
-                    for b in 0..r {
-                        u[a] += g[a][b] * srho[b];
-                    }
-                }
-                let mut kappa = [0.0; 2];
-                for a in 0..r {
-                    kappa[a] = srho[a] - (0..r).map(|b| ci[a][b] * u[b]).sum::<f64>();
-                }
-                for (k, al) in alpha.iter_mut().enumerate() {
-                    *al += (0..r).map(|a| h[(k, a)] * kappa[a]).sum::<f64>();
-                }
-                // E = T^T H (ns x r): the means move by E kappa, q by E C^-1 E^T.
-                let mut e = Mat::zeros(tr.t.ncols(), r);
-                matmul(
-                    e.as_mut(),
-                    Accum::Replace,
-                    tr.t.transpose(),
-                    h.as_ref(),
-                    1.0,
-                    Par::Seq,
-                );
-                for j in 0..tr.q.len() {
-                    let mut ej = [0.0; 2];
-                    for a in 0..r {
-                        ej[a] = e[(j, a)];
-                    }
-                    let mut quad = 0.0;
-                    for a in 0..r {
-                        for b in 0..r {
-                            quad += ej[a] * ci[a][b] * ej[b];
-                        }
-                    }
-                    tr.q[j] -= quad;
-                    tr.m[j] += (0..r).map(|a| ej[a] * kappa[a]).sum::<f64>();
-                }
-            }
-        }
-        let mut diag = faer::Col::from_fn(r, |c| sign[c]);
-        if rank_r_update_clobber(f.la.as_mut(), w.as_mut(), diag.as_diagonal_mut()).is_err() {
+        let tracked = match (self.tracked.as_mut(), f.alpha.as_mut()) {
+            (Some(tr), Some(alpha)) => Some(TrackedChange {
+                weights: alpha,
+                t: tr.t.as_ref(),
+                q: &mut tr.q,
+                mean: &mut tr.m,
+            }),
+            _ => None,
+        };
+        let tol = self.opts.downdate_tol;
+        if !rank_change(f.la.as_mut(), w, &sign, &rho, tol, tracked) {
             return false;
         }
         // `is_nan` too: a NaN pivot fails every comparison.
@@ -648,8 +565,4 @@ fn alpha_of(f: &Factor) -> Vec<f64> {
 
 fn sq(a: &[f64]) -> f64 {
     a.iter().map(|t| t * t).sum()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }

@@ -22,7 +22,6 @@
 
 use std::collections::VecDeque;
 
-use faer::linalg::cholesky::llt::update::rank_r_update_clobber;
 use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
@@ -31,7 +30,10 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::{Core, features, frequencies, unpack};
 use crate::error::{GpError, Result};
-use crate::linalg::{check_data, check_inputs, col_mut, col_ref};
+use crate::linalg::{
+    TrackedChange, check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot,
+    rank_change,
+};
 use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
 
 /// The factor of the current window (absent while the window is empty).
@@ -320,12 +322,7 @@ impl IncrementalSsgpr {
             .tracked
             .as_ref()
             .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
-        if range.start > range.end || range.end > tr.xs.nrows() {
-            return Err(GpError::InvalidInput(format!(
-                "rows {range:?} of a tracked set of {}",
-                tr.xs.nrows()
-            )));
-        }
+        check_tracked_range(&range, tr.xs.nrows())?;
         if self.factor.is_none() {
             return self.prior(range.len());
         }
@@ -384,7 +381,6 @@ impl IncrementalSsgpr {
     /// points `changes` (one, or an add then a drop), in one pass of faer's update, with the
     /// tracked set and `beta` by Woodbury. `false` if the result would not be positive definite
     /// (the caller refactors; `L` may then be clobbered).
-    #[allow(clippy::needless_range_loop)] // 2 x 2 algebra reads best by index
     fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
         let r = changes.len();
         debug_assert!((1..=2).contains(&r));
@@ -398,95 +394,17 @@ impl IncrementalSsgpr {
         let tol = self.opts.downdate_tol;
         let f = self.factor.as_mut().expect("rank_change needs a factor");
         let mm = f.l.nrows();
-        let mut w = Mat::from_fn(mm, r, |k, c| phis[c][k]);
-        let tracking = self.tracked.is_some() && f.beta.is_some();
-        if tracking || sign.iter().any(|s| *s < 0.0) {
-            // P = L^-1 W; its Gram matrix is W^T A^-1 W.
-            let mut p = w.clone();
-            solve_lower_triangular_in_place(f.l.as_ref(), p.as_mut(), Par::Seq);
-            let mut g = [[0.0; 2]; 2];
-            for a in 0..r {
-                for b in 0..r {
-                    g[a][b] = dot(col_ref(p.as_ref(), a), col_ref(p.as_ref(), b));
-                }
-            }
-            // Positive definite after: a lone drop needs 1 - |p|^2 > tol; a drop after an add,
-            // 1 - w2^T (A + w1 w1^T)^-1 w2 > tol.
-            let den = match (r, sign[0] < 0.0) {
-                (1, true) => 1.0 - g[0][0],
-                (1, false) => 1.0 + g[0][0],
-                _ => 1.0 - (g[1][1] - g[0][1] * g[0][1] / (1.0 + g[0][0])),
-            };
-            if !(den.is_finite() && den > tol) {
-                return false;
-            }
-            if tracking {
-                let tr = self.tracked.as_mut().expect("tracking");
-                let beta = f.beta.as_mut().expect("tracking");
-                // H = A^-1 W; C = S + G (S = diag(sign) = S^-1); A'^-1 = A^-1 - H C^-1 H^T.
-                let mut h = p;
-                solve_upper_triangular_in_place(f.l.transpose(), h.as_mut(), Par::Seq);
-                let mut c = [[0.0, 0.0], [0.0, 1.0]];
-                for a in 0..r {
-                    for b in 0..r {
-                        c[a][b] = g[a][b] + if a == b { sign[a] } else { 0.0 };
-                    }
-                }
-                let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
-                if !(det.is_finite() && det != 0.0) {
-                    return false;
-                }
-                let ci = [
-                    [c[1][1] / det, -c[0][1] / det],
-                    [-c[1][0] / det, c[0][0] / det],
-                ];
-                // beta' = beta + H kappa, kappa = S rho - C^-1 (W^T beta + G S rho).
-                let mut srho = [0.0; 2];
-                for a in 0..r {
-                    srho[a] = sign[a] * rho[a];
-                }
-                let mut u = [0.0; 2];
-                for a in 0..r {
-                    u[a] = dot(col_ref(w.as_ref(), a), beta);
-                    for b in 0..r {
-                        u[a] += g[a][b] * srho[b];
-                    }
-                }
-                let mut kappa = [0.0; 2];
-                for a in 0..r {
-                    kappa[a] = srho[a] - (0..r).map(|b| ci[a][b] * u[b]).sum::<f64>();
-                }
-                for (k, be) in beta.iter_mut().enumerate() {
-                    *be += (0..r).map(|a| h[(k, a)] * kappa[a]).sum::<f64>();
-                }
-                // E = Phi_s H (ns x r): the means move by E kappa, q by E C^-1 E^T.
-                let mut e = Mat::zeros(tr.phi.ncols(), r);
-                matmul(
-                    e.as_mut(),
-                    Accum::Replace,
-                    tr.phi.transpose(),
-                    h.as_ref(),
-                    1.0,
-                    Par::Seq,
-                );
-                for j in 0..tr.q.len() {
-                    let mut ej = [0.0; 2];
-                    for a in 0..r {
-                        ej[a] = e[(j, a)];
-                    }
-                    let mut quad = 0.0;
-                    for a in 0..r {
-                        for b in 0..r {
-                            quad += ej[a] * ci[a][b] * ej[b];
-                        }
-                    }
-                    tr.q[j] -= quad;
-                    tr.m[j] += (0..r).map(|a| ej[a] * kappa[a]).sum::<f64>();
-                }
-            }
-        }
-        let mut diag = faer::Col::from_fn(r, |c| sign[c]);
-        if rank_r_update_clobber(f.l.as_mut(), w.as_mut(), diag.as_diagonal_mut()).is_err() {
+        let w = Mat::from_fn(mm, r, |k, c| phis[c][k]);
+        let tracked = match (self.tracked.as_mut(), f.beta.as_mut()) {
+            (Some(tr), Some(beta)) => Some(TrackedChange {
+                weights: beta,
+                t: tr.phi.as_ref(),
+                q: &mut tr.q,
+                mean: &mut tr.m,
+            }),
+            _ => None,
+        };
+        if !rank_change(f.l.as_mut(), w, &sign, &rho, tol, tracked) {
             return false;
         }
         // `is_nan` too: a NaN pivot fails every comparison.
@@ -588,8 +506,4 @@ fn beta_of(f: &Factor) -> Vec<f64> {
 
 fn sq(a: &[f64]) -> f64 {
     a.iter().map(|t| t * t).sum()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }

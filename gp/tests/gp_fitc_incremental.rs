@@ -3,12 +3,14 @@
 //! downdate-fallback refactorisations, with new hyperparameters, and never a NaN.
 
 use faer::Mat;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, IncrementalOptions};
 use sqdm_gp::model::{Hyperparameters, Posterior};
 
-const WIDTH: usize = 24;
+mod common;
+
+use common::{WIDTH, pixel, test_inputs};
 
 fn hyp() -> Hyperparameters {
     Hyperparameters {
@@ -20,13 +22,6 @@ fn hyp() -> Hyperparameters {
     }
 }
 
-/// Pixel `k` of a raster scan `WIDTH` wide: position and a smooth value plus noise.
-fn pixel(k: usize, rng: &mut ChaCha8Rng) -> ([f64; 2], f64) {
-    let (x, y) = ((k % WIDTH) as f64, (k / WIDTH) as f64);
-    let v = 0.4 + 0.2 * (x / 4.0).sin() * (y / 3.0).cos() + 0.01 * rng.random::<f64>();
-    ([x, y], v)
-}
-
 /// Inducing inputs on a grid covering lines `0..lines`.
 fn grid(lines: usize) -> Mat<f64> {
     let per = WIDTH / 3;
@@ -35,19 +30,6 @@ fn grid(lines: usize) -> Mat<f64> {
             (3 * (k % per)) as f64 + 1.0
         } else {
             (k / per) as f64
-        }
-    })
-}
-
-/// The rest of line `line` from `from` and the whole next line.
-fn test_inputs(line: usize, from: usize) -> Mat<f64> {
-    let n = (WIDTH - from) + WIDTH;
-    Mat::from_fn(n, 2, |i, j| {
-        let k = line * WIDTH + from + i;
-        if j == 0 {
-            (k % WIDTH) as f64
-        } else {
-            (k / WIDTH) as f64
         }
     })
 }

@@ -4,14 +4,16 @@
 //! hyperparameters, and never a NaN.
 
 use faer::Mat;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sqdm_gp::exact::{ExactPosterior, IncrementalExact};
 use sqdm_gp::fitc::IncrementalOptions;
 use sqdm_gp::model::{Hyperparameters, Posterior};
 use sqdm_gp::prior::Priors;
 
-const WIDTH: usize = 24;
+mod common;
+
+use common::{WIDTH, max_gap, pixel, test_inputs};
 
 fn hyp() -> Hyperparameters {
     Hyperparameters {
@@ -21,34 +23,6 @@ fn hyp() -> Hyperparameters {
         mean: 0.4,
         points: None,
     }
-}
-
-/// Pixel `k` of a raster scan `WIDTH` wide: position and a smooth value plus noise.
-fn pixel(k: usize, rng: &mut ChaCha8Rng) -> ([f64; 2], f64) {
-    let (x, y) = ((k % WIDTH) as f64, (k / WIDTH) as f64);
-    let v = 0.4 + 0.2 * (x / 4.0).sin() * (y / 3.0).cos() + 0.01 * rng.random::<f64>();
-    ([x, y], v)
-}
-
-/// The rest of line `line` from `from` and the whole next line.
-fn test_inputs(line: usize, from: usize) -> Mat<f64> {
-    let n = (WIDTH - from) + WIDTH;
-    Mat::from_fn(n, 2, |i, j| {
-        let k = line * WIDTH + from + i;
-        if j == 0 {
-            (k % WIDTH) as f64
-        } else {
-            (k / WIDTH) as f64
-        }
-    })
-}
-
-fn max_gap(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| (p - q).abs())
-        .fold(0.0, f64::max)
 }
 
 /// Largest absolute difference of mean and variance between `inc` and a fresh exact

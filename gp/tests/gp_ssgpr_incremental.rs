@@ -4,7 +4,7 @@
 //! hyperparameters, and never a NaN.
 
 use faer::Mat;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use sqdm_gp::fitc::IncrementalOptions;
@@ -12,7 +12,9 @@ use sqdm_gp::model::{Dataset, Hyperparameters, Posterior};
 use sqdm_gp::prior::Priors;
 use sqdm_gp::ssgpr::{IncrementalSsgpr, SsgprPosterior};
 
-const WIDTH: usize = 24;
+mod common;
+
+use common::{WIDTH, max_gap, pixel, test_inputs};
 
 /// `m` spectral points (scaled by ell, so N(0, I)) drawn from `seed`.
 fn hyp_with(m: usize, seed: u64) -> Hyperparameters {
@@ -28,34 +30,6 @@ fn hyp_with(m: usize, seed: u64) -> Hyperparameters {
 
 fn hyp() -> Hyperparameters {
     hyp_with(20, 11)
-}
-
-/// Pixel `k` of a raster scan `WIDTH` wide: position and a smooth value plus noise.
-fn pixel(k: usize, rng: &mut ChaCha8Rng) -> ([f64; 2], f64) {
-    let (x, y) = ((k % WIDTH) as f64, (k / WIDTH) as f64);
-    let v = 0.4 + 0.2 * (x / 4.0).sin() * (y / 3.0).cos() + 0.01 * rng.random::<f64>();
-    ([x, y], v)
-}
-
-/// The rest of line `line` from `from` and the whole next line.
-fn test_inputs(line: usize, from: usize) -> Mat<f64> {
-    let n = (WIDTH - from) + WIDTH;
-    Mat::from_fn(n, 2, |i, j| {
-        let k = line * WIDTH + from + i;
-        if j == 0 {
-            (k % WIDTH) as f64
-        } else {
-            (k / WIDTH) as f64
-        }
-    })
-}
-
-fn max_gap(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| (p - q).abs())
-        .fold(0.0, f64::max)
 }
 
 /// Largest absolute difference of mean and variance between `inc` and a fresh SSGPR

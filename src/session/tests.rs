@@ -847,8 +847,9 @@ fn pixel_session(ppl: u32, lines: u32, active: u32) -> Session {
     Session::new(spec(&c).unwrap()).unwrap()
 }
 
-/// A fresh FITC conditioning at the session's hyperparameters on the last `cap` valid pixels
-/// of `measured` (position, value, valid; in measuring order), predicting at `xs`.
+/// A fresh conditioning of the session's method at its hyperparameters on the last `cap` valid
+/// pixels of `measured` (position, value, valid; in measuring order), predicting at `xs`:
+/// FITC's evaluator, SSGPR's posterior, or the exact GP's for the sliding-window SoD.
 fn fresh_prediction(
     s: &Session,
     measured: &[((f64, f64), f64, bool)],
@@ -864,11 +865,22 @@ fn fresh_prediction(
     );
     let y: Vec<f64> = ok.iter().map(|m| m.1).collect();
     let h = s.hyperparameters().unwrap();
-    let z = h.points.as_ref().unwrap();
-    let post = crate::gp::fitc::FitcEvaluator::default()
-        .posterior(x.as_ref(), &y, z.as_ref(), h, 0.0)
-        .unwrap();
-    predict_with(&post, xs).unwrap()
+    let priors = crate::gp::prior::Priors::default();
+    let post: Box<dyn model::Posterior> = match s.spec().method {
+        Method::Fitc => Box::new(
+            crate::gp::fitc::FitcEvaluator::default()
+                .posterior(x.as_ref(), &y, h.points.as_ref().unwrap().as_ref(), h, 0.0)
+                .unwrap(),
+        ),
+        Method::Ssgpr => Box::new(
+            crate::gp::ssgpr::SsgprPosterior::new(&model::Dataset { x, y }, h, &priors).unwrap(),
+        ),
+        Method::SodSlidingWindow => {
+            Box::new(crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap())
+        }
+        m => panic!("no fresh conditioning for {m:?} here"),
+    };
+    predict_with(post.as_ref(), xs).unwrap()
 }
 
 #[test]
@@ -1461,37 +1473,6 @@ fn with_fixed_inducing_inputs_the_stability_refactor_is_the_line_paths() {
     assert!(r.requested >= 2, "{r:?}");
 }
 
-/// A fresh conditioning of the session's method at its hyperparameters on the last `cap` valid
-/// pixels of `measured`, predicting at `xs`: SSGPR's posterior, or the exact GP's for the
-/// sliding-window SoD.
-fn fresh_of_method(
-    s: &Session,
-    measured: &[((f64, f64), f64, bool)],
-    cap: usize,
-    xs: &[(f64, f64)],
-) -> model::Predictive {
-    let ok: Vec<_> = measured.iter().filter(|m| m.2).collect();
-    let ok = &ok[ok.len().saturating_sub(cap)..];
-    let x = faer::Mat::from_fn(
-        ok.len(),
-        2,
-        |i, j| if j == 0 { ok[i].0.0 } else { ok[i].0.1 },
-    );
-    let y: Vec<f64> = ok.iter().map(|m| m.1).collect();
-    let h = s.hyperparameters().unwrap();
-    let priors = crate::gp::prior::Priors::default();
-    let post: Box<dyn model::Posterior> = match s.spec().method {
-        Method::Ssgpr => Box::new(
-            crate::gp::ssgpr::SsgprPosterior::new(&model::Dataset { x, y }, h, &priors).unwrap(),
-        ),
-        Method::SodSlidingWindow => {
-            Box::new(crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap())
-        }
-        m => panic!("no fresh conditioning for {m:?} here"),
-    };
-    predict_with(post.as_ref(), xs).unwrap()
-}
-
 /// Streams lines 2..6 in chunks of 1-3 pixels (pixel 5 of each invalid) on a session of
 /// `method` (lines 0-1 as `line`s; a fit and its off-path rebuild after line 3) and returns the
 /// worst gap between the pixel predictions and a fresh conditioning on the window.
@@ -1546,7 +1527,7 @@ fn pixel_path_against_fresh(method: Method, sod_active_size: u32) -> (Session, f
                 .map(|q| g.position(q, k))
                 .chain((0..ppl).map(|q| g.position(q, k + 1)))
                 .collect();
-            let want = fresh_of_method(&s, &measured, cap, &xs);
+            let want = fresh_prediction(&s, &measured, cap, &xs);
             let got_mean = p.current_mean.iter().chain(&p.next_mean);
             let got_var = p.current_variance.iter().chain(&p.next_variance);
             for (a, b) in got_mean.zip(&want.mean).chain(got_var.zip(&want.var)) {

@@ -67,10 +67,7 @@ impl Session {
                 if pixels.is_empty() {
                     return Err(SessionError::NoValidPixel);
                 }
-                let capacity = match self.spec.sod.active_size {
-                    0 => self.spec.active_lines as usize * g.pixels_per_line as usize,
-                    n => n,
-                };
+                let capacity = self.spec.sod_capacity();
                 let set = EvolvingActiveSet::new(
                     capacity,
                     2,

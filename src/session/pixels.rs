@@ -36,6 +36,11 @@ use crate::gp::ssgpr::IncrementalSsgpr;
 /// The methods with a pixel path, as the API names them (for the error that refuses the rest).
 const PIXEL_METHODS: &str = "METHOD_FITC, METHOD_SSGPR or METHOD_SOD_SLIDING_WINDOW";
 
+/// Whether `m` has a pixel path: the methods of [`PIXEL_METHODS`], one [`PixelModel`] each.
+fn has_pixel_path(m: Method) -> bool {
+    matches!(m, Method::Fitc | Method::Ssgpr | Method::SodSlidingWindow)
+}
+
 /// The pixel path's incremental posterior, by the session's method (an enum, not a trait
 /// object: three known models, and `carry_counts` needs two of the same kind).
 #[derive(Debug, Clone)]
@@ -542,10 +547,7 @@ impl Session {
 
     fn check_chunk(&self, c: &PixelsInput) -> Result<(), SessionError> {
         let g = &self.spec.grid;
-        if !matches!(
-            self.spec.method,
-            Method::Fitc | Method::Ssgpr | Method::SodSlidingWindow
-        ) {
+        if !has_pixel_path(self.spec.method) {
             return Err(no_pixel_path(self.spec.method));
         }
         if c.line_index >= g.lines {
@@ -711,13 +713,13 @@ impl Session {
             .ok_or(SessionError::NoModel)
     }
 
-    /// Points in the pixel window: `active_lines` lines' worth, or for the sliding-window SoD
-    /// `sod.active_size` when set (the evolving GP's rule).
+    /// Points in the pixel window: for the sliding-window SoD its set's capacity (as the
+    /// evolving GP's), else `active_lines` lines' worth.
     fn pixel_capacity(&self) -> usize {
-        let lines = (self.spec.active_lines * self.spec.grid.pixels_per_line) as usize;
-        match (self.spec.method, self.spec.sod.active_size) {
-            (Method::SodSlidingWindow, n) if n > 0 => n,
-            _ => lines,
+        if self.spec.method == Method::SodSlidingWindow {
+            self.spec.sod_capacity()
+        } else {
+            (self.spec.active_lines * self.spec.grid.pixels_per_line) as usize
         }
     }
 

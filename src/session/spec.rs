@@ -489,6 +489,15 @@ fn check_linear_margin(v: f64) -> Result<f64, SessionError> {
 }
 
 impl SessionSpec {
+    /// Points a session-held SoD set keeps (the evolving GP's, the pixel path's sliding
+    /// window): `sod.active_size`, or `active_lines` lines' worth when it is 0.
+    pub(crate) fn sod_capacity(&self) -> usize {
+        match self.sod.active_size {
+            0 => self.active_lines as usize * self.grid.pixels_per_line as usize,
+            n => n,
+        }
+    }
+
     /// Validates a client's config and fills in every default. Errors name the field.
     pub fn new(
         cfg: Option<&SessionConfig>,

@@ -161,6 +161,21 @@ pub(crate) fn half_logdet(l: MatRef<'_, f64>) -> f64 {
     (0..l.nrows()).map(|i| l[(i, i)].ln()).sum()
 }
 
+/// One point `(x, y)` of `d` coordinates, finite (what every incremental model's `push`
+/// takes), or the error saying which it is not.
+pub(crate) fn check_point(x: &[f64], y: f64, d: usize) -> Result<()> {
+    if x.len() != d {
+        return Err(GpError::InvalidInput(format!(
+            "point has {} coordinates, expected {d}",
+            x.len()
+        )));
+    }
+    if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::InvalidInput("non-finite point".into()));
+    }
+    Ok(())
+}
+
 /// `range` as rows of a tracked test set of `rows` (what every incremental model's
 /// `predict_tracked` takes), or the error naming both.
 pub(crate) fn check_tracked_range(range: &std::ops::Range<usize>, rows: usize) -> Result<()> {

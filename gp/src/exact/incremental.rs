@@ -29,7 +29,9 @@ use faer::{Accum, Mat, MatRef, Par};
 use super::factor;
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot};
+use crate::linalg::{
+    check_data, check_inputs, check_point, check_tracked_range, col_mut, col_ref, dot,
+};
 use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
 
 /// The tracked test set.
@@ -201,16 +203,7 @@ impl IncrementalExact {
     /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
     /// non-finite value or a wrong dimension without changing anything.
     pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
-        if x.len() != self.d {
-            return Err(GpError::InvalidInput(format!(
-                "point has {} coordinates, expected {}",
-                x.len(),
-                self.d
-            )));
-        }
-        if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::InvalidInput("non-finite point".into()));
-        }
+        check_point(x, y, self.d)?;
         if !self.factored() {
             self.window.push_back((x.to_vec(), y));
             self.trim();

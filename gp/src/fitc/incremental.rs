@@ -34,8 +34,8 @@ use super::evaluator::FitcEvaluator;
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
 use crate::linalg::{
-    TrackedChange, check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot,
-    rank_change,
+    TrackedChange, check_data, check_inputs, check_point, check_tracked_range, col_mut, col_ref,
+    dot, rank_change,
 };
 use crate::types::{Hyperparameters, Predictive};
 pub use crate::types::{IncrementalOptions, RefactorCounts};
@@ -242,16 +242,7 @@ impl IncrementalFitc {
     /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
     /// non-finite value or a wrong dimension without changing anything.
     pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
-        let d = self.z.ncols();
-        if x.len() != d {
-            return Err(GpError::InvalidInput(format!(
-                "point has {} coordinates, expected {d}",
-                x.len()
-            )));
-        }
-        if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::InvalidInput("non-finite point".into()));
-        }
+        check_point(x, y, self.z.ncols())?;
         let Some(f) = self.factor.as_ref() else {
             self.window.push_back(Point {
                 x: x.to_vec(),

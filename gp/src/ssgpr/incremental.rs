@@ -31,8 +31,8 @@ use faer::{Accum, Mat, MatRef, Par};
 use super::{Core, features, frequencies, unpack};
 use crate::error::{GpError, Result};
 use crate::linalg::{
-    TrackedChange, check_data, check_inputs, check_tracked_range, col_mut, col_ref, dot,
-    rank_change,
+    TrackedChange, check_data, check_inputs, check_point, check_tracked_range, col_mut, col_ref,
+    dot, rank_change,
 };
 use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
 
@@ -221,16 +221,7 @@ impl IncrementalSsgpr {
     /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
     /// non-finite value or a wrong dimension without changing anything.
     pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
-        let d = self.w.ncols();
-        if x.len() != d {
-            return Err(GpError::InvalidInput(format!(
-                "point has {} coordinates, expected {d}",
-                x.len()
-            )));
-        }
-        if !y.is_finite() || x.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::InvalidInput("non-finite point".into()));
-        }
+        check_point(x, y, self.w.ncols())?;
         self.window.push_back((x.to_vec(), y));
         if self.factor.is_none() {
             self.trim();

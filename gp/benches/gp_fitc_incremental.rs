@@ -155,24 +155,13 @@ fn summary() {
     let (w_fr, c_fr) = samples(40, |i| {
         black_box(fresh(&mut FitcEvaluator::default(), &inc3, n3 + i));
     });
-    for (name, w, c) in [
-        ("incremental_update_predict_next", &w_inc, &c_inc),
-        (
-            "incremental_update_predict_tracked_rest_and_next",
-            &w_tr,
-            &c_tr,
-        ),
-        ("fresh_condition_predict_next", &w_fr, &c_fr),
-    ] {
-        println!(
-            "R2 {name}: wall p50 {:.1} us p99 {:.1} us | thread cpu p50 {:.1} us p99 {:.1} us ({} samples)",
-            pct(w, 0.5),
-            pct(w, 0.99),
-            pct(c, 0.5),
-            pct(c, 0.99),
-            w.len()
-        );
-    }
+    print_row("incremental_update_predict_next", &w_inc, &c_inc);
+    print_row(
+        "incremental_update_predict_tracked_rest_and_next",
+        &w_tr,
+        &c_tr,
+    );
+    print_row("fresh_condition_predict_next", &w_fr, &c_fr);
     println!(
         "R2 ratio fresh/incremental (p50 wall) = {:.0}x, (p50 cpu) = {:.0}x; refactors during the 3000 pixels: {refactors:?}",
         pct(&w_fr, 0.5) / pct(&w_inc, 0.5),
@@ -215,100 +204,104 @@ fn print_row(name: &str, w: &[Duration], c: &[Duration]) {
     );
 }
 
-/// The SSGPR and sliding-window exact pixel models: pixel in (oldest out) + next pixel
-/// predicted, the tracked rest-of-line + next-line answer, and the fresh conditioning + predict.
+/// The summary rows of one pixel model, `$new` an empty model with a window of `$n`, on the full
+/// window `($x, $y)`: pixel in (oldest out) + next pixel predicted, the tracked rest-of-line +
+/// next-line answer, and `$fresh` (pixel index -> a fresh conditioning + predict). A macro, as
+/// the models share no trait.
+macro_rules! model_summary {
+    ($label:literal, $prefix:literal, $new:expr, $fresh:expr, $x:expr, $y:expr, $n:expr) => {{
+        let n = $n;
+        let mut inc = $new;
+        inc.reset_window($x.as_ref(), $y).expect("window");
+        let (w_inc, c_inc) = samples(1000, |i| {
+            let p = pos(n + i);
+            inc.push(&p, surface(p[0], p[1])).expect("push");
+            black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
+        });
+        let refactors = inc.refactors();
+        let mut inc2 = $new;
+        inc2.reset_window($x.as_ref(), $y).expect("window");
+        let mut line = usize::MAX;
+        let (w_tr, c_tr) = samples(600, |i| {
+            let k = n + i;
+            if k / WIDTH != line {
+                line = k / WIDTH;
+                inc2.track(rest_and_next(k).as_ref()).expect("track");
+            }
+            let p = pos(k);
+            inc2.push(&p, surface(p[0], p[1])).expect("push");
+            black_box(
+                inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
+                    .expect("tracked"),
+            );
+        });
+        let (w_fr, c_fr) = samples(20, |i| {
+            black_box($fresh(n + i));
+        });
+        print_row(
+            concat!($prefix, "_incremental_update_predict_next"),
+            &w_inc,
+            &c_inc,
+        );
+        print_row(
+            concat!($prefix, "_incremental_update_predict_tracked_rest_and_next"),
+            &w_tr,
+            &c_tr,
+        );
+        print_row(
+            concat!($prefix, "_fresh_condition_predict_next"),
+            &w_fr,
+            &c_fr,
+        );
+        println!(
+            concat!(
+                "R2 ",
+                $label,
+                " ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: \
+                 {:?}; memory with the tracked set {} KiB"
+            ),
+            pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
+            refactors,
+            inc2.memory_bytes() / 1024
+        );
+    }};
+}
+
+/// The SSGPR and sliding-window exact pixel models, each against its own fresh conditioning.
 fn summary_ssgpr_sod() {
     let (x, y, n) = window_data();
     let opts = IncrementalOptions::default();
     let h = ssgpr_hyp();
-    let mut inc = IncrementalSsgpr::new(&h, n, opts).expect("model");
-    inc.reset_window(x.as_ref(), &y).expect("window");
-    let (w_inc, c_inc) = samples(1000, |i| {
-        let p = pos(n + i);
-        inc.push(&p, surface(p[0], p[1])).expect("push");
-        black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
-    });
-    let refactors = inc.refactors();
-    let mut inc2 = IncrementalSsgpr::new(&h, n, opts).expect("model");
-    inc2.reset_window(x.as_ref(), &y).expect("window");
-    let mut line = usize::MAX;
-    let (w_tr, c_tr) = samples(600, |i| {
-        let k = n + i;
-        if k / WIDTH != line {
-            line = k / WIDTH;
-            inc2.track(rest_and_next(k).as_ref()).expect("track");
-        }
-        let p = pos(k);
-        inc2.push(&p, surface(p[0], p[1])).expect("push");
-        black_box(
-            inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
-                .expect("tracked"),
-        );
-    });
-    let (w_fr, c_fr) = samples(20, |i| {
-        let post = SsgprPosterior::new(
+    model_summary!(
+        "SSGPR",
+        "ssgpr",
+        IncrementalSsgpr::new(&h, n, opts).expect("model"),
+        |k| SsgprPosterior::new(
             &Dataset {
                 x: x.clone(),
                 y: y.clone(),
             },
             &h,
-            &Priors::default(),
+            &Priors::default()
         )
-        .expect("fresh");
-        black_box(post.predict(one(n + i).as_ref()).expect("predict"));
-    });
-    print_row("ssgpr_incremental_update_predict_next", &w_inc, &c_inc);
-    print_row(
-        "ssgpr_incremental_update_predict_tracked_rest_and_next",
-        &w_tr,
-        &c_tr,
+        .expect("fresh")
+        .predict(one(k).as_ref())
+        .expect("predict"),
+        x,
+        &y,
+        n
     );
-    print_row("ssgpr_fresh_condition_predict_next", &w_fr, &c_fr);
-    println!(
-        "R2 SSGPR ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: {refactors:?}; memory with the tracked set {} KiB",
-        pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
-        inc2.memory_bytes() / 1024
-    );
-
-    let mut inc = IncrementalExact::new(&hyp(), 2, n, opts).expect("model");
-    inc.reset_window(x.as_ref(), &y).expect("window");
-    let (w_inc, c_inc) = samples(1000, |i| {
-        let p = pos(n + i);
-        inc.push(&p, surface(p[0], p[1])).expect("push");
-        black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
-    });
-    let refactors = inc.refactors();
-    let mut inc2 = IncrementalExact::new(&hyp(), 2, n, opts).expect("model");
-    inc2.reset_window(x.as_ref(), &y).expect("window");
-    let mut line = usize::MAX;
-    let (w_tr, c_tr) = samples(600, |i| {
-        let k = n + i;
-        if k / WIDTH != line {
-            line = k / WIDTH;
-            inc2.track(rest_and_next(k).as_ref()).expect("track");
-        }
-        let p = pos(k);
-        inc2.push(&p, surface(p[0], p[1])).expect("push");
-        black_box(
-            inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
-                .expect("tracked"),
-        );
-    });
-    let (w_fr, c_fr) = samples(20, |i| {
-        let post = ExactPosterior::new(x.as_ref(), &y, &hyp(), &Priors::default()).expect("fresh");
-        black_box(post.predict(one(n + i).as_ref()).expect("predict"));
-    });
-    print_row("sod_incremental_update_predict_next", &w_inc, &c_inc);
-    print_row(
-        "sod_incremental_update_predict_tracked_rest_and_next",
-        &w_tr,
-        &c_tr,
-    );
-    print_row("sod_fresh_condition_predict_next", &w_fr, &c_fr);
-    println!(
-        "R2 SoD ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: {refactors:?}; memory with the tracked set {} KiB",
-        pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
-        inc2.memory_bytes() / 1024
+    model_summary!(
+        "SoD",
+        "sod",
+        IncrementalExact::new(&hyp(), 2, n, opts).expect("model"),
+        |k| ExactPosterior::new(x.as_ref(), &y, &hyp(), &Priors::default())
+            .expect("fresh")
+            .predict(one(k).as_ref())
+            .expect("predict"),
+        x,
+        &y,
+        n
     );
 }
 

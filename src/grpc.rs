@@ -219,6 +219,11 @@ impl Learner for LearnerService {
             variance: p.variance,
             noise_variance: p.noise_variance,
             model_version: p.model_version,
+            guard: p
+                .guard
+                .iter()
+                .map(|g| proto::GuardReason::from(*g) as i32)
+                .collect(),
         }))
     }
 

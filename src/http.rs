@@ -132,7 +132,8 @@ pub struct SessionView {
     pub updated_at: f64,
     /// e.g. "FEEDFORWARD_POLICY_SELECT".
     pub feedforward: &'static str,
-    /// Which predictor made the last prediction ("gp", "previous_line", "linear").
+    /// Which predictor made the last prediction ("gp", "previous_line", "linear",
+    /// "measured_line").
     pub last_predictor: Option<&'static str>,
     /// Predictions served per predictor.
     pub predictor_lines: BTreeMap<&'static str, u64>,
@@ -141,6 +142,26 @@ pub struct SessionView {
     /// Refined predictions of this session by timeliness: on_time, late (withheld), skipped,
     /// and fits cut to a fair share under load (shared).
     pub refined: BTreeMap<&'static str, u64>,
+    /// The guard on served values: its bounds in force and the predictions it replaced.
+    pub guard: GuardView,
+}
+
+/// The guard on served values, as the session view shows it.
+#[derive(Debug, Clone, Serialize)]
+pub struct GuardView {
+    /// Lowest and highest mean the session may serve, V (absent before the first line).
+    pub envelope_v: Option<(f64, f64)>,
+    /// Largest served change from the line measured last, V.
+    pub max_step_v: Option<f64>,
+    /// Whether the envelope is the config's bias limits (else derived from the lines).
+    pub bias_limits_set: bool,
+    /// Predictions replaced by the measured line, by reason.
+    pub replacements: BTreeMap<&'static str, u64>,
+    /// Noise amplification of the ESC-lag correction (absent when the lag is unknown).
+    pub esc_lag_gain: Option<f64>,
+    /// The ESC time constant the lag is undone with, s (the stated one unless the measured
+    /// lines contradict it).
+    pub esc_tau_in_force_s: Option<f64>,
 }
 
 pub use crate::session::spec::method_name;
@@ -209,6 +230,18 @@ impl From<&SessionInfo> for SessionView {
                 ("skipped", i.timeliness.skipped),
                 ("shared", i.timeliness.shared),
             ]),
+            guard: GuardView {
+                envelope_v: i.guard_bounds.map(|b| (b.lo, b.hi)),
+                max_step_v: i.guard_bounds.map(|b| b.max_step),
+                bias_limits_set: i.spec.guard.bias.is_some(),
+                replacements: i
+                    .guard_replacements
+                    .iter()
+                    .map(|(r, n)| (r.name(), *n))
+                    .collect(),
+                esc_lag_gain: i.esc_lag_gain,
+                esc_tau_in_force_s: i.esc_tau_in_force_s,
+            },
         }
     }
 }

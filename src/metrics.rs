@@ -78,6 +78,9 @@ pub mod names {
     /// Counter: pixel models rebuilt after a fit off the pixel path, label `outcome`
     /// (swapped: in use; discarded: the session had moved on).
     pub const PIXEL_REBUILDS: &str = "sqdm_pixel_rebuilds_total";
+    /// Counter: predictions the guard replaced by the measured line, labels `path` (line,
+    /// pixel, predict) and `reason` (non_finite_mean, variance, envelope, step).
+    pub const GUARD_REPLACEMENTS: &str = "sqdm_guard_replacements_total";
     /// Counter (rendered at scrape time from /proc): CPU time of the process, seconds.
     pub const PROCESS_CPU: &str = "process_cpu_seconds_total";
     /// Gauge (rendered at scrape time from /proc): resident memory, bytes.
@@ -155,6 +158,11 @@ const HELP: &[(&str, &str)] = &[
     (
         names::FIT_QUEUE_WAIT,
         "Seconds a fit waited for a fit worker.",
+    ),
+    (
+        names::GUARD_REPLACEMENTS,
+        "Served predictions the guard replaced by the line measured last, by path (line, pixel, \
+         predict) and reason (non_finite_mean, variance, envelope, step).",
     ),
 ];
 
@@ -273,6 +281,22 @@ impl Metrics {
     /// Counts one prediction sent whose mean `predictor` made.
     pub fn predictor(&self, predictor: crate::session::Predictor) {
         self.count(names::FEEDFORWARD_PREDICTOR, "predictor", predictor.name());
+    }
+
+    /// Counts one prediction the session's guard replaced by the measured line.
+    pub fn guard(&self, path: crate::session::ServedPath, why: crate::session::GuardReason) {
+        self.recorder
+            .register_counter(
+                &Key::from_parts(
+                    names::GUARD_REPLACEMENTS,
+                    vec![
+                        Label::new("path", path.name()),
+                        Label::new("reason", why.name()),
+                    ],
+                ),
+                &META,
+            )
+            .increment(1);
     }
 
     /// Counts one provisional conditioning.

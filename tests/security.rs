@@ -629,6 +629,21 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        bias_min_v: if small {
+            rng.random_range(-3.0..1.0)
+        } else {
+            wild(rng)
+        },
+        bias_max_v: if small {
+            rng.random_range(-1.0..3.0)
+        } else {
+            wild(rng)
+        },
+        max_step_v: if small {
+            rng.random_range(-0.1..0.5)
+        } else {
+            wild(rng)
+        },
     }
 }
 

@@ -590,6 +590,7 @@ impl Feedforward for LearnerFeedforward {
                 proto::Predictor::Gp => "gp",
                 proto::Predictor::PreviousLine => "previous_line",
                 proto::Predictor::Linear => "linear",
+                proto::Predictor::MeasuredLine => "measured_line",
                 proto::Predictor::Unspecified => "unspecified",
             }
             .to_string(),

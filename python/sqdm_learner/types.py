@@ -107,6 +107,8 @@ def session_config(
     esc_tau_s: float = 0.0,
     fit_budget_fraction: float = 0.0,
     selection_linear_margin: float = 0.0,
+    bias_limits_v: tuple[float, float] | None = None,
+    max_step_v: float = 0.0,
 ) -> Any:
     """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
 
@@ -139,6 +141,12 @@ def session_config(
             the whole budget). Set 1, or ``max_evaluations``, for fits that use the budget.
         selection_linear_margin: Select: linear extrapolation is chosen over the GP only below
             this fraction of the GP's recent error, in (0, 1]; 0 = the server's default.
+        bias_limits_v: ``(min, max)``, volts: the instrument's bias limits; every mean the
+            server serves lies within them. None: the server derives its envelope from the
+            measured lines.
+        max_step_v: Largest change of a served mean from the line measured last, volts; 0 =
+            derived from the measured lines. A prediction beyond the envelope or the step is
+            replaced by the measured line (its ``guard`` says why).
 
     Raises:
         ValueError: An argument has an unknown name or a wrong shape (the message names it).
@@ -164,6 +172,7 @@ def session_config(
         esc_tau_s=float(esc_tau_s),
         fit_budget_fraction=float(fit_budget_fraction),
         selection_linear_margin=float(selection_linear_margin),
+        max_step_v=float(max_step_v),
         seed=int(seed),
         label=label,
     )
@@ -174,6 +183,9 @@ def session_config(
             cfg.inducing_inputs.add(x=float(x), y=float(y))
     if optimize is not None:
         cfg.optimize = bool(optimize)
+    if bias_limits_v is not None:
+        lo, hi = bias_limits_v
+        cfg.bias_min_v, cfg.bias_max_v = float(lo), float(hi)
     return cfg
 
 
@@ -207,12 +219,16 @@ class Prediction:
         variance: Predictive variance of the latent potential per point, V^2.
         noise_variance: sigma_n^2, V^2; add it to ``variance`` for a measurement's variance.
         model_version: The model that predicted.
+        guard: Per point, ``"none"`` or why the server's guard replaced its mean by the
+            measured value nearest to it (``"non_finite_mean"``, ``"variance"``,
+            ``"envelope"``, ``"step"``).
     """
 
     mean: np.ndarray
     variance: np.ndarray
     noise_variance: float
     model_version: int
+    guard: tuple[str, ...] = ()
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -222,6 +238,7 @@ class Prediction:
             np.asarray(p.variance, dtype=np.float64),
             p.noise_variance,
             p.model_version,
+            tuple(_name(pb2.GuardReason, g, "GUARD_REASON_") for g in p.guard),
             p,
         )
 
@@ -282,6 +299,9 @@ class SessionInfo:
             predictions by how they met their lines' deadlines: sent in time; ready too late and
             withheld; not fitted (no evaluation fitted in the budget); fits cut to a fair share
             of their window because other sessions' fits waited.
+        guard_replacements: Predictions the server's guard replaced this scan, by reason.
+        envelope_v: ``(min, max)`` volts a served mean may take now (None before a line).
+        max_step_v: Largest served change from the line measured last, volts.
     """
 
     session_id: str
@@ -302,6 +322,9 @@ class SessionInfo:
     refined_late: int
     refined_skipped: int
     fits_shared: int
+    guard_replacements: dict[str, int] = field(default_factory=dict)
+    envelope_v: tuple[float, float] | None = None
+    max_step_v: float = 0.0
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -326,6 +349,9 @@ class SessionInfo:
             s.refined_late,
             s.refined_skipped,
             s.fits_shared,
+            {g.name: int(g.value) for g in s.guard_replacements},
+            (s.envelope_min_v, s.envelope_max_v) if s.envelope_max_v > s.envelope_min_v else None,
+            s.max_step_v,
             s,
         )
 
@@ -385,8 +411,12 @@ class LinePrediction:
         variance: Predictive variance of the latent potential per pixel, V^2.
         noise_variance: sigma_n^2, V^2.
         fit: The fit behind a refined prediction (None for a provisional one).
-        predictor: What made ``mean``: ``"gp"``, ``"previous_line"`` or ``"linear"`` (the
-            server's select policy may serve another predictor than the GP).
+        predictor: What made ``mean``: ``"gp"``, ``"previous_line"``, ``"linear"`` (the
+            server's select policy may serve another predictor than the GP) or
+            ``"measured_line"`` (the measured line as measured: the guard's fallback, or the
+            select policy's baseline when the ESC's lag is known).
+        guard: ``"none"``, or why the server's guard replaced the prediction by the measured
+            line (``"non_finite_mean"``, ``"variance"``, ``"envelope"``, ``"step"``).
     """
 
     target_line: int
@@ -399,6 +429,7 @@ class LinePrediction:
     points_used: int
     fit: FitSummary | None
     predictor: str = "gp"
+    guard: str = "none"
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -415,6 +446,7 @@ class LinePrediction:
             p.points_used,
             FitSummary.from_proto(p.fit) if p.HasField("fit") and kind == "refined" else None,
             _name(pb2.Predictor, p.predictor, "PREDICTOR_"),
+            _name(pb2.GuardReason, p.guard, "GUARD_REASON_"),
             p,
         )
 
@@ -487,6 +519,8 @@ class PixelPrediction:
         noise_variance: sigma_n^2, V^2.
         model_version: The session's model version.
         points_used: Pixels in the window the prediction is conditioned on.
+        current_guard, next_guard: ``"none"``, or why the server's guard replaced
+            ``current_mean`` / ``next_mean`` by measured values.
     """
 
     line_index: int
@@ -499,6 +533,8 @@ class PixelPrediction:
     noise_variance: float
     model_version: int
     points_used: int
+    current_guard: str = "none"
+    next_guard: str = "none"
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -514,6 +550,8 @@ class PixelPrediction:
             p.noise_variance,
             p.model_version,
             p.points_used,
+            _name(pb2.GuardReason, p.current_guard, "GUARD_REASON_"),
+            _name(pb2.GuardReason, p.next_guard, "GUARD_REASON_"),
             p,
         )
 

@@ -5,9 +5,10 @@
 use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
 use crate::session::{
-    Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, InitialHyperparameters, LineInput,
-    LinePrediction, PixelPrediction, PixelsInput, PredictionKind, Predictor, PriorConfig,
-    SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig, epoch_seconds,
+    Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
+    LineInput, LinePrediction, PixelPrediction, PixelsInput, PredictionKind, Predictor,
+    PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
+    epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -88,6 +89,19 @@ impl From<Predictor> for super::Predictor {
             Predictor::Gp => Self::Gp,
             Predictor::PreviousLine => Self::PreviousLine,
             Predictor::Linear => Self::Linear,
+            Predictor::MeasuredLine => Self::MeasuredLine,
+        }
+    }
+}
+
+impl From<Option<GuardReason>> for super::GuardReason {
+    fn from(r: Option<GuardReason>) -> Self {
+        match r {
+            None => Self::None,
+            Some(GuardReason::NonFiniteMean) => Self::NonFiniteMean,
+            Some(GuardReason::Variance) => Self::Variance,
+            Some(GuardReason::Envelope) => Self::Envelope,
+            Some(GuardReason::Step) => Self::Step,
         }
     }
 }
@@ -190,6 +204,9 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             esc_tau_s: c.esc_tau_s,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
+            bias_min_v: c.bias_min_v,
+            bias_max_v: c.bias_max_v,
+            max_step_v: c.max_step_v,
         })
     }
 }
@@ -258,6 +275,9 @@ impl From<&SessionConfig> for super::SessionConfig {
             esc_tau_s: c.esc_tau_s,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
+            bias_min_v: c.bias_min_v,
+            bias_max_v: c.bias_max_v,
+            max_step_v: c.max_step_v,
         }
     }
 }
@@ -335,6 +355,8 @@ impl From<PixelPrediction> for super::PixelPrediction {
             noise_variance: p.noise_variance,
             model_version: p.model_version,
             points_used: p.points_used,
+            current_guard: super::GuardReason::from(p.current_guard) as i32,
+            next_guard: super::GuardReason::from(p.next_guard) as i32,
         }
     }
 }
@@ -389,6 +411,7 @@ impl From<LinePrediction> for super::LinePrediction {
             model_version: p.model_version,
             points_used: p.points_used,
             predictor: super::Predictor::from(p.predictor) as i32,
+            guard: super::GuardReason::from(p.guard) as i32,
         }
     }
 }
@@ -419,6 +442,19 @@ impl From<&SessionInfo> for super::SessionInfo {
             refined_late: i.timeliness.late,
             refined_skipped: i.timeliness.skipped,
             fits_shared: i.timeliness.shared,
+            guard_replacements: i
+                .guard_replacements
+                .iter()
+                .map(|(r, n)| super::NamedValue {
+                    name: r.name().into(),
+                    value: *n as f64,
+                })
+                .collect(),
+            envelope_min_v: i.guard_bounds.map_or(0.0, |b| b.lo),
+            envelope_max_v: i.guard_bounds.map_or(0.0, |b| b.hi),
+            max_step_v: i.guard_bounds.map_or(0.0, |b| b.max_step),
+            esc_lag_gain: i.esc_lag_gain.unwrap_or(0.0),
+            esc_tau_in_force_s: i.esc_tau_in_force_s.unwrap_or(0.0),
         }
     }
 }

@@ -162,6 +162,8 @@ pub struct PointPrediction {
     pub noise_variance: f64,
     /// The model that made them.
     pub model_version: u64,
+    /// Per point: why the session's guard replaced its mean, if it did.
+    pub guard: Vec<Option<crate::session::GuardReason>>,
 }
 
 /// Why a slot could not be inserted.
@@ -389,25 +391,36 @@ impl Service {
                 "points[{i}] is not finite"
             ))));
         }
-        let (post, version) = {
+        let (post, version, (bounds, references)) = {
             let st = slot.lock();
             if st.closed {
                 return Err(self.count(closed(id)));
             }
-            let post = st
-                .session
-                .posterior()
-                .ok_or_else(|| self.count(crate::session::SessionError::NoModel.into()))?;
-            (post, st.session.model_version())
+            let no_model = || self.count(crate::session::SessionError::NoModel.into());
+            let post = st.session.posterior().ok_or_else(no_model)?;
+            let refs = st.session.point_references(points).ok_or_else(no_model)?;
+            (post, st.session.model_version(), refs)
         };
-        // Predict outside the session lock: the posterior is immutable and shared.
-        let p = crate::session::predict_with(post.as_ref(), points)
+        // Predict outside the session lock: the posterior is immutable and shared. The
+        // session's guard, with the bounds and references taken under the lock, checks every
+        // point before it leaves.
+        let mut p = crate::session::predict_with(post.as_ref(), points)
             .map_err(|e| self.count(e.into()))?;
+        let guard =
+            crate::session::guard::guard_points(bounds, &mut p.mean, &mut p.var, &references);
+        if guard.iter().any(Option::is_some) {
+            slot.lock().session.count_point_replacements(&guard);
+            for why in guard.iter().flatten() {
+                self.metrics()
+                    .guard(crate::session::ServedPath::Points, *why);
+            }
+        }
         Ok(PointPrediction {
             mean: p.mean,
             variance: p.var,
             noise_variance: p.noise_var,
             model_version: version,
+            guard,
         })
     }
 

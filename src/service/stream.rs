@@ -38,7 +38,7 @@ use super::slot::{Slot, SlotState};
 use super::{Service, ServiceError, closed};
 use crate::session::{
     FitJob, FitOutcome, FitResult, FitStatus, LineInput, LineOutcome, LinePrediction,
-    PixelPrediction, PixelsInput, Session, SessionError,
+    PixelPrediction, PixelsInput, ServedPath, Session, SessionError,
 };
 
 /// What a session's stream carries, in order.
@@ -180,17 +180,20 @@ impl Service {
             },
         };
         let predicted = match &event {
-            StreamEvent::Provisional(p) => Some(p.predictor),
+            StreamEvent::Provisional(p) => Some((p.predictor, p.guard)),
             _ => None,
         };
         if tx.send(event).await.is_err() {
             return false;
         }
         self.delivered(slot);
-        if let Some(predictor) = predicted {
+        if let Some((predictor, guard)) = predicted {
             let m = self.metrics();
             m.provisional.increment(1);
             m.predictor(predictor);
+            if let Some(why) = guard {
+                m.guard(ServedPath::Line, why);
+            }
             m.provisional_latency
                 .record(arrived.elapsed().as_secs_f64());
             // Only now: the refined prediction must not overtake the provisional one.
@@ -240,7 +243,12 @@ impl Service {
         let predicted = matches!(outcome.prediction, Some(Ok(_)));
         let event = match outcome.prediction {
             None => None,
-            Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
+            Some(Ok(p)) => {
+                for why in [p.current_guard, p.next_guard].into_iter().flatten() {
+                    self.metrics().guard(ServedPath::Pixel, why);
+                }
+                Some(StreamEvent::Pixels(p))
+            }
             Some(Err(e)) => {
                 let error = match e {
                     // Stored, but nothing to predict with yet.
@@ -369,13 +377,16 @@ impl Service {
         let Some(tx) = &st.subscriber else {
             return;
         };
-        let predictor = pred.predictor;
+        let (predictor, guard) = (pred.predictor, pred.guard);
         pred.fit.status = st.session.last_fit().status;
         pred.fit.reason.clone_from(&st.session.last_fit().reason);
         match tx.try_send(StreamEvent::Refined(pred)) {
             Ok(()) => {
                 m.refined.increment(1);
                 m.predictor(predictor);
+                if let Some(why) = guard {
+                    m.guard(ServedPath::Line, why);
+                }
                 if let Some(d) = deadline {
                     m.refined_outcome("on_time");
                     m.refined_slack

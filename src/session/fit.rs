@@ -189,9 +189,17 @@ impl Session {
                 self.posterior = Some(post.clone());
                 self.model_version += 1;
                 self.last_fit = summary;
-                let pred = self.make_prediction(PredictionKind::Refined, newest, p, &*post);
-                self.last_prediction = Some(pred.clone());
-                FitOutcome::Fitted(Some(pred))
+                match self.make_prediction(PredictionKind::Refined, newest, p, &*post) {
+                    Ok(pred) => {
+                        self.last_prediction = Some(pred.clone());
+                        FitOutcome::Fitted(Some(pred))
+                    }
+                    Err(e) => {
+                        self.last_fit.failure =
+                            format!("fitted model failed to predict line {target}: {e}");
+                        FitOutcome::Fitted(None)
+                    }
+                }
             }
             Err(e) => {
                 summary.failure = format!("fitted model failed to predict line {target}: {e}");

@@ -17,7 +17,8 @@ use faer::Mat;
 
 use super::error::SessionError;
 use super::evolving::EvolvingState;
-use super::forecast::Selector;
+use super::forecast::{Predictor, Selector};
+use super::guard::{Bounds, Guard, GuardReason, ServedPath, filled};
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{
     FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
@@ -75,6 +76,8 @@ pub struct Session {
     pub(super) selector: Selector,
     /// The pixel path (partial lines); idle until the first chunk.
     pub(super) pixels: PixelState,
+    /// The last check of everything served (not persisted: rebuilt from the stored lines).
+    pub(super) guard: Guard,
 }
 
 fn finite_prediction(p: &model::Predictive) -> bool {
@@ -90,6 +93,7 @@ impl Session {
         let now = SystemTime::now();
         let selector = Selector::new(spec.feedforward, spec.esc_lag)
             .with_linear_margin(spec.selection_linear_margin);
+        let guard = Guard::new(spec.guard);
         Ok(Self {
             spec,
             checked,
@@ -112,6 +116,7 @@ impl Session {
             updated_at: now,
             selector,
             pixels: PixelState::default(),
+            guard,
         })
     }
 
@@ -302,10 +307,9 @@ impl Session {
     ) -> Result<model::Predictive, SessionError> {
         let xs = self.spec.grid.line_inputs(target);
         let p = post.predict(xs.as_ref())?;
-        if p.mean.len() != self.spec.grid.pixels_per_line as usize
-            || p.var.len() != p.mean.len()
-            || !finite_prediction(&p)
-        {
+        // Non-finite values are the guard's to replace (`make_prediction`); a wrong shape is a
+        // model that cannot be served at all.
+        if p.mean.len() != self.spec.grid.pixels_per_line as usize || p.var.len() != p.mean.len() {
             return Err(SessionError::NonFinite);
         }
         Ok(p)
@@ -359,6 +363,7 @@ impl Session {
         let feedforward = (!line.feedforward.is_empty()).then_some(line.feedforward.as_slice());
         self.selector
             .observe(index, &line.values, &line.valid, feedforward);
+        self.observe_guard(&line);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.newest_deadline = Some(arrived + line.budget);
         let fraction = self.spec.fit_budget_fraction;
@@ -404,11 +409,16 @@ impl Session {
             };
         };
         match self.predict_line(post.as_ref(), target) {
-            Ok(p) => {
-                let pred = self.make_prediction(PredictionKind::Provisional, index, p, &*post);
-                self.last_prediction = Some(pred.clone());
-                LineOutcome::Predicted(pred)
-            }
+            Ok(p) => match self.make_prediction(PredictionKind::Provisional, index, p, &*post) {
+                Ok(pred) => {
+                    self.last_prediction = Some(pred.clone());
+                    LineOutcome::Predicted(pred)
+                }
+                Err(e) => {
+                    self.last_fit.failure = format!("predicting line {target} failed: {e}");
+                    LineOutcome::NoModel(self.last_fit.failure.clone())
+                }
+            },
             Err(e) => {
                 self.last_fit.failure = format!("predicting line {target} failed: {e}");
                 LineOutcome::NoModel(self.last_fit.failure.clone())
@@ -452,24 +462,105 @@ impl Session {
         source: u32,
         p: model::Predictive,
         post: &dyn Posterior,
-    ) -> LinePrediction {
+    ) -> Result<LinePrediction, SessionError> {
         let line = |k: Option<u32>| {
             k.and_then(|k| self.lines.get(&k))
                 .map(|l| l.values.as_slice())
         };
         let (previous, before) = (line(Some(source)), line(source.checked_sub(1)));
-        let (mean, predictor) = self.selector.choose(source + 1, p.mean, previous, before);
-        LinePrediction {
-            target_line: source + 1,
+        let target = source + 1;
+        let (mut mean, mut predictor) = self.selector.choose(target, p.mean, previous, before);
+        let mut variance = p.var;
+        // A model was conditioned on valid pixels of stored lines, so there is a reference;
+        // without one nothing is served.
+        let reference = self
+            .measured_reference(source)
+            .ok_or(SessionError::NoValidPixel)?;
+        let fallback = self.selector.baseline_mse();
+        let guard = self.guard.apply(
+            ServedPath::Line,
+            &mut mean,
+            &mut variance,
+            &reference,
+            fallback,
+        );
+        if guard.is_some() {
+            predictor = Predictor::MeasuredLine;
+            self.selector.guard_replaced(target, &mean);
+        }
+        Ok(LinePrediction {
+            target_line: target,
             source_line: source,
             kind,
             predictor,
+            guard,
             mean,
-            variance: p.var,
+            variance,
             noise_variance: p.noise_var,
             model_version: self.model_version,
             points_used: post.points_used() as u32,
             fit: self.last_fit.clone(),
+        })
+    }
+
+    /// Widens the guard's measured range with a stored line (and its line-to-line change from
+    /// the line before, if stored).
+    fn observe_guard(&mut self, line: &ScanLine) {
+        let before = line
+            .index
+            .checked_sub(1)
+            .and_then(|k| self.lines.get(&k))
+            .map(|l| (l.values.as_slice(), l.valid.as_slice()));
+        self.guard.observe(&line.values, &line.valid, before);
+    }
+
+    /// The newest stored line at or below `upto` with a valid pixel, as measured, its invalid
+    /// pixels filled from their neighbours: what the guard holds a prediction against and falls
+    /// back to.
+    pub(super) fn measured_reference(&self, upto: u32) -> Option<Vec<f64>> {
+        self.lines
+            .range(..=upto)
+            .rev()
+            .find_map(|(_, l)| filled(&l.values, &l.valid))
+    }
+
+    /// The guard's bounds in force (`None` before a valid pixel, without bias limits).
+    pub fn guard_bounds(&self) -> Option<Bounds> {
+        self.guard.bounds()
+    }
+
+    /// What `Predict` at `points` is checked against: the bounds, and per point the measured
+    /// value at the nearest pixel of the nearest stored line (in y; the newer on a tie). Taken
+    /// under the session's lock; the prediction itself runs outside it.
+    pub fn point_references(&self, points: &[(f64, f64)]) -> Option<(Option<Bounds>, Vec<f64>)> {
+        let g = &self.spec.grid;
+        let mut cache: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+        let mut refs = Vec::with_capacity(points.len());
+        for &(x, y) in points {
+            let row = ((y - g.origin_y) / g.pitch_y).round();
+            let col = ((x - g.origin_x) / g.pitch_x).round();
+            let row = row.clamp(0.0, f64::from(g.lines - 1)) as u32;
+            let col = col.clamp(0.0, f64::from(g.pixels_per_line - 1)) as usize;
+            let below = self.lines.range(..=row).next_back().map(|(k, _)| *k);
+            let above = self.lines.range(row..).next().map(|(k, _)| *k);
+            let k = match (below, above) {
+                (Some(b), Some(a)) if a - row <= row - b => a,
+                (Some(b), _) => b,
+                (None, Some(a)) => a,
+                (None, None) => return None,
+            };
+            if !cache.contains_key(&k) {
+                cache.insert(k, self.measured_reference(k)?);
+            }
+            refs.push(cache[&k][col]);
+        }
+        Some((self.guard.bounds(), refs))
+    }
+
+    /// Counts replacements the service's guard made on `Predict` points outside the lock.
+    pub fn count_point_replacements(&mut self, reasons: &[Option<GuardReason>]) {
+        for r in reasons.iter().flatten() {
+            self.guard.count(ServedPath::Points, *r);
         }
     }
 
@@ -501,6 +592,7 @@ impl Session {
         s.hyp = hyp;
         for l in lines {
             let index = l.index;
+            s.observe_guard(&l);
             let rescan = s.lines.insert(index, l).is_some();
             s.newest = Some(index);
             s.data_version += 1;
@@ -607,6 +699,10 @@ impl Session {
                 .map(|(p, n)| (*p, *n))
                 .collect(),
             predictor_rms_error: self.selector.rms_errors(),
+            guard_replacements: self.guard.replacements(),
+            guard_bounds: self.guard.bounds(),
+            esc_lag_gain: self.selector.lag().map(|l| l.gain()),
+            esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
         }
     }
 

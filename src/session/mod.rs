@@ -11,6 +11,8 @@
 //! - `evolving`: the evolving GP's scan-long active set.
 //! - [`forecast`]: the feedforward policy: per line the GP, the previous line or linear
 //!   extrapolation, by their one-line-ahead errors on the lines measured.
+//! - [`guard`]: the last check of every value served (finite, within the envelope, a bounded
+//!   step from the line measured last), with the measured line as the fallback.
 //! - [`fit`]: the fit job copied out of a session and applying its result.
 //! - [`machine`]: the [`Session`] itself.
 
@@ -18,6 +20,7 @@ pub mod error;
 mod evolving;
 pub mod fit;
 pub mod forecast;
+pub mod guard;
 pub mod line;
 pub mod machine;
 pub mod outcome;
@@ -27,6 +30,7 @@ pub mod spec;
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
 pub use forecast::{DEFAULT_LINEAR_MARGIN, EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
+pub use guard::{Bounds, Guard, GuardLimits, GuardReason, ServedPath};
 pub use line::{LineInput, ScanLine, check_line};
 pub use machine::{Session, predict_with};
 pub use outcome::{

@@ -4,6 +4,7 @@
 use std::time::SystemTime;
 
 use super::forecast::Predictor;
+use super::guard::{Bounds, GuardReason};
 use super::spec::SessionSpec;
 use crate::gp::GpError;
 use crate::gp::model::FitReport;
@@ -129,6 +130,8 @@ pub struct LinePrediction {
     /// Which predictor made `mean` (the session's feedforward policy chose it; `variance` is
     /// the GP's whichever it is).
     pub predictor: Predictor,
+    /// Why the guard replaced the prediction by the measured line, if it did.
+    pub guard: Option<GuardReason>,
 }
 
 /// What happened to a received line.
@@ -238,6 +241,15 @@ pub struct SessionInfo {
     /// Each predictor's RMS one-line-ahead error over the last `selection_lines` lines measured,
     /// V (what the select policy chooses by; kept under the GP policy too).
     pub predictor_rms_error: Vec<(Predictor, f64)>,
+    /// Predictions the guard replaced this scan, by reason (every reason listed).
+    pub guard_replacements: Vec<(GuardReason, u64)>,
+    /// The guard's bounds in force (`None` before the first valid pixel, without bias limits).
+    pub guard_bounds: Option<Bounds>,
+    /// Noise amplification of the ESC-lag correction in force, when the lag is known.
+    pub esc_lag_gain: Option<f64>,
+    /// The ESC time constant the session corrects with: the stated one unless the measured
+    /// lines contradict it, s.
+    pub esc_tau_in_force_s: Option<f64>,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

@@ -24,6 +24,7 @@ use std::time::Instant;
 use faer::Mat;
 
 use super::error::{SessionError, invalid};
+use super::guard::{self, GuardReason, ServedPath};
 use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine, check_feedforward};
 use super::machine::Session;
 use super::spec::SessionDefaults;
@@ -213,6 +214,11 @@ pub struct PixelPrediction {
     pub model_version: u64,
     /// Points in the incremental window.
     pub points_used: u32,
+    /// Why the guard replaced `current_mean` (by the line measured last), if it did.
+    pub current_guard: Option<GuardReason>,
+    /// Why the guard replaced `next_mean` (by the line in progress so far, then the line
+    /// measured last), if it did.
+    pub next_guard: Option<GuardReason>,
 }
 
 /// What a chunk did.
@@ -368,7 +374,7 @@ impl Session {
                 valid: Vec::with_capacity(n),
                 feedforward: with_ff.then(|| Vec::with_capacity(n)),
                 train: Vec::with_capacity(n),
-                corrected: with_ff && self.spec.esc_lag.is_some() && self.posterior.is_some(),
+                corrected: with_ff && self.selector.lag().is_some() && self.posterior.is_some(),
             });
         }
         // The incremental model first (built on the pixels before this chunk, refactored if the
@@ -379,7 +385,7 @@ impl Session {
             model = self.rebuild_window();
         }
         self.pixels.chunks += 1;
-        let lag = self.spec.esc_lag;
+        let lag = self.selector.lag();
         let line = self.pixels.line.as_mut().expect("line in progress");
         line.values.extend_from_slice(&chunk.values);
         line.valid.extend_from_slice(&valid);
@@ -441,7 +447,13 @@ impl Session {
         let prediction = if chunk.no_prediction {
             None
         } else {
-            Some(model.and_then(|()| self.pixel_prediction(index, filled as u32)))
+            // The line's pixels so far, for the guard's reference of the next line.
+            let so_far = match (&completed, &self.pixels.line) {
+                (Some(c), _) => guard::filled(&c.values, &c.valid),
+                (None, Some(l)) => guard::filled(&l.values, &l.valid),
+                (None, None) => None,
+            };
+            Some(model.and_then(|()| self.pixel_prediction(index, filled as u32, so_far)))
         };
         Ok(PixelsOutcome {
             prediction,
@@ -853,7 +865,16 @@ impl Session {
     }
 
     /// The rest of line `index` from pixel `from` and the next line, from the tracked set.
-    fn pixel_prediction(&mut self, index: u32, from: u32) -> Result<PixelPrediction, SessionError> {
+    ///
+    /// Both pass the guard: the rest of this line is held against the line measured before it
+    /// (the newest stored one for the scan's first line), the next line against `so_far`, the
+    /// pixels of this line measured so far (invalid ones filled), followed by that line.
+    fn pixel_prediction(
+        &mut self,
+        index: u32,
+        from: u32,
+        so_far: Option<Vec<f64>>,
+    ) -> Result<PixelPrediction, SessionError> {
         let g = self.spec.grid;
         let n = g.pixels_per_line as usize;
         let next = (index + 1 < g.lines).then_some(index + 1);
@@ -868,22 +889,53 @@ impl Session {
             None => None,
         };
         let points_used = inc.len() as u32;
-        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
-        if !finite(&cur.mean) || !finite(&cur.var) {
-            return Err(SessionError::NonFinite);
-        }
-        let (next_mean, next_variance) = nxt.map(|p| (p.mean, p.var)).unwrap_or_default();
+        let (mut current_mean, mut current_variance) = (cur.mean, cur.var);
+        let (mut next_mean, mut next_variance) = nxt.map(|p| (p.mean, p.var)).unwrap_or_default();
+        // The guard, as on the line path: the line measured last (before the one in progress)
+        // is the reference of the rest of this line; for the next line the pixels of this one
+        // measured so far come first.
+        let reference = index
+            .checked_sub(1)
+            .and_then(|k| self.measured_reference(k))
+            .or_else(|| self.measured_reference(u32::MAX))
+            .ok_or(SessionError::NoValidPixel)?;
+        let fallback = self.selector.baseline_mse();
+        let current_guard = self.guard.apply(
+            ServedPath::Pixel,
+            &mut current_mean,
+            &mut current_variance,
+            &reference[from as usize..],
+            fallback,
+        );
+        let next_guard = match next {
+            Some(_) => {
+                let mut next_ref = reference.clone();
+                if let Some(done) = so_far.filter(|d| d.len() <= next_ref.len()) {
+                    next_ref[..done.len()].copy_from_slice(&done);
+                }
+                self.guard.apply(
+                    ServedPath::Pixel,
+                    &mut next_mean,
+                    &mut next_variance,
+                    &next_ref,
+                    fallback,
+                )
+            }
+            None => None,
+        };
         Ok(PixelPrediction {
             line_index: index,
             first_pixel: from,
-            current_mean: cur.mean,
-            current_variance: cur.var,
+            current_mean,
+            current_variance,
             next_line: next,
             next_mean,
             next_variance,
             noise_variance: cur.noise_var,
             model_version: self.model_version,
             points_used,
+            current_guard,
+            next_guard,
         })
     }
 }

@@ -11,6 +11,8 @@ use super::forecast::{
     DEFAULT_LINEAR_MARGIN, DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag,
     FeedforwardPolicy, MAX_SELECTION_LINES, Policy,
 };
+use super::guard::{GuardLimits, MAX_STEP_V};
+use super::line::MAX_ABS_VOLTS;
 use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
 
@@ -182,6 +184,13 @@ pub struct SessionConfig {
     /// Select: fraction of the GP's recent error linear extrapolation must beat to be chosen
     /// over it; 0 = [`DEFAULT_LINEAR_MARGIN`], else in (0, 1].
     pub selection_linear_margin: f64,
+    /// Bias limits of the instrument, V: every served mean lies within them. Both 0 = not set
+    /// (the guard derives its envelope from the measured lines).
+    pub bias_min_v: f64,
+    /// See `bias_min_v`.
+    pub bias_max_v: f64,
+    /// Largest served change from the line measured last, V; 0 = derived.
+    pub max_step_v: f64,
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left
@@ -250,6 +259,8 @@ pub struct SessionSpec {
     /// Select: linear extrapolation replaces the GP only below this fraction of its recent
     /// error, in (0, 1].
     pub selection_linear_margin: f64,
+    /// What the guard on served values holds every prediction to.
+    pub guard: GuardLimits,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -462,6 +473,40 @@ fn check_esc_lag(cfg: &SessionConfig) -> Result<Option<EscLag>, SessionError> {
     }
 }
 
+/// The guard's limits of a config: the bias limits both 0 (derived) or
+/// -100 <= min < max <= 100; `max_step_v` 0 (derived) or in (0, 200]. Errors name the field.
+fn check_guard_limits(cfg: &SessionConfig) -> Result<GuardLimits, SessionError> {
+    let (lo, hi) = (cfg.bias_min_v, cfg.bias_max_v);
+    let bias = if lo == 0.0 && hi == 0.0 {
+        None
+    } else {
+        for (name, v) in [("bias_min_v", lo), ("bias_max_v", hi)] {
+            if !(v.is_finite() && v.abs() <= MAX_ABS_VOLTS) {
+                return Err(invalid(format!(
+                    "config.{name} must be finite and within [-{MAX_ABS_VOLTS}, {MAX_ABS_VOLTS}] V, got {v}"
+                )));
+            }
+        }
+        if lo >= hi {
+            return Err(invalid(format!(
+                "config.bias_min_v must be below config.bias_max_v (both 0 = derived from the \
+                 measured lines), got {lo} >= {hi}"
+            )));
+        }
+        Some((lo, hi))
+    };
+    let max_step = match cfg.max_step_v {
+        0.0 => None,
+        v if v > 0.0 && v <= MAX_STEP_V => Some(v),
+        v => {
+            return Err(invalid(format!(
+                "config.max_step_v must be 0 (derived) or in (0, {MAX_STEP_V}] V, got {v}"
+            )));
+        }
+    };
+    Ok(GuardLimits { bias, max_step })
+}
+
 /// The fit budget fraction of a config: 0 = the default (a cap only for a SELECT session whose
 /// client left `max_evaluations` to the server, so the paper's settings and an explicit
 /// evaluation budget keep fits that use the whole line budget), else in (0, 1].
@@ -582,6 +627,7 @@ impl SessionSpec {
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
+            guard: check_guard_limits(cfg)?,
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
@@ -654,6 +700,9 @@ impl SessionSpec {
             esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
             fit_budget_fraction: self.fit_budget_fraction,
             selection_linear_margin: self.selection_linear_margin,
+            bias_min_v: self.guard.bias.map_or(0.0, |b| b.0),
+            bias_max_v: self.guard.bias.map_or(0.0, |b| b.1),
+            max_step_v: self.guard.max_step.unwrap_or(0.0),
         }
     }
 }

@@ -6,7 +6,11 @@
 //! session carries its id in [`AFFINITY_HEADER`] (a replica stamps the ids it creates `rN-...`,
 //! so a deployment routes the id alone to the session's replica); CreateSession carries the API
 //! key, when one is given, as `authorization: Bearer <key>`. A broken Scan stream is re-opened
-//! with bounded backoff by [`LearnerSession::reopen`] / [`LearnerSession::resume`].
+//! with bounded backoff by [`LearnerSession::reopen`] / [`LearnerSession::resume`]; the session
+//! keeps the pixel chunks of its line in progress ([`resend`]) so that a resume sends again the
+//! pixels the server lacks.
+
+mod resend;
 
 use std::time::{Duration, Instant};
 
@@ -19,6 +23,8 @@ use tonic::transport::{Channel, Endpoint};
 use crate::proto::learner_client::LearnerClient;
 use crate::proto::{self, PredictionKind, scan_request, scan_response};
 use crate::service::AFFINITY_HEADER;
+use resend::PixelBuffer;
+pub use resend::Resend;
 
 /// Largest gRPC message either way (an R2-size line with its variance is far below it).
 const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -374,6 +380,8 @@ pub struct LearnerSession {
     token: String,
     stream: Option<ScanStream>,
     opened: Option<proto::ScanOpened>,
+    /// The chunks of the line in progress (and a line they completed, until acknowledged).
+    pixels: PixelBuffer,
 }
 
 impl std::fmt::Debug for LearnerSession {
@@ -452,6 +460,7 @@ impl LearnerSession {
             token,
             stream: None,
             opened: None,
+            pixels: PixelBuffer::default(),
         }
     }
 
@@ -546,9 +555,12 @@ impl LearnerSession {
     }
 
     /// [`reopen`](Self::reopen), then sends again every line of `sent` (the lines sent so far,
-    /// in any order) at or past `ScanOpened.lines_received`, in index order: the session then
-    /// holds every line, as if the stream had never broken. Their predictions arrive on the
-    /// stream like any others (`next_prediction` skips those of other lines).
+    /// in any order) at or past `ScanOpened.lines_received`, in index order, then the pixels
+    /// sent by [`send_pixels`](Self::send_pixels) that the server lacks ([`Self::resend_pixels`]):
+    /// the session then holds every line and every pixel of the line in progress, as if the
+    /// stream had never broken. Their predictions arrive on the stream like any others
+    /// (`next_prediction` skips those of other lines; the resent pixels get one
+    /// `PixelPrediction`, unless their last chunk asked for none).
     pub async fn resume(
         &mut self,
         policy: &ReconnectPolicy,
@@ -563,27 +575,58 @@ impl LearnerSession {
         for l in again {
             self.send_line(l.clone()).await?;
         }
+        self.resend_pixels(&opened).await?;
         Ok(opened)
     }
 
-    /// Sends one line on the open stream.
-    pub async fn send_line(&mut self, line: proto::ScanLine) -> Result<(), ClientError> {
-        let s = self.stream.as_mut().ok_or(ClientError::NotOpen)?;
-        s.tx.send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Line(line)),
-        })
-        .await
-        .map_err(|_| ClientError::StreamClosed)
+    /// Sends again what the server that answered `opened` lacks of the chunks sent: a line they
+    /// completed that is not acknowledged yet (as a `line`, unless `opened.lines_received` is
+    /// past it), then the pixels of the line in progress from `opened.pixels_received` (from
+    /// pixel 0 when the server holds none of it, e.g. after a restart), as one chunk. Returns
+    /// what it sent. [`Self::resume`] calls it; call it yourself after [`Self::reopen`].
+    pub async fn resend_pixels(
+        &mut self,
+        opened: &proto::ScanOpened,
+    ) -> Result<Resend, ClientError> {
+        let r = self.pixels.resend(opened);
+        if let Some(l) = &r.line
+            && l.line_index >= opened.lines_received
+        {
+            self.send_request(scan_request::Kind::Line(l.clone()))
+                .await?;
+        }
+        if let Some(c) = &r.chunk {
+            self.send_request(scan_request::Kind::Pixels(c.clone()))
+                .await?;
+        }
+        Ok(r)
     }
 
-    /// Sends one pixel chunk on the open stream (pixelwise streaming).
-    pub async fn send_pixels(&mut self, chunk: proto::ScanPixels) -> Result<(), ClientError> {
+    async fn send_request(&mut self, kind: scan_request::Kind) -> Result<(), ClientError> {
         let s = self.stream.as_mut().ok_or(ClientError::NotOpen)?;
-        s.tx.send(proto::ScanRequest {
-            kind: Some(scan_request::Kind::Pixels(chunk)),
-        })
-        .await
-        .map_err(|_| ClientError::StreamClosed)
+        s.tx.send(proto::ScanRequest { kind: Some(kind) })
+            .await
+            .map_err(|_| ClientError::StreamClosed)
+    }
+
+    /// Sends one line on the open stream (it replaces any pixels kept for its index).
+    pub async fn send_line(&mut self, line: proto::ScanLine) -> Result<(), ClientError> {
+        if self.stream.is_none() {
+            return Err(ClientError::NotOpen);
+        }
+        self.pixels.line_sent(line.line_index);
+        self.send_request(scan_request::Kind::Line(line)).await
+    }
+
+    /// Sends one pixel chunk on the open stream (pixelwise streaming). The chunk is kept until
+    /// its line is acknowledged, so that [`Self::resume`] can send it again.
+    pub async fn send_pixels(&mut self, chunk: proto::ScanPixels) -> Result<(), ClientError> {
+        if self.stream.is_none() {
+            return Err(ClientError::NotOpen);
+        }
+        let ppl = self.opened.as_ref().map_or(0, |o| o.pixels_per_line);
+        self.pixels.sent(&chunk, ppl);
+        self.send_request(scan_request::Kind::Pixels(chunk)).await
     }
 
     /// The next response of the stream, or `None` once `deadline` has passed. A stream that
@@ -600,6 +643,19 @@ impl LearnerSession {
                 Ok(m) => m.map_err(ClientError::status("Scan"))?,
             };
             let kind = msg.ok_or(ClientError::StreamClosed)?.kind;
+            // A line's acknowledgement: the chunks that completed it are stored.
+            match &kind {
+                Some(scan_response::Kind::Prediction(p))
+                    if p.kind() == PredictionKind::Provisional =>
+                {
+                    self.pixels.acknowledged(p.source_line);
+                }
+                Some(scan_response::Kind::LastLine(l)) => self.pixels.acknowledged(l.line_index),
+                Some(scan_response::Kind::Error(e)) if e.code == tonic::Code::Internal as u32 => {
+                    self.pixels.acknowledged(e.line_index);
+                }
+                _ => {}
+            }
             return Ok(Some(match kind {
                 Some(scan_response::Kind::Prediction(p)) => ScanEvent::Prediction(p),
                 Some(scan_response::Kind::Error(e)) => ScanEvent::Error(e),

@@ -55,6 +55,9 @@ pub fn scan_item(event: StreamEvent) -> Result<proto::ScanResponse, Status> {
             session_id: o.session_id,
             lines_received: o.lines_received,
             last_line_index: o.last_line_index,
+            line_in_progress: o.line_in_progress.map_or(-1, |(k, _)| k as i32),
+            pixels_received: o.line_in_progress.map_or(0, |(_, n)| n),
+            pixels_per_line: o.pixels_per_line,
         }),
         StreamEvent::Provisional(p) | StreamEvent::Refined(p) => {
             scan_response::Kind::Prediction(p.into())

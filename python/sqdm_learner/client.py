@@ -8,7 +8,7 @@ import re
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Sequence
 
 import grpc
@@ -307,6 +307,23 @@ def _add_per_pixel(msg: Any, v: np.ndarray, valid: npt.ArrayLike | None,
             raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
         msg.feedforward.extend(ff.tolist())
 
+# The largest |V| the server accepts in a chunk (it refuses the chunk beyond).
+_MAX_ABS_VOLTS = 100.0
+
+
+@dataclass
+class _PartialLine:
+    """The line in progress as sent by chunks: what a resume sends again."""
+
+    line_index: int
+    values: list[float] = field(default_factory=list)
+    valid: list[bool] = field(default_factory=list)
+    masked: bool = False
+    feedforward: list[float] = field(default_factory=list)
+    budget_seconds: float = 0.0
+    no_prediction: bool = False
+
+
 class ScanStream:
     """The Scan stream of a session, resumed transparently when it breaks.
 
@@ -324,6 +341,16 @@ class ScanStream:
     token is wrong, or the policy's bounds run out, :meth:`next` raises :class:`ScanClosed` /
     :class:`ReconnectFailed`.
 
+    Pixel chunks (:meth:`send_pixels`) are kept too, the line in progress's until the line is
+    complete, then as that line until the server acknowledges it: after a re-open the server's
+    ``ScanOpened`` says which line it holds a part of and how many pixels of it
+    (``line_in_progress``, ``pixels_received``; a restarted server holds none). The pixels it
+    lacks go again as one chunk (after the lines), from ``pixels_received`` or from pixel 0; a
+    line completed by chunks and not acknowledged goes again as a line, as above. Chunks sent
+    while the stream is re-opening are sent by the resume. The server acknowledges a chunk with
+    its answer, but holds the line in progress in memory only (docs/durable-pixels.md): this
+    resend is what makes an acknowledged pixel survive a restart of the server.
+
     The stream keeps every line sent (the last version of each index) for this; that is one
     image's worth of doubles.
     """
@@ -336,6 +363,8 @@ class ScanStream:
         self._events: queue.Queue = queue.Queue()
         self._sent: dict[int, Any] = {}
         self._unacked: dict[int, int] = {}
+        # The line in progress as sent by chunks (see _PartialLine).
+        self._partial: _PartialLine | None = None
         self._closing = False
         self._conn: _Connection | None = None
         self.reconnects = 0
@@ -346,6 +375,7 @@ class ScanStream:
                 raise e.cause from None  # NotFound, PermissionDenied, ...: the server's verdict
             raise
         self.opened = opened
+        self._pixels_per_line = int(opened.pixels_per_line)
         with self._lock:
             self._conn = conn
             died = conn.died_unadopted
@@ -391,6 +421,8 @@ class ScanStream:
                 raise errors.ScanClosed("send_line on a closed ScanStream")
             self._sent[line.line_index] = line
             self._unacked[line.line_index] = self._unacked.get(line.line_index, 0) + 1
+            if self._partial is not None and self._partial.line_index == line.line_index:
+                self._partial = None  # the line replaces the pixels sent for it, as on the server
             if self._conn is not None:
                 self._conn.requests.put(pb2.ScanRequest(line=line))
             # else: reconnecting; the resume sends it.
@@ -422,9 +454,9 @@ class ScanStream:
             no_prediction: Store the chunk without an answer.
             budget_seconds: The line's fit budget if this chunk completes it (0 = default).
 
-        Chunks are not resent after a reconnection (a line completed by chunks is: the server
-        acknowledges it like a line). Raises ValueError for non-finite values or mismatched
-        lengths (checked here), ScanClosed when the stream is closed.
+        After a reconnection the pixels of the line in progress the server lacks are sent
+        again (see the class). Raises ValueError for non-finite values or mismatched lengths
+        (checked here), ScanClosed when the stream is closed.
         """
         v = finite_values(values)
         chunk = pb2.ScanPixels(line_index=int(line_index), first_pixel=int(first_pixel), values=v.tolist(),
@@ -433,8 +465,10 @@ class ScanStream:
         with self._lock:
             if self._closing:
                 raise errors.ScanClosed("send_pixels on a closed ScanStream")
+            self._keep(chunk)
             if self._conn is not None:
                 self._conn.requests.put(pb2.ScanRequest(pixels=chunk))
+            # else: reconnecting; the resume sends the pixels the server lacks.
 
     def next_pixel_prediction(self, *, timeout: float = 10.0,
                               on_other: Callable[[ScanEvent], None] | None = None) -> PixelPrediction:
@@ -550,6 +584,55 @@ class ScanStream:
             return
         self._resume(reason or "")
 
+    def _keep(self, chunk: Any) -> None:
+        """Notes a chunk sent (under the lock): appended to the line in progress if the server
+        will take it (the same line, no gap, no overlap, values within its range), a line that
+        it completes kept as a sent line until acknowledged."""
+        n = len(chunk.values)
+        if any(abs(v) > _MAX_ABS_VOLTS for v in chunk.values):
+            return  # refused by the server: nothing to resend
+        p = self._partial
+        if p is None:
+            if chunk.first_pixel != 0:
+                return
+        elif p.line_index != chunk.line_index or chunk.first_pixel != len(p.values):
+            return
+        elif bool(p.feedforward) != bool(chunk.feedforward):
+            return  # feedforward on every chunk of a line or on none
+        if self._pixels_per_line and chunk.first_pixel + n > self._pixels_per_line:
+            return
+        if p is None:
+            p = self._partial = _PartialLine(chunk.line_index)
+        p.values.extend(chunk.values)
+        p.valid.extend(chunk.valid if chunk.valid else [True] * n)
+        p.masked = p.masked or bool(chunk.valid)
+        p.feedforward.extend(chunk.feedforward)
+        p.budget_seconds, p.no_prediction = chunk.budget_seconds, chunk.no_prediction
+        if len(p.values) == self._pixels_per_line:
+            line = pb2.ScanLine(line_index=p.line_index, values=p.values, budget_seconds=p.budget_seconds)
+            if p.masked:
+                line.valid.extend(p.valid)
+            line.feedforward.extend(p.feedforward)
+            self._sent[p.line_index] = line
+            self._unacked[p.line_index] = self._unacked.get(p.line_index, 0) + 1
+            self._partial = None
+
+    def _pixels_to_resend(self, opened: Any) -> Any | None:
+        """The chunk with the pixels of the line in progress the server that sent ``opened``
+        lacks (from ``pixels_received`` if it holds a part of the line, else from pixel 0)."""
+        p = self._partial
+        if p is None:
+            return None
+        start = opened.pixels_received if opened.line_in_progress == p.line_index else 0
+        if start >= len(p.values):
+            return None
+        c = pb2.ScanPixels(line_index=p.line_index, first_pixel=start, values=p.values[start:],
+                           no_prediction=p.no_prediction, budget_seconds=p.budget_seconds)
+        if p.masked:
+            c.valid.extend(p.valid[start:])
+        c.feedforward.extend(p.feedforward[start:])
+        return c
+
     def _ack(self, index: int) -> None:
         with self._lock:
             n = self._unacked.get(index, 0)
@@ -626,6 +709,10 @@ class ScanStream:
             for i in resend:
                 self._unacked[i] = 1  # sends on the dead stream will never be acknowledged
                 conn.requests.put(pb2.ScanRequest(line=self._sent[i]))
+            chunk = self._pixels_to_resend(opened)
+            if chunk is not None:
+                conn.requests.put(pb2.ScanRequest(pixels=chunk))
+            resent_pixels = None if chunk is None else (chunk.line_index, chunk.first_pixel, len(chunk.values))
             self._conn = conn
             self.opened = opened
             self.reconnects += 1
@@ -633,6 +720,7 @@ class ScanStream:
             if died:
                 self._conn = None
         self._events.put(Resumed(opened.lines_received, opened.last_line_index, tuple(resend),
-                                 getattr(self, "_last_attempt", 1), reason))
+                                 getattr(self, "_last_attempt", 1), reason, opened.line_in_progress,
+                                 opened.pixels_received, resent_pixels))
         if died:
             self._resume("the stream ended right after it re-opened")

@@ -463,6 +463,11 @@ class Resumed:
         resent: The line indices sent again, in the order sent.
         attempt: Which reconnection attempt succeeded (1 = the first).
         reason: Why the previous stream ended.
+        line_in_progress: ``ScanOpened.line_in_progress``: the line the server holds a part of
+            (-1 if none, e.g. after a restart: the line in progress is not stored).
+        pixels_received: ``ScanOpened.pixels_received``: the pixels of it the server holds.
+        resent_pixels: ``(line_index, first_pixel, count)`` of the chunk sent again with the
+            pixels of the line in progress the server lacked, or None.
     """
 
     lines_received: int
@@ -470,6 +475,9 @@ class Resumed:
     resent: tuple[int, ...]
     attempt: int
     reason: str
+    line_in_progress: int = -1
+    pixels_received: int = 0
+    resent_pixels: tuple[int, int, int] | None = None
 
 
 @dataclass(frozen=True)

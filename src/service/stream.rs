@@ -84,6 +84,11 @@ pub struct Opened {
     pub lines_received: u32,
     /// Highest line index received, -1 if none.
     pub last_line_index: i32,
+    /// The line the pixel path holds a part of and the pixels of it held (`None`: no line in
+    /// progress): where a reconnecting client resends its chunks from.
+    pub line_in_progress: Option<(u32, u32)>,
+    /// The grid's pixels per line.
+    pub pixels_per_line: u32,
 }
 
 impl Service {
@@ -105,7 +110,14 @@ impl Service {
                 .keys()
                 .next_back()
                 .map_or(-1, |&k| k as i32),
+            line_in_progress: st.session.line_in_progress(),
+            pixels_per_line: st.session.spec().grid.pixels_per_line,
         })
+    }
+
+    /// Whether `tx` is the session's stream: a later `open` supersedes it (the latest wins).
+    fn is_current_stream(st: &SlotState, tx: &Subscriber) -> bool {
+        st.subscriber.as_ref().is_some_and(|s| s.same_channel(tx))
     }
 
     /// Unbinds `tx` if it is still the session's stream.
@@ -212,24 +224,35 @@ impl Service {
     ) -> bool {
         let index = chunk.line_index;
         self.metrics().pixel_chunks.increment(1);
+        // `Err((e, true))` ends the stream.
         let outcome = {
             slot.touch();
             let mut st = slot.lock();
             if st.closed {
-                Err(self.count(closed(slot.id())))
+                Err((self.count(closed(slot.id())), true))
+            } else if !Self::is_current_stream(&st, tx) {
+                // Checked under the lock `attach` takes: once a new stream has reported the
+                // pixels held, no chunk of an older one lands behind its back (the resend from
+                // `pixels_received` would overlap it). The old stream ends.
+                let e = ServiceError::FailedPrecondition(
+                    "pixels: a later `open` of this session superseded this stream; send the \
+                     chunks on the new stream (from its ScanOpened.pixels_received)"
+                        .into(),
+                );
+                Err((self.count(e), true))
             } else {
                 st.session
                     .accept_pixels(chunk, arrived, &self.inner.cfg.defaults)
-                    .map_err(|e| self.count(e.into()))
+                    .map_err(|e| (self.count(e.into()), false))
             }
         };
         let outcome = match outcome {
             Ok(o) => o,
-            Err(e @ ServiceError::NotFound(_)) => {
+            Err((e, true)) => {
                 let _ = tx.send(StreamEvent::End(e)).await;
                 return false;
             }
-            Err(error) => {
+            Err((error, false)) => {
                 let event = StreamEvent::LineError {
                     line_index: index,
                     error,

@@ -40,4 +40,6 @@ pub use spec::{
 };
 
 #[cfg(test)]
+mod durable_tests;
+#[cfg(test)]
 mod tests;

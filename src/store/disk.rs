@@ -568,6 +568,62 @@ mod tests {
         assert!(m.into_model().is_none());
     }
 
+    /// What one store write per pixel chunk would cost (docs/durable-pixels.md): a one-pixel
+    /// record committed durably (as `commit_line` does: fsync'd before it returns) and, for
+    /// comparison, committed without fsync (`Durability::None`, which redb rolls back at the
+    /// next open after a crash, so it would not make a chunk survive a SIGKILL). Prints p50 and
+    /// p99; run by hand:
+    /// `cargo test --lib store::disk::tests::chunk_write_cost -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a measurement, run by hand"]
+    fn chunk_write_cost() {
+        let dir = tmp("chunk-cost");
+        let s = DiskStore::open(&dir).unwrap();
+        s.create("a", "t", &SessionConfig::default()).unwrap();
+        let one = ScanLine {
+            index: 0,
+            values: vec![0.5],
+            valid: vec![true],
+            budget: Duration::from_secs(1),
+            feedforward: Vec::new(),
+        };
+        let quantiles = |mut t: Vec<Duration>| {
+            t.sort();
+            let q = |p: f64| t[((t.len() - 1) as f64 * p) as usize].as_secs_f64() * 1e6;
+            (q(0.5), q(0.99))
+        };
+        let n = 300;
+        let durable: Vec<Duration> = (0..n)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                s.commit_line("a", &one).unwrap();
+                t0.elapsed()
+            })
+            .collect();
+        let v = encode(&LineRecord::from(&one));
+        let lazy: Vec<Duration> = (0..n as u64)
+            .map(|k| {
+                let t0 = std::time::Instant::now();
+                let mut w = s.db.begin_write().unwrap();
+                w.set_durability(redb::Durability::None);
+                w.open_table(LINES)
+                    .unwrap()
+                    .insert(("b", k), v.as_slice())
+                    .unwrap();
+                w.commit().unwrap();
+                t0.elapsed()
+            })
+            .collect();
+        let (d50, d99) = quantiles(durable);
+        let (l50, l99) = quantiles(lazy);
+        println!(
+            "one-pixel record, {n} commits: durable p50 {d50:.0} us p99 {d99:.0} us; \
+             Durability::None p50 {l50:.0} us p99 {l99:.0} us"
+        );
+        drop(s);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// What `tests/fixtures/store-v1-sessions.redb.gz` holds. It was written by the v1 store
     /// (commit ae1c4af's parent) with: session `fixture-session-0001` (token
     /// `token-of-the-fixture-session`, the filled-in FITC config of an 8 x 6 grid at pitch

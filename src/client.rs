@@ -643,7 +643,8 @@ impl LearnerSession {
                 Ok(m) => m.map_err(ClientError::status("Scan"))?,
             };
             let kind = msg.ok_or(ClientError::StreamClosed)?.kind;
-            // A line's acknowledgement: the chunks that completed it are stored.
+            // A line's acknowledgement: the chunks that completed it are stored. (A ScanError
+            // naming the line may be a chunk's, sent before the line's commit: it is not one.)
             match &kind {
                 Some(scan_response::Kind::Prediction(p))
                     if p.kind() == PredictionKind::Provisional =>
@@ -651,9 +652,6 @@ impl LearnerSession {
                     self.pixels.acknowledged(p.source_line);
                 }
                 Some(scan_response::Kind::LastLine(l)) => self.pixels.acknowledged(l.line_index),
-                Some(scan_response::Kind::Error(e)) if e.code == tonic::Code::Internal as u32 => {
-                    self.pixels.acknowledged(e.line_index);
-                }
                 _ => {}
             }
             return Ok(Some(match kind {

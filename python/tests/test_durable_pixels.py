@@ -190,10 +190,15 @@ def test_a_sigkill_mid_line_loses_no_acknowledged_pixel(start_server, tmp_path):
             a.kill()  # SIGKILL
             b = start_server("--data-dir", str(data), grpc_port=port)
             sent_to = fault[ACKED_CHUNKS][1]
-            events = wait_pixels(stream, seen, FAULT_LINE, sent_to, timeout=40)
-            resumed = [e for e in events if isinstance(e, sq.Resumed)]
-            assert len(resumed) == 1, events
-            r = resumed[0]
+            # The chunk in flight may still be answered by the dying server; the resend's
+            # answer comes after Resumed.
+            deadline = time.monotonic() + 40
+            r = None
+            while r is None:
+                ev = stream.next(max(0.0, deadline - time.monotonic()))
+                if isinstance(ev, sq.Resumed):
+                    r = ev
+            wait_pixels(stream, seen, FAULT_LINE, sent_to)
             assert r.lines_received == FAULT_LINE and r.line_in_progress == -1, r
             assert r.resent_pixels == (FAULT_LINE, 0, sent_to) and sent_to > acked, r
             finish(stream, seen, ACKED_CHUNKS + 1)

@@ -44,4 +44,6 @@ pub use spec::{
 };
 
 #[cfg(test)]
+mod durable_tests;
+#[cfg(test)]
 mod tests;

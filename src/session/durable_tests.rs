@@ -35,6 +35,9 @@ enum Variant {
 
 fn config(v: Variant) -> SessionConfig {
     let mut c = super::tests::config(PPL, LINES);
+    // The guard's fallback variance comes from selector scores a restart does not keep: these
+    // tests compare the model itself.
+    super::tests::unguarded(&mut c);
     c.optimize = Some(false);
     c.active_lines = 3;
     // The GP's mean is the provisional prediction: SELECT's scores are not stored (a restart

@@ -12,6 +12,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .file_descriptor_set_path(&descriptor_path)
         .skip_protoc_run()
+        // Bytes that are not a valid request are the client's: INVALID_ARGUMENT, not INTERNAL.
+        .codec_path("crate::proto::codec::LearnerCodec")
         .compile_fds(fds)?;
     Ok(())
 }

@@ -108,6 +108,17 @@ impl GsfField {
             self.width * self.height,
             "GsfField data size"
         );
+        let mut out = self.header_bytes(4 * self.data.len());
+        for &v in &self.data {
+            out.extend_from_slice(&(v as f32).to_le_bytes());
+        }
+        out
+    }
+
+    /// The header and its NUL padding (`data` is not read: `width` and `height` say the
+    /// size), with room reserved for `data_bytes` more: a writer that makes its rows itself
+    /// appends `width * height` little-endian float32 values.
+    pub fn header_bytes(&self, data_bytes: usize) -> Vec<u8> {
         let mut head = String::from(MAGIC);
         for (k, v) in [
             ("XRes", self.width.to_string()),
@@ -125,10 +136,7 @@ impl GsfField {
         let mut out = head.into_bytes();
         let pad = 4 - out.len() % 4; // one to four NULs
         out.resize(out.len() + pad, 0);
-        out.reserve(4 * self.data.len());
-        for &v in &self.data {
-            out.extend_from_slice(&(v as f32).to_le_bytes());
-        }
+        out.reserve_exact(data_bytes);
         out
     }
 

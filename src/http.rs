@@ -11,6 +11,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Json, Response};
 use axum::routing::get;
 use serde::Serialize;
+use tokio::sync::Semaphore;
 
 use crate::service::Service;
 use crate::session::{
@@ -24,6 +25,23 @@ pub struct HttpState {
     pub svc: Service,
     /// False once shutdown began: `/readyz` answers 503.
     pub ready: Arc<AtomicBool>,
+    /// Permits of the whole-grid views (PNG, GSF): at most [`VIEW_CONCURRENCY`] are built at
+    /// once, so their memory is that many sessions' largest view, however many requests come.
+    pub views: Arc<Semaphore>,
+}
+
+/// Whole-grid views built at once; the rest wait their turn.
+pub const VIEW_CONCURRENCY: usize = 2;
+
+impl HttpState {
+    /// The state of a fresh router.
+    pub fn new(svc: Service, ready: Arc<AtomicBool>) -> Self {
+        Self {
+            svc,
+            ready,
+            views: Arc::new(Semaphore::new(VIEW_CONCURRENCY)),
+        }
+    }
 }
 
 /// The router.
@@ -232,14 +250,54 @@ async fn one(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
     }
 }
 
+/// 413 with a message naming the limit.
+fn too_large(why: String) -> Response {
+    (
+        StatusCode::PAYLOAD_TOO_LARGE,
+        Json(serde_json::json!({ "error": why })),
+    )
+        .into_response()
+}
+
+/// A grid beyond `--max-grid-pixels` (a session restored from before the limit was lowered
+/// would be refused at load; this holds whatever the registry holds).
+fn over_grid_limit(s: &HttpState, grid: crate::session::Grid) -> Option<Response> {
+    let max = s.svc.config().defaults.limits.max_grid_pixels;
+    let pixels = u64::from(grid.pixels_per_line) * u64::from(grid.lines);
+    (pixels > max).then(|| {
+        too_large(format!(
+            "the grid has {pixels} pixels, above the server's limit of {max} pixels per grid \
+             (--max-grid-pixels)"
+        ))
+    })
+}
+
 async fn image(State(s): State<HttpState>, Path(id): Path<String>) -> Response {
     let Some(slot) = s.svc.get(&id) else {
         return not_found(&id);
     };
+    let Some(grid) = slot.read(|s| s.spec().grid) else {
+        return not_found(&id);
+    };
+    if let Some(r) = over_grid_limit(&s, grid) {
+        return r;
+    }
+    let side = crate::image::MAX_SIDE;
+    if grid.pixels_per_line > side || grid.lines > side {
+        return too_large(format!(
+            "the grid is {} x {}; the PNG view draws at most {side} pixels a side: read \
+             scan.gsf instead",
+            grid.pixels_per_line, grid.lines
+        ));
+    }
+    let Ok(_permit) = s.views.acquire().await else {
+        return (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response();
+    };
     let png = tokio::task::spawn_blocking(move || slot.read(crate::image::render)).await;
     match png {
         Ok(Some(Ok(bytes))) => ([(header::CONTENT_TYPE, "image/png")], bytes).into_response(),
-        Ok(Some(Err(e))) => (StatusCode::UNPROCESSABLE_ENTITY, e.to_string()).into_response(),
+        Ok(Some(Err(e @ crate::image::ImageError::Size { .. }))) => too_large(e.to_string()),
+        Ok(Some(Err(e))) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
         Ok(None) => not_found(&id),
         Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
     }
@@ -251,8 +309,16 @@ async fn scan_gsf(State(s): State<HttpState>, Path(id): Path<String>) -> Respons
     let Some(slot) = s.svc.get(&id) else {
         return not_found(&id);
     };
-    let bytes =
-        tokio::task::spawn_blocking(move || slot.read(|s| scan_field(&id, s).to_bytes())).await;
+    let Some(grid) = slot.read(|s| s.spec().grid) else {
+        return not_found(&id);
+    };
+    if let Some(r) = over_grid_limit(&s, grid) {
+        return r;
+    }
+    let Ok(_permit) = s.views.acquire().await else {
+        return (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response();
+    };
+    let bytes = tokio::task::spawn_blocking(move || slot.read(|s| scan_gsf_bytes(&id, s))).await;
     match bytes {
         Ok(Some(b)) => (
             [
@@ -270,31 +336,43 @@ async fn scan_gsf(State(s): State<HttpState>, Path(id): Path<String>) -> Respons
     }
 }
 
-/// The session's received lines as one field.
-pub fn scan_field(id: &str, session: &crate::session::Session) -> crate::gsf::GsfField {
+/// The session's received lines as a GSF file, written row by row into the file's own buffer:
+/// 4 bytes per grid pixel, no intermediate field.
+pub fn scan_gsf_bytes(id: &str, session: &crate::session::Session) -> Vec<u8> {
     let spec = session.spec();
     let g = spec.grid;
     let w = g.pixels_per_line as usize;
-    let mut data = vec![f64::NAN; w * g.lines as usize];
-    for (&k, l) in session.lines() {
-        for (i, (&v, &ok)) in l.values.iter().zip(&l.valid).enumerate() {
-            if ok {
-                data[k as usize * w + i] = v;
-            }
-        }
-    }
+    let h = g.lines as usize;
     let title = if spec.label.is_empty() {
         format!("sqdm-learner session {id}")
     } else {
         spec.label.clone()
     };
-    crate::gsf::GsfField::volts(
+    let mut head = crate::gsf::GsfField::volts(
         &title,
         w,
-        data,
+        Vec::new(),
         (g.pitch_x, g.pitch_y),
         (g.origin_x - g.pitch_x / 2.0, g.origin_y - g.pitch_y / 2.0),
-    )
+    );
+    head.height = h;
+    head.y_real = h as f64 * g.pitch_y * 1e-9;
+    let mut out = head.header_bytes(4 * w * h);
+    let nan = f32::NAN.to_le_bytes();
+    let mut next = 0;
+    for (&k, l) in session.lines() {
+        for _ in next..k as usize * w {
+            out.extend_from_slice(&nan);
+        }
+        for (&v, &ok) in l.values.iter().zip(&l.valid) {
+            out.extend_from_slice(&if ok { v as f32 } else { f32::NAN }.to_le_bytes());
+        }
+        next = (k as usize + 1) * w;
+    }
+    for _ in next..w * h {
+        out.extend_from_slice(&nan);
+    }
+    out
 }
 
 #[cfg(test)]

@@ -27,7 +27,8 @@ pub enum ImageError {
 /// Colour-bar width and the gap before it, image pixels.
 const BAR: u32 = 12;
 const GAP: u32 = 4;
-/// Largest side of the grid drawn; larger grids are refused.
+/// Largest side of the grid drawn; larger grids are refused (HTTP 413). With `--max-grid-pixels`
+/// it bounds the image: 3 bytes per grid pixel at the largest grids (one image pixel per cell).
 pub const MAX_SIDE: u32 = 4096;
 const UNSCANNED: [u8; 3] = [200, 200, 200];
 const INVALID: [u8; 3] = [70, 70, 70];
@@ -45,15 +46,15 @@ pub fn colour(t: f64) -> [u8; 3] {
     [c.r, c.g, c.b]
 }
 
-/// What one grid row shows.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Row {
+/// What one grid row shows (borrowed from the session: a view copies no line).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Row<'a> {
     /// Not scanned yet.
     Unscanned,
     /// Received: values and validity.
-    Scanned(Vec<f64>, Vec<bool>),
+    Scanned(&'a [f64], &'a [bool]),
     /// The predicted next line.
-    Predicted(Vec<f64>),
+    Predicted(&'a [f64]),
 }
 
 /// The rendered image's size for a grid: `(width, height, cell)` in image pixels.
@@ -64,7 +65,7 @@ pub fn layout(pixels_per_line: u32, lines: u32) -> (u32, u32, u32) {
 }
 
 /// Renders `rows` (one per grid line) as PNG bytes.
-pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, ImageError> {
+pub fn render_rows(pixels_per_line: u32, rows: &[Row<'_>]) -> Result<Vec<u8>, ImageError> {
     let lines = rows.len() as u32;
     if pixels_per_line == 0 || lines == 0 || pixels_per_line > MAX_SIDE || lines > MAX_SIDE {
         return Err(ImageError::Size {
@@ -77,7 +78,7 @@ pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, ImageE
     for r in rows {
         let vals: Box<dyn Iterator<Item = f64>> = match r {
             Row::Unscanned => Box::new(std::iter::empty()),
-            Row::Scanned(v, ok) => Box::new(v.iter().zip(ok).filter(|p| *p.1).map(|p| *p.0)),
+            Row::Scanned(v, ok) => Box::new(v.iter().zip(ok.iter()).filter(|p| *p.1).map(|p| *p.0)),
             Row::Predicted(v) => Box::new(v.iter().copied()),
         };
         for v in vals.filter(|v| v.is_finite()) {
@@ -153,15 +154,22 @@ pub fn render_rows(pixels_per_line: u32, rows: &[Row]) -> Result<Vec<u8>, ImageE
 /// The session's image: received lines, the latest prediction of the next line in its row.
 pub fn render(session: &Session) -> Result<Vec<u8>, ImageError> {
     let g = session.spec().grid;
+    if g.pixels_per_line > MAX_SIDE || g.lines > MAX_SIDE {
+        // Before the rows are laid out: a refused grid costs nothing.
+        return Err(ImageError::Size {
+            pixels_per_line: g.pixels_per_line,
+            lines: g.lines,
+        });
+    }
     let mut rows = vec![Row::Unscanned; g.lines as usize];
     for (&k, l) in session.lines() {
-        rows[k as usize] = Row::Scanned(l.values.clone(), l.valid.clone());
+        rows[k as usize] = Row::Scanned(&l.values, &l.valid);
     }
     if let Some(p) = session.last_prediction() {
         let t = p.target_line as usize;
         if t < rows.len() && rows[t] == Row::Unscanned && p.mean.len() == g.pixels_per_line as usize
         {
-            rows[t] = Row::Predicted(p.mean.clone());
+            rows[t] = Row::Predicted(&p.mean);
         }
     }
     render_rows(g.pixels_per_line, &rows)
@@ -190,8 +198,8 @@ mod tests {
     #[test]
     fn rows_are_drawn_where_they_belong() {
         let rows = vec![
-            Row::Scanned(vec![0.0, 1.0, 2.0], vec![true, false, true]),
-            Row::Predicted(vec![1.0, 1.0, 1.0]),
+            Row::Scanned(&[0.0, 1.0, 2.0], &[true, false, true]),
+            Row::Predicted(&[1.0, 1.0, 1.0]),
             Row::Unscanned,
         ];
         let bytes = render_rows(3, &rows).unwrap();

@@ -11,6 +11,8 @@ use std::sync::Arc;
 use sqdm_learner::auth::{RateLimit, Secret, SecurityConfig};
 use sqdm_learner::server::{self, ServeConfig};
 use sqdm_learner::service::Limits;
+use sqdm_learner::session::SessionLimits;
+use sqdm_learner::session::budget::MIB;
 use sqdm_learner::store::DiskStore;
 use sqdm_learner::tls::TlsIdentity;
 
@@ -57,6 +59,21 @@ struct ServeArgs {
     /// Points per Predict request at most.
     #[arg(long, env = "SQDM_MAX_POINTS", default_value_t = Limits::default().max_points)]
     max_points: usize,
+    /// Pixels per line a session's grid may have at most (docs/limits.md).
+    #[arg(long, env = "SQDM_MAX_PIXELS_PER_LINE", default_value_t = SessionLimits::default().max_pixels_per_line)]
+    max_pixels_per_line: u32,
+    /// Pixels (pixels per line x lines) a session's grid may have at most: bounds its stored
+    /// lines and its GSF and PNG views.
+    #[arg(long, env = "SQDM_MAX_GRID_PIXELS", default_value_t = SessionLimits::default().max_grid_pixels)]
+    max_grid_pixels: u64,
+    /// FITC inducing inputs or SSGPR spectral points at most: m grows with the active set
+    /// (config.inducing_ratio of it) only up to this.
+    #[arg(long, env = "SQDM_MAX_INDUCING", default_value_t = SessionLimits::default().max_inducing)]
+    max_inducing: usize,
+    /// Memory one session may grow to, MiB (its lines, model, pixel window and largest view,
+    /// estimated from its config when it is created and checked again as it grows).
+    #[arg(long, env = "SQDM_SESSION_MEMORY_MIB", default_value_t = SessionLimits::default().memory_budget / MIB)]
+    session_memory_mib: u64,
     /// Fit worker threads, run below the provisional path's CPU priority (default: available
     /// cores minus one, at least one).
     #[arg(long, env = "SQDM_FIT_THREADS")]
@@ -164,6 +181,16 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         ("--max-sessions", args.max_sessions),
         ("--max-message-bytes", args.max_message_bytes),
         ("--max-points", args.max_points),
+        ("--max-pixels-per-line", args.max_pixels_per_line as usize),
+        (
+            "--max-grid-pixels",
+            args.max_grid_pixels.min(usize::MAX as u64) as usize,
+        ),
+        ("--max-inducing", args.max_inducing),
+        (
+            "--session-memory-mib",
+            args.session_memory_mib.min(usize::MAX as u64) as usize,
+        ),
         (
             "--default-max-evaluations",
             args.default_max_evaluations as usize,
@@ -184,6 +211,16 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         default_max_evaluations: args.default_max_evaluations,
         drain: seconds("drain-seconds", args.drain_seconds)?,
         unready_grace: seconds("unready-grace-seconds", args.unready_grace_seconds)?,
+        session_limits: SessionLimits {
+            max_pixels_per_line: args.max_pixels_per_line,
+            max_grid_pixels: args.max_grid_pixels,
+            max_inducing: args.max_inducing,
+            max_points: args.max_points,
+            memory_budget: args
+                .session_memory_mib
+                .checked_mul(MIB)
+                .context("--session-memory-mib is too large")?,
+        },
         ..ServeConfig::default()
     };
     if let Some(r) = &args.replica_id {

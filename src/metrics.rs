@@ -65,6 +65,8 @@ pub mod names {
     pub const REFINED_SLACK: &str = "sqdm_refined_slack_seconds";
     /// Histogram: CG evaluations per fit run.
     pub const FIT_EVALUATIONS: &str = "sqdm_fit_evaluations";
+    /// Counter: fits that panicked (the session keeps its model and fits again on its next line).
+    pub const FIT_PANICS: &str = "sqdm_fit_panics_total";
     /// Counter: fits stopped at a fair share of their window because other fits waited.
     pub const FITS_SHARED: &str = "sqdm_fits_shared_total";
     /// Gauge: fits waiting for a fit worker.
@@ -140,6 +142,10 @@ const HELP: &[(&str, &str)] = &[
     ),
     (names::FIT_QUEUE, "Fits waiting for a fit worker."),
     (
+        names::FIT_PANICS,
+        "Fits that panicked; the session kept its model and fits again on its next line.",
+    ),
+    (
         names::PIXEL_LATENCY,
         "Seconds from a pixel chunk's arrival to its pixel prediction being sent.",
     ),
@@ -190,6 +196,8 @@ pub struct Metrics {
     pub pixel_latency: Histogram,
     /// Pixel chunks received.
     pub pixel_chunks: Counter,
+    /// Fits that panicked.
+    pub fit_panics: Counter,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -239,6 +247,7 @@ impl Metrics {
             fit_queue_wait: r.register_histogram(&Key::from_name(names::FIT_QUEUE_WAIT), &META),
             pixel_latency: r.register_histogram(&Key::from_name(names::PIXEL_LATENCY), &META),
             pixel_chunks: r.register_counter(&Key::from_name(names::PIXEL_CHUNKS), &META),
+            fit_panics: r.register_counter(&Key::from_name(names::FIT_PANICS), &META),
             recorder,
         })
     }

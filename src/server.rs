@@ -24,7 +24,7 @@ use crate::http::{HttpState, router};
 use crate::metrics::Metrics;
 use crate::proto::learner_server::LearnerServer;
 use crate::service::{Limits, Service, ServiceConfig, ServiceError, evict_idle_sessions};
-use crate::session::SessionDefaults;
+use crate::session::{SessionDefaults, SessionLimits};
 use crate::store::{MemoryStore, Store};
 use crate::tls::TlsIdentity;
 
@@ -70,6 +70,9 @@ pub struct ServeConfig {
     pub replica_id: Option<String>,
     /// Pixel chunks per second per session (pixelwise streaming); 0 = no limit.
     pub max_chunks_per_second: f64,
+    /// Points per line, grid, inducing set and memory budget of one session
+    /// (docs/limits.md). Its `max_points` is `limits.max_points`'s.
+    pub session_limits: SessionLimits,
 }
 
 impl Default for ServeConfig {
@@ -90,6 +93,7 @@ impl Default for ServeConfig {
             tls: None,
             replica_id: None,
             max_chunks_per_second: svc.defaults.max_chunks_per_second,
+            session_limits: svc.defaults.limits,
         }
     }
 }
@@ -216,6 +220,7 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
                 max_evaluations: cfg.default_max_evaluations,
                 budget: cfg.default_budget,
                 max_chunks_per_second: cfg.max_chunks_per_second,
+                limits: cfg.session_limits,
             },
             fit_threads: cfg.fit_threads,
             session_ttl: cfg.session_ttl,
@@ -267,14 +272,9 @@ pub async fn start(cfg: ServeConfig) -> Result<RunningServer, ServeError> {
     });
 
     let mut stop = shutdown_rx.clone();
-    let app = router(HttpState {
-        svc: svc.clone(),
-        ready: ready.clone(),
-    })
-    .layer(axum::middleware::from_fn_with_state(
-        guard,
-        Guard::http_views,
-    ));
+    let app = router(HttpState::new(svc.clone(), ready.clone())).layer(
+        axum::middleware::from_fn_with_state(guard, Guard::http_views),
+    );
     let http = tokio::spawn(async move {
         let result = axum::serve(http_listener, app)
             .with_graceful_shutdown(async move {

@@ -468,9 +468,11 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         })
         .await
         .unwrap_err();
-    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_eq!(e.code(), Code::ResourceExhausted);
     assert!(
-        e.message().starts_with("points has 11 entries, at most 10"),
+        e.message()
+            .starts_with("points has 11 entries, above the server's limit of 10")
+            && e.message().contains("--max-points"),
         "{}",
         e.message()
     );

@@ -16,6 +16,9 @@ pub struct ModelSpec {
     pub kernel: KernelForm,
     /// Inducing inputs (FITC) or spectral points (SSGPR) per training point, in (0, 1].
     pub inducing_ratio: f64,
+    /// At most this many learned inducing inputs or spectral points, whatever `n`: the
+    /// conditioning is O(n m^2) and its memory O(n m).
+    pub max_inducing: usize,
     /// Fixed FITC inducing inputs (m x d); `None` = a subset of the training inputs, learned.
     pub fixed_inducing: Option<Mat<f64>>,
     /// Priors on the hyperparameters.
@@ -63,6 +66,7 @@ impl ModelSpec {
             method,
             kernel,
             inducing_ratio: 1.0 / 3.0,
+            max_inducing: usize::MAX,
             fixed_inducing: None,
             priors: Priors::default(),
             seed: 0,
@@ -102,6 +106,9 @@ impl ModelSpec {
                 "fixed inducing inputs are empty".into(),
             ));
         }
+        if self.max_inducing == 0 {
+            return Err(GpError::InvalidInput("max_inducing must be >= 1".into()));
+        }
         if self.sod.clusters == 0 {
             return Err(GpError::InvalidInput("sod.clusters must be >= 1".into()));
         }
@@ -112,6 +119,14 @@ impl ModelSpec {
 /// A [`ModelSpec`] that passed [`ModelSpec::check`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct CheckedSpec(ModelSpec);
+
+impl CheckedSpec {
+    /// Learned inducing inputs or spectral points for `n` training points:
+    /// [`inducing_count`] capped at [`ModelSpec::max_inducing`].
+    pub fn inducing_count(&self, n: usize) -> usize {
+        inducing_count(n, self.inducing_ratio).min(self.max_inducing)
+    }
+}
 
 impl std::ops::Deref for CheckedSpec {
     type Target = ModelSpec;

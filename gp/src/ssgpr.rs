@@ -45,7 +45,7 @@ use super::linalg::{cholesky_with_jitter, half_logdet};
 use super::method::GpMethod;
 use super::minimize::{MinimizeOptions, Objective, minimize};
 use super::prior::Priors;
-use super::spec::{CheckedSpec, inducing_count};
+use super::spec::CheckedSpec;
 use super::types::{
     Dataset, FitBudget, FitReport, Hyperparameters, ParamLayout, Posterior, PosteriorSummary,
     Predictive,
@@ -488,7 +488,7 @@ pub struct Ssgpr;
 impl GpMethod for Ssgpr {
     /// The shared data-driven start ([`initial_se`]: ell from the input extent and
     /// spacing, sf = std(y), sn = sf/10, mean = mean(y), as FITC) plus `m = round(n *
-    /// inducing_ratio)` spectral points drawn from the SE spectral density (N(0, I) in the scaled
+    /// inducing_ratio)` (at most `max_inducing`) spectral points drawn from the SE spectral density (N(0, I) in the scaled
     /// parametrisation): the best NLML of [`INIT_DRAWS`] draws from a ChaCha8 stream seeded by
     /// `spec.seed`. Clamped priors are applied before the draws are compared.
     fn initial_hyperparameters(
@@ -498,7 +498,7 @@ impl GpMethod for Ssgpr {
     ) -> Result<Hyperparameters> {
         let d = data.dim();
         let base = initial_se(spec.kernel, data);
-        let m = inducing_count(data.len(), spec.inducing_ratio);
+        let m = spec.inducing_count(data.len());
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
         let mut best: Option<(f64, Hyperparameters)> = None;
         let mut last_err = None;

@@ -178,7 +178,9 @@ class Client:
             InvalidArgument: A bad config (the message names the field).
             AlreadyExists: ``affinity_key`` is taken.
             Unauthenticated: The server needs an API key.
-            ResourceExhausted: Too many sessions.
+            ResourceExhausted: Too many sessions, or a config beyond the server's limits
+                (pixels per line, grid, inducing inputs, per-session memory; the message
+                names the limit and its flag).
         """
         key = affinity_key or uuid.uuid4().hex
         if not _AFFINITY_KEY.match(key):
@@ -240,8 +242,10 @@ class Session:
 
         Raises:
             ValueError: ``points`` is not a finite (n, 2) array.
-            FailedPrecondition: No model yet (no line received).
-            InvalidArgument: More points than the server's limit.
+            FailedPrecondition: No model yet (no line received), or the model cannot predict
+                there.
+            InvalidArgument: A point more than 1e12 nm from 0.
+            ResourceExhausted: More points than the server's limit (``--max-points``).
         """
         pts = points_array(points)
         req = pb2.PredictRequest(

@@ -430,8 +430,9 @@ class LineRejected:
 
     Attributes:
         code: INVALID_ARGUMENT (bad line, the message names the field), FAILED_PRECONDITION
-            (stored, but no valid pixel yet), INTERNAL (stored, the GP failed, no earlier model),
-            RESOURCE_EXHAUSTED (over the line rate, not stored).
+            (stored, but no model: no valid pixel yet, or the GP could not be built on the data
+            so far and there is no earlier model), RESOURCE_EXHAUSTED (over the line rate or the
+            session's memory budget, not stored).
     """
 
     line_index: int

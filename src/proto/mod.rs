@@ -8,6 +8,7 @@ mod generated {
 }
 pub use generated::*;
 
+pub mod codec;
 pub mod convert;
 
 /// The encoded file descriptor set, for gRPC server reflection.

@@ -30,7 +30,8 @@ pub enum ServiceError {
     /// The server is shutting down (UNAVAILABLE).
     #[error("{0}")]
     Unavailable(String),
-    /// The model could not be built, or the store failed (INTERNAL).
+    /// The store failed, or a worker thread died: the server's fault, never a client's
+    /// (INTERNAL).
     #[error("{0}")]
     Internal(String),
 }
@@ -52,14 +53,25 @@ impl ServiceError {
 }
 
 impl From<SessionError> for ServiceError {
-    /// A bad field is the client's to fix; asking before the first model is a matter of state;
-    /// anything the GP did is ours.
+    /// A bad field is the client's to fix; a limit reached is RESOURCE_EXHAUSTED; a model that
+    /// cannot be built or used on the data so far (no model yet, no valid pixel, the GP failed
+    /// on these data or predicted non-finite values) is a matter of the session's state, which
+    /// the client changes with more lines: FAILED_PRECONDITION. Only a restart's replay is ours.
     fn from(e: SessionError) -> Self {
         match e {
             SessionError::Invalid(m) => Self::InvalidArgument(m),
-            SessionError::NoModel => Self::FailedPrecondition(e.to_string()),
-            SessionError::RateLimited(m) => Self::ResourceExhausted(m),
-            other => Self::Internal(other.to_string()),
+            SessionError::RateLimited(m) | SessionError::Limit(m) => Self::ResourceExhausted(m),
+            SessionError::NoModel
+            | SessionError::NoValidPixel
+            | SessionError::EmptyActiveSet
+            | SessionError::NonFinite => Self::FailedPrecondition(e.to_string()),
+            SessionError::Gp(g) => Self::FailedPrecondition(format!(
+                "the model could not be built on the data so far: {g}"
+            )),
+            SessionError::Prediction(g) => Self::FailedPrecondition(format!(
+                "the model could not predict at these points: {g}"
+            )),
+            e @ SessionError::Replay { .. } => Self::Internal(e.to_string()),
         }
     }
 }
@@ -67,5 +79,39 @@ impl From<SessionError> for ServiceError {
 impl From<crate::store::StoreError> for ServiceError {
     fn from(e: crate::store::StoreError) -> Self {
         Self::Internal(e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gp::GpError;
+
+    /// What the session reports about the data a client sent is never INTERNAL.
+    #[test]
+    fn client_caused_session_errors_map_to_client_codes() {
+        let gp = || GpError::NotPositiveDefinite {
+            matrix: "K",
+            index: 0,
+            jitter: 1e-6,
+        };
+        for (e, kind) in [
+            (SessionError::Invalid("x".into()), "invalid_argument"),
+            (SessionError::NoModel, "failed_precondition"),
+            (SessionError::NoValidPixel, "failed_precondition"),
+            (SessionError::EmptyActiveSet, "failed_precondition"),
+            (SessionError::Gp(gp()), "failed_precondition"),
+            (SessionError::Prediction(gp()), "failed_precondition"),
+            (SessionError::NonFinite, "failed_precondition"),
+            (SessionError::RateLimited("r".into()), "resource_exhausted"),
+            (SessionError::Limit("l".into()), "resource_exhausted"),
+        ] {
+            assert_eq!(ServiceError::from(e.clone()).kind(), kind, "{e:?}");
+        }
+        let replay = SessionError::Replay {
+            line: 3,
+            source: Box::new(SessionError::Gp(gp())),
+        };
+        assert_eq!(ServiceError::from(replay).kind(), "internal");
     }
 }

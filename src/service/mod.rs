@@ -26,6 +26,8 @@ pub use slot::Slot;
 pub use stream::{Opened, StreamEvent, Subscriber};
 
 use crate::metrics::Metrics;
+use crate::session::budget::PREDICT_CHUNK;
+use crate::session::spec::MAX_ABS_NM;
 use crate::session::{Session, SessionConfig, SessionDefaults, SessionInfo, SessionSpec};
 use crate::store::{ModelState, Store};
 
@@ -80,6 +82,10 @@ impl Default for ServiceConfig {
     }
 }
 
+/// Runs a fit job on a fit worker: [`crate::session::FitJob::run`]; a test puts a faulty one in
+/// its place.
+type FitFn = dyn Fn(&crate::session::FitJob) -> crate::session::FitResult + Send + Sync;
+
 struct Inner {
     cfg: ServiceConfig,
     registry: Mutex<HashMap<String, Arc<Slot>>>,
@@ -87,6 +93,7 @@ struct Inner {
     pool: pool::FitPool,
     metrics: Metrics,
     clock: Arc<dyn Clock>,
+    fit: Arc<FitFn>,
 }
 
 /// The service. Cheap to clone.
@@ -190,6 +197,18 @@ impl Service {
         metrics: Metrics,
         clock: Arc<dyn Clock>,
     ) -> Result<Self, ServiceError> {
+        Self::build(cfg, store, metrics, clock, Arc::new(|job| job.run()))
+    }
+
+    fn build(
+        mut cfg: ServiceConfig,
+        store: Arc<dyn Store>,
+        metrics: Metrics,
+        clock: Arc<dyn Clock>,
+        fit: Arc<FitFn>,
+    ) -> Result<Self, ServiceError> {
+        // A session's budget counts its largest Predict: the service's own limit.
+        cfg.defaults.limits.max_points = cfg.limits.max_points;
         let svc = Self {
             inner: Arc::new(Inner {
                 pool: pool::FitPool::new(cfg.fit_threads, clock.clone()),
@@ -198,6 +217,7 @@ impl Service {
                 store,
                 metrics,
                 clock,
+                fit,
             }),
         };
         svc.load()?;
@@ -215,13 +235,24 @@ impl Service {
                 // A router that routes on the prefix will not send this session's calls here.
                 tracing::warn!(session = %s.id, replica = %r, "restored session id does not carry this replica's id");
             }
-            let spec = SessionSpec::new(Some(&s.config), &self.inner.cfg.defaults)?;
+            let store_lines = s.lines.len() as u64;
+            let spec = match SessionSpec::new(Some(&s.config), &self.inner.cfg.defaults) {
+                Ok(spec) => spec,
+                // Limits lowered since the session was made: it stays in the store (raising
+                // them again restores it) but is not served.
+                Err(e @ crate::session::SessionError::Limit(_)) => {
+                    tracing::warn!(session = %s.id, "not restored: {e}");
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
             let mut session = Session::restore(spec, s.lines, s.hyperparameters)?;
             if let Err(why) = session.resume(s.model_version, s.points_anchor) {
                 tracing::warn!(session = %s.id, "restored without a model: {why}");
             }
             tracing::info!(session = %s.id, lines = session.lines().len(), "session restored");
             if let Ok(slot) = self.insert(s.id, s.token, session, None) {
+                slot.lock().store_lines = store_lines;
                 self.schedule_fit(&slot);
             }
         }
@@ -376,17 +407,17 @@ impl Service {
         let slot = self.authorize(id, token)?;
         let max = self.inner.cfg.limits.max_points;
         if points.len() > max {
-            return Err(self.count(ServiceError::InvalidArgument(format!(
-                "points has {} entries, at most {max} allowed",
+            return Err(self.count(ServiceError::ResourceExhausted(format!(
+                "points has {} entries, above the server's limit of {max} points per Predict \
+                 (--max-points): split the request",
                 points.len()
             ))));
         }
-        if let Some(i) = points
-            .iter()
-            .position(|p| !(p.0.is_finite() && p.1.is_finite()))
-        {
+        if let Some(i) = points.iter().position(|p| !(within(p.0) && within(p.1))) {
             return Err(self.count(ServiceError::InvalidArgument(format!(
-                "points[{i}] is not finite"
+                "points[{i}] must be finite and within {MAX_ABS_NM:e} nm of the origin, got \
+                 ({}, {})",
+                points[i].0, points[i].1
             ))));
         }
         let (post, version) = {
@@ -400,15 +431,22 @@ impl Service {
                 .ok_or_else(|| self.count(crate::session::SessionError::NoModel.into()))?;
             (post, st.session.model_version())
         };
-        // Predict outside the session lock: the posterior is immutable and shared.
-        let p = crate::session::predict_with(post.as_ref(), points)
-            .map_err(|e| self.count(e.into()))?;
-        Ok(PointPrediction {
-            mean: p.mean,
-            variance: p.var,
-            noise_variance: p.noise_var,
+        // Predict outside the session lock: the posterior is immutable and shared. In chunks,
+        // so the cross-covariances (points x m, or x n) stay a chunk's, whatever the request.
+        let mut out = PointPrediction {
+            mean: Vec::with_capacity(points.len()),
+            variance: Vec::with_capacity(points.len()),
+            noise_variance: (2.0 * post.hyperparameters().log_sn).exp(),
             model_version: version,
-        })
+        };
+        for chunk in points.chunks(PREDICT_CHUNK) {
+            let p = crate::session::predict_with(post.as_ref(), chunk)
+                .map_err(|e| self.count(e.into()))?;
+            out.mean.extend(p.mean);
+            out.variance.extend(p.var);
+            out.noise_variance = p.noise_var;
+        }
+        Ok(out)
     }
 
     /// The session's info (token checked).
@@ -484,6 +522,10 @@ impl Service {
     pub fn stop(&self) {
         self.inner.pool.stop();
     }
+}
+
+fn within(v: f64) -> bool {
+    v.is_finite() && v.abs() <= MAX_ABS_NM
 }
 
 fn closed(id: &str) -> ServiceError {
@@ -797,6 +839,251 @@ mod tests {
         assert!(text.contains("sqdm_fits_total{outcome=\"ok\"} 1"), "{text}");
         assert!(text.contains("sqdm_pending_fits 0"), "{text}");
         assert!(text.contains("sqdm_lines_received_total 3"), "{text}");
+    }
+
+    /// A fit that panics (the first one here, injected in the fit function) leaves its session
+    /// with its provisional model, counted, its `last_fit` saying so and no fit marked running;
+    /// the next line's fit runs and refines as usual.
+    #[test]
+    fn a_fit_that_panics_clears_its_state_and_the_next_line_fits_again() {
+        let calls = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let seen = calls.clone();
+        let fit: Arc<FitFn> = Arc::new(move |job| {
+            if seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) == 0 {
+                panic!("injected fault");
+            }
+            job.run()
+        });
+        let cfg = ServiceConfig {
+            fit_threads: 1,
+            ..ServiceConfig::default()
+        };
+        let svc = Service::build(
+            cfg,
+            Arc::new(MemoryStore::new()),
+            Metrics::new().unwrap(),
+            Arc::new(SystemClock),
+            fit,
+        )
+        .unwrap();
+        let c = svc.create(Some(&exact_config(6, 8, true)), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx).unwrap();
+        svc.receive_line(&slot, smooth_line(0, 6), Instant::now())
+            .unwrap();
+        svc.delivered(&slot);
+        let v0 = slot.lock().session.model_version();
+        svc.schedule_fit(&slot);
+        wait_idle(&slot);
+        assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 1);
+        assert!(refined(&mut rx).is_empty());
+        {
+            let st = slot.lock();
+            assert!(!st.fit_pending);
+            assert_eq!(
+                st.session.model_version(),
+                v0,
+                "the provisional model stands"
+            );
+            assert!(
+                st.session
+                    .last_fit()
+                    .failure
+                    .contains("the fit panicked: injected fault"),
+                "{:?}",
+                st.session.last_fit()
+            );
+        }
+        assert!(!slot.info().unwrap().fitting);
+        let text = svc.metrics().render();
+        assert!(text.contains("sqdm_fit_panics_total 1"), "{text}");
+        assert!(text.contains("# HELP sqdm_fit_panics_total"), "{text}");
+        assert!(text.contains("sqdm_pending_fits 0"), "{text}");
+        // The next line fits again, and its refined prediction comes.
+        let out = svc
+            .receive_line(&slot, smooth_line(1, 6), Instant::now())
+            .unwrap();
+        assert!(matches!(out, LineOutcome::Predicted(_)), "{out:?}");
+        svc.delivered(&slot);
+        svc.schedule_fit(&slot);
+        assert!(slot.lock().fit_running);
+        wait_idle(&slot);
+        assert_eq!(calls.load(std::sync::atomic::Ordering::SeqCst), 2);
+        assert_eq!(refined(&mut rx), vec![1]);
+        assert_eq!(slot.lock().session.model_version(), v0 + 2);
+        let text = svc.metrics().render();
+        assert!(text.contains("sqdm_fits_total{outcome=\"ok\"} 1"), "{text}");
+        assert!(text.contains("sqdm_fit_panics_total 1"), "{text}");
+    }
+
+    /// A line the GP cannot model (hyperparameters so small that the covariance underflows to
+    /// zero) is stored and answered FAILED_PRECONDITION, never INTERNAL: the client's data,
+    /// not a server fault.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_line_the_gp_cannot_model_is_failed_precondition() {
+        let svc = service(2, Duration::from_secs(60));
+        let cfg = SessionConfig {
+            initial: Some(crate::session::InitialHyperparameters {
+                length_scales: vec![1.0, 1.0],
+                signal_std: 1e-300,
+                noise_std: 1e-300,
+                mean: 0.0,
+            }),
+            ..exact_config(6, 8, false)
+        };
+        let c = svc.create(Some(&cfg), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        svc.attach(&slot, tx.clone()).unwrap();
+        assert!(
+            svc.stream_line(&slot, smooth_line(0, 6), Instant::now(), &tx)
+                .await
+        );
+        match rx.try_recv().unwrap() {
+            StreamEvent::LineError { line_index, error } => {
+                assert_eq!(line_index, 0);
+                assert!(
+                    matches!(&error, ServiceError::FailedPrecondition(m) if m.starts_with("line stored; no model")),
+                    "{error:?}"
+                );
+            }
+            other => panic!("expected a line error, got {other:?}"),
+        }
+        assert_eq!(slot.lock().session.lines().len(), 1, "the line is stored");
+        // Predict on it: no model, FAILED_PRECONDITION too.
+        let e = svc
+            .predict(&c.session_id, &c.token, &[(0.0, 0.0)])
+            .unwrap_err();
+        assert!(matches!(e, ServiceError::FailedPrecondition(_)), "{e:?}");
+    }
+
+    /// Predict: over `max_points` is RESOURCE_EXHAUSTED naming the flag, a point beyond any
+    /// grid INVALID_ARGUMENT naming it; a request larger than a chunk is answered in full.
+    #[test]
+    fn predict_limits_and_chunks() {
+        let cfg = ServiceConfig {
+            limits: Limits {
+                max_points: 3000,
+                ..Limits::default()
+            },
+            fit_threads: 1,
+            ..ServiceConfig::default()
+        };
+        let svc = Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()).unwrap();
+        let c = svc.create(Some(&exact_config(6, 8, false)), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        svc.receive_line(&slot, smooth_line(0, 6), Instant::now())
+            .unwrap();
+        let e = svc
+            .predict(&c.session_id, &c.token, &vec![(0.0, 0.0); 3001])
+            .unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::ResourceExhausted(m) if m.contains("--max-points")),
+            "{e:?}"
+        );
+        let e = svc
+            .predict(&c.session_id, &c.token, &[(0.0, 0.0), (2e12, 0.0)])
+            .unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::InvalidArgument(m) if m.starts_with("points[1]")),
+            "{e:?}"
+        );
+        // 3000 points: three chunks, the values of one point at a time (to rounding), in order.
+        let pts: Vec<(f64, f64)> = (0..3000).map(|k| (f64::from(k % 6), 0.0)).collect();
+        let all = svc.predict(&c.session_id, &c.token, &pts).unwrap();
+        assert_eq!((all.mean.len(), all.variance.len()), (3000, 3000));
+        for k in [0, 1023, 1024, 1025, 2999] {
+            let one = svc.predict(&c.session_id, &c.token, &[pts[k]]).unwrap();
+            assert!((one.mean[0] - all.mean[k]).abs() < 1e-12, "point {k}");
+            assert!(
+                (one.variance[0] - all.variance[k]).abs() < 1e-12,
+                "point {k}"
+            );
+        }
+        assert_ne!(
+            all.mean[1024], all.mean[1025],
+            "different points, different means"
+        );
+    }
+
+    /// A config beyond a limit is RESOURCE_EXHAUSTED naming its flag; a session that keeps
+    /// rescanning grows its store until its memory budget refuses the next line (not stored).
+    #[test]
+    fn the_memory_budget_is_checked_at_creation_and_as_the_session_grows() {
+        let mut cfg = ServiceConfig {
+            limits: Limits {
+                max_points: 10,
+                ..Limits::default()
+            },
+            fit_threads: 1,
+            ..ServiceConfig::default()
+        };
+        let session = exact_config(6, 8, false);
+        cfg.defaults.limits.max_points = 10;
+        let bound = SessionSpec::new(Some(&session), &cfg.defaults)
+            .unwrap()
+            .footprint_bound(&cfg.defaults.limits)
+            .total();
+        // Room for 20 rescans of a 6-pixel line (17 bytes a pixel plus 256 a line) beyond the
+        // whole grid.
+        cfg.defaults.limits.memory_budget = bound + 20 * (6 * 17 + 256);
+        let svc = Service::new(cfg, Arc::new(MemoryStore::new()), Metrics::new().unwrap()).unwrap();
+        let e = svc
+            .create(Some(&exact_config(6, 80, false)), None)
+            .unwrap_err();
+        assert!(
+            matches!(&e, ServiceError::ResourceExhausted(m) if m.contains("--session-memory-mib")),
+            "{e:?}"
+        );
+        let c = svc.create(Some(&session), None).unwrap();
+        let slot = svc.authorize(&c.session_id, &c.token).unwrap();
+        for k in 0..8 {
+            svc.receive_line(&slot, smooth_line(k, 6), Instant::now())
+                .unwrap();
+        }
+        let mut rescans = 0;
+        let e = loop {
+            match svc.receive_line(&slot, smooth_line(3, 6), Instant::now()) {
+                Ok(_) => rescans += 1,
+                Err(e) => break e,
+            }
+            assert!(rescans < 100, "the budget never refused a rescan");
+        };
+        assert!(
+            matches!(&e, ServiceError::ResourceExhausted(m) if m.contains("--session-memory-mib") && m.contains("not stored")),
+            "{e:?}"
+        );
+        assert_eq!(rescans, 20);
+        assert_eq!(slot.lock().store_lines, 8 + 20);
+    }
+
+    /// Sessions stored under larger limits are not served by a server with smaller ones (and
+    /// stay in the store); the server starts anyway.
+    #[test]
+    fn a_stored_session_beyond_the_limits_is_left_out_at_start() {
+        let store = Arc::new(MemoryStore::new());
+        let big = Service::new(
+            ServiceConfig {
+                fit_threads: 1,
+                ..ServiceConfig::default()
+            },
+            store.clone(),
+            Metrics::new().unwrap(),
+        )
+        .unwrap();
+        let kept = big.create(Some(&config(8, 8)), None).unwrap().session_id;
+        let left = big.create(Some(&config(64, 8)), None).unwrap().session_id;
+        big.stop();
+        let mut cfg = ServiceConfig {
+            fit_threads: 1,
+            ..ServiceConfig::default()
+        };
+        cfg.defaults.limits.max_pixels_per_line = 32;
+        let small = Service::new(cfg, store.clone(), Metrics::new().unwrap()).unwrap();
+        assert!(small.get(&kept).is_some());
+        assert!(small.get(&left).is_none());
+        assert_eq!(store.load_all().unwrap().len(), 2);
     }
 
     #[test]

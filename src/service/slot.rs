@@ -21,6 +21,12 @@ pub(super) struct SlotState {
     pub(super) fit_running: bool,
     /// A line arrived during the fit: fit again when it ends.
     pub(super) fit_pending: bool,
+    /// Counts the fits submitted: a fit that panics clears `fit_running` only if no later fit
+    /// took its place meanwhile.
+    pub(super) fit_seq: u64,
+    /// Lines the store holds for the session (every line received, rescans included): part
+    /// of its memory budget.
+    pub(super) store_lines: u64,
     /// The stream that gets refined predictions (the latest `open` wins).
     pub(super) subscriber: Option<Subscriber>,
     /// The session's data version when the newest line's event was put on the stream.
@@ -60,10 +66,12 @@ impl Slot {
             token,
             state: Mutex::new(SlotState {
                 delivered_version: session.data_version(),
+                store_lines: session.lines().len() as u64,
                 session,
                 closed: false,
                 fit_running: false,
                 fit_pending: false,
+                fit_seq: 0,
                 subscriber: None,
                 held_refined: None,
                 costs: Costs::default(),

@@ -166,9 +166,14 @@ impl Service {
                 line_index: index,
                 error: ServiceError::FailedPrecondition(why),
             },
+            // The line is stored; the GP could not model the data so far. More lines change
+            // that: a matter of the session's state, not a server fault.
             Ok(LineOutcome::NoModel(why)) => StreamEvent::LineError {
                 line_index: index,
-                error: ServiceError::Internal(why),
+                error: ServiceError::FailedPrecondition(format!(
+                    "line stored; no model: {why}; the session predicts again once a model \
+                     builds on its lines"
+                )),
             },
             Err(e @ ServiceError::NotFound(_)) => {
                 let _ = tx.send(StreamEvent::End(e)).await;
@@ -291,10 +296,15 @@ impl Service {
             .session
             .validate_line(line, &self.inner.cfg.defaults)
             .map_err(|e| self.count(e.into()))?;
+        let new_line = !st.session.lines().contains_key(&line.index);
+        st.session
+            .check_growth(&self.inner.cfg.defaults.limits, new_line, st.store_lines)
+            .map_err(|e| self.count(e.into()))?;
         self.inner
             .store
             .commit_line(slot.id(), &line)
             .map_err(|e| self.count(e.into()))?;
+        st.store_lines += 1;
         self.inner.metrics.lines.increment(1);
         let shape = |s: &Session| {
             s.hyperparameters()
@@ -397,13 +407,13 @@ impl Service {
             st.fit_pending = true;
             return;
         }
-        if self.submit_fit(slot, &st) {
+        if self.submit_fit(slot, &mut st) {
             st.fit_running = true;
             self.inner.metrics.pending_fits.increment(1.0);
         }
     }
 
-    fn submit_fit(&self, slot: &Arc<Slot>, st: &SlotState) -> bool {
+    fn submit_fit(&self, slot: &Arc<Slot>, st: &mut SlotState) -> bool {
         let Some(job) = st.session.fit_job() else {
             return false;
         };
@@ -411,8 +421,15 @@ impl Service {
         let slot = slot.clone();
         let deadline = job.budget.deadline;
         let margin = st.session.spec().transport_margin;
+        st.fit_seq += 1;
+        let seq = st.fit_seq;
         let ok = self.inner.pool.submit(deadline, move |taken| {
-            svc.run_fit(&slot, job, deadline, margin, taken);
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                svc.run_fit(&slot, job, deadline, margin, taken);
+            }));
+            if let Err(payload) = run {
+                svc.fit_panicked(&slot, seq, panic_message(payload.as_ref()));
+            }
         });
         self.inner
             .metrics
@@ -446,7 +463,7 @@ impl Service {
             }
         }
         let t0 = Instant::now();
-        let result = job.run();
+        let result = (self.inner.fit)(&job);
         let tail = costs.tail() + margin;
         let plan = Planned {
             deadline,
@@ -471,6 +488,22 @@ impl Service {
             st.timeliness.skipped += 1;
             m.refined_outcome("skipped");
         }
+        self.fit_done(slot, &mut st);
+    }
+
+    /// A fit panicked (a bug, never a client's doing): the session keeps the model it had (its
+    /// provisional one), says so in its `last_fit`, and fits again (the pending fit now, else
+    /// on its next line). Only if fit `seq` is still the session's own: a panic after the fit
+    /// ended, in its store write or pixel rebuild, leaves the fit that followed it alone.
+    fn fit_panicked(&self, slot: &Arc<Slot>, seq: u64, why: String) {
+        self.inner.metrics.fit_panics.increment(1);
+        tracing::error!(session = %slot.id(), "fit panicked: {why}; the session keeps its model and fits again on its next line");
+        let mut st = slot.lock();
+        if st.closed || !st.fit_running || st.fit_seq != seq {
+            return;
+        }
+        st.held_refined = None;
+        st.session.fit_panicked(&why);
         self.fit_done(slot, &mut st);
     }
 
@@ -595,6 +628,15 @@ impl Service {
             }
         }
     }
+}
+
+/// The text of a panic's payload (`panic!` gives a `&str` or a `String`).
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
 }
 
 /// What a fit worker decided before running a fit.

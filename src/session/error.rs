@@ -33,6 +33,10 @@ pub enum SessionError {
     /// Over a per-session rate (the pixel path's chunk rate); the message gives the limit.
     #[error("{0}")]
     RateLimited(String),
+    /// Over an operator limit (points per line, grid, inducing set, the session's memory
+    /// budget); the message names the limit and the server flag that sets it.
+    #[error("{0}")]
+    Limit(String),
     /// Replaying the stored lines at a restart failed at `line`.
     #[error("replaying line {line} failed: {source}")]
     Replay {
@@ -41,6 +45,11 @@ pub enum SessionError {
         /// Why.
         source: Box<SessionError>,
     },
+}
+
+/// A [`SessionError::Limit`] with `msg`.
+pub(crate) fn over_limit(msg: impl Into<String>) -> SessionError {
+    SessionError::Limit(msg.into())
 }
 
 /// A [`SessionError::Invalid`] with `msg`.

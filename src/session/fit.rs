@@ -128,6 +128,11 @@ impl Session {
         self.last_fit.reason = reason;
     }
 
+    /// Records a fit that panicked: the model and its hyperparameters stay as they are.
+    pub fn fit_panicked(&mut self, why: &str) {
+        self.last_fit.failure = format!("the fit panicked: {why}");
+    }
+
     /// Records a fit that was not run: the model and its hyperparameters stay as they are.
     pub fn skip_fit(&mut self, reason: String) {
         self.last_fit.evaluations = 0;

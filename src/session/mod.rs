@@ -6,6 +6,8 @@
 //! Parts, bottom up:
 //! - [`error`]: [`SessionError`], what a config, a line or the GP can fail with.
 //! - [`spec`]: the config as asked for ([`SessionConfig`]) and as run ([`SessionSpec`]).
+//! - [`budget`]: the operator's limits on a session ([`SessionLimits`]) and the memory it can
+//!   grow to ([`budget::Footprint`]).
 //! - [`line`]: line checks ([`LineInput`] -> [`ScanLine`]).
 //! - [`outcome`]: predictions, fit summaries, line and fit outcomes, the [`SessionInfo`] view.
 //! - `evolving`: the evolving GP's scan-long active set.
@@ -14,6 +16,7 @@
 //! - [`fit`]: the fit job copied out of a session and applying its result.
 //! - [`machine`]: the [`Session`] itself.
 
+pub mod budget;
 pub mod error;
 mod evolving;
 pub mod fit;
@@ -24,6 +27,7 @@ pub mod outcome;
 pub mod pixels;
 pub mod spec;
 
+pub use budget::SessionLimits;
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
 pub use forecast::{DEFAULT_LINEAR_MARGIN, EscLag, FeedforwardPolicy, Policy, Predictor, Selector};

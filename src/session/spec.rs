@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use faer::Mat;
 
+use super::budget::SessionLimits;
 use super::error::{SessionError, invalid};
 use super::forecast::{
     DEFAULT_LINEAR_MARGIN, DEFAULT_SELECTION_LINES, DEFAULT_SELECTION_MARGIN, EscLag,
@@ -17,6 +18,9 @@ use crate::gp::prior::{ParamRef, Prior, Priors};
 /// Upper bound on `pixels_per_line` and on `lines`: keeps one session's memory and its image
 /// bounded whatever a client asks for.
 pub const MAX_GRID_SIDE: u32 = 65_536;
+/// Largest |x| or |y| of a grid position or a `Predict` point, nm: a kilometre, beyond any
+/// scan and far from where the kernel's squared distances overflow.
+pub const MAX_ABS_NM: f64 = 1e12;
 /// Upper bound on the label length, bytes.
 pub const MAX_LABEL_BYTES: usize = 256;
 
@@ -30,6 +34,9 @@ pub struct SessionDefaults {
     /// Pixel chunks per second a session may send (sustained, with a second's worth of burst);
     /// above it a chunk is RESOURCE_EXHAUSTED. 0 = no limit.
     pub max_chunks_per_second: f64,
+    /// The operator's limits on a session's size; a config or line beyond them is
+    /// RESOURCE_EXHAUSTED.
+    pub limits: SessionLimits,
 }
 
 impl Default for SessionDefaults {
@@ -41,6 +48,7 @@ impl Default for SessionDefaults {
             // Two one-pixel chunks per pixel of a 200-pixel line scanned in 20 ms: far above any
             // SQDM (R2 dwells ~10 ms per pixel), low enough to stop a runaway client.
             max_chunks_per_second: 20_000.0,
+            limits: SessionLimits::default(),
         }
     }
 }
@@ -250,6 +258,9 @@ pub struct SessionSpec {
     /// Select: linear extrapolation replaces the GP only below this fraction of its recent
     /// error, in (0, 1].
     pub selection_linear_margin: f64,
+    /// Learned inducing inputs or spectral points at most (the server's `--max-inducing`; not
+    /// part of the client's config).
+    pub max_inducing: usize,
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -297,14 +308,25 @@ fn check_grid(g: &Grid) -> Result<Grid, SessionError> {
             )));
         }
     }
-    Ok(Grid {
+    let grid = Grid {
         pixels_per_line: g.pixels_per_line,
         lines: g.lines,
         pitch_x: positive_finite("config.grid.pitch_x", g.pitch_x)?,
         pitch_y: positive_finite("config.grid.pitch_y", g.pitch_y)?,
         origin_x: finite("config.grid.origin_x", g.origin_x)?,
         origin_y: finite("config.grid.origin_y", g.origin_y)?,
-    })
+    };
+    // The far corner too: origin + pitch x (side - 1).
+    let (x1, y1) = grid.position(grid.pixels_per_line - 1, grid.lines - 1);
+    for (axis, v0, v1) in [("x", grid.origin_x, x1), ("y", grid.origin_y, y1)] {
+        if !(v0.abs() <= MAX_ABS_NM && v1.abs() <= MAX_ABS_NM) {
+            return Err(invalid(format!(
+                "config.grid spans {axis} from {v0:e} to {v1:e} nm; every position must be within \
+                 {MAX_ABS_NM:e} nm of 0 (config.grid.origin_{axis}, config.grid.pitch_{axis})"
+            )));
+        }
+    }
+    Ok(grid)
 }
 
 fn check_initial(
@@ -582,9 +604,11 @@ impl SessionSpec {
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
+            max_inducing: defaults.limits.max_inducing.max(1),
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
+        spec.check_limits(&defaults.limits)?;
         Ok(spec)
     }
 
@@ -593,6 +617,7 @@ impl SessionSpec {
         let mut s = ModelSpec::new(self.method);
         s.kernel = self.kernel;
         s.inducing_ratio = self.inducing_ratio;
+        s.max_inducing = self.max_inducing;
         s.fixed_inducing = (!self.inducing_inputs.is_empty()).then(|| {
             Mat::from_fn(self.inducing_inputs.len(), 2, |i, j| {
                 let (x, y) = self.inducing_inputs[i];

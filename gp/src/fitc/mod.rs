@@ -166,8 +166,8 @@ impl Objective for FitcObjective<'_> {
 pub struct Fitc;
 
 impl GpMethod for Fitc {
-    /// [`initial_se`] plus `round(n * inducing_ratio)` evenly spread training inputs as `Z` (none
-    /// if `spec.fixed_inducing` holds them).
+    /// [`initial_se`] plus `round(n * inducing_ratio)` (at most `max_inducing`) evenly spread
+    /// training inputs as `Z` (none if `spec.fixed_inducing` holds them).
     fn initial_hyperparameters(
         &self,
         spec: &CheckedSpec,
@@ -177,7 +177,7 @@ impl GpMethod for Fitc {
         if spec.fixed_inducing.is_some() {
             inducing_of(spec, &h, data.dim())?;
         } else {
-            let m = inducing_count(data.len(), spec.inducing_ratio);
+            let m = spec.inducing_count(data.len());
             h.points = Some(evenly_spread_subset(data.x.as_ref(), m));
         }
         Ok(h)

@@ -10,20 +10,33 @@
 //! replica down behind the router) is counted as an error and the session resumed with bounded
 //! backoff.
 //!
+//! Some microscopes may stream their counted lines as pixel chunks instead (`pixel_microscopes`):
+//! each line goes out in chunks spread over the forward scan (the period minus the budget), each
+//! chunk awaits its `PixelPrediction`, and the chunk that completes the line starts its budget.
+//! One microscope may drop its stream mid-line and resume later (`disconnect_at_s`). Every resume
+//! checks what the server kept: acknowledged lines (a prediction or `LastLineStored` came for
+//! them) and acknowledged pixels (their chunk's `PixelPrediction` came) the server no longer holds
+//! are counted as lost. With `events_path` each counted line, error and resume is also written
+//! as one JSON record with its Unix time, for a long run's analysis (`scripts/soak.sh`).
+//!
 //! What a lab reads off it: the on-time fraction of refined predictions, the provisional p50/p99,
 //! CG evaluations per refined prediction, and the server's CPU per line (from its /metrics
 //! `process_cpu_seconds_total`, when a metrics URL is known). [`Preset`]s give R1- and R2-like
 //! sizes at line periods from real scan times.
 
+use std::io::Write;
 use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use hdrhistogram::Histogram;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
-use sqdm_learner::client::{ClientError, LearnerSession, LineAnswers, ReconnectPolicy, scan_line};
+use sqdm_learner::client::{
+    ClientError, LearnerSession, LineAnswers, ReconnectPolicy, ScanEvent, scan_line,
+};
 use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use thiserror::Error;
 use tokio::sync::Mutex;
@@ -77,6 +90,18 @@ pub struct LoadConfig {
     /// Lines at the start of each image sent every `min(budget, 1 s)` and not counted, so the
     /// counted lines see a full active set (FITC's 5 lines) within a short run.
     pub warmup_lines: usize,
+    /// How many microscopes (the first ones) stream their counted lines as pixel chunks; the
+    /// first line of each image and the warm-up lines still go as lines.
+    pub pixel_microscopes: usize,
+    /// Pixels per chunk of a pixel-streaming microscope.
+    pub pixel_chunk: usize,
+    /// Microscope 0 drops its stream (mid-line when it streams pixels) at its first line this
+    /// long after the start, and resumes `disconnect_for_s` later; `None`: never.
+    pub disconnect_at_s: Option<f64>,
+    /// How long the dropped stream stays away, s.
+    pub disconnect_for_s: f64,
+    /// One JSON record per counted line, error and resume is appended here; `None`: none.
+    pub events_path: Option<PathBuf>,
 }
 
 impl Default for LoadConfig {
@@ -93,6 +118,11 @@ impl Default for LoadConfig {
             max_evaluations: 0,
             metrics_addr: None,
             warmup_lines: 0,
+            pixel_microscopes: 0,
+            pixel_chunk: 20,
+            disconnect_at_s: None,
+            disconnect_for_s: 5.0,
+            events_path: None,
         }
     }
 }
@@ -183,6 +213,21 @@ pub struct LoadReport {
     pub error_samples: Vec<String>,
     /// Wall time, s.
     pub elapsed_s: f64,
+    /// Pixel chunks sent (by the pixel-streaming microscopes).
+    pub pixel_chunks: u64,
+    /// Pixel chunks answered with their `PixelPrediction` before the next chunk was due.
+    pub pixel_answered: u64,
+    /// Pixel chunk latency p50/p99/max (answered ones), ms.
+    pub pixel_ms: [f64; 3],
+    /// Stream resumes (after a transient failure or the deliberate disconnect).
+    pub resumes: u64,
+    /// Acknowledged lines the server no longer held when a stream resumed.
+    pub lines_lost: u64,
+    /// Acknowledged pixels of a line in progress the server no longer held when a stream resumed.
+    pub pixels_lost: u64,
+    /// Acknowledged lines the session did not hold when its image ended (each resume resends
+    /// what the server lacks, so this is 0 unless the server lost some for good).
+    pub lines_missing_at_close: u64,
 }
 
 #[derive(Default)]
@@ -204,13 +249,39 @@ struct Tally {
     reported_late: u64,
     errors: u64,
     samples: Vec<String>,
+    pixel_latency: Option<Histogram<u64>>,
+    pixel_chunks: u64,
+    pixel_answered: u64,
+    resumes: u64,
+    lines_lost: u64,
+    pixels_lost: u64,
+    lines_missing_at_close: u64,
+    events: Option<std::io::BufWriter<std::fs::File>>,
 }
 
 impl Tally {
     fn error(&mut self, e: String) {
+        self.event(serde_json::json!({"kind": "error", "message": e}));
         self.errors += 1;
         if self.samples.len() < 5 {
             self.samples.push(e);
+        }
+    }
+
+    /// Appends `record` with the Unix time to the events file, if any (flushed at once: a run
+    /// cut short keeps what it saw).
+    fn event(&mut self, mut record: serde_json::Value) {
+        let Some(w) = self.events.as_mut() else {
+            return;
+        };
+        let t = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        record["t"] = serde_json::json!(t);
+        let ok = writeln!(w, "{record}").and_then(|_| w.flush());
+        if ok.is_err() {
+            // The run goes on; the file is incomplete, which the next write would not fix.
+            self.events = None;
         }
     }
 }
@@ -263,6 +334,28 @@ impl LoadConfig {
         if self.method.method().is_none() {
             return Err(LoadError::NotALearnerMethod(self.method));
         }
+        if self.pixel_microscopes > self.microscopes {
+            return Err(LoadError::Config(format!(
+                "pixel microscopes must be <= microscopes ({}), got {}",
+                self.microscopes, self.pixel_microscopes
+            )));
+        }
+        if self.pixel_chunk == 0 {
+            return Err(LoadError::Config("pixel chunk must be >= 1, got 0".into()));
+        }
+        if let Some(at) = self.disconnect_at_s {
+            if !(at >= 0.0 && at.is_finite()) {
+                return Err(LoadError::Config(format!(
+                    "disconnect at must be >= 0 s, got {at}"
+                )));
+            }
+        }
+        if !(self.disconnect_for_s >= 0.0 && self.disconnect_for_s.is_finite()) {
+            return Err(LoadError::Config(format!(
+                "disconnect for must be >= 0 s, got {}",
+                self.disconnect_for_s
+            )));
+        }
         Ok(())
     }
 }
@@ -279,7 +372,19 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         Histogram::new_with_bounds(1, 600_000_000, 3)
             .map_err(|e| LoadError::Config(format!("latency histogram: {e}")))
     };
+    let events = match &cfg.events_path {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .map_err(|e| LoadError::Config(format!("events file {}: {e}", p.display())))?,
+        )),
+        None => None,
+    };
     let tally = Arc::new(Mutex::new(Tally {
+        events,
+        pixel_latency: Some(histogram()?),
         provisional: Some(histogram()?),
         refined: Some(histogram()?),
         slack: Some(histogram()?),
@@ -320,7 +425,7 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         )?;
         let (client, tally, cfg) = (client.clone(), tally.clone(), cfg.clone());
         tasks.push(tokio::spawn(async move {
-            microscope(client, surface, method, cfg, m as u64, end, tally).await
+            microscope(client, surface, method, cfg, m as u64, start, end, tally).await
         }));
     }
     for t in tasks {
@@ -404,6 +509,13 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         errors: t.errors,
         error_samples: t.samples.clone(),
         elapsed_s: elapsed,
+        pixel_chunks: t.pixel_chunks,
+        pixel_answered: t.pixel_answered,
+        pixel_ms: q(&t.pixel_latency),
+        resumes: t.resumes,
+        lines_lost: t.lines_lost,
+        pixels_lost: t.pixels_lost,
+        lines_missing_at_close: t.lines_missing_at_close,
     })
 }
 
@@ -434,12 +546,14 @@ fn session_config(
 }
 
 /// One microscope: image after image until `end`.
+#[allow(clippy::too_many_arguments)]
 async fn microscope(
     client: LearnerClient,
     surface: Surface,
     method: proto::Method,
     cfg: LoadConfig,
     id: u64,
+    start: Instant,
     end: Instant,
     tally: Arc<Mutex<Tally>>,
 ) {
@@ -448,6 +562,10 @@ async fn microscope(
     let g = surface.grid;
     let reference = surface.reference(Dip::Plus);
     let mut image = 0u64;
+    let mut disconnect_at = cfg
+        .disconnect_at_s
+        .filter(|_| id == 0)
+        .map(|s| start + Duration::from_secs_f64(s));
     while Instant::now() < end {
         let config = session_config(&g, method, cfg.max_evaluations, id, image);
         let mut session = match LearnerSession::create(client.clone(), config).await {
@@ -458,6 +576,14 @@ async fn microscope(
                 continue;
             }
         };
+        let mut st = ImageState {
+            id,
+            image,
+            pixels: (id as usize) < cfg.pixel_microscopes,
+            sent: Vec::with_capacity(g.height),
+            acked_lines: 0,
+            disconnect_at,
+        };
         image += 1;
         let mut noisy = |line: usize| -> Vec<f64> {
             reference[line * g.width..(line + 1) * g.width]
@@ -465,22 +591,128 @@ async fn microscope(
                 .map(|v| v + noise.map(|n| n.sample(&mut rng)).unwrap_or(0.0))
                 .collect()
         };
-        if let Err(e) = scan_image(&mut session, &g, &cfg, end, &tally, &mut noisy).await {
+        if let Err(e) = scan_image(
+            &mut session,
+            &client,
+            &g,
+            &cfg,
+            end,
+            &tally,
+            &mut noisy,
+            &mut st,
+        )
+        .await
+        {
             tally.lock().await.error(e.to_string());
+        }
+        disconnect_at = st.disconnect_at;
+        // Every acknowledged line should be held (each resume resent what the server lacked).
+        // Lines sent but not acknowledged yet may still be in flight, so they are not judged.
+        if let Ok(info) = session.info().await {
+            let missing = st.acked_lines.saturating_sub(info.lines_received);
+            let mut t = tally.lock().await;
+            t.lines_missing_at_close += u64::from(missing);
+            t.event(serde_json::json!({
+                "kind": "image_end", "microscope": id, "image": st.image,
+                "lines_sent": st.sent.len(), "acked_lines": st.acked_lines,
+                "lines_held": info.lines_received,
+            }));
         }
         // Closing is a courtesy (the server evicts idle sessions); a failure is not counted.
         let _ = session.close().await;
     }
 }
 
+/// What one image's scan knows of the server's copy, to tell lost data from resent data.
+struct ImageState {
+    id: u64,
+    image: u64,
+    /// Whether counted lines go out as pixel chunks.
+    pixels: bool,
+    /// Lines sent so far (a resume resends those past what the server holds).
+    sent: Vec<proto::ScanLine>,
+    /// Every line below this was acknowledged (a prediction of the next line came).
+    acked_lines: u32,
+    /// When this microscope drops its stream once; taken when done.
+    disconnect_at: Option<Instant>,
+}
+
+impl ImageState {
+    fn acked(&mut self, line: u32, answers: &LineAnswers) {
+        if answers.provisional.is_some() || answers.refined.is_some() {
+            self.acked_lines = self.acked_lines.max(line + 1);
+        }
+    }
+
+    /// Whether the deliberate disconnect is due now (true once).
+    fn disconnect_due(&mut self) -> bool {
+        let due = self.disconnect_at.is_some_and(|t| Instant::now() >= t);
+        if due {
+            self.disconnect_at = None;
+        }
+        due
+    }
+}
+
+/// Drops the session's stream (the server sees the client go) and waits `disconnect_for_s`.
+async fn disconnect(
+    session: &mut LearnerSession,
+    client: LearnerClient,
+    cfg: &LoadConfig,
+    st: &ImageState,
+    line: u32,
+    tally: &Mutex<Tally>,
+) {
+    let id = session.id().to_string();
+    // A session created by `create` has its id as its affinity key.
+    *session = LearnerSession::attach(client, id.clone(), session.token().to_string(), id);
+    tally.lock().await.event(serde_json::json!({
+        "kind": "disconnect", "microscope": st.id, "image": st.image, "line": line,
+        "for_s": cfg.disconnect_for_s,
+    }));
+    tokio::time::sleep(Duration::from_secs_f64(cfg.disconnect_for_s)).await;
+}
+
+/// Re-opens the stream with bounded backoff (until the run's end) and resends the lines the
+/// server lacks; counts acknowledged lines it no longer held.
+async fn resume(
+    session: &mut LearnerSession,
+    st: &ImageState,
+    end: Instant,
+    tally: &Mutex<Tally>,
+    why: &str,
+) -> Result<proto::ScanOpened, ClientError> {
+    let policy = ReconnectPolicy {
+        deadline: end
+            .saturating_duration_since(Instant::now())
+            .max(Duration::from_secs(1)),
+        max_attempts: u32::MAX,
+        ..ReconnectPolicy::default()
+    };
+    let opened = session.resume(&policy, &st.sent).await?;
+    let lost = st.acked_lines.saturating_sub(opened.lines_received);
+    let mut t = tally.lock().await;
+    t.resumes += 1;
+    t.lines_lost += u64::from(lost);
+    t.event(serde_json::json!({
+        "kind": "resume", "microscope": st.id, "image": st.image, "why": why,
+        "lines_received": opened.lines_received, "acked_lines": st.acked_lines,
+        "lines_lost": lost, "lines_sent": st.sent.len(),
+    }));
+    Ok(opened)
+}
+
 /// Streams one image's lines, one every `line_period_s`, until the image or the time is up.
+#[allow(clippy::too_many_arguments)]
 async fn scan_image(
     session: &mut LearnerSession,
+    client: &LearnerClient,
     g: &Grid,
     cfg: &LoadConfig,
     end: Instant,
     tally: &Mutex<Tally>,
     noisy: &mut impl FnMut(usize) -> Vec<f64>,
+    st: &mut ImageState,
 ) -> Result<(), ClientError> {
     let budget = cfg.budget();
     // A refined prediction after the budget is late: wait for one until 80 % of the rest of the
@@ -488,45 +720,59 @@ async fn scan_image(
     let wait = budget + 0.8 * (cfg.line_period_s - budget);
     session.open().await?;
     let warm_budget = budget.min(1.0);
-    let mut sent = Vec::with_capacity(g.height);
     for line in 0..g.height {
         let t_line = Instant::now();
         if t_line >= end {
             break;
         }
         let warm = line < cfg.warmup_lines && line + 1 < g.height;
-        let l = scan_line(
-            line as u32,
-            noisy(line),
-            if warm { warm_budget } else { budget },
-        );
-        sent.push(l.clone());
+        // The first line goes whole: no model yet to answer its chunks.
+        let pixelwise = st.pixels && !warm && line > 0;
+        let values = noisy(line);
         // The last line has no next line to predict.
         let last = line + 1 == g.height;
-        let until = t_line + Duration::from_secs_f64(if warm { warm_budget } else { wait });
-        let answers = match line_step(session, l, last, t_line, until).await {
-            Ok(a) => a,
-            // A restart or a replica down: re-open with bounded backoff (until the run's end)
-            // and resend what the server lacks; this line counts as missed.
-            Err(e) if e.is_transient() => {
-                tally
-                    .lock()
-                    .await
-                    .error(format!("line {line}: {e}; resuming"));
-                let policy = ReconnectPolicy {
-                    deadline: end
-                        .saturating_duration_since(Instant::now())
-                        .max(Duration::from_secs(1)),
-                    max_attempts: u32::MAX,
-                    ..ReconnectPolicy::default()
-                };
-                session.resume(&policy, &sent).await?;
-                LineAnswers::default()
+        let (answers, t_sent) = if pixelwise {
+            pixel_line(
+                session,
+                client,
+                st,
+                line as u32,
+                values,
+                t_line,
+                cfg,
+                end,
+                last,
+                tally,
+            )
+            .await?
+        } else {
+            let l = scan_line(line as u32, values, if warm { warm_budget } else { budget });
+            st.sent.push(l.clone());
+            let until = t_line + Duration::from_secs_f64(if warm { warm_budget } else { wait });
+            let answers = match line_step(session, l, last, t_line, until).await {
+                Ok(a) => a,
+                // A restart or a replica down: re-open and resend what the server lacks; this
+                // line counts as missed.
+                Err(e) if e.is_transient() => {
+                    tally
+                        .lock()
+                        .await
+                        .error(format!("line {line}: {e}; resuming"));
+                    resume(session, st, end, tally, "transient").await?;
+                    LineAnswers::default()
+                }
+                Err(e) => return Err(e),
+            };
+            if !st.pixels && !warm && st.disconnect_due() {
+                disconnect(session, client.clone(), cfg, st, line as u32, tally).await;
+                resume(session, st, end, tally, "disconnect").await?;
             }
-            Err(e) => return Err(e),
+            (answers, t_line)
         };
+        st.acked(line as u32, &answers);
         if warm {
             tally.lock().await.warmup += 1;
+            let until = t_line + Duration::from_secs_f64(warm_budget);
             tokio::time::sleep_until(tokio::time::Instant::from_std(until.min(end))).await;
             continue;
         }
@@ -536,6 +782,7 @@ async fn scan_image(
             t.predicted += 1;
             let us = |d: Duration| (d.as_micros() as u64).max(1);
             let budget_d = Duration::from_secs_f64(budget);
+            let mut on_time = false;
             if let Some(p) = &answers.provisional {
                 if let Some(h) = t.provisional.as_mut() {
                     let _ = h.record(us(p.after));
@@ -553,6 +800,7 @@ async fn scan_image(
                         let _ = h.record(us(r.after));
                     }
                     if r.after <= budget_d {
+                        on_time = true;
                         t.on_time += 1;
                         let slack = budget_d - r.after;
                         if let Some(h) = t.slack.as_mut() {
@@ -589,12 +837,209 @@ async fn scan_image(
             if let Some(e) = &answers.rejected {
                 t.error(format!("line {} rejected: {}", e.line_index, e.message));
             }
+            let ms = |a: &Option<sqdm_learner::client::Timed>| {
+                a.as_ref().map(|p| p.after.as_secs_f64() * 1e3)
+            };
+            t.event(serde_json::json!({
+                "kind": "line", "microscope": st.id, "image": st.image, "line": line,
+                "pixelwise": pixelwise, "provisional_ms": ms(&answers.provisional),
+                "refined_ms": ms(&answers.refined), "on_time": on_time,
+                "sent_after_ms": (t_sent - t_line).as_secs_f64() * 1e3,
+            }));
         }
         drop(t);
         let next = t_line + Duration::from_secs_f64(cfg.line_period_s);
         tokio::time::sleep_until(tokio::time::Instant::from_std(next.min(end))).await;
     }
     Ok(())
+}
+
+/// The answer to one pixel chunk.
+enum PixelAck {
+    /// Its `PixelPrediction` came.
+    Answered,
+    /// A `ScanError` about its line came instead.
+    Rejected(proto::ScanError),
+    /// Neither before the deadline.
+    TimedOut,
+}
+
+/// Waits for the `PixelPrediction` that says the server holds pixels `..end` of `line`.
+async fn pixel_ack(
+    session: &mut LearnerSession,
+    line: u32,
+    end: u32,
+    deadline: Instant,
+) -> Result<PixelAck, ClientError> {
+    while let Some(ev) = session.next_event(deadline).await? {
+        match ev {
+            ScanEvent::Pixels(p) if p.line_index == line && p.first_pixel == end => {
+                return Ok(PixelAck::Answered);
+            }
+            ScanEvent::Error(e) if e.line_index == line => return Ok(PixelAck::Rejected(e)),
+            _ => {}
+        }
+    }
+    Ok(PixelAck::TimedOut)
+}
+
+/// Pixels of its line in progress the server says it holds, from the refusal of a chunk after
+/// a resume (`None` if the refusal is about something else).
+fn pixels_held(message: &str) -> Option<usize> {
+    if message.contains("must be 0 to start line") {
+        return Some(0);
+    }
+    let (_, rest) = message.split_once("out of order: expected ")?;
+    rest.split(|c: char| !c.is_ascii_digit())
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Streams `line` as chunks over the forward scan (the period minus the budget) from `t_line`,
+/// each awaiting its answer until the next is due; the chunk that completes the line carries
+/// the budget. Then waits for the next line's answers as a line does. After a resume mid-line,
+/// the next chunk's answer says whether the server kept the line's pixels; if it did not, the
+/// acknowledged ones are counted lost and the line is completed as one `ScanLine`. Returns the
+/// answers and when the line was completed.
+#[allow(clippy::too_many_arguments)]
+async fn pixel_line(
+    session: &mut LearnerSession,
+    client: &LearnerClient,
+    st: &mut ImageState,
+    line: u32,
+    values: Vec<f64>,
+    t_line: Instant,
+    cfg: &LoadConfig,
+    end: Instant,
+    last_line: bool,
+    tally: &Mutex<Tally>,
+) -> Result<(LineAnswers, Instant), ClientError> {
+    let budget = cfg.budget();
+    let n = values.len();
+    let size = cfg.pixel_chunk.clamp(1, n.max(1));
+    let chunks = n.div_ceil(size).max(1);
+    let dt = Duration::from_secs_f64((cfg.line_period_s - budget).max(0.0) / chunks as f64);
+    let whole_line = scan_line(line, values.clone(), budget);
+    let (mut first, mut acked, mut j) = (0usize, 0usize, 0u32);
+    // Set after a resume mid-line: the next chunk's answer tells what the server kept.
+    let mut probing = false;
+    let mut whole = false;
+    let mut t_sent = t_line;
+    while first < n {
+        let due = t_line + dt * j;
+        tokio::time::sleep_until(tokio::time::Instant::from_std(due)).await;
+        let stop = (first + size).min(n);
+        let last = stop == n;
+        if last {
+            // Complete from here on: a resume resends it whole if the server lacks it.
+            st.sent.push(whole_line.clone());
+        }
+        let chunk = proto::ScanPixels {
+            line_index: line,
+            first_pixel: first as u32,
+            values: values[first..stop].to_vec(),
+            budget_seconds: if last { budget } else { 0.0 },
+            ..Default::default()
+        };
+        t_sent = Instant::now();
+        tally.lock().await.pixel_chunks += 1;
+        let deadline = if last {
+            t_sent + Duration::from_secs_f64(budget)
+        } else {
+            due + dt
+        };
+        let answer = match session.send_pixels(chunk).await {
+            Ok(()) => pixel_ack(session, line, stop as u32, deadline).await,
+            Err(e) => Err(e),
+        };
+        match answer {
+            Ok(PixelAck::Answered) => {
+                probing = false;
+                acked = stop;
+                let mut t = tally.lock().await;
+                t.pixel_answered += 1;
+                if let Some(h) = t.pixel_latency.as_mut() {
+                    let _ = h.record((t_sent.elapsed().as_micros() as u64).max(1));
+                }
+            }
+            Ok(PixelAck::Rejected(e)) => {
+                let held = if probing {
+                    pixels_held(&e.message)
+                } else {
+                    None
+                };
+                let mut t = tally.lock().await;
+                if let Some(held) = held {
+                    let lost = acked.saturating_sub(held);
+                    t.pixels_lost += lost as u64;
+                    t.event(serde_json::json!({
+                        "kind": "pixels_after_resume", "microscope": st.id, "image": st.image,
+                        "line": line, "acked": acked, "held": held, "lost": lost,
+                    }));
+                } else {
+                    t.error(format!(
+                        "line {line} pixels {first}..{stop} rejected: {}",
+                        e.message
+                    ));
+                }
+                drop(t);
+                if probing || last {
+                    // The server lacks the line's start: finish it as one line.
+                    whole = !last;
+                    probing = false;
+                    if whole {
+                        break;
+                    }
+                }
+            }
+            Ok(PixelAck::TimedOut) => {}
+            Err(e) if e.is_transient() => {
+                tally
+                    .lock()
+                    .await
+                    .error(format!("line {line} pixels {first}..{stop}: {e}; resuming"));
+                resume(session, st, end, tally, "transient").await?;
+                probing = !last;
+            }
+            Err(e) => return Err(e),
+        }
+        if !last && j + 1 == chunks as u32 / 2 && st.disconnect_due() {
+            disconnect(session, client.clone(), cfg, st, line, tally).await;
+            resume(session, st, end, tally, "disconnect").await?;
+            probing = true;
+        }
+        first = stop;
+        j += 1;
+    }
+    if whole {
+        let due = t_line + dt * (chunks as u32 - 1);
+        tokio::time::sleep_until(tokio::time::Instant::from_std(due)).await;
+        st.sent.push(whole_line.clone());
+        t_sent = Instant::now();
+        session.send_line(whole_line).await?;
+    }
+    // Wait as a line does: until 80 % of what is left of the period after the budget.
+    let next = t_line + Duration::from_secs_f64(cfg.line_period_s);
+    let after_budget = t_sent + Duration::from_secs_f64(budget);
+    let until = after_budget + next.saturating_duration_since(after_budget).mul_f64(0.8);
+    let answers = if last_line {
+        LineAnswers::default()
+    } else {
+        match session.answers(line + 1, t_sent, until).await {
+            Ok(a) => a,
+            Err(e) if e.is_transient() => {
+                tally
+                    .lock()
+                    .await
+                    .error(format!("line {line}: {e}; resuming"));
+                resume(session, st, end, tally, "transient").await?;
+                LineAnswers::default()
+            }
+            Err(e) => return Err(e),
+        }
+    };
+    Ok((answers, t_sent))
 }
 
 /// Sends one line and waits for the next line's answers until `until`.

@@ -222,6 +222,22 @@ struct LoadArgs {
     /// Write the report as JSON here too.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// How many microscopes (the first ones) stream their counted lines as pixel chunks.
+    #[arg(long, default_value_t = 0)]
+    pixel_microscopes: usize,
+    /// Pixels per chunk of a pixel-streaming microscope.
+    #[arg(long, default_value_t = 20)]
+    pixel_chunk: usize,
+    /// Microscope 0 drops its stream this many seconds after the start (mid-line if it streams
+    /// pixels) and resumes --disconnect-for seconds later.
+    #[arg(long)]
+    disconnect_at: Option<f64>,
+    /// How long the dropped stream stays away, s.
+    #[arg(long, default_value_t = 5.0)]
+    disconnect_for: f64,
+    /// Append one JSON record per counted line, error and resume to this file (Unix times).
+    #[arg(long)]
+    events: Option<PathBuf>,
 }
 
 impl Common {
@@ -490,6 +506,11 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         warmup_lines: a
             .warmup_lines
             .unwrap_or(if a.preset.is_some() { 5 } else { 0 }),
+        pixel_microscopes: a.pixel_microscopes,
+        pixel_chunk: a.pixel_chunk,
+        disconnect_at_s: a.disconnect_at,
+        disconnect_for_s: a.disconnect_for,
+        events_path: a.events.clone(),
         ..Default::default()
     };
     cfg.check()?;
@@ -532,6 +553,20 @@ async fn load(a: LoadArgs) -> anyhow::Result<()> {
         r.evaluations_per_fit[1],
         r.server_cpu_ms_per_line
     );
+    if r.pixel_chunks > 0 || r.resumes > 0 {
+        println!(
+            "pixels: {}/{} chunks answered in time, p50/p99/max {:.1}/{:.1}/{:.1} ms; {} resumes, lost on the server: {} acknowledged lines, {} acknowledged pixels; lines missing at image end {}",
+            r.pixel_answered,
+            r.pixel_chunks,
+            r.pixel_ms[0],
+            r.pixel_ms[1],
+            r.pixel_ms[2],
+            r.resumes,
+            r.lines_lost,
+            r.pixels_lost,
+            r.lines_missing_at_close
+        );
+    }
     for e in &r.error_samples {
         println!("  error: {e}");
     }

@@ -540,18 +540,37 @@ fn deadline_in_the_past_returns_at_once() {
     }
 }
 
+/// A deadline that falls mid-fit stops it there. The optimiser is deterministic: the same data
+/// and start take the same path, so a run without a deadline says how many evaluations the fit
+/// needs to converge (or to use its budget) and how long that took; a deadline at a tenth of that
+/// time must then stop the same fit early, by the deadline, neither converged nor at the budget
+/// (it would take a machine ten times faster on the second run to get there).
 #[test]
 fn short_deadline_stops_the_fit() {
     let data = gp_draw(25, 16);
     let spec = ModelSpec::new(Method::Fitc).check().unwrap();
     let init = gpm::initial_hyperparameters(&spec, &data).unwrap();
+    let free = FitBudget {
+        max_evals: 400,
+        deadline: None,
+    };
+    let t0 = std::time::Instant::now();
+    let (_, full) = gpm::fit(&spec, &data, &init, &free).unwrap();
+    let took = t0.elapsed();
+    assert!(!full.deadline_hit);
+    assert!(
+        full.evals > 3,
+        "the fit needs some evaluations: {}",
+        full.evals
+    );
     let budget = FitBudget {
-        max_evals: 100_000,
-        deadline: Some(std::time::Instant::now() + std::time::Duration::from_millis(50)),
+        max_evals: 400,
+        deadline: Some(std::time::Instant::now() + took / 10),
     };
     let (_, rep) = gpm::fit(&spec, &data, &init, &budget).unwrap();
-    assert!(rep.deadline_hit || rep.converged);
-    assert!(rep.evals < 100_000);
+    assert!(rep.deadline_hit, "{rep:?}");
+    assert!(!rep.converged, "{rep:?}");
+    assert!(rep.evals < full.evals, "{} of {}", rep.evals, full.evals);
 }
 
 #[test]

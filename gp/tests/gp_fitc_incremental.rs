@@ -121,7 +121,7 @@ fn tracked_predictions_follow_the_updates() {
             }
         }
     }
-    assert!(inc.generation() <= 2, "no refactorisation expected");
+    assert_eq!(inc.generation(), 1, "no refactorisation expected");
     assert!(worst < 1e-9, "tracked vs direct: {worst:e}");
     let (dm, dv) = gap(&inc, &test_inputs(9, 5));
     assert!(dm < 1e-9 && dv < 1e-9);

@@ -95,7 +95,7 @@ fn tracked_predictions_follow_the_updates() {
                 .max(max_gap(&got.var, &want.var));
         }
     }
-    assert!(inc.generation() <= 2, "no refactorisation expected");
+    assert_eq!(inc.generation(), 1, "no refactorisation expected");
     assert!(worst < 1e-9, "tracked vs direct: {worst:e}");
     // The tracked set against a fresh conditioning too.
     let (x, y) = inc.window();

@@ -57,7 +57,7 @@ impl Learner {
         bin: &Path,
         addr: Option<SocketAddr>,
         data: &Path,
-    ) -> (Self, mpsc::Receiver<SocketAddr>) {
+    ) -> (Self, mpsc::Receiver<(SocketAddr, SocketAddr)>) {
         let grpc = addr.map_or_else(|| "127.0.0.1:0".to_owned(), |a| a.to_string());
         let mut child = Command::new(bin)
             .args(["serve", "--grpc-addr", &grpc, "--log-format", "json"])
@@ -76,12 +76,11 @@ impl Learner {
         std::thread::spawn(move || {
             for l in out.lines().map_while(Result::ok) {
                 let v: serde_json::Value = serde_json::from_str(&l).unwrap_or_default();
+                let addr = |k: &str| v["fields"][k].as_str().and_then(|a| a.parse().ok());
                 if v["fields"]["message"] == "sqdm-learner serving"
-                    && let Some(a) = v["fields"]["grpc_addr"]
-                        .as_str()
-                        .and_then(|a| a.parse().ok())
+                    && let (Some(g), Some(h)) = (addr("grpc_addr"), addr("http_addr"))
                 {
-                    let _ = serving.send(a);
+                    let _ = serving.send((g, h));
                 }
                 sink.lock().unwrap().push_str(&format!("{l}\n"));
             }
@@ -95,11 +94,16 @@ impl Learner {
         (Self { child, log }, rx)
     }
 
-    /// Starts the binary on a port of its choosing and waits until it serves there.
-    fn serving(bin: &Path, data: &Path) -> (Self, SocketAddr) {
-        let (mut s, rx) = Self::start(bin, None, data);
+    /// Starts the binary on a port of its choosing (or `addr`) and waits until it serves there:
+    /// the gRPC and HTTP addresses it bound.
+    fn serving(
+        bin: &Path,
+        addr: Option<SocketAddr>,
+        data: &Path,
+    ) -> (Self, SocketAddr, SocketAddr) {
+        let (mut s, rx) = Self::start(bin, addr, data);
         match rx.recv_timeout(Duration::from_secs(30)) {
-            Ok(addr) => (s, addr),
+            Ok((grpc, http)) => (s, grpc, http),
             Err(_) => {
                 let status = s.child.try_wait();
                 panic!(
@@ -131,7 +135,7 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let bin = server_bin();
     let data = std::env::temp_dir().join(format!("sqdm-client-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
-    let (first, addr) = Learner::serving(&bin, &data);
+    let (first, addr, _) = Learner::serving(&bin, None, &data);
     let logs = Arc::new(Mutex::new(vec![first.log.clone()]));
     let server = Arc::new(Mutex::new(Some(first)));
     let client = sqdm_learner::client::connect(&format!("http://{addr}"))
@@ -239,40 +243,68 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let _ = std::fs::remove_dir_all(&data);
 }
 
+/// `sqdm_lines_received_total` from the server's /metrics (0 if it cannot be read).
+async fn lines_received(http: SocketAddr) -> f64 {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let Ok(mut s) = tokio::net::TcpStream::connect(http).await else {
+        return 0.0;
+    };
+    let _ = s
+        .write_all(b"GET /metrics HTTP/1.0\r\nHost: t\r\n\r\n")
+        .await;
+    let mut body = String::new();
+    let _ = s.read_to_string(&mut body).await;
+    body.lines()
+        .find_map(|l| l.strip_prefix("sqdm_lines_received_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
     let bin = server_bin();
     let data = std::env::temp_dir().join(format!("sqdm-load-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
-    let (mut server, addr) = Learner::serving(&bin, &data);
+    let (mut server, addr, http) = Learner::serving(&bin, None, &data);
     let client = sqdm_learner::client::connect(&format!("http://{addr}"))
         .await
         .unwrap_or_else(|e| panic!("{e}; the server wrote:\n{}", server.log()));
-    // 40 lines of 0.25 s: every image outlasts the 6 s run, so each microscope keeps one
+    // 80 lines of 0.25 s: every image outlasts the 12 s run, so each microscope keeps one
     // session through the restart.
     let cfg = sqdm_client::load::LoadConfig {
         microscopes: 2,
-        duration_s: 6.0,
+        duration_s: 12.0,
         line_period_s: 0.25,
-        pixels: 40,
+        pixels: 80,
         ..Default::default()
     };
     let run = tokio::spawn(sqdm_client::load::run(client, cfg));
-    tokio::time::sleep(Duration::from_secs(2)).await;
+    // The kill comes once the server holds 3 lines of each microscope (an event, not a time).
+    loop {
+        assert!(!run.is_finished(), "the load ended before the kill");
+        if lines_received(http).await >= 6.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     server.kill();
-    tokio::time::sleep(Duration::from_secs(1)).await;
-    let (mut server, _) = Learner::start(&bin, Some(addr), &data);
+    let (mut server, _, http) = Learner::serving(&bin, Some(addr), &data);
     let r = run.await.unwrap().unwrap();
     eprintln!("{r:?}");
     // One break per microscope, each resumed: no new session, no failed CreateSession.
-    assert_eq!(r.errors, 2, "{:?}", r.error_samples);
+    assert_eq!(r.resumes, 2, "{r:?}");
+    assert_eq!(r.errors, r.resumes, "{:?}", r.error_samples);
     assert!(
         r.error_samples.iter().all(|e| e.contains("resuming")),
         "{:?}",
         r.error_samples
     );
-    // At most 2 x 8 lines fit before the kill: the rest came after the restart.
-    assert!(r.lines >= 24, "{r:?}");
+    // Every line the server had acknowledged survived the SIGKILL (the disk store), and each
+    // session held every line sent when its run ended.
+    assert_eq!(r.lines_lost, 0, "{r:?}");
+    assert_eq!(r.lines_missing_at_close, 0, "{r:?}");
+    // The restarted server took lines (resent ones and new ones).
+    assert!(lines_received(http).await > 0.0, "{r:?}");
     server.kill();
     let _ = std::fs::remove_dir_all(&data);
 }

@@ -681,26 +681,36 @@ mod tests {
 
     #[test]
     fn idle_sessions_are_evicted_after_the_ttl() {
-        let svc = service(4, Duration::from_secs(1));
-        let t0 = tokio::time::Instant::now();
+        let ttl = Duration::from_secs(1);
+        let svc = service(4, ttl);
         let idle = svc.create(Some(&config(4, 4)), None).unwrap().session_id;
         let Created {
             session_id: busy,
             token: busy_tok,
             ..
         } = svc.create(Some(&config(4, 4)), None).unwrap();
-        std::thread::sleep(Duration::from_millis(60));
+        // The eviction is judged against each slot's own last use, read back: no wall-clock
+        // margin. `busy` is used once more after the clock has moved past `idle`'s last use.
+        let t_idle = svc.get(&idle).unwrap().idle_since();
+        while tokio::time::Instant::now() <= t_idle {
+            std::thread::yield_now();
+        }
         svc.authorize(&busy, &busy_tok).unwrap();
-        assert_eq!(svc.evict_idle(t0 + Duration::from_millis(900)), 0);
-        // `idle` was last used before t0 + 10 ms at the latest; `busy` at t0 + 60 ms or later.
-        assert_eq!(svc.evict_idle(t0 + Duration::from_millis(1020)), 1);
+        let t_busy = svc.get(&busy).unwrap().idle_since();
+        assert!(t_busy > t_idle);
+        let tick = Duration::from_nanos(1);
+        assert_eq!(svc.evict_idle(t_idle + ttl - tick), 0);
+        assert!(svc.get(&idle).is_some());
+        // At its TTL exactly `idle` goes; `busy`, used later, stays until its own.
+        assert_eq!(svc.evict_idle(t_idle + ttl), 1);
         assert!(svc.get(&idle).is_none());
         assert!(matches!(
             svc.info(&idle, ""),
             Err(ServiceError::NotFound(_))
         ));
         assert!(svc.get(&busy).is_some());
-        assert_eq!(svc.evict_idle(t0 + Duration::from_secs(2)), 1);
+        assert_eq!(svc.evict_idle(t_busy + ttl - tick), 0);
+        assert_eq!(svc.evict_idle(t_busy + ttl), 1);
         assert!(svc.is_empty());
     }
 

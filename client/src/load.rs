@@ -944,10 +944,13 @@ async fn pixel_line(
         };
         t_sent = Instant::now();
         tally.lock().await.pixel_chunks += 1;
+        // Until the next chunk is due, and at least one chunk period after this one was sent
+        // (after a resume the schedule is behind: an answer must still get its time, or the
+        // refusal of a chunk would be read as the answer to a later one).
         let deadline = if last {
             t_sent + Duration::from_secs_f64(budget)
         } else {
-            due + dt
+            (due + dt).max(t_sent + dt)
         };
         let answer = match session.send_pixels(chunk).await {
             Ok(()) => pixel_ack(session, line, stop as u32, deadline).await,

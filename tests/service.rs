@@ -68,6 +68,24 @@ fn rms(a: &[f64], b: &[f64]) -> f64 {
     (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
 }
 
+/// The root mean square of the first and of the second of the pairs.
+fn pooled(pairs: &[(f64, f64)]) -> (f64, f64) {
+    let n = pairs.len().max(1) as f64;
+    let (a, b) = pairs
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x * x, b + y * y));
+    ((a / n).sqrt(), (b / n).sqrt())
+}
+
+/// The rest-of-line error of the best constant predictor a client could use without a model:
+/// the last measured pixel, or the mean of the pixels measured so far (whichever is closer).
+fn constant_rms(measured: &[f64], rest: &[f64]) -> f64 {
+    let last = measured[measured.len() - 1];
+    let mean = measured.iter().sum::<f64>() / measured.len() as f64;
+    let err = |c: f64| rms(&vec![c; rest.len()], rest);
+    err(last).min(err(mean))
+}
+
 fn grid_config(ppl: u32, lines: u32) -> proto::SessionConfig {
     proto::SessionConfig {
         grid: common::grid(ppl, lines),
@@ -1019,6 +1037,7 @@ async fn pixel_chunks_are_answered_and_a_completed_line_goes_on_as_a_line() {
     let line = s.line(1);
     let (mut first, mut size) = (0usize, 1usize);
     let mut last_version = 0;
+    let mut errors = Vec::new();
     while first < PPL as usize {
         let end = (first + size).min(PPL as usize);
         scan.send_pixels(1, first as u32, line[first..end].to_vec())
@@ -1045,11 +1064,20 @@ async fn pixel_chunks_are_answered_and_a_completed_line_goes_on_as_a_line() {
         last_version = p.model_version;
         // The rest of the line is predicted well from what was measured so far.
         if end >= 8 && end < PPL as usize {
-            assert!(rms(&p.current_mean, &line[end..]) < 0.1, "pixel {end}");
+            let e = rms(&p.current_mean, &line[end..]);
+            assert!(e < 0.1, "pixel {end}");
+            errors.push((e, constant_rms(&line[..end], &line[end..])));
         }
         first = end;
         size += 1;
     }
+    // Far better than a constant predictor: 0.1 V alone a constant also meets on this surface.
+    // Measured 0.12 of the constant's error.
+    let (e, c) = pooled(&errors);
+    assert!(
+        e < 0.35 * c,
+        "rest-of-line rms {e} vs constant {c}: {errors:?}"
+    );
     // The completing chunk's pixel prediction came first; then the line's provisional
     // prediction (and later its refined one), as for a `line`.
     let prov = scan.provisional(1).await;
@@ -1106,6 +1134,7 @@ async fn ssgpr_and_sod_sessions_answer_pixel_chunks_and_kronecker_refuses_them()
         scan.send(0, s.line(0)).await;
         scan.provisional(0).await;
         let line = s.line(1);
+        let mut errors = Vec::new();
         for k in 0..PPL as usize {
             scan.send_pixels(1, k as u32, vec![line[k]]).await;
             let p = scan.pixel_prediction(1).await;
@@ -1131,8 +1160,16 @@ async fn ssgpr_and_sod_sessions_answer_pixel_chunks_and_kronecker_refuses_them()
             if k + 1 >= 8 && k + 1 < PPL as usize {
                 let e = rms(&p.current_mean, &line[k + 1..]);
                 assert!(e < 0.05, "{method:?} pixel {k}: rest-of-line rms {e}");
+                errors.push((e, constant_rms(&line[..=k], &line[k + 1..])));
             }
         }
+        // Far better than a constant predictor (which also meets 0.05 V on this surface):
+        // measured 0.18 of its error (SSGPR).
+        let (e, c) = pooled(&errors);
+        assert!(
+            e < 0.35 * c,
+            "{method:?}: rest-of-line rms {e} vs constant {c}: {errors:?}"
+        );
         // The completing pixel's line goes on as a line.
         assert_eq!(scan.provisional(1).await.mean.len(), PPL as usize);
         let info = common::get_session(&mut client, &id, &token).await.unwrap();

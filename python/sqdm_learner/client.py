@@ -56,8 +56,9 @@ class ReconnectPolicy:
     deadline: float = 30.0
 
     def delays(self) -> Iterator[float]:
+        # One wait between two attempts: max_attempts attempts need max_attempts - 1 of them.
         d = self.initial_delay
-        for _ in range(self.max_attempts):
+        for _ in range(self.max_attempts - 1):
             yield d * (1.0 - self.jitter * random.random())
             d = min(self.max_delay, d * self.multiplier)
 

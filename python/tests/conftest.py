@@ -39,11 +39,32 @@ def find_binary() -> Path:
     return target / "debug" / "sqdm-learner"
 
 
-def free_port() -> int:
-    """A loopback port free right now (for a server that must come back on the same address)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class DeadAddress:
+    """A loopback address where nothing listens, reserved while the object lives: its socket is
+    bound but never listens, so connections are refused and no other process can take the port
+    (a port picked and released could be bound by another test's server in between)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.addr = f"127.0.0.1:{self.sock.getsockname()[1]}"
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def dead_address():
+    d = DeadAddress()
+    try:
+        yield d.addr
+    finally:
+        d.close()
+
+
+def port_of(addr: str) -> int:
+    """The port of a `host:port` a server reported in its "serving" line."""
+    return int(addr.rsplit(":", 1)[1])
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child
@@ -141,6 +162,8 @@ def start_server(tmp_path: Path):
     started: list[Server] = []
 
     def start(*extra: str, grpc_port: int = 0) -> Server:
+        # Port 0 lets the server pick (it says which in its "serving" line); a restart passes
+        # the port the first run reported, freed by its exit.
         s = Server(tmp_path, *extra, grpc_port=grpc_port)
         started.append(s)
         return s

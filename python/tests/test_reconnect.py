@@ -4,13 +4,14 @@ that stays away. Every wait is bounded by the ReconnectPolicy or an explicit tim
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
 import pytest
 
 import sqdm_learner as sq
-from conftest import free_port
+from conftest import port_of
 
 PIXELS, LINES = 16, 12
 FAST = sq.ReconnectPolicy(initial_delay=0.05, max_delay=0.5, max_attempts=40, deadline=20.0)
@@ -65,9 +66,9 @@ def test_server_restart_with_data_dir_resumes(start_server, tmp_path):
     """The server is stopped (SIGTERM: it ends the stream with OK) while line 3 is sent, and a new
     one comes up on the same address with the same --data-dir: the stream resumes and resends
     line 3, and the session holds every line."""
-    port = free_port()
     data = tmp_path / "data"
-    a = start_server("--data-dir", str(data), grpc_port=port)
+    a = start_server("--data-dir", str(data))
+    port = port_of(a.grpc_addr)
     img = surface(3)
     with sq.Client(f"127.0.0.1:{port}", reconnect=FAST) as client:
         s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False))
@@ -91,8 +92,8 @@ def test_server_restart_with_data_dir_resumes(start_server, tmp_path):
 def test_restart_without_data_dir_is_scan_closed_not_a_retry_loop(start_server):
     """A restarted server without --data-dir has lost the session: the stream reports NOT_FOUND
     as ScanClosed at once instead of retrying until the policy runs out."""
-    port = free_port()
-    a = start_server(grpc_port=port)
+    a = start_server()
+    port = port_of(a.grpc_addr)
     with sq.Client(f"127.0.0.1:{port}", reconnect=FAST) as client:
         s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False))
         stream = s.scan()
@@ -110,22 +111,33 @@ def test_restart_without_data_dir_is_scan_closed_not_a_retry_loop(start_server):
         stream.close()
 
 
-def test_server_that_stays_away_gives_reconnect_failed_within_the_bounds(start_server):
-    port = free_port()
-    a = start_server(grpc_port=port)
+def test_server_that_stays_away_gives_reconnect_failed_within_the_bounds(start_server, monkeypatch):
+    """The server stops and its address stays dead: the stream gives up with ReconnectFailed
+    after at most the policy's attempts, each backoff at most its max_delay (counted, not timed:
+    the client's sleeps are recorded)."""
+    a = start_server()
     policy = sq.ReconnectPolicy(initial_delay=0.05, max_delay=0.2, max_attempts=10, deadline=2.0)
-    with sq.Client(f"127.0.0.1:{port}", reconnect=policy) as client:
+    with sq.Client(a.grpc_addr, reconnect=policy) as client:
         s = client.create_session(sq.session_config(PIXELS, LINES, 2.5, optimize=False))
         stream = s.scan()
         stream.send_line(0, surface()[0])
         collect_until_provisional(stream, 1, 10)
         assert a.stop() == 0
-        t0 = time.monotonic()
+        sleeps: list[float] = []
+        real_sleep = time.sleep
+        monkeypatch.setattr(time, "sleep", lambda s: (sleeps.append(s), real_sleep(s))[1])
+        # A bounded wait: the give-up is the event; a client retrying on would time out here.
         with pytest.raises(sq.ReconnectFailed) as e:
             while True:
                 stream.next(15)
-        took = time.monotonic() - t0
+        monkeypatch.undo()
         assert isinstance(e.value.cause, sq.Unavailable), e.value
-        assert "attempts" in str(e.value)
-        assert took < 12, f"gave up after {took:.1f} s, the policy's deadline is 2 s"
+        m = re.search(r"(\d+) attempts in", str(e.value))
+        assert m, e.value
+        attempts = int(m.group(1))
+        assert 1 <= attempts <= policy.max_attempts, e.value
+        backoffs = [s for s in sleeps if s > 0]
+        assert len(backoffs) <= attempts, (backoffs, attempts)
+        assert all(s <= policy.max_delay for s in backoffs), backoffs
+        assert sum(backoffs) <= policy.deadline, backoffs
         stream.close()

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import sqdm_learner as sq
-from conftest import DRAIN_SECONDS, EXAMPLES, ROOT, STARTUP_SECONDS, find_binary, free_port, parse_serving
+from conftest import DRAIN_SECONDS, EXAMPLES, ROOT, STARTUP_SECONDS, find_binary, parse_serving
 
 PIXELS, LINES = 16, 12
 
@@ -79,7 +79,7 @@ def test_example_scan(server):
         assert e.value.code == grpc.StatusCode.NOT_FOUND and "GetSession" in str(e.value)
 
 
-def test_example_cli(server):
+def test_example_cli(server, dead_address):
     """The script as a person starts it: exit 0 and the session's life in its output; an address
     where nothing listens is exit 2 with a message that names it."""
     script = str(EXAMPLES / "sqdm_client.py")
@@ -88,7 +88,7 @@ def test_example_cli(server):
                           "--budget", "1"], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "refined" in out.stdout and "session closed" in out.stdout, out.stdout
-    dead = f"127.0.0.1:{free_port()}"
+    dead = dead_address
     out = subprocess.run([sys.executable, script, "--target", dead], capture_output=True, text=True, timeout=60,
                          env=env)
     assert out.returncode == 2, out.stdout + out.stderr
@@ -267,16 +267,22 @@ def test_tls_with_a_trusted_self_signed_certificate(start_server, tmp_path):
     assert srv.stop() == 0
 
 
-def test_unreachable_server_is_a_clear_error():
-    port = free_port()  # nothing listens there
-    with sq.Client(f"127.0.0.1:{port}", reconnect=sq.ReconnectPolicy(max_attempts=2, deadline=2.0)) as client:
+def test_unreachable_server_is_a_clear_error(dead_address, monkeypatch):
+    """Nothing listens at the address: a clear UNAVAILABLE naming it, and an idempotent call
+    retried within the policy (its backoffs counted, not timed) before it gives up."""
+    policy = sq.ReconnectPolicy(max_attempts=2, deadline=2.0)
+    with sq.Client(dead_address, reconnect=policy) as client:
         with pytest.raises(sq.Unavailable) as e:
             client.wait_ready(1.0)
-        assert f"127.0.0.1:{port}" in str(e.value)
-        t0 = time.monotonic()
+        assert dead_address in str(e.value)
+        sleeps: list[float] = []
+        real_sleep = time.sleep
+        monkeypatch.setattr(time, "sleep", lambda s: (sleeps.append(s), real_sleep(s))[1])
         with pytest.raises(sq.Unavailable):
             client.list_sessions(timeout=2)
-        assert time.monotonic() - t0 < 10
+        monkeypatch.undo()
+        assert len(sleeps) <= policy.max_attempts, sleeps
+        assert sum(sleeps) <= policy.deadline, sleeps
 
 
 def test_what_the_probes_rely_on(server):

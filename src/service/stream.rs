@@ -38,7 +38,7 @@ use super::slot::{Slot, SlotState};
 use super::{Service, ServiceError, closed};
 use crate::session::{
     FitJob, FitOutcome, FitResult, FitStatus, LineInput, LineOutcome, LinePrediction,
-    PixelPrediction, PixelsInput, Session, SessionError,
+    PixelPrediction, PixelsInput, ServedPath, Session, SessionError,
 };
 
 /// What a session's stream carries, in order.
@@ -84,6 +84,11 @@ pub struct Opened {
     pub lines_received: u32,
     /// Highest line index received, -1 if none.
     pub last_line_index: i32,
+    /// The line the pixel path holds a part of and the pixels of it held (`None`: no line in
+    /// progress): where a reconnecting client resends its chunks from.
+    pub line_in_progress: Option<(u32, u32)>,
+    /// The grid's pixels per line.
+    pub pixels_per_line: u32,
 }
 
 impl Service {
@@ -105,7 +110,14 @@ impl Service {
                 .keys()
                 .next_back()
                 .map_or(-1, |&k| k as i32),
+            line_in_progress: st.session.line_in_progress(),
+            pixels_per_line: st.session.spec().grid.pixels_per_line,
         })
+    }
+
+    /// Whether `tx` is the session's stream: a later `open` supersedes it (the latest wins).
+    fn is_current_stream(st: &SlotState, tx: &Subscriber) -> bool {
+        st.subscriber.as_ref().is_some_and(|s| s.same_channel(tx))
     }
 
     /// Unbinds `tx` if it is still the session's stream.
@@ -180,17 +192,20 @@ impl Service {
             },
         };
         let predicted = match &event {
-            StreamEvent::Provisional(p) => Some(p.predictor),
+            StreamEvent::Provisional(p) => Some((p.predictor, p.guard)),
             _ => None,
         };
         if tx.send(event).await.is_err() {
             return false;
         }
         self.delivered(slot);
-        if let Some(predictor) = predicted {
+        if let Some((predictor, guard)) = predicted {
             let m = self.metrics();
             m.provisional.increment(1);
             m.predictor(predictor);
+            if let Some(why) = guard {
+                m.guard(ServedPath::Line, why);
+            }
             m.provisional_latency
                 .record(arrived.elapsed().as_secs_f64());
             // Only now: the refined prediction must not overtake the provisional one.
@@ -212,24 +227,35 @@ impl Service {
     ) -> bool {
         let index = chunk.line_index;
         self.metrics().pixel_chunks.increment(1);
+        // `Err((e, true))` ends the stream.
         let outcome = {
             slot.touch();
             let mut st = slot.lock();
             if st.closed {
-                Err(self.count(closed(slot.id())))
+                Err((self.count(closed(slot.id())), true))
+            } else if !Self::is_current_stream(&st, tx) {
+                // Checked under the lock `attach` takes: once a new stream has reported the
+                // pixels held, no chunk of an older one lands behind its back (the resend from
+                // `pixels_received` would overlap it). The old stream ends.
+                let e = ServiceError::FailedPrecondition(
+                    "pixels: a later `open` of this session superseded this stream; send the \
+                     chunks on the new stream (from its ScanOpened.pixels_received)"
+                        .into(),
+                );
+                Err((self.count(e), true))
             } else {
                 st.session
                     .accept_pixels(chunk, arrived, &self.inner.cfg.defaults)
-                    .map_err(|e| self.count(e.into()))
+                    .map_err(|e| (self.count(e.into()), false))
             }
         };
         let outcome = match outcome {
             Ok(o) => o,
-            Err(e @ ServiceError::NotFound(_)) => {
+            Err((e, true)) => {
                 let _ = tx.send(StreamEvent::End(e)).await;
                 return false;
             }
-            Err(error) => {
+            Err((error, false)) => {
                 let event = StreamEvent::LineError {
                     line_index: index,
                     error,
@@ -240,7 +266,12 @@ impl Service {
         let predicted = matches!(outcome.prediction, Some(Ok(_)));
         let event = match outcome.prediction {
             None => None,
-            Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
+            Some(Ok(p)) => {
+                for why in [p.current_guard, p.next_guard].into_iter().flatten() {
+                    self.metrics().guard(ServedPath::Pixel, why);
+                }
+                Some(StreamEvent::Pixels(p))
+            }
             Some(Err(e)) => {
                 let error = match e {
                     // Stored, but nothing to predict with yet.
@@ -369,13 +400,16 @@ impl Service {
         let Some(tx) = &st.subscriber else {
             return;
         };
-        let predictor = pred.predictor;
+        let (predictor, guard) = (pred.predictor, pred.guard);
         pred.fit.status = st.session.last_fit().status;
         pred.fit.reason.clone_from(&st.session.last_fit().reason);
         match tx.try_send(StreamEvent::Refined(pred)) {
             Ok(()) => {
                 m.refined.increment(1);
                 m.predictor(predictor);
+                if let Some(why) = guard {
+                    m.guard(ServedPath::Line, why);
+                }
                 if let Some(d) = deadline {
                     m.refined_outcome("on_time");
                     m.refined_slack

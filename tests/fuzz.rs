@@ -73,10 +73,18 @@ struct Envelope {
 }
 
 impl Envelope {
-    fn of(_cfg: &proto::SessionConfig) -> Self {
-        Self {
-            lo: -ENVELOPE_V,
-            hi: ENVELOPE_V,
+    /// The config's bias limits when set (both 0 = unset), else the wire's limit.
+    fn of(cfg: &proto::SessionConfig) -> Self {
+        if cfg.bias_min_v != 0.0 || cfg.bias_max_v != 0.0 {
+            Self {
+                lo: cfg.bias_min_v,
+                hi: cfg.bias_max_v,
+            }
+        } else {
+            Self {
+                lo: -ENVELOPE_V,
+                hi: ENVELOPE_V,
+            }
         }
     }
 }
@@ -250,6 +258,29 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
             _ => wild(rng),
         };
     }
+    // The guard's limits: valid (-100 <= min < max <= 100, extremes included), one alone, or
+    // out of range.
+    if rng.random_bool(0.4) {
+        let (lo, hi) = match rng.random_range(0..6) {
+            0 => (-100.0, 100.0),
+            1 => (-1.5, -0.5),
+            2 => (-1.0 - 1e-9, -1.0 + 1e-9),
+            3 => (rng.random_range(-100.0..0.0), rng.random_range(0.0..100.0)),
+            4 => (0.0, rng.random_range(-2.0..2.0)),
+            _ => (wild(rng), wild(rng)),
+        };
+        c.bias_min_v = lo;
+        c.bias_max_v = hi;
+    }
+    if rng.random_bool(0.3) {
+        c.max_step_v = match rng.random_range(0..5) {
+            0 => 1e-9,
+            1 => rng.random_range(0.0..1.0),
+            2 => 200.0,
+            3 => rng.random_range(0.0..300.0),
+            _ => wild(rng),
+        };
+    }
     if rng.random_bool(0.3) {
         c.fit_budget_fraction = match rng.random_range(0..3) {
             0 => rng.random_range(0.0..=1.0),
@@ -344,6 +375,35 @@ struct Live {
     pixels: u32,
     /// Whether the line in progress carries feedforward values (all its chunks or none).
     chunk_ff: bool,
+    /// The range of the means served since the envelope was last read.
+    served: Option<(f64, f64)>,
+}
+
+/// Widens `range` to take in the finite values of `mean`.
+fn widen(range: &mut Option<(f64, f64)>, mean: &[f64]) {
+    for &v in mean.iter().filter(|v| v.is_finite()) {
+        let (lo, hi) = range.get_or_insert((v, v));
+        *lo = lo.min(v);
+        *hi = hi.max(v);
+    }
+}
+
+/// The means served since the last check lie within the envelope the session reports now.
+async fn check_envelope(c: &mut LearnerClient<Channel>, s: &mut Live, t: &mut Tally) {
+    let Some((lo, hi)) = s.served.take() else {
+        return;
+    };
+    let Ok(info) = common::get_session(c, s.id.clone(), s.token.clone()).await else {
+        return;
+    };
+    let (elo, ehi) = (info.envelope_min_v, info.envelope_max_v);
+    let tol = 1e-9 * (1.0 + elo.abs().max(ehi.abs()));
+    if ehi > elo && (lo < elo - tol || hi > ehi + tol) {
+        t.fault(
+            "served mean outside the session's envelope",
+            format!("[{lo}, {hi}] V not in [{elo}, {ehi}]"),
+        );
+    }
 }
 
 /// The surface's value at pixel `i` of line `k`, V.
@@ -541,6 +601,14 @@ async fn read_answers(s: &mut Live, awaits: Awaits, t: &mut Tally) {
             }
             Ok(Ok(Some(m))) => {
                 t.response(s.env, &m);
+                match &m.kind {
+                    Some(scan_response::Kind::Prediction(p)) => widen(&mut s.served, &p.mean),
+                    Some(scan_response::Kind::PixelPrediction(p)) => {
+                        widen(&mut s.served, &p.current_mean);
+                        widen(&mut s.served, &p.next_mean);
+                    }
+                    _ => {}
+                }
                 let answered = match (&m.kind, awaits) {
                     (Some(scan_response::Kind::Prediction(p)), Awaits::Line(k)) => {
                         p.source_line == k && p.kind == proto::PredictionKind::Provisional as i32
@@ -639,6 +707,7 @@ async fn create(
                 next_line: 0,
                 pixels: 0,
                 chunk_ff: false,
+                served: None,
             })
         }
     }
@@ -659,6 +728,9 @@ async fn step(
         return;
     }
     let i = rng.random_range(0..live.len());
+    for s in live.iter_mut() {
+        check_envelope(c, s, t).await;
+    }
     if live[i].stream.is_none() && rng.random_bool(0.8) {
         open(c, &mut live[i], t).await;
     }
@@ -762,6 +834,7 @@ async fn step(
                     t.ok("predict");
                     let p = p.into_inner();
                     t.values("Predict", s.env, &p.mean, &p.variance);
+                    widen(&mut s.served, &p.mean);
                 }
                 Err(st) => t.status("predict", &st),
             }

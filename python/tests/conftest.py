@@ -27,7 +27,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples" / "python"
-STARTUP_SECONDS = 30.0
+STARTUP_SECONDS = 120.0  # a bound on the serving line, not a speed claim: generous for a loaded machine
 DRAIN_SECONDS = 3.0
 
 

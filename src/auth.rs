@@ -149,6 +149,25 @@ fn bearer(md: &MetadataMap) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| rest.trim())
 }
 
+/// The key of an HTTP `Authorization` value: `Bearer <key>`, or `Basic` with the key as the
+/// password (any user name), which is what a browser sends after asking for it.
+fn http_key(v: &str) -> Option<String> {
+    use base64::Engine;
+    let (scheme, rest) = v.split_once(' ')?;
+    if scheme.eq_ignore_ascii_case("bearer") {
+        return Some(rest.trim().to_string());
+    }
+    if !scheme.eq_ignore_ascii_case("basic") {
+        return None;
+    }
+    let raw = base64::engine::general_purpose::STANDARD
+        .decode(rest.trim())
+        .ok()?;
+    let text = String::from_utf8(raw).ok()?;
+    let (_, key) = text.split_once(':')?;
+    Some(key.to_string())
+}
+
 impl Guard {
     /// A guard for `cfg`.
     pub fn new(cfg: SecurityConfig) -> Self {
@@ -289,13 +308,19 @@ impl Guard {
                 .headers()
                 .get(axum::http::header::AUTHORIZATION)
                 .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.split_once(' '))
-                .filter(|(s, _)| s.eq_ignore_ascii_case("bearer"))
-                .map(|(_, k)| k.trim());
-            if let Err(s) = guard.check_key(presented) {
+                .and_then(http_key);
+            if let Err(s) = guard.check_key(presented.as_deref()) {
+                use axum::http::header::WWW_AUTHENTICATE;
+                // Basic too, so a browser opening a live page asks for the key (as password).
                 return (
                     axum::http::StatusCode::UNAUTHORIZED,
-                    [(axum::http::header::WWW_AUTHENTICATE, "Bearer")],
+                    axum::response::AppendHeaders([
+                        (WWW_AUTHENTICATE, "Bearer"),
+                        (
+                            WWW_AUTHENTICATE,
+                            "Basic realm=\"sqdm-learner\", charset=\"UTF-8\"",
+                        ),
+                    ]),
                     axum::Json(serde_json::json!({ "error": s.message() })),
                 )
                     .into_response();
@@ -342,6 +367,17 @@ mod tests {
         // No keys configured: everyone is the anonymous principal.
         let open = Guard::new(SecurityConfig::default());
         assert_eq!(open.check_metadata(&MetadataMap::new()).unwrap(), None);
+    }
+
+    #[test]
+    fn http_keys_come_as_bearer_or_as_the_basic_password() {
+        assert_eq!(http_key("Bearer k1").as_deref(), Some("k1"));
+        // "viewer:k 2" in base64.
+        assert_eq!(http_key("Basic dmlld2VyOmsgMg==").as_deref(), Some("k 2"));
+        assert_eq!(http_key("basic !!").as_deref(), None);
+        assert_eq!(http_key("Digest k1").as_deref(), None);
+        // No colon: not a user:password pair.
+        assert_eq!(http_key("Basic azE=").as_deref(), None);
     }
 
     #[test]

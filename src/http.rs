@@ -36,6 +36,7 @@ pub fn router(state: HttpState) -> Router {
         .route("/v1/sessions/{id}", get(one))
         .route("/v1/sessions/{id}/image.png", get(image))
         .route("/v1/sessions/{id}/scan.gsf", get(scan_gsf))
+        .merge(crate::live::page::routes())
         .with_state(state)
 }
 

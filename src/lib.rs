@@ -27,6 +27,9 @@
 //!   taking fits earliest deadline first, one fit per session, coalesced; ordering guarantees in
 //!   `service::stream`; the deadline policy, with its injectable clock, in `service::deadline`),
 //!   idle eviction. Domain types in and out; no tonic, no proto.
+//! - [`live`]: watching a scan in a browser: `live::feed`, the per-session feed the service
+//!   publishes lines, predictions, fits and pixel chunks to (bounded, never waited on), and
+//!   `live::page`, the HTTP side's live page, index and server-sent events (an adapter).
 //! - [`image`]: the PNG rendering of a scan so far with the predicted next line.
 //! - [`gsf`]: Gwyddion Simple Field files (the scan so far for SPM software; the client's
 //!   exports and surface files).
@@ -50,6 +53,7 @@ pub mod grpc;
 pub mod gsf;
 pub mod http;
 pub mod image;
+pub mod live;
 pub mod metrics;
 pub mod proto;
 pub mod server;

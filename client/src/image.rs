@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor;
 
 use crate::surface::Grid;
 
@@ -99,7 +100,8 @@ fn save_bitmap(
     write_png(path, &rgb, size)
 }
 
-/// The range of the finite values, widened so it is never empty (and symmetric for errors).
+/// The range of the finite values (V), widened so it is never empty (and symmetric for errors):
+/// a constant map gets 1 mV around its value, so its colour bar has round labels.
 fn value_range(values: &[Option<f64>], cmap: ColourMap) -> (f64, f64) {
     let (mut lo, mut hi) = values
         .iter()
@@ -112,17 +114,80 @@ fn value_range(values: &[Option<f64>], cmap: ColourMap) -> (f64, f64) {
         (lo, hi) = (0.0, 1.0);
     }
     if cmap == ColourMap::Diverging {
-        let m = lo.abs().max(hi.abs()).max(1e-12);
+        let m = lo.abs().max(hi.abs()).max(5e-4);
         (lo, hi) = (-m, m);
     }
-    if hi - lo < 1e-12 {
-        hi = lo + 1e-12;
+    if hi - lo < 1e-6 {
+        (lo, hi) = (lo - 5e-4, hi + 5e-4);
     }
     (lo, hi)
 }
 
+/// Round tick values in `[lo, hi]`: about `target` of them at 1, 2 or 5 times a power of ten,
+/// with the decimals that step needs (so 1.6 prints as "1.6", not "1.6000000000").
+pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, usize) {
+    let raw = (hi - lo) / target.max(1) as f64;
+    if !(raw.is_finite() && raw > 0.0) {
+        return (vec![lo], 0);
+    }
+    let p = 10f64.powf(raw.log10().floor());
+    let f = raw / p;
+    let step = p * if f < 1.5 {
+        1.0
+    } else if f < 3.0 {
+        2.0
+    } else if f < 7.0 {
+        5.0
+    } else {
+        10.0
+    };
+    let decimals = (-step.log10() - 1e-9).ceil().max(0.0) as usize;
+    let first = (lo / step - 1e-9).ceil() as i64;
+    let last = (hi / step + 1e-9).floor() as i64;
+    let ticks = (first..=last)
+        .map(|k| k as f64 * step)
+        // No "-0".
+        .map(|v| if v.abs() < step * 1e-6 { 0.0 } else { v })
+        .collect();
+    (ticks, decimals)
+}
+
+/// The colour bar's unit: a V bar whose values are all below 0.1 V reads better in mV.
+fn bar_unit(unit: &str, unit_scale: f64, lo: f64, hi: f64) -> (String, f64) {
+    if unit == "V" && unit_scale == 1.0 && lo.abs().max(hi.abs()) < 0.1 {
+        ("mV".to_string(), 1e3)
+    } else {
+        (unit.to_string(), unit_scale)
+    }
+}
+
+const BAR_WIDTH: i32 = 22;
+/// Above the plot, room for the colour bar's unit.
+const MAP_TOP: u32 = 28;
+/// Below the plot, the x axis' labels and description.
+const MAP_BOTTOM: u32 = 44;
+
+/// The size of a map figure and of its plot area, for `grid`.
+fn map_layout(grid: &Grid) -> ((u32, u32), (u32, u32)) {
+    let (w, h) = (grid.width as f64, grid.height as f64);
+    let aspect = ((h * grid.pitch_y_nm) / (w * grid.pitch_x_nm)).clamp(0.2, 5.0);
+    // A square-ish plot area of ~460 px, the aspect of the scanned area kept.
+    let (pw, ph) = if aspect <= 1.0 {
+        (460.0, 460.0 * aspect)
+    } else {
+        (460.0 / aspect, 460.0)
+    };
+    let (pw, ph) = (pw as u32, ph as u32);
+    // Title 30, y axis 70, bar 20 + 22 + labels and unit 110, margins.
+    (
+        (pw + 70 + 160 + 20, ph + 30 + MAP_TOP + MAP_BOTTOM + 12),
+        (pw, ph),
+    )
+}
+
 /// Renders a map over `grid` (row-major, line 0 at the top; `None` = not measured, grey) with axes
-/// in nm and a colour bar labelled in `unit` after multiplying the values by `unit_scale`.
+/// in nm and a colour bar labelled in `unit` after multiplying the values by `unit_scale` (a
+/// "V" bar of small values is labelled in mV).
 pub fn save_map(
     path: &Path,
     title: &str,
@@ -132,6 +197,14 @@ pub fn save_map(
     unit: &str,
     unit_scale: f64,
 ) -> std::io::Result<()> {
+    check_map(values, grid)?;
+    let (size, _) = map_layout(grid);
+    save_bitmap(path, size, |root| {
+        draw_map(root, title, values, grid, cmap, unit, unit_scale)
+    })
+}
+
+fn check_map(values: &[Option<f64>], grid: &Grid) -> std::io::Result<()> {
     let (w, h) = (grid.width, grid.height);
     if values.len() != w * h {
         return Err(std::io::Error::other(format!(
@@ -139,88 +212,125 @@ pub fn save_map(
             values.len()
         )));
     }
+    Ok(())
+}
+
+fn draw_map<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    values: &[Option<f64>],
+    grid: &Grid,
+    cmap: ColourMap,
+    unit: &str,
+    unit_scale: f64,
+) -> std::io::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let (w, h) = (grid.width, grid.height);
     let (lo, hi) = value_range(values, cmap);
     let (x0, y0) = (grid.origin_x_nm, grid.origin_y_nm);
     let (x1, y1) = (
         x0 + w as f64 * grid.pitch_x_nm,
         y0 + h as f64 * grid.pitch_y_nm,
     );
-    // A square-ish plot area of ~460 px, the aspect of the scanned area kept.
-    let aspect = ((y1 - y0) / (x1 - x0)).clamp(0.2, 5.0);
-    let (pw, ph) = if aspect <= 1.0 {
-        (460.0, 460.0 * aspect)
-    } else {
-        (460.0 / aspect, 460.0)
-    };
-    let size = (pw as u32 + 231, ph as u32 + 110);
-    save_bitmap(path, size, |root| {
-        root.fill(&WHITE).map_err(drawing)?;
-        let root = root
-            .titled(title, (FONT, 20))
-            .map_err(drawing)?
-            .margin(4, 10, 8, 8);
-        let (map_area, bar_area) = root.split_horizontally(pw as u32 + 90);
-        let mut chart = ChartBuilder::on(&map_area)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y1..y0)
-            .map_err(drawing)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc("x (nm)")
-            .y_desc("y (nm), line 0 at the top")
-            .label_style((FONT, 13))
-            .axis_desc_style((FONT, 14))
-            .x_labels(6)
-            .y_labels(6)
-            .draw()
-            .map_err(drawing)?;
-        chart
-            .draw_series((0..h).flat_map(|y| {
-                (0..w).map(move |x| {
-                    let colour = match values[y * w + x] {
-                        Some(v) if v.is_finite() => cmap.rgb((v - lo) / (hi - lo)),
-                        _ => GREY,
-                    };
-                    let px = x0 + x as f64 * grid.pitch_x_nm;
-                    let py = y0 + y as f64 * grid.pitch_y_nm;
-                    Rectangle::new(
-                        [(px, py), (px + grid.pitch_x_nm, py + grid.pitch_y_nm)],
-                        colour.filled(),
-                    )
-                })
-            }))
-            .map_err(drawing)?;
-        let (s0, s1) = (lo * unit_scale, hi * unit_scale);
-        let mut bar = ChartBuilder::on(&bar_area)
-            .margin_top(0)
-            .margin_bottom(40)
-            .margin_left(15)
-            .right_y_label_area_size(80)
-            .build_cartesian_2d(0.0..1.0, s0..s1)
-            .map_err(drawing)?
-            .set_secondary_coord(0.0..1.0, s0..s1);
-        let steps = 256;
-        bar.draw_series((0..steps).map(|k| {
-            let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
-            Rectangle::new(
-                [(0.0, s0 + a * (s1 - s0)), (1.0, s0 + b * (s1 - s0))],
-                cmap.rgb((a + b) / 2.0).filled(),
-            )
+    let (_, (pw, ph)) = map_layout(grid);
+    root.fill(&WHITE).map_err(drawing)?;
+    let root = root
+        .titled(title, (FONT, 20))
+        .map_err(drawing)?
+        .margin(0, 6, 6, 6);
+    let (map_area, bar_area) = root.split_horizontally(pw + 70);
+    let mut chart = ChartBuilder::on(&map_area)
+        .margin_top(MAP_TOP)
+        .x_label_area_size(MAP_BOTTOM)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, y1..y0)
+        .map_err(drawing)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc("x (nm)")
+        .y_desc("y (nm), line 0 at the top")
+        .label_style((FONT, 13))
+        .axis_desc_style((FONT, 14))
+        .x_labels(6)
+        .y_labels(6)
+        .x_label_formatter(&|v| format!("{}", (v * 1e3).round() / 1e3))
+        .y_label_formatter(&|v| format!("{}", (v * 1e3).round() / 1e3))
+        .draw()
+        .map_err(drawing)?;
+    chart
+        .draw_series((0..h).flat_map(|y| {
+            (0..w).map(move |x| {
+                let colour = match values[y * w + x] {
+                    Some(v) if v.is_finite() => cmap.rgb((v - lo) / (hi - lo)),
+                    _ => GREY,
+                };
+                let px = x0 + x as f64 * grid.pitch_x_nm;
+                let py = y0 + y as f64 * grid.pitch_y_nm;
+                Rectangle::new(
+                    [(px, py), (px + grid.pitch_x_nm, py + grid.pitch_y_nm)],
+                    colour.filled(),
+                )
+            })
         }))
         .map_err(drawing)?;
-        bar.configure_secondary_axes()
-            .y_desc(unit)
-            // A gap after the tick mark, which would otherwise read as a minus sign.
-            .y_label_formatter(&|v| format!("  {v}"))
-            .label_style((FONT, 13))
-            .axis_desc_style((FONT, 14))
-            .y_labels(6)
-            .draw()
+    // The colour bar, beside the plot and as tall as it, with round ticks drawn here (plotters'
+    // own labels of a float axis print every digit).
+    let (top, bottom) = (MAP_TOP as i32, MAP_TOP as i32 + ph as i32);
+    let left = 20;
+    let steps = (bottom - top).max(1);
+    for j in 0..steps {
+        let t = 1.0 - (f64::from(j) + 0.5) / f64::from(steps);
+        bar_area
+            .draw(&Rectangle::new(
+                [(left, top + j), (left + BAR_WIDTH, top + j + 1)],
+                cmap.rgb(t).filled(),
+            ))
             .map_err(drawing)?;
-        Ok(())
-    })
+    }
+    bar_area
+        .draw(&Rectangle::new(
+            [(left, top), (left + BAR_WIDTH, bottom)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(drawing)?;
+    let (unit, scale) = bar_unit(unit, unit_scale, lo, hi);
+    let (s0, s1) = (lo * scale, hi * scale);
+    let (ticks, decimals) = nice_ticks(s0, s1, 5);
+    let label = TextStyle::from((FONT, 13).into_font()).pos(text_anchor::Pos::new(
+        text_anchor::HPos::Left,
+        text_anchor::VPos::Center,
+    ));
+    for v in ticks {
+        let y = bottom - ((v - s0) / (s1 - s0) * f64::from(bottom - top)).round() as i32;
+        bar_area
+            .draw(&PathElement::new(
+                vec![(left + BAR_WIDTH, y), (left + BAR_WIDTH + 5, y)],
+                BLACK,
+            ))
+            .map_err(drawing)?;
+        bar_area
+            .draw(&Text::new(
+                format!("{v:.decimals$}"),
+                (left + BAR_WIDTH + 8, y),
+                label.clone(),
+            ))
+            .map_err(drawing)?;
+    }
+    let unit_style = TextStyle::from((FONT, 14).into_font()).pos(text_anchor::Pos::new(
+        text_anchor::HPos::Center,
+        text_anchor::VPos::Bottom,
+    ));
+    bar_area
+        .draw(&Text::new(
+            unit,
+            (left + BAR_WIDTH / 2, top - 8),
+            unit_style,
+        ))
+        .map_err(drawing)?;
+    Ok(())
 }
 
 /// One curve of a plot: (x, y) points; `None` y = missing (an aborted scan), which breaks the line.
@@ -446,6 +556,168 @@ mod tests {
         if std::env::var_os("SQDM_KEEP_FIGURES").is_none() {
             std::fs::remove_dir_all(&dir).ok();
         }
+    }
+
+    /// The figure as SVG (the PNG's twin), and its texts with where they are anchored.
+    fn map_svg(
+        values: &[Option<f64>],
+        g: &Grid,
+        cmap: ColourMap,
+        unit: &str,
+        scale: f64,
+    ) -> String {
+        font().unwrap();
+        let (size, _) = map_layout(g);
+        let mut svg = String::new();
+        {
+            let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+            draw_map(root.clone(), "t", values, g, cmap, unit, scale).unwrap();
+            root.present().unwrap();
+        }
+        svg
+    }
+
+    /// (text, x, y, anchor, font size) of each `<text>` of an SVG written by plotters.
+    fn texts(svg: &str) -> Vec<(String, f64, f64, String, f64)> {
+        let attr = |tag: &str, name: &str| -> Option<String> {
+            let k = tag.find(&format!(" {name}=\""))? + name.len() + 3;
+            Some(tag[k..].split('"').next()?.to_string())
+        };
+        svg.split("<text")
+            .skip(1)
+            .map(|t| {
+                let (tag, rest) = t.split_once('>').unwrap();
+                let text = rest.split("</text>").next().unwrap().to_string();
+                let num = |n: &str| attr(tag, n).and_then(|v| v.parse().ok()).unwrap_or(0.0);
+                let size = attr(tag, "font-size")
+                    .and_then(|v| v.trim_end_matches("px").parse().ok())
+                    .unwrap_or(13.0);
+                (
+                    text,
+                    num("x"),
+                    num("y"),
+                    attr(tag, "text-anchor").unwrap_or_else(|| "start".into()),
+                    size,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn colour_bar_ticks_are_round_values_and_small_volts_read_in_mv() {
+        assert_eq!(
+            nice_ticks(1.5, 1.7, 5),
+            (vec![1.5, 1.55, 1.6, 1.65, 1.7], 2)
+        );
+        let (t, d) = nice_ticks(-0.8, 0.8, 5);
+        assert_eq!((t, d), (vec![-0.8, -0.4, 0.0, 0.4, 0.8], 1));
+        assert_eq!(format!("{:.1}", nice_ticks(-1e-3, 1e-3, 4).0[2]), "0.0");
+        assert_eq!(bar_unit("V", 1.0, -0.02, 0.03), ("mV".to_string(), 1e3));
+        assert_eq!(bar_unit("V", 1.0, 1.5, 1.7), ("V".to_string(), 1.0));
+    }
+
+    /// Every label of the maps a scan writes (measured in V, the error in mV, an error map that
+    /// is all zero) is a round value, no label is clipped, and the PNG's edges are blank.
+    #[test]
+    fn map_labels_are_round_and_inside_the_canvas() {
+        let (w, h) = (24, 16);
+        let g = grid(w, h);
+        let measured: Vec<Option<f64>> = (0..w * h)
+            .map(|i| (i / w < 12).then(|| 1.6 + 0.05 * ((i % w) as f64 / w as f64)))
+            .collect();
+        let error: Vec<Option<f64>> = (0..w * h)
+            .map(|i| Some(2e-3 * ((i % 7) as f64 - 3.0) / 3.0))
+            .collect();
+        let zero = vec![Some(0.0); w * h];
+        let (size, _) = map_layout(&g);
+        for (values, cmap, unit, scale, want) in [
+            (
+                &measured,
+                ColourMap::Viridis,
+                "V",
+                1.0,
+                &["1.6", "1.61", "1.64", "V"][..],
+            ),
+            (
+                &error,
+                ColourMap::Diverging,
+                "mV",
+                1e3,
+                &["-2", "0", "2", "mV"][..],
+            ),
+            (
+                &zero,
+                ColourMap::Diverging,
+                "mV",
+                1e3,
+                &["-0.5", "0.0", "0.5", "mV"][..],
+            ),
+        ] {
+            let svg = map_svg(values, &g, cmap, unit, scale);
+            let ts = texts(&svg);
+            let labels: Vec<&str> = ts.iter().map(|t| t.0.as_str()).collect();
+            for w in want {
+                assert!(labels.contains(w), "no label {w:?} in {labels:?}");
+            }
+            for (text, x, y, anchor, fs) in &ts {
+                // No float noise: at most 3 decimals, no "-0".
+                if let Some((_, frac)) = text.split_once('.') {
+                    assert!(
+                        frac.len() <= 3 && text.parse::<f64>().is_ok(),
+                        "label {text:?}"
+                    );
+                }
+                assert!(
+                    !text.starts_with("-0") || text.parse::<f64>().unwrap() != 0.0,
+                    "{text:?}"
+                );
+                // DejaVu Sans is at most ~0.65 em per character.
+                let width = 0.65 * fs * text.chars().count() as f64;
+                let (l, r) = match anchor.as_str() {
+                    "middle" => (x - width / 2.0, x + width / 2.0),
+                    "end" => (x - width, *x),
+                    _ => (*x, x + width),
+                };
+                let rotated = text.contains("nm");
+                if !rotated {
+                    assert!(
+                        l >= 0.0 && r <= f64::from(size.0),
+                        "{text:?} spans x {l}..{r} of {}",
+                        size.0
+                    );
+                }
+                assert!(
+                    *y >= 0.0 && *y <= f64::from(size.1),
+                    "{text:?} at y {y} of {}",
+                    size.1
+                );
+            }
+        }
+        // The PNG itself: the figure's size, and nothing drawn on its outermost pixels.
+        let dir = std::env::temp_dir().join(format!("sqdm-map-labels-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("error.png");
+        save_map(&path, "error", &error, &g, ColourMap::Diverging, "mV", 1e3).unwrap();
+        let (pw, ph, rgb) = decode(&path);
+        assert_eq!((pw, ph), size);
+        let px = |x: u32, y: u32| &rgb[((y * pw + x) * 3) as usize..][..3];
+        for y in 0..ph {
+            for x in [0, 1, pw - 2, pw - 1] {
+                assert_eq!(
+                    px(x, y),
+                    [255, 255, 255],
+                    "pixel ({x}, {y}) at the edge is drawn"
+                );
+            }
+        }
+        for x in 0..pw {
+            assert_eq!(
+                px(x, ph - 1),
+                [255, 255, 255],
+                "bottom edge at x {x} is drawn"
+            );
+        }
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

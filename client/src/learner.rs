@@ -137,6 +137,18 @@ pub struct LearnerOptions {
     /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
     /// (`selection_linear_margin`); 0 = the server's default.
     pub selection_linear_margin: f64,
+    /// How the session is created and left: not a learner setting, never in a report.
+    #[serde(skip)]
+    pub access: SessionAccess,
+}
+
+/// How a scan's session is created and left.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SessionAccess {
+    /// The API key CreateSession presents (a server started with keys needs one).
+    pub api_key: Option<sqdm_learner::auth::Secret>,
+    /// Leave the session open when the scan ends (for its live page); else it is closed.
+    pub keep_open: bool,
 }
 
 impl Default for LearnerOptions {
@@ -155,6 +167,7 @@ impl Default for LearnerOptions {
             esc_lag: true,
             fit_budget_fraction: 0.0,
             selection_linear_margin: 0.0,
+            access: SessionAccess::default(),
         }
     }
 }
@@ -486,8 +499,17 @@ impl Feedforward for LearnerFeedforward {
         self.width = grid.width;
         let config = self.session_config(grid, dip, backward_s);
         let client = self.client.clone();
+        let create = sqdm_learner::client::CreateOptions {
+            api_key: self
+                .options
+                .access
+                .api_key
+                .as_ref()
+                .map(|k| k.expose().to_string()),
+            affinity_key: None,
+        };
         let session = self.handle.block_on(async move {
-            let mut s = LearnerSession::create(client, config).await?;
+            let mut s = LearnerSession::create_with(client, config, &create).await?;
             s.open().await?;
             Ok(s)
         });
@@ -684,6 +706,9 @@ impl Feedforward for LearnerFeedforward {
     }
 
     fn finish(&mut self) {
+        if self.options.access.keep_open {
+            return;
+        }
         if let Some(s) = self.session.take() {
             // Closing is a courtesy (the server evicts idle sessions): its failure changes
             // nothing about the scan.

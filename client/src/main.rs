@@ -88,6 +88,9 @@ struct Common {
     /// Learner gRPC URL; absent = a learner started inside this process on 127.0.0.1:0.
     #[arg(long, env = "SQDM_SERVER")]
     server: Option<String>,
+    /// API key for creating the session, for a learner started with API keys.
+    #[arg(long, env = "SQDM_API_KEY", hide_env_values = true)]
+    api_key: Option<sqdm_learner::auth::Secret>,
     /// JSON file with overrides: {"plant": {..}, "esc": {..}, "scan": {..}, "surface": {..},
     /// "learner": {..}}
     /// (field names as in the report; missing fields keep their defaults).
@@ -138,6 +141,14 @@ struct ScanArgs {
     /// Output directory.
     #[arg(long, default_value = "scan-out")]
     out: PathBuf,
+    /// Watch the scan in a browser: prints the embedded learner's live page and keeps its HTTP
+    /// side up after the scan (and the session open) until Ctrl-C.
+    #[arg(long, conflicts_with = "server")]
+    live: bool,
+    /// Leave the learner session open when the scan ends (its views and live page stay; the
+    /// server evicts it once idle for its session TTL).
+    #[arg(long)]
+    keep_session: bool,
     #[command(flatten)]
     common: Common,
 }
@@ -250,6 +261,7 @@ impl Common {
         if self.kernel.is_some() {
             o.learner.kernel = self.kernel;
         }
+        o.learner.access.api_key.clone_from(&self.api_key);
         o.scan.seed = self.seed;
         o.scan.real_time |= self.real_time;
         if self.config.is_none() {
@@ -276,6 +288,22 @@ async fn learner(
                 s.grpc_addr, s.http_addr
             );
             Ok((Some(c), Some(s)))
+        }
+    }
+}
+
+/// Prints the live page of the scan's session as soon as the embedded learner has it.
+async fn announce_live_page(svc: sqdm_learner::service::Service, http: std::net::SocketAddr) {
+    eprintln!("live view of all sessions: http://{http}/v1/live");
+    let mut tick = tokio::time::interval(std::time::Duration::from_millis(50));
+    loop {
+        tick.tick().await;
+        if let Some(i) = svc.infos().first() {
+            eprintln!(
+                "live view of this scan: http://{http}/v1/sessions/{}/live",
+                i.session_id
+            );
+            return;
         }
     }
 }
@@ -378,9 +406,23 @@ async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
 }
 
 async fn scan(a: ScanArgs) -> anyhow::Result<()> {
-    let o = a.common.settings()?;
+    let mut o = a.common.settings()?;
+    if a.live && a.ff.method().is_none() {
+        anyhow::bail!(
+            "--live shows the learner's page, and --ff {} uses no learner",
+            a.ff
+        );
+    }
+    o.learner.access.keep_open = a.live || a.keep_session;
     let surface = Arc::new(o.surface(a.surface)?);
     let (client, guard) = learner(&a.common.server, a.ff.method().is_some()).await?;
+    let announce = match (&guard, a.live) {
+        (Some(g), true) => Some(tokio::spawn(announce_live_page(
+            g.service().clone(),
+            g.http_addr,
+        ))),
+        _ => None,
+    };
     let job = Job {
         dip: a.dip,
         source: a.ff,
@@ -436,8 +478,20 @@ async fn scan(a: ScanArgs) -> anyhow::Result<()> {
         );
     }
     println!("wrote {}", a.out.display());
+    if let Some(t) = announce {
+        t.abort();
+    }
     if let Some(g) = guard {
-        g.shutdown().await;
+        if a.live {
+            let page = g.service().infos().last().map_or_else(
+                || format!("http://{}/v1/live", g.http_addr),
+                |i| format!("http://{}/v1/sessions/{}/live", g.http_addr, i.session_id),
+            );
+            println!("live view: {page} (served until Ctrl-C)");
+            g.wait().await;
+        } else {
+            g.shutdown().await;
+        }
     }
     Ok(())
 }

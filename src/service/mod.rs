@@ -449,6 +449,7 @@ impl Service {
         st.subscriber = None;
         st.held_refined = None;
         drop(st);
+        slot.feed().close();
         if let Err(e) = self.inner.store.remove(slot.id()) {
             tracing::warn!(session = %slot.id(), "removing from the store failed: {e}");
         }

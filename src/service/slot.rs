@@ -8,6 +8,7 @@ use subtle::ConstantTimeEq;
 
 use super::deadline::Costs;
 use super::stream::Subscriber;
+use crate::live::feed::{Feed, Frame, Snapshot};
 use crate::session::{LinePrediction, Session, SessionInfo, Timeliness};
 
 /// The mutable part of a live session.
@@ -42,6 +43,8 @@ pub struct Slot {
     token: String,
     state: Mutex<SlotState>,
     last_used: Mutex<tokio::time::Instant>,
+    /// What browsers watching the scan are sent (its own lock, taken after the state's).
+    feed: Feed,
 }
 
 impl std::fmt::Debug for Slot {
@@ -70,7 +73,33 @@ impl Slot {
                 timeliness: Timeliness::default(),
             }),
             last_used: Mutex::new(tokio::time::Instant::now()),
+            feed: Feed::default(),
         }
+    }
+
+    /// The session's live feed.
+    pub fn feed(&self) -> &Feed {
+        &self.feed
+    }
+
+    /// A new watcher of the live feed and the snapshot it starts from; `None` once the session
+    /// is closed or the feed has its maximum of watchers.
+    pub fn watch(
+        &self,
+    ) -> Option<(
+        tokio::sync::broadcast::Receiver<std::sync::Arc<Frame>>,
+        Snapshot,
+    )> {
+        let st = self.lock();
+        if st.closed {
+            return None;
+        }
+        self.feed.watch(st.session.lines())
+    }
+
+    /// The live state as it stands, for a watcher that lagged `dropped` frames.
+    pub fn live_snapshot(&self, dropped: u64) -> Option<Snapshot> {
+        self.read(|s| self.feed.snapshot(s.lines(), dropped))
     }
 
     /// Session id (128-bit hex, or the client's affinity key).

@@ -212,6 +212,7 @@ impl Service {
     ) -> bool {
         let index = chunk.line_index;
         self.metrics().pixel_chunks.increment(1);
+        let (first, values, valid) = (chunk.first_pixel, chunk.values.clone(), chunk.valid.clone());
         let outcome = {
             slot.touch();
             let mut st = slot.lock();
@@ -238,6 +239,8 @@ impl Service {
             }
         };
         let predicted = matches!(outcome.prediction, Some(Ok(_)));
+        let answer = outcome.prediction.as_ref().and_then(|p| p.as_ref().ok());
+        slot.feed().pixels(index, first, &values, &valid, answer);
         let event = match outcome.prediction {
             None => None,
             Some(Ok(p)) => Some(StreamEvent::Pixels(p)),
@@ -301,9 +304,17 @@ impl Service {
                 .map(|h| h.points.as_ref().map(|p| p.nrows()))
         };
         let before = shape(&st.session);
+        let index = line.index;
         let t0 = Instant::now();
         let out = st.session.accept_line(line, arrived);
         let took = t0.elapsed();
+        if let Some(l) = st.session.lines().get(&index) {
+            slot.feed().line(l);
+        }
+        if let LineOutcome::Predicted(p) = &out {
+            slot.feed()
+                .prediction(p, None, &st.session.predictor_rms_errors());
+        }
         if let Some(reused) = st.session.last_conditioning_reused() {
             self.inner.metrics.conditioning(reused);
             if !reused {
@@ -339,7 +350,7 @@ impl Service {
         if let Some((version, pred, deadline)) = st.held_refined.take()
             && version == st.delivered_version
         {
-            self.send_refined(&mut st, pred, deadline);
+            self.send_refined(slot, &mut st, pred, deadline);
         }
     }
 
@@ -348,6 +359,7 @@ impl Service {
     /// blocks a fit worker on a slow client: a full stream drops the refined prediction.
     fn send_refined(
         &self,
+        slot: &Slot,
         st: &mut SlotState,
         mut pred: LinePrediction,
         deadline: Option<Instant>,
@@ -364,6 +376,7 @@ impl Service {
             st.session.mark_fit(FitStatus::Late, why);
             st.timeliness.late += 1;
             m.refined_outcome("late");
+            publish_fit(slot, st);
             return;
         }
         let Some(tx) = &st.subscriber else {
@@ -372,8 +385,11 @@ impl Service {
         let predictor = pred.predictor;
         pred.fit.status = st.session.last_fit().status;
         pred.fit.reason.clone_from(&st.session.last_fit().reason);
+        let served = pred.clone();
         match tx.try_send(StreamEvent::Refined(pred)) {
             Ok(()) => {
+                slot.feed()
+                    .prediction(&served, None, &st.session.predictor_rms_errors());
                 m.refined.increment(1);
                 m.predictor(predictor);
                 if let Some(d) = deadline {
@@ -470,6 +486,7 @@ impl Service {
             st.session.skip_fit(why);
             st.timeliness.skipped += 1;
             m.refined_outcome("skipped");
+            publish_fit(slot, &st);
         }
         self.fit_done(slot, &mut st);
     }
@@ -567,6 +584,9 @@ impl Service {
             }
         }
         let failed = matches!(outcome, FitOutcome::Failed(_));
+        if let FitOutcome::Fitted(_) = &outcome {
+            publish_fit(slot, &st);
+        }
         if !self.fit_done(slot, &mut st)
             && let FitOutcome::Fitted(Some(pred)) = outcome
         {
@@ -574,7 +594,7 @@ impl Service {
                 // Its line's own event is still on its way: this follows it.
                 st.held_refined = Some((job.data_version, pred, deadline));
             } else {
-                self.send_refined(&mut st, pred, deadline);
+                self.send_refined(slot, &mut st, pred, deadline);
             }
         }
         // After the send: the store's write is not on the deadline's path.
@@ -594,6 +614,18 @@ impl Service {
                 tracing::debug!(session = %slot.id(), swapped, "pixel model rebuilt after a fit");
             }
         }
+    }
+}
+
+/// The session's last fit, to the live feed, against its newest line's budget.
+fn publish_fit(slot: &Slot, st: &SlotState) {
+    if let Some(k) = st.session.newest_line() {
+        let budget = st
+            .session
+            .lines()
+            .get(&k)
+            .map_or(0.0, |l| l.budget.as_secs_f64());
+        slot.feed().fit(k, budget, st.session.last_fit());
     }
 }
 

@@ -17,7 +17,7 @@ use faer::Mat;
 
 use super::error::SessionError;
 use super::evolving::EvolvingState;
-use super::forecast::Selector;
+use super::forecast::{Predictor, Selector};
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{
     FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
@@ -138,6 +138,12 @@ impl Session {
     /// Increases with every line taken; a fit job made at one version is stale at another.
     pub fn data_version(&self) -> u64 {
         self.data_version
+    }
+
+    /// Each predictor's recent RMS one-line-ahead error, V: what the feedforward policy
+    /// chooses by.
+    pub fn predictor_rms_errors(&self) -> Vec<(Predictor, f64)> {
+        self.selector.rms_errors()
     }
 
     /// Summary of the last fit.

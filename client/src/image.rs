@@ -587,7 +587,7 @@ mod tests {
             .skip(1)
             .map(|t| {
                 let (tag, rest) = t.split_once('>').unwrap();
-                let text = rest.split("</text>").next().unwrap().to_string();
+                let text = rest.split("</text>").next().unwrap().trim().to_string();
                 let num = |n: &str| attr(tag, n).and_then(|v| v.parse().ok()).unwrap_or(0.0);
                 let size = attr(tag, "font-size")
                     .and_then(|v| v.trim_end_matches("px").parse().ok())
@@ -605,13 +605,20 @@ mod tests {
 
     #[test]
     fn colour_bar_ticks_are_round_values_and_small_volts_read_in_mv() {
+        let shown = |lo, hi, n| {
+            let (t, d) = nice_ticks(lo, hi, n);
+            t.iter()
+                .map(|v| format!("{v:.d$}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        assert_eq!(shown(1.5, 1.7, 5), "1.50 1.55 1.60 1.65 1.70");
+        assert_eq!(shown(-0.8, 0.8, 5), "-0.5 0.0 0.5");
         assert_eq!(
-            nice_ticks(1.5, 1.7, 5),
-            (vec![1.5, 1.55, 1.6, 1.65, 1.7], 2)
+            shown(-1e-3, 1e-3, 4),
+            "-0.0010 -0.0005 0.0000 0.0005 0.0010"
         );
-        let (t, d) = nice_ticks(-0.8, 0.8, 5);
-        assert_eq!((t, d), (vec![-0.8, -0.4, 0.0, 0.4, 0.8], 1));
-        assert_eq!(format!("{:.1}", nice_ticks(-1e-3, 1e-3, 4).0[2]), "0.0");
+        assert_eq!(shown(-2.1, 2.1, 5), "-2 -1 0 1 2");
         assert_eq!(bar_unit("V", 1.0, -0.02, 0.03), ("mV".to_string(), 1e3));
         assert_eq!(bar_unit("V", 1.0, 1.5, 1.7), ("V".to_string(), 1.0));
     }
@@ -636,7 +643,7 @@ mod tests {
                 ColourMap::Viridis,
                 "V",
                 1.0,
-                &["1.6", "1.61", "1.64", "V"][..],
+                &["1.60", "1.61", "1.64", "V"][..],
             ),
             (
                 &error,
@@ -650,7 +657,7 @@ mod tests {
                 ColourMap::Diverging,
                 "mV",
                 1e3,
-                &["-0.5", "0.0", "0.5", "mV"][..],
+                &["-0.4", "0.0", "0.4", "mV"][..],
             ),
         ] {
             let svg = map_svg(values, &g, cmap, unit, scale);

@@ -18,6 +18,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use serde::Serialize;
 use tokio::sync::broadcast;
 
+use crate::session::guard::GuardReason;
 use crate::session::{
     FitSummary, LinePrediction, PixelPrediction, PredictionKind, Predictor, ScanLine,
 };
@@ -67,8 +68,8 @@ pub struct PredictionEvent {
     pub model_version: u64,
     /// Training points of that model.
     pub points_used: u32,
-    /// Why the served-value guard replaced it, `null` if it passed (or the server has none).
-    pub guard: Option<String>,
+    /// Why the served-value guard replaced it with the measured line, `null` if it passed.
+    pub guard: Option<&'static str>,
     /// What the feedforward policy chose by: each predictor's recent RMS one-line-ahead error,
     /// V.
     pub predictor_errors: Vec<(&'static str, f64)>,
@@ -112,6 +113,8 @@ pub struct PixelsEvent {
     pub std: Vec<f64>,
     /// sigma_n, V.
     pub noise_std: f64,
+    /// Why the served-value guard replaced the rest of the line, `null` if it passed.
+    pub guard: Option<&'static str>,
 }
 
 /// One event of the feed.
@@ -356,14 +359,9 @@ impl Feed {
         self.publish(&mut h, LiveEvent::Line(event));
     }
 
-    /// A prediction was served (`guard`: why the served-value guard replaced it, if it did;
-    /// `errors`: the predictors' recent RMS errors the policy chose by).
-    pub fn prediction(
-        &self,
-        p: &LinePrediction,
-        guard: Option<String>,
-        errors: &[(Predictor, f64)],
-    ) {
+    /// A prediction was served (`errors`: the predictors' recent RMS errors the policy chose
+    /// by).
+    pub fn prediction(&self, p: &LinePrediction, errors: &[(Predictor, f64)]) {
         let event = PredictionEvent {
             target_line: p.target_line,
             source_line: p.source_line,
@@ -374,7 +372,7 @@ impl Feed {
             predictor: p.predictor.name(),
             model_version: p.model_version,
             points_used: p.points_used,
-            guard,
+            guard: p.guard.map(GuardReason::name),
             predictor_errors: errors.iter().map(|(p, e)| (p.name(), *e)).collect(),
         };
         let mut h = self.history();
@@ -428,6 +426,7 @@ impl Feed {
             mean: p.map_or_else(Vec::new, |p| p.current_mean.clone()),
             std: p.map_or_else(Vec::new, |p| std_of(&p.current_variance)),
             noise_std: p.map_or(0.0, |p| p.noise_variance.max(0.0).sqrt()),
+            guard: p.and_then(|p| p.current_guard).map(GuardReason::name),
         };
         let mut h = self.history();
         // The history's copy is the whole line so far, with the latest prediction.
@@ -443,6 +442,7 @@ impl Feed {
                     so_far.mean.clone_from(&event.mean);
                     so_far.std.clone_from(&event.std);
                     so_far.noise_std = event.noise_std;
+                    so_far.guard = event.guard;
                 }
                 so_far
             }
@@ -523,8 +523,9 @@ mod tests {
             points_used: 4,
             fit: FitSummary::default(),
             predictor: Predictor::Gp,
+            guard: None,
         };
-        feed.prediction(&p, None, &[(Predictor::Gp, 0.01)]);
+        feed.prediction(&p, &[(Predictor::Gp, 0.01)]);
         feed.line(&line(1, 0.6));
         let snap = feed.snapshot(&BTreeMap::from([(1, line(1, 0.6))]), 0);
         let l = &snap.lines[0];
@@ -548,6 +549,8 @@ mod tests {
             noise_variance: 0.0,
             model_version: 1,
             points_used: 3,
+            current_guard: None,
+            next_guard: None,
         };
         feed.pixels(2, 0, &[0.1, 0.2], &[], Some(&p));
         let p2 = PixelPrediction {

@@ -119,16 +119,18 @@ async fn index(State(s): State<HttpState>) -> Html<String> {
             rows,
             "<tr data-session=\"{id}\"><td><a href=\"/v1/sessions/{id}/live\">{id}</a></td>\
              <td>{label}</td><td>{method}</td><td>{state}</td>\
-             <td class=\"num\" data-lines=\"{n}\">{n} / {total}</td><td class=\"num\">{share}</td></tr>",
+             <td class=\"num\" data-lines=\"{n}\">{n} / {total}</td><td class=\"num\">{share}</td>\
+             <td class=\"num\">{guarded}</td></tr>",
             id = escape(&v.session_id),
             method = v.method.trim_start_matches("METHOD_"),
             state = v.state.trim_start_matches("SESSION_STATE_").to_lowercase(),
             n = v.lines_received,
             total = v.lines,
+            guarded = v.guard.replacements.values().sum::<u64>(),
         );
     }
     if infos.is_empty() {
-        rows.push_str("<tr><td colspan=\"6\">No live session.</td></tr>");
+        rows.push_str("<tr><td colspan=\"7\">No live session.</td></tr>");
     }
     Html(format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
@@ -137,7 +139,8 @@ async fn index(State(s): State<HttpState>) -> Html<String> {
          </head><body><header><h1>sqdm-learner sessions</h1>\
          <p class=\"muted\">{n} live; reload for the current list.</p></header>\
          <main><table class=\"sessions\"><thead><tr><th>Session</th><th>Label</th>\
-         <th>Method</th><th>State</th><th>Lines</th><th>Refined on time</th></tr></thead>\
+         <th>Method</th><th>State</th><th>Lines</th><th>Refined on time</th>\
+         <th>Replaced by the guard</th></tr></thead>\
          <tbody>{rows}</tbody></table></main></body></html>",
         n = infos.len()
     ))

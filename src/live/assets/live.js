@@ -5,7 +5,7 @@
 
 const S = {
   session: null, grid: null, seq: 0, dropped: 0, snapshots: 0, frames: 0,
-  lines: new Map(), preds: new Map(), fits: new Map(), pixels: null, closed: false,
+  lines: new Map(), preds: new Map(), fits: new Map(), pixels: null, closed: false, guardedSince: 0,
 };
 // What was drawn, for a person debugging the page and for the browser test.
 const drawn = { band: { line: null, points: 0 }, maps: {}, tableRows: 0, lines: 0 };
@@ -219,7 +219,8 @@ function drawLine() {
     L = S.pixels.line_index;
     measured = S.pixels.values.map(finite);
     const n = measured.filter(Number.isFinite).length;
-    title = `line ${L}: ${n} of ${g ? g.pixels_per_line : "?"} pixels (pixel path)`;
+    title = `line ${L}: ${n} of ${g ? g.pixels_per_line : "?"} pixels (pixel path)`
+      + (S.pixels.guard ? `; rest of the line replaced by the guard (${S.pixels.guard})` : "");
   } else if (S.lines.size) {
     L = Math.max(...S.lines.keys());
     measured = S.lines.get(L).measured.map(finite);
@@ -370,7 +371,19 @@ function drawTable() {
   }
   body.replaceChildren(...rows);
   drawn.tableRows = rows.length;
-  $("guard-summary").textContent = guarded ? `${guarded} predictions replaced by the guard` : "";
+  // The guard's counts from the session (all paths) when the page started, its replacements of
+  // line predictions seen since.
+  const gv = S.session && S.session.guard;
+  const parts = [];
+  if (gv) {
+    const total = Object.values(gv.replacements || {}).reduce((a, b) => a + b, 0) + S.guardedSince;
+    parts.push(`guard: ${total} served values replaced by the measured line`
+      + (Object.keys(gv.replacements || {}).length ? ` (${Object.entries(gv.replacements).map(([r, n]) => `${r} ${n}`).join(", ")} at load)` : ""));
+    if (gv.envelope_v) parts.push(`envelope ${fmtV(gv.envelope_v[0])} to ${fmtV(gv.envelope_v[1])}${gv.bias_limits_set ? " (bias limits)" : ""}`);
+    if (gv.max_step_v) parts.push(`max step ${fmtV(gv.max_step_v)}`);
+    if (gv.esc_tau_in_force_s) parts.push(`ESC lag undone with tau ${fmtS(gv.esc_tau_in_force_s)}`);
+  }
+  $("guard-summary").textContent = parts.join(" · ") || (guarded ? `${guarded} predictions replaced by the guard` : "");
 }
 
 function drawSummary() {
@@ -420,6 +433,7 @@ function mergePixels(e) {
   e.values.forEach((v, j) => { cur.values[e.first_pixel + j] = v; });
   if (e.mean.length) {
     cur.predicted_from = e.predicted_from; cur.mean = e.mean; cur.std = e.std; cur.noise_std = e.noise_std;
+    cur.guard = e.guard;
   }
   S.pixels = cur;
 }
@@ -431,6 +445,7 @@ function applySnapshot(d) {
   S.preds = new Map(d.predictions.map((p) => [p.target_line, p]));
   S.fits = new Map(d.fits.map((f) => [f.line, f]));
   S.pixels = d.pixels || null;
+  S.guardedSince = 0;
   invalidate();
 }
 
@@ -442,7 +457,7 @@ function applyFrame(f) {
       S.lines.set(f.index, f);
       if (S.pixels && S.pixels.line_index <= f.index) S.pixels = null;
       break;
-    case "prediction": S.preds.set(f.target_line, f); break;
+    case "prediction": S.preds.set(f.target_line, f); if (f.guard) S.guardedSince++; break;
     case "fit": S.fits.set(f.line, f); break;
     case "pixels": mergePixels(f); break;
     case "closed": S.closed = true; setStatus("closed", "session closed"); source.close(); break;

@@ -145,6 +145,12 @@ impl Session {
         self.data_version
     }
 
+    /// Each predictor's recent RMS one-line-ahead error, V: what the feedforward policy
+    /// chooses by.
+    pub fn predictor_rms_errors(&self) -> Vec<(Predictor, f64)> {
+        self.selector.rms_errors()
+    }
+
     /// Summary of the last fit.
     pub fn last_fit(&self) -> &FitSummary {
         &self.last_fit

@@ -8,6 +8,12 @@
 //! and ratio to the oracle, and the MSE ratio to the baseline wherever both complete. The summary
 //! is a pure function of the rows ([`summarise`]), so it is tested on hand-made rows and can be
 //! re-rendered from a CSV ([`rows_from_csv`]).
+//!
+//! The simulated ESC can differ from what the client tells the learner (`--esc`, see
+//! [`EscMismatch`]): each mismatch is a dimension of its own, its cases compared with the
+//! baseline under the same physical ESC. Every scan also checks what was fed forward against the
+//! range measured so far ([`ServedStats`]), so that a study says whether anything served left
+//! its envelope.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -17,6 +23,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{RunError, create_dir};
+use crate::esc::EscMismatch;
 use crate::image::{Series, save_log_plot};
 use crate::learner::LearnerClient;
 use crate::plant::Dip;
@@ -83,6 +90,17 @@ pub struct FamilyArgs {
     /// Also write each scan's per-line record (lines.csv) under --out/scans/.
     #[arg(long)]
     pub per_line: bool,
+    /// How the simulated ESC differs from what the learner is told, one dimension of the
+    /// benchmark: `true` (as stated), `tau:F` (stated time constant = F x the true one),
+    /// `slew:S` (integrator rate-limited to S V/s), `pole2:T` (a T s low-pass on the
+    /// demodulated signal), `+`-joined for several; e.g. `true,tau:0.25,tau:4,slew:0.5`.
+    #[arg(long, value_delimiter = ',', default_value = "true")]
+    pub esc: Vec<EscMismatch>,
+    /// A fed-forward value more than this beyond the range of the lines measured before it
+    /// counts as outside the envelope, V (5 dip widths: more than the surfaces' largest
+    /// line-to-line change, 3 widths, plus the ESC's capture range, 2).
+    #[arg(long, default_value_t = 0.1)]
+    pub envelope_margin_v: f64,
 }
 
 /// A list of seeds.
@@ -143,12 +161,96 @@ pub struct FamilyRow {
     /// Lines per predictor the server said it used (`gp:30 previous:12`), learner sources.
     #[serde(default)]
     pub predictors: String,
+    /// The ESC mismatch ([`EscMismatch`]'s spelling; `true` = as stated).
+    #[serde(default = "as_stated")]
+    pub esc: String,
+    /// Largest |V_FF| fed forward on lines 1.. (line 0 is the same constant for every source), V.
+    #[serde(default)]
+    pub served_max_abs_v: Option<f64>,
+    /// Largest distance of a fed-forward value beyond the range of the lines measured before it
+    /// (0 = always within), V.
+    #[serde(default)]
+    pub served_excess_v: Option<f64>,
+    /// Fed-forward values more than the envelope margin beyond that range.
+    #[serde(default)]
+    pub served_outside: Option<usize>,
+}
+
+fn as_stated() -> String {
+    EscMismatch::default().to_string()
+}
+
+/// What a scan fed forward, held against the range measured so far: for each line y >= 1 the
+/// envelope is [min, max] of lines 0..y widened by `margin_v` on both sides.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ServedStats {
+    /// Largest |V_FF|, V.
+    pub max_abs_v: f64,
+    /// Largest distance beyond [min, max], V.
+    pub excess_v: f64,
+    /// Values beyond the envelope.
+    pub outside: usize,
+}
+
+impl ServedStats {
+    /// The stats of `feedforward[y]` against `measured[..y]`, y >= 1 (lines with no measured
+    /// line before them, or no feedforward, are skipped).
+    pub fn of(feedforward: &[Vec<f64>], measured: &[Vec<f64>], margin_v: f64) -> Self {
+        let mut s = Self::default();
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for (y, ff) in feedforward.iter().enumerate() {
+            if y > 0 {
+                for &v in ff {
+                    // A non-finite value is as far outside as it gets.
+                    let excess = if v.is_finite() {
+                        (lo - v).max(v - hi).max(0.0)
+                    } else {
+                        f64::INFINITY
+                    };
+                    s.max_abs_v = s.max_abs_v.max(v.abs());
+                    s.excess_v = s.excess_v.max(excess);
+                    if !(excess <= margin_v) {
+                        s.outside += 1;
+                    }
+                }
+            }
+            let Some(m) = measured.get(y) else { break };
+            for &v in m {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+        s
+    }
 }
 
 impl FamilyRow {
-    /// The case this row belongs to.
+    /// The case this row belongs to (the ESC mismatch is part of it: `random-7 vplus tau:2`;
+    /// an ESC as stated adds nothing).
     pub fn case(&self) -> String {
-        format!("{} {}", self.surface, self.dip)
+        if self.esc.is_empty() || self.esc == as_stated() {
+            format!("{} {}", self.surface, self.dip)
+        } else {
+            format!("{} {} {}", self.surface, self.dip, self.esc)
+        }
+    }
+
+    /// The row of a scan with report `r` and outcome `o`.
+    pub fn from_scan(
+        r: &Report,
+        o: &crate::scan::ScanOutcome,
+        seed: u64,
+        esc: &EscMismatch,
+        margin_v: f64,
+    ) -> Self {
+        let served = ServedStats::of(&o.feedforward, &o.measured, margin_v);
+        Self {
+            esc: esc.to_string(),
+            served_max_abs_v: Some(served.max_abs_v),
+            served_excess_v: Some(served.excess_v),
+            served_outside: Some(served.outside),
+            ..Self::from_report(r, seed)
+        }
     }
 
     fn from_report(r: &Report, seed: u64) -> Self {
@@ -176,6 +278,10 @@ impl FamilyRow {
                 .map(|(k, v)| format!("{k}:{v}"))
                 .collect::<Vec<_>>()
                 .join(" "),
+            esc: as_stated(),
+            served_max_abs_v: None,
+            served_excess_v: None,
+            served_outside: None,
         }
     }
 }
@@ -283,6 +389,41 @@ pub struct Summary {
     pub cases: Vec<CaseSummary>,
     /// Per source.
     pub sources: Vec<SourceSummary>,
+    /// Per ESC mismatch and source, in the order the rows first name them.
+    #[serde(default)]
+    pub by_esc: Vec<EscSourceSummary>,
+}
+
+/// One source under one ESC mismatch: against the baseline under the same ESC, and what it fed
+/// forward.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EscSourceSummary {
+    /// The mismatch ([`EscMismatch`]'s spelling).
+    pub esc: String,
+    /// Source.
+    pub source: String,
+    /// Cases.
+    pub cases: usize,
+    /// Cases whose shortest completing time is no later than the baseline's.
+    pub complete_no_later: usize,
+    /// The cases where it is later: `random-7 vplus: 120 s vs 90 s` (never = `-`).
+    pub complete_later: Vec<String>,
+    /// Geometric-mean speed-up of the shortest completing time (cases where both complete).
+    pub complete_speedup_geo: Option<f64>,
+    /// (case, time) pairs where both completed.
+    pub mse_pairs: usize,
+    /// Pairs where the MSE was above the baseline's.
+    pub mse_worse: usize,
+    /// Largest MSE / baseline's MSE over the pairs.
+    pub mse_ratio_max: Option<f64>,
+    /// Scans with served-value stats.
+    pub scans: usize,
+    /// Largest |V_FF| fed forward in any scan, V.
+    pub served_max_abs_v: Option<f64>,
+    /// Largest distance of a fed-forward value beyond the range measured before it, V.
+    pub served_excess_v: Option<f64>,
+    /// Fed-forward values outside the envelope, over all scans.
+    pub served_outside: usize,
 }
 
 fn geo(v: &[f64]) -> Option<f64> {
@@ -300,6 +441,14 @@ fn no_later(a: Option<f64>, b: Option<f64>) -> bool {
 
 /// Summarises `rows` (pure; see the module doc).
 pub fn summarise(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summary {
+    Summary {
+        by_esc: by_esc(rows, baseline, threshold),
+        ..summarise_plain(rows, baseline, threshold)
+    }
+}
+
+/// [`summarise`] without the per-mismatch part.
+fn summarise_plain(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summary {
     let oracle = rows
         .iter()
         .any(|r| r.source == "oracle")
@@ -433,7 +582,63 @@ pub fn summarise(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summary 
         oracle,
         cases,
         sources: summaries,
+        by_esc: Vec::new(),
     }
+}
+
+/// The rows' ESC mismatches in the order they first appear.
+fn esc_order(rows: &[FamilyRow]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for r in rows {
+        if !out.contains(&r.esc) {
+            out.push(r.esc.clone());
+        }
+    }
+    out
+}
+
+fn by_esc(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Vec<EscSourceSummary> {
+    let t = |v: Option<f64>| v.map(|v| format!("{v:.0} s")).unwrap_or_else(|| "-".into());
+    let mut out = Vec::new();
+    for esc in esc_order(rows) {
+        let mine: Vec<FamilyRow> = rows.iter().filter(|r| r.esc == esc).cloned().collect();
+        let sub = summarise_plain(&mine, baseline, threshold);
+        for ss in sub.sources {
+            let src = &ss.source;
+            let scans: Vec<&FamilyRow> = mine
+                .iter()
+                .filter(|r| &r.source == src && r.served_max_abs_v.is_some())
+                .collect();
+            let max = |f: &dyn Fn(&FamilyRow) -> Option<f64>| {
+                scans.iter().filter_map(|r| f(r)).max_by(f64::total_cmp)
+            };
+            let later = sub
+                .cases
+                .iter()
+                .filter_map(|c| {
+                    let a = c.sources.get(src)?.shortest_complete_s;
+                    let b = c.sources.get(baseline)?.shortest_complete_s;
+                    (!no_later(a, b)).then(|| format!("{}: {} vs {}", c.case, t(a), t(b)))
+                })
+                .collect();
+            out.push(EscSourceSummary {
+                esc: esc.clone(),
+                source: src.clone(),
+                cases: ss.cases,
+                complete_no_later: ss.complete_no_later,
+                complete_later: later,
+                complete_speedup_geo: ss.complete_speedup_geo,
+                mse_pairs: ss.mse_pairs,
+                mse_worse: ss.mse_worse,
+                mse_ratio_max: ss.mse_ratio_max,
+                scans: scans.len(),
+                served_max_abs_v: max(&|r| r.served_max_abs_v),
+                served_excess_v: max(&|r| r.served_excess_v),
+                served_outside: scans.iter().filter_map(|r| r.served_outside).sum(),
+            });
+        }
+    }
+    out
 }
 
 /// The summary as a Markdown table (rows as in issue 12, one column per source).
@@ -502,6 +707,53 @@ pub fn markdown(s: &Summary) -> String {
                 .unwrap_or_else(|| "-".into())
         },
     );
+    out
+}
+
+/// Per ESC mismatch and source: the shortest completing time and the MSE against the baseline
+/// under the same ESC, and what was fed forward against the range measured so far; then the
+/// cases where a source completes later than the baseline.
+pub fn esc_table(s: &Summary) -> String {
+    let f = |v: Option<f64>| v.map(|v| format!("{v:.2}x")).unwrap_or_else(|| "-".into());
+    let mut out = format!(
+        "| ESC | source | shortest completing time no later than {} | geo-mean speed-up | MSE worse than {} (of pairs; max ratio) | largest abs V_FF (V) | largest beyond the measured range (mV) | outside the envelope (scans) |\n|---|---|---|---|---|---|---|---|\n",
+        s.baseline, s.baseline
+    );
+    for x in &s.by_esc {
+        out.push_str(&format!(
+            "| {} | {} | {} of {} | {} | {} ({}; {}) | {} | {} | {} ({}) |\n",
+            x.esc,
+            x.source,
+            x.complete_no_later,
+            x.cases,
+            f(x.complete_speedup_geo),
+            x.mse_worse,
+            x.mse_pairs,
+            f(x.mse_ratio_max),
+            x.served_max_abs_v
+                .map_or_else(|| "-".into(), |v| format!("{v:.3}")),
+            x.served_excess_v
+                .map_or_else(|| "-".into(), |v| format!("{:.1}", v * 1e3)),
+            x.served_outside,
+            x.scans,
+        ));
+    }
+    let later: Vec<&EscSourceSummary> = s
+        .by_esc
+        .iter()
+        .filter(|x| !x.complete_later.is_empty())
+        .collect();
+    if !later.is_empty() {
+        out.push_str("\nShortest completing time later than the baseline's:\n\n");
+        for x in later {
+            out.push_str(&format!(
+                "- {} under ESC {}: {}\n",
+                x.source,
+                x.esc,
+                x.complete_later.join("; ")
+            ));
+        }
+    }
     out
 }
 
@@ -624,7 +876,7 @@ fn write_all(
     )?;
     write(
         "family.md",
-        format!("{}\n{}", markdown(s), case_table(s)).as_bytes(),
+        format!("{}\n{}\n{}", markdown(s), esc_table(s), case_table(s)).as_bytes(),
     )?;
     for (good, file, what) in [
         (
@@ -744,6 +996,17 @@ pub async fn run(
     if !(a.threshold > 0.0) {
         return Err(RunError::Config("--threshold must be > 0".into()));
     }
+    if !(a.envelope_margin_v >= 0.0 && a.envelope_margin_v.is_finite()) {
+        return Err(RunError::Config("--envelope-margin-v must be >= 0".into()));
+    }
+    if a.esc.is_empty() {
+        return Err(RunError::Config("--esc names no ESC".into()));
+    }
+    for (k, m) in a.esc.iter().enumerate() {
+        if a.esc[..k].contains(m) {
+            return Err(RunError::Config(format!("--esc lists {m} twice")));
+        }
+    }
     let o = match &a.config {
         Some(p) => Settings::read(p)?,
         None => Settings::default(),
@@ -754,65 +1017,87 @@ pub async fn run(
     let deadline = started + Duration::from_secs_f64(a.max_minutes.max(0.0) * 60.0);
     let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
     let mut tasks = Vec::new();
+    // Scans a source that tells the learner nothing would repeat under another stated time
+    // constant: (surface, dip, source, the mismatch scanned, the one it stands for).
+    let mut copies = Vec::new();
     for (seed, s) in &surfaces {
         for &dip in &a.dips {
-            for &src in &sources {
-                for &t in &a.times {
-                    let job = Job {
-                        dip,
-                        source: src,
-                        plant: o.plant.clone(),
-                        esc: o.esc.clone(),
-                        scan: ScanConfig {
-                            scan_time_s: t,
-                            seed: *seed,
-                            ..o.scan.clone()
-                        },
-                        learner: o.learner.clone(),
-                    };
-                    let (s, sem, client, done, seed) = (
-                        s.clone(),
-                        sem.clone(),
-                        learner.clone(),
-                        on_done.clone(),
-                        *seed,
-                    );
-                    let per_line = a.per_line.then(|| {
-                        a.out
-                            .join("scans")
-                            .join(format!("{}-{}-{}-{}", s.name, dip.tag(), src, t))
-                    });
-                    // Permits are taken here, in order, so the time bound skips the last cases
-                    // whole rather than random scans of every case. The semaphore is never
-                    // closed.
-                    let permit = sem
-                        .acquire_owned()
-                        .await
-                        .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
-                    tasks.push(tokio::spawn(async move {
-                        let _permit = permit;
-                        if Instant::now() > deadline {
-                            done();
-                            return Ok(None);
-                        }
-                        let r = run_job(
+            for (k, mismatch) in a.esc.iter().enumerate() {
+                for &src in &sources {
+                    if let Some(j) = stands_in(&a.esc, k, src) {
+                        copies.push((s.name.clone(), dip, src, a.esc[j], *mismatch));
+                        continue;
+                    }
+                    for &t in &a.times {
+                        let mismatch = *mismatch;
+                        let margin = a.envelope_margin_v;
+                        let job = Job {
+                            dip,
+                            source: src,
+                            plant: o.plant.clone(),
+                            esc: mismatch.apply(&o.esc),
+                            scan: ScanConfig {
+                                scan_time_s: t,
+                                seed: *seed,
+                                ..o.scan.clone()
+                            },
+                            learner: o.learner.clone(),
+                        };
+                        let (s, sem, client, done, seed) = (
                             s.clone(),
-                            job,
-                            client.filter(|_| src.method().is_some()),
-                            |_, _| {},
-                        )
-                        .await;
-                        done();
-                        let (report, outcome) = r?;
-                        if let Some(dir) = per_line {
-                            report.write(&dir).map_err(RunError::io(&dir))?;
-                            let path = dir.join("candidates.csv");
-                            candidates_csv(&report, &outcome, s.reference(dip))
-                                .and_then(|csv| std::fs::write(&path, csv))
-                                .map_err(RunError::io(&path))?;
-                        }
-                        Ok::<_, RunError>(Some(FamilyRow::from_report(&report, seed)))
-                    }));
+                            sem.clone(),
+                            learner.clone(),
+                            on_done.clone(),
+                            *seed,
+                        );
+                        let per_line = a.per_line.then(|| {
+                            let esc = if mismatch == EscMismatch::default() {
+                                String::new()
+                            } else {
+                                format!("-{mismatch}")
+                            };
+                            a.out.join("scans").join(format!(
+                                "{}-{}{esc}-{}-{}",
+                                s.name,
+                                dip.tag(),
+                                src,
+                                t
+                            ))
+                        });
+                        // Permits are taken here, in order, so the time bound skips the last cases
+                        // whole rather than random scans of every case. The semaphore is never
+                        // closed.
+                        let permit = sem
+                            .acquire_owned()
+                            .await
+                            .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
+                        tasks.push(tokio::spawn(async move {
+                            let _permit = permit;
+                            if Instant::now() > deadline {
+                                done();
+                                return Ok(None);
+                            }
+                            let r = run_job(
+                                s.clone(),
+                                job,
+                                client.filter(|_| src.method().is_some()),
+                                |_, _| {},
+                            )
+                            .await;
+                            done();
+                            let (report, outcome) = r?;
+                            if let Some(dir) = per_line {
+                                report.write(&dir).map_err(RunError::io(&dir))?;
+                                let path = dir.join("candidates.csv");
+                                candidates_csv(&report, &outcome, s.reference(dip))
+                                    .and_then(|csv| std::fs::write(&path, csv))
+                                    .map_err(RunError::io(&path))?;
+                            }
+                            Ok::<_, RunError>(Some(FamilyRow::from_scan(
+                                &report, &outcome, seed, &mismatch, margin,
+                            )))
+                        }));
+                    }
                 }
             }
         }
@@ -825,9 +1110,29 @@ pub async fn run(
             Err(e) => failures.push(e.to_string()),
         }
     }
+    for (surface, dip, src, from, to) in copies {
+        let (from, to, src) = (from.to_string(), to.to_string(), src.to_string());
+        let same: Vec<FamilyRow> = rows
+            .iter()
+            .filter(|r| {
+                r.surface == surface && r.dip == dip.tag() && r.source == src && r.esc == from
+            })
+            .map(|r| FamilyRow {
+                esc: to.clone(),
+                ..r.clone()
+            })
+            .collect();
+        rows.extend(same);
+    }
+    let esc_rank = |r: &FamilyRow| {
+        a.esc
+            .iter()
+            .position(|m| m.to_string() == r.esc)
+            .unwrap_or(usize::MAX)
+    };
     rows.sort_by(|x, y| {
-        (&x.surface, &x.dip, &x.source)
-            .cmp(&(&y.surface, &y.dip, &y.source))
+        (&x.surface, &x.dip, esc_rank(x), &x.source)
+            .cmp(&(&y.surface, &y.dip, esc_rank(y), &y.source))
             .then(x.scan_time_s.total_cmp(&y.scan_time_s))
     });
     let summary = summarise(&rows, &a.baseline.to_string(), a.threshold);
@@ -837,6 +1142,8 @@ pub async fn run(
         "seeds": seeds, "pixels": a.pixels, "surfaces": a.surfaces, "dips": a.dips,
         "sources": sources.iter().map(Source::to_string).collect::<Vec<_>>(),
         "times_s": a.times, "jobs": a.jobs, "elapsed_s": elapsed_s,
+        "esc": a.esc.iter().map(EscMismatch::to_string).collect::<Vec<_>>(),
+        "envelope_margin_v": a.envelope_margin_v,
         "skipped_scans": skipped, "failed_scans": failures.len(),
         "learner": o.learner,
     });
@@ -859,6 +1166,17 @@ pub fn sources(a: &FamilyArgs) -> Vec<Source> {
     sources
 }
 
+/// For the `k`th mismatch of `esc` and `src`: the earlier mismatch whose scans stand in for its
+/// own, when `src` tells the learner nothing (so only the physical ESC matters) and an earlier
+/// one has the same physical ESC.
+pub fn stands_in(esc: &[EscMismatch], k: usize, src: Source) -> Option<usize> {
+    if src.method().is_some() {
+        return None;
+    }
+    let p = esc[k].physical();
+    esc[..k].iter().position(|m| m.physical() == p)
+}
+
 /// Some source of `a` needs a learner.
 pub fn needs_learner(a: &FamilyArgs) -> bool {
     sources(a).iter().any(|s| s.method().is_some())
@@ -874,7 +1192,15 @@ pub fn len(a: &FamilyArgs) -> usize {
             _ => 1,
         })
         .sum();
-    cases * a.dips.len() * sources(a).len() * a.times.len()
+    let per_case: usize = sources(a)
+        .iter()
+        .map(|&src| {
+            (0..a.esc.len())
+                .filter(|&k| stands_in(&a.esc, k, src).is_none())
+                .count()
+        })
+        .sum();
+    cases * a.dips.len() * per_case * a.times.len()
 }
 
 #[cfg(test)]

@@ -111,6 +111,10 @@ pub trait Feedforward: Send {
     fn is_pixelwise(&self) -> bool {
         false
     }
+    /// The ESC time constant this source tells its learner, s (`None`: it tells none).
+    fn stated_esc_tau_s(&self) -> Option<f64> {
+        None
+    }
     /// Pixelwise sources: pixel `pixel` of line `line` was measured as `value` with V_FF
     /// `feedforward` (the learner undoes the ESC's lag with it). `Some` refreshes the feedforward
     /// of the pixels ahead on this line; `None` (line-wise sources, or no answer within the pixel

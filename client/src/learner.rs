@@ -617,6 +617,9 @@ impl Feedforward for LearnerFeedforward {
     fn is_pixelwise(&self) -> bool {
         self.pixelwise
     }
+    fn stated_esc_tau_s(&self) -> Option<f64> {
+        Some(self.esc_tau_s)
+    }
 
     /// Sends the pixel as a one-pixel chunk and waits for its answer at most one pixel dwell
     /// (wall clock); a later answer is skipped when it arrives, and the last prediction stays.

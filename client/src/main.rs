@@ -138,6 +138,11 @@ struct ScanArgs {
     /// Output directory.
     #[arg(long, default_value = "scan-out")]
     out: PathBuf,
+    /// How the simulated ESC differs from what the learner is told: `tau:F` (stated time
+    /// constant F x the true one), `slew:S` (rate limit, V/s), `pole2:T` (a T s low-pass on the
+    /// demodulated signal), `+`-joined; absent = the config's (as stated by default).
+    #[arg(long)]
+    esc: Option<sqdm_client::esc::EscMismatch>,
     #[command(flatten)]
     common: Common,
 }
@@ -319,7 +324,12 @@ async fn run() -> anyhow::Result<()> {
 async fn family(a: FamilyArgs) -> anyhow::Result<()> {
     if let Some(csv) = &a.summarise {
         let s = family::resummarise(&a, csv)?;
-        print!("{}\n{}", family::markdown(&s), family::case_table(&s));
+        print!(
+            "{}\n{}\n{}",
+            family::markdown(&s),
+            family::esc_table(&s),
+            family::case_table(&s)
+        );
         return Ok(());
     }
     let (client, guard) = learner(&a.server, family::needs_learner(&a)).await?;
@@ -334,7 +344,12 @@ async fn family(a: FamilyArgs) -> anyhow::Result<()> {
         eprintln!("a scan failed: {e}");
     }
     let s = &done.summary;
-    print!("{}\n{}", family::markdown(s), family::case_table(s));
+    print!(
+        "{}\n{}\n{}",
+        family::markdown(s),
+        family::esc_table(s),
+        family::case_table(s)
+    );
     println!(
         "{} scans in {:.0} s ({} skipped at the time bound, {} failed); wrote {}",
         done.rows.len(),
@@ -385,7 +400,7 @@ async fn scan(a: ScanArgs) -> anyhow::Result<()> {
         dip: a.dip,
         source: a.ff,
         plant: o.plant,
-        esc: o.esc,
+        esc: a.esc.map_or(o.esc.clone(), |m| m.apply(&o.esc)),
         scan: ScanConfig {
             scan_time_s: a.scan_time,
             ..o.scan

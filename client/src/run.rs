@@ -88,6 +88,28 @@ pub async fn local_learner() -> Result<(RunningServer, LearnerClient), RunError>
     Ok((server, client))
 }
 
+/// The feedforward source of `job` on `surface`. A learner source is told the ESC's time
+/// constant as `job.esc` states it ([`EscConfig::stated_tau_s`]); the scan runs `job.esc` as it
+/// is.
+pub fn feedforward(
+    surface: &Surface,
+    job: &Job,
+    learner: Option<(LearnerClient, tokio::runtime::Handle)>,
+) -> Result<Box<dyn crate::feedforward::Feedforward>, RunError> {
+    let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
+    Ok(match job.source {
+        Source::Oracle => Box::new(crate::oracle::Oracle::new(surface, job.dip)),
+        _ => job.source.build(
+            learner,
+            &job.learner,
+            &job.plant,
+            job.esc.stated_tau_s(),
+            job.scan.seed,
+            label,
+        )?,
+    })
+}
+
 /// Runs `job` on `surface` on a blocking thread; `progress(done, total)` per line.
 pub async fn run_job(
     surface: Arc<Surface>,
@@ -97,18 +119,7 @@ pub async fn run_job(
 ) -> Result<(Report, ScanOutcome), RunError> {
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
-        let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
-        let mut ff: Box<dyn crate::feedforward::Feedforward> = match job.source {
-            Source::Oracle => Box::new(crate::oracle::Oracle::new(&surface, job.dip)),
-            _ => job.source.build(
-                learner.map(|c| (c, handle)),
-                &job.learner,
-                &job.plant,
-                job.esc.tau_esc_s,
-                job.scan.seed,
-                label,
-            )?,
-        };
+        let mut ff = feedforward(&surface, &job, learner.map(|c| (c, handle)))?;
         let outcome = run_scan(
             &surface,
             job.dip,

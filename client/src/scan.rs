@@ -176,11 +176,7 @@ pub fn run_scan(
     if !(cfg.scan_time_s > 0.0 && cfg.scan_time_s.is_finite()) {
         return Err(ScanError::Config("scan_time_s must be > 0".into()));
     }
-    if !(esc_cfg.dither_hz > 0.0 && esc_cfg.tau_esc_s > 0.0 && esc_cfg.dither_amplitude_v > 0.0) {
-        return Err(ScanError::Config(
-            "dither_hz, tau_esc_s and dither_amplitude_v must be > 0".into(),
-        ));
-    }
+    esc_cfg.check().map_err(ScanError::Config)?;
     let grid = surface.grid;
     let (w, h) = (grid.width, grid.height);
     let reference = surface.reference(dip);

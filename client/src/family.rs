@@ -96,8 +96,9 @@ pub struct FamilyArgs {
     /// demodulated signal), `+`-joined for several; e.g. `true,tau:0.25,tau:4,slew:0.5`.
     #[arg(long, value_delimiter = ',', default_value = "true")]
     pub esc: Vec<EscMismatch>,
-    /// A fed-forward value more than this beyond the range of the lines measured before it
-    /// counts as outside the envelope, V (5 dip widths: more than the surfaces' largest
+    /// The envelope a fed-forward value is held against: the range of the lines measured
+    /// before it, widened on each side by that range's width and by at least this, V (the
+    /// learner's derived envelope; 0.1 V = 5 dip widths, more than the surfaces' largest
     /// line-to-line change, 3 widths, plus the ESC's capture range, 2).
     #[arg(long, default_value_t = 0.1)]
     pub envelope_margin_v: f64,
@@ -171,7 +172,7 @@ pub struct FamilyRow {
     /// (0 = always within), V.
     #[serde(default)]
     pub served_excess_v: Option<f64>,
-    /// Fed-forward values more than the envelope margin beyond that range.
+    /// Fed-forward values outside the envelope ([`ServedStats`]).
     #[serde(default)]
     pub served_outside: Option<usize>,
 }
@@ -181,7 +182,8 @@ fn as_stated() -> String {
 }
 
 /// What a scan fed forward, held against the range measured so far: for each line y >= 1 the
-/// envelope is [min, max] of lines 0..y widened by `margin_v` on both sides.
+/// envelope is [min, max] of lines 0..y widened on both sides by max(max - min, `margin_v`),
+/// the rule of the learner's derived envelope.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ServedStats {
     /// Largest |V_FF|, V.
@@ -209,7 +211,7 @@ impl ServedStats {
                     };
                     s.max_abs_v = s.max_abs_v.max(v.abs());
                     s.excess_v = s.excess_v.max(excess);
-                    if !(excess <= margin_v) {
+                    if !(excess <= (hi - lo).max(margin_v)) {
                         s.outside += 1;
                     }
                 }

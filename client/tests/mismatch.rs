@@ -198,13 +198,16 @@ fn a_slew_limited_esc_is_slower_and_a_second_pole_overshoots() {
 fn what_was_fed_forward_is_held_against_the_range_measured_before_it() {
     let measured = vec![vec![0.1, 0.2], vec![0.15, 0.25], vec![0.1, 0.1]];
     // Line 0's feedforward is not counted (a constant every source shares).
-    let ff = vec![vec![9.0, 9.0], vec![0.3, 0.12], vec![0.25, -0.5]];
+    let ff = vec![vec![9.0, 9.0], vec![0.32, 0.12], vec![0.25, -0.5]];
     let s = ServedStats::of(&ff, &measured, 0.05);
     assert_eq!(s.max_abs_v, 0.5);
-    // Line 1 against [0.1, 0.2]: 0.3 is 0.1 beyond (outside the 0.05 margin). Line 2 against
-    // [0.1, 0.25]: 0.25 is inside, -0.5 is 0.6 beyond.
+    // Line 1 against [0.1, 0.2]: 0.32 is 0.12 beyond, more than the range's width 0.1 (which
+    // is more than the 0.05 floor): outside. Line 2 against [0.1, 0.25]: 0.25 is inside, -0.5
+    // is 0.6 beyond.
     assert!((s.excess_v - 0.6).abs() < 1e-12);
     assert_eq!(s.outside, 2);
+    // The floor widens a narrow range: 0.12 beyond is within a 0.15 floor.
+    assert_eq!(ServedStats::of(&ff[..2], &measured, 0.15).outside, 0);
     let wide = ServedStats::of(&ff, &measured, 1.0);
     assert_eq!(wide.outside, 0);
     let nan = ServedStats::of(&[vec![0.0], vec![f64::NAN]], &measured, 1.0);

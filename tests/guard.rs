@@ -127,10 +127,7 @@ async fn a_mis_stated_lag_never_serves_a_value_outside_the_envelope() {
             largest = p.mean.iter().fold(largest, |a, m| a.max(m.abs()));
             served = p.mean;
         }
-        assert!(
-            largest < 1.0,
-            "{dwell}/{tau}: largest |mean| served {largest} V"
-        );
+        assert!(largest < 1.0, "{dwell}/{tau}: largest |mean| served {largest} V");
         let info = common::get_session(&mut c, &id, &token).await.unwrap();
         assert_eq!(info.guard_replacements.len(), 4, "every reason is listed");
         assert!(info.esc_lag_gain >= 1.0 && info.esc_lag_gain <= 20.0);
@@ -166,11 +163,7 @@ async fn predict_is_held_to_the_bias_limits_point_by_point() {
     .await
     .unwrap();
     let p = next_prediction(&mut rx).await;
-    assert!(
-        p.mean.iter().all(|m| (0.0..=0.3).contains(m)),
-        "{:?}",
-        p.mean
-    );
+    assert!(p.mean.iter().all(|m| (0.0..=0.3).contains(m)), "{:?}", p.mean);
     let g = common::grid(16, 8).unwrap();
     let at = |i: u32| proto::Point {
         x: g.origin_x + f64::from(i) * g.pitch_x,
@@ -199,10 +192,7 @@ async fn predict_is_held_to_the_bias_limits_point_by_point() {
         .unwrap();
     assert!(envelope.value >= 1.0, "{info:?}");
     let metrics = http_get(&srv.http_addr.to_string(), "/metrics").await;
-    assert!(
-        metrics.contains("# HELP sqdm_guard_replacements_total"),
-        "{metrics}"
-    );
+    assert!(metrics.contains("# HELP sqdm_guard_replacements_total"), "{metrics}");
     assert!(
         metrics.contains(r#"sqdm_guard_replacements_total{path="predict",reason="envelope"} 1"#),
         "{metrics}"

@@ -1,4 +1,4 @@
-//! The family benchmark (issue 12): many seeded surfaces, both dips, a scan-time ladder and any
+//! The family benchmark: many seeded surfaces, both dips, a scan-time ladder and any
 //! set of feedforward sources, summarised as "how short a scan does each source allow, against the
 //! instrument's previous-line feedforward and against the oracle".
 //!
@@ -643,7 +643,7 @@ fn by_esc(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Vec<EscSourceSu
     out
 }
 
-/// The summary as a Markdown table (rows as in issue 12, one column per source).
+/// The summary as a Markdown table (one row per measure, one column per source).
 pub fn markdown(s: &Summary) -> String {
     let f = |v: Option<f64>| v.map(|v| format!("{v:.2}x")).unwrap_or_else(|| "-".into());
     let mut out = format!(

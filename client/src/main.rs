@@ -44,7 +44,7 @@ enum Cmd {
     /// The paper's experiments: figures, CSV and the Markdown table under --out.
     Reproduce(ReproduceArgs),
     /// The family benchmark: seeded surfaces x dips x scan times x sources, against previous
-    /// line and the oracle (issue 12).
+    /// line and the oracle.
     Family(FamilyArgs),
 }
 

@@ -1,7 +1,7 @@
 //! The physical limit of line-wise feedforward: `V_FF(., y+1)` is the true next line.
 //!
 //! No real instrument has it; it tells how fast a scan could be with this ESC and noise if the
-//! feedforward were perfect, so every other source can be reported against it (issue 12).
+//! feedforward were perfect, so every other source can be reported against it.
 
 use crate::feedforward::{Feedforward, FeedforwardError, FfKind, Prediction};
 use crate::plant::Dip;

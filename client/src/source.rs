@@ -42,9 +42,9 @@ pub enum Source {
     /// The true next line (needs the surface: built by `run::run_job`, or `oracle::Oracle::new`).
     Oracle,
     /// FITC with the server's default feedforward policy (per-line selection between the GP
-    /// and simple predictors, issue 12); the method sources above keep the paper's GP-only one.
+    /// and simple predictors); the method sources above keep the paper's GP-only one.
     Robust,
-    /// FITC streamed pixel by pixel (issue 13): each line starts with line-wise FITC's
+    /// FITC streamed pixel by pixel: each line starts with line-wise FITC's
     /// prediction, and after every pixel the learner's answer refreshes the pixels ahead.
     FitcPixel,
     /// `fitc-pixel` on the robust default: each line starts with the server's selected

@@ -1,4 +1,4 @@
-//! The feedforward policy: which predictor's line the microscope gets (issue 12).
+//! The feedforward policy: which predictor's line the microscope gets.
 //!
 //! The GP is far more accurate than the previous line where it works, but at the shortest scan
 //! times it can extrapolate the ESC's lag and lose the dip where the instrument's previous-line

@@ -14,7 +14,7 @@ use tonic::Streaming;
 use tonic::transport::Channel;
 
 const WAIT: Duration = Duration::from_secs(60);
-const PPL: u32 = 512;
+const PPL: u32 = 256;
 const LINES: u32 = 12;
 
 /// Smooth lines within +-0.7 V: what a microscope measures when its ESC tracks the surface
@@ -71,10 +71,10 @@ async fn next_prediction(rx: &mut Streaming<proto::ScanResponse>) -> proto::Line
     }
 }
 
-/// The two cases: a default (SELECT) FITC session with `optimize = false`, smooth
-/// 512-pixel lines, each sent with the feedforward the server served for it, under a lag
-/// stated 1.0366e-8 s / 1 s (served 8.8e6 V before the guard) and 0.02 s / 0.04 s with an ESC
-/// that tracks better than stated (106 V).
+/// Two cases that once served 8.8e6 V and 106 V: a default (SELECT) FITC session with
+/// `optimize = false`, smooth 256-pixel lines (512 are beyond the default per-session memory
+/// budget), each sent with the feedforward the server served for it, under a lag stated
+/// 1.0366e-8 s / 1 s and under 0.02 s / 0.04 s with an ESC that tracks better than stated.
 #[tokio::test]
 async fn a_mis_stated_lag_never_serves_a_value_outside_the_envelope() {
     let (_srv, mut c) = client().await;

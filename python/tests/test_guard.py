@@ -8,7 +8,7 @@ import pytest
 
 import sqdm_learner as sq
 
-PIXELS, LINES = 512, 12
+PIXELS, LINES = 256, 12
 
 
 def smooth(k: int) -> np.ndarray:

@@ -295,7 +295,7 @@ class SessionInfo:
             frequencies are :meth:`spectral_frequencies`. Empty (0, 2) for the other methods.
         last_fit: Its ``hyperparameters`` are the current model's.
         created_at, updated_at: Seconds since the Unix epoch.
-        refined_on_time, refined_late, refined_skipped, fits_shared: This session's refined
+        refined_on_time, refined_late, refined_skipped, fits_shared: The session's refined
             predictions by how they met their lines' deadlines: sent in time; ready too late and
             withheld; not fitted (no evaluation fitted in the budget); fits cut to a fair share
             of their window because other sessions' fits waited.

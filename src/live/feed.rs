@@ -136,7 +136,7 @@ pub enum LiveEvent {
 /// An event with its place in the feed.
 #[derive(Debug)]
 pub struct Frame {
-    /// Increases by one per event of this session's feed.
+    /// Increases by one per event of the session's feed.
     pub seq: u64,
     /// The event.
     pub event: LiveEvent,

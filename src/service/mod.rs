@@ -234,7 +234,7 @@ impl Service {
             if let Some(r) = &self.inner.cfg.replica_id
                 && !s.id.starts_with(&format!("{r}-"))
             {
-                // A router that routes on the prefix will not send this session's calls here.
+                // A router that routes on the prefix will not send the session's calls here.
                 tracing::warn!(session = %s.id, replica = %r, "restored session id does not carry this replica's id");
             }
             let store_lines = s.lines.len() as u64;

@@ -36,7 +36,7 @@ pub(super) struct SlotState {
     /// data version and its line's deadline: sent right after it if still in time (see
     /// `Service::delivered`).
     pub(super) held_refined: Option<(u64, LinePrediction, Option<std::time::Instant>)>,
-    /// Measured costs of this session's conditioning, prediction and evaluations (the
+    /// Measured costs of the session's conditioning, prediction and evaluations (the
     /// deadline policy's estimates, `service::deadline`).
     pub(super) costs: Costs,
     /// Its refined predictions by timeliness.

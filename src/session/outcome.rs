@@ -234,7 +234,7 @@ pub struct SessionInfo {
     pub model_lines: Vec<u32>,
     /// Which predictor made the last prediction.
     pub last_predictor: Option<Predictor>,
-    /// This session's refined predictions by timeliness (filled in by the service).
+    /// The session's refined predictions by timeliness (filled in by the service).
     pub timeliness: Timeliness,
     /// Predictions served per predictor, this scan (not kept across a restart).
     pub predictor_lines: Vec<(Predictor, u64)>,

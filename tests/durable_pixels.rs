@@ -17,7 +17,6 @@ mod common;
 use sqdm_learner::client::{self, LearnerSession, ReconnectPolicy, ScanEvent, scan_line};
 use sqdm_learner::proto;
 use sqdm_learner::server::{self, ServeConfig};
-use tokio::io::AsyncBufReadExt;
 
 const PPL: u32 = 16;
 const LINES: u32 = 9;
@@ -323,34 +322,9 @@ fn assert_same_after_fault(what: &str, reference: &Seen, run: &Seen, from_pixel:
     compared
 }
 
-/// The real binary on `data_dir` (on `addr` again after a restart, else a port of its choosing,
-/// read from its JSON "serving" log line).
+/// The real binary on `data_dir` (on `addr` again after a restart, else a port of its choosing).
 async fn start(addr: Option<SocketAddr>, data_dir: &Path) -> (tokio::process::Child, SocketAddr) {
-    let grpc = addr.map_or_else(|| "127.0.0.1:0".to_owned(), |a| a.to_string());
-    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
-        .args(["serve", "--grpc-addr", &grpc])
-        .args(["--http-addr", "127.0.0.1:0", "--log-format", "json"])
-        .args(["--fit-threads", "1"])
-        .arg("--data-dir")
-        .arg(data_dir)
-        .stdout(std::process::Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .expect("the binary starts");
-    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let grpc = loop {
-        let l = tokio::time::timeout(WAIT, lines.next_line())
-            .await
-            .expect("a log line in time")
-            .unwrap()
-            .expect("the binary logs that it serves");
-        let v: serde_json::Value = serde_json::from_str(&l).expect("JSON logs");
-        if v["fields"]["message"] == "sqdm-learner serving" {
-            break v["fields"]["grpc_addr"].as_str().unwrap().parse().unwrap();
-        }
-    };
-    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-    (child, grpc)
+    common::start_binary(addr, data_dir, &[]).await
 }
 
 async fn sigkill_mid_line(method: proto::Method, name: &str) {

@@ -93,3 +93,40 @@ pub async fn get_session(
     .await
     .map(tonic::Response::into_inner)
 }
+
+/// The real `sqdm-learner serve` binary on `data_dir`, with `extra` arguments: on `addr` again
+/// after a restart, else on a port of its choosing, read from its JSON "serving" log line (a
+/// port picked and released by the test could be taken before the server binds it).
+pub async fn start_binary(
+    addr: Option<std::net::SocketAddr>,
+    data_dir: &std::path::Path,
+    extra: &[&str],
+) -> (tokio::process::Child, std::net::SocketAddr) {
+    use tokio::io::AsyncBufReadExt;
+    let grpc = addr.map_or_else(|| "127.0.0.1:0".to_owned(), |a| a.to_string());
+    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_sqdm-learner"))
+        .args(["serve", "--grpc-addr", &grpc])
+        .args(["--http-addr", "127.0.0.1:0", "--log-format", "json"])
+        .args(["--fit-threads", "1"])
+        .args(extra)
+        .arg("--data-dir")
+        .arg(data_dir)
+        .stdout(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("the binary starts");
+    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let grpc = loop {
+        let l = tokio::time::timeout(Duration::from_secs(30), lines.next_line())
+            .await
+            .expect("a log line in time")
+            .unwrap()
+            .expect("the binary logs that it serves");
+        let v: serde_json::Value = serde_json::from_str(&l).expect("JSON logs");
+        if v["fields"]["message"] == "sqdm-learner serving" {
+            break v["fields"]["grpc_addr"].as_str().unwrap().parse().unwrap();
+        }
+    };
+    tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+    (child, grpc)
+}

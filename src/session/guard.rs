@@ -199,19 +199,12 @@ impl Guard {
         reference: &[f64],
         fallback_var: Option<f64>,
     ) -> Option<GuardReason> {
-        let why = self.check(mean, var, reference)?;
         let b = self.bounds();
-        *mean = reference
-            .iter()
-            .map(|&r| match b {
-                Some(b) => r.clamp(b.lo, b.hi),
-                None => r,
-            })
-            .collect();
+        let why = check_against(b, mean, var, reference)?;
+        *mean = reference.iter().map(|&r| fallback_mean(b, r)).collect();
         let v = fallback_var
             .filter(|v| v.is_finite() && *v >= 0.0)
-            .or(b.map(|b| b.max_step * b.max_step))
-            .unwrap_or(MIN_STEP_V * MIN_STEP_V);
+            .unwrap_or_else(|| default_fallback_var(b));
         *var = vec![v; mean.len()];
         self.count(path, why);
         Some(why)
@@ -261,6 +254,20 @@ pub fn check_against(
     None
 }
 
+/// What replaces a failing mean: its reference, clamped into the bounds.
+fn fallback_mean(bounds: Option<Bounds>, reference: f64) -> f64 {
+    match bounds {
+        Some(b) => reference.clamp(b.lo, b.hi),
+        None => reference,
+    }
+}
+
+/// The fallback's variance where no recent error of the measured line is known: the step
+/// bound squared.
+fn default_fallback_var(bounds: Option<Bounds>) -> f64 {
+    bounds.map_or(MIN_STEP_V, |b| b.max_step).powi(2)
+}
+
 /// The guard point by point (`Predict`: points are independent): each failing point's mean is
 /// replaced by its reference (clamped into the bounds) and its variance by the step bound
 /// squared. Returns why, per point.
@@ -274,11 +281,8 @@ pub fn guard_points(
     (0..mean.len().min(reference.len()))
         .map(|i| {
             let why = check_against(bounds, &mean[i..=i], &var[i..=i], &reference[i..=i])?;
-            mean[i] = match bounds {
-                Some(b) => reference[i].clamp(b.lo, b.hi),
-                None => reference[i],
-            };
-            var[i] = bounds.map_or(MIN_STEP_V, |b| b.max_step).powi(2);
+            mean[i] = fallback_mean(bounds, reference[i]);
+            var[i] = default_fallback_var(bounds);
             Some(why)
         })
         .collect()

@@ -1,6 +1,7 @@
 //! What durability costs per line: `commit_line` of one R2-size line (200 pixels) in the
 //! in-memory store vs the redb store (one fsync'd transaction per line), and `load_all` of a
-//! session with a whole 200 x 200 scan (the restart's read). The disk numbers are the file
+//! session with a whole 200 x 200 scan (the restart's read); the redb store with the server's
+//! default page cache (32 MiB) and with redb's own default (1 GiB) side by side. The disk numbers are the file
 //! system's fsync latency far more than our code, so they depend on the machine's disk.
 //!
 //! `cargo bench --bench store` (`SQDM_STORE_BENCH_DIR` picks the directory; default: the
@@ -29,7 +30,8 @@ fn main() {
         .unwrap_or_else(std::env::temp_dir)
         .join(format!("sqdm-store-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let disk = DiskStore::open(&dir).expect("store opens");
+    let disk = DiskStore::open(&dir.join("default")).expect("store opens");
+    let disk_1g = DiskStore::open_with_cache(&dir.join("cache-1g"), 1 << 30).expect("store opens");
     let mem = MemoryStore::new();
     let cfg = SessionConfig::default();
     let mut c = Criterion::default()
@@ -38,7 +40,11 @@ fn main() {
         .measurement_time(Duration::from_secs(3))
         .warm_up_time(Duration::from_millis(500));
     let mut g = c.benchmark_group("commit_line_200px");
-    for (name, store) in [("memory", &mem as &dyn Store), ("redb_fsync", &disk)] {
+    for (name, store) in [
+        ("memory", &mem as &dyn Store),
+        ("redb_fsync", &disk),
+        ("redb_fsync_cache_1g", &disk_1g),
+    ] {
         store.create("bench", "t", &cfg).unwrap();
         let mut k = 0;
         g.bench_function(name, |b| {
@@ -51,13 +57,16 @@ fn main() {
     }
     g.finish();
 
-    disk.create("scan", "t", &cfg).unwrap();
-    for k in 0..200 {
-        disk.commit_line("scan", &line(k)).unwrap();
+    for (name, store) in [
+        ("load_all_200_lines_redb", &disk),
+        ("load_all_200_lines_redb_cache_1g", &disk_1g),
+    ] {
+        store.create("scan", "t", &cfg).unwrap();
+        for k in 0..200 {
+            store.commit_line("scan", &line(k)).unwrap();
+        }
+        c.bench_function(name, |b| b.iter(|| black_box(store.load_all().unwrap())));
     }
-    c.bench_function("load_all_200_lines_redb", |b| {
-        b.iter(|| black_box(disk.load_all().unwrap()))
-    });
-    drop(disk);
+    drop((disk, disk_1g));
     let _ = std::fs::remove_dir_all(&dir);
 }

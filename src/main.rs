@@ -94,6 +94,9 @@ struct ServeArgs {
     /// server restores them. Without it sessions live in memory only.
     #[arg(long, env = "SQDM_DATA_DIR")]
     data_dir: Option<PathBuf>,
+    /// Memory the session store (--data-dir) may keep as its page cache, MiB.
+    #[arg(long, env = "SQDM_STORE_CACHE_MIB", default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    store_cache_mib: u32,
     /// API key required (as gRPC metadata `authorization: Bearer <key>`) to create and list
     /// sessions and for the HTTP session views.
     #[arg(
@@ -236,8 +239,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         cfg.tls = Some(TlsIdentity::from_files(c, k)?);
     }
     if let Some(dir) = &args.data_dir {
-        let store =
-            DiskStore::open(dir).map_err(|e| anyhow::anyhow!("opening the session store: {e}"))?;
+        let store = DiskStore::open_with_cache(dir, (args.store_cache_mib as usize) << 20)
+            .map_err(|e| anyhow::anyhow!("opening the session store: {e}"))?;
         tracing::info!(path = %store.path().display(), "session store opened");
         cfg.store = Some(Arc::new(store));
     }
@@ -250,7 +253,23 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Large blocks (a fit's n x m matrices, a line's views) go straight to the kernel and back.
+/// glibc otherwise raises its mmap threshold after the first such block is freed and serves the
+/// next ones from per-thread heaps it seldom returns: with fits on several threads the resident
+/// set then creeps up for hours (docs/results/soak). A fixed threshold keeps it flat for about
+/// 4 % more CPU per line; glibc's own `MALLOC_MMAP_THRESHOLD_` still wins when it is set.
+fn fix_mmap_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {
+        // SAFETY: mallopt only sets an allocator parameter; it runs before any other thread.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 128 * 1024);
+        }
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    fix_mmap_threshold();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Serve(args) => {

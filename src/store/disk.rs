@@ -39,6 +39,12 @@ const FORMAT: &str = "sqdm-learner-store/2";
 /// The store's file name inside the data directory.
 pub const FILE_NAME: &str = "sessions.redb";
 
+/// The page cache the store keeps in memory by default, bytes (`--store-cache-mib`). redb's own
+/// default is 1 GiB, which a long-running server fills as the file grows: the store is written
+/// once per line and read only at start-up, so a small cache costs little and keeps the server's
+/// memory within what the session budgets account for.
+pub const DEFAULT_CACHE_BYTES: usize = 32 << 20;
+
 /// Sessions in a redb file.
 pub struct DiskStore {
     db: Database,
@@ -63,8 +69,14 @@ fn err(path: &Path, what: impl std::fmt::Display) -> StoreError {
 impl DiskStore {
     /// Opens (or creates) the store in `dir`. A file that is not an sqdm-learner store (garbage,
     /// another format, another program's redb database) is an error naming the file; so is a
-    /// store another process holds open.
+    /// store another process holds open. The page cache is [`DEFAULT_CACHE_BYTES`].
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
+        Self::open_with_cache(dir, DEFAULT_CACHE_BYTES)
+    }
+
+    /// [`DiskStore::open`] with a page cache of `cache_bytes` (redb splits it nine to one
+    /// between reads and writes).
+    pub fn open_with_cache(dir: &Path, cache_bytes: usize) -> Result<Self, StoreError> {
         if dir.exists() && !dir.is_dir() {
             return Err(err(
                 dir,
@@ -86,7 +98,9 @@ impl DiskStore {
         let hook = std::panic::take_hook();
         std::panic::set_hook(Box::new(|_| {}));
         let opened = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            redb::Builder::new().create_file(file)
+            redb::Builder::new()
+                .set_cache_size(cache_bytes)
+                .create_file(file)
         }));
         std::panic::set_hook(hook);
         let db = match opened {

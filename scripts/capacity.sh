@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The capacity table of README's "Deadlines and capacity": one release server per run on loopback,
+# The capacity table of docs/results/capacity/README.md: one release server per run on loopback,
 # `sqdm-client load` against it, one row per run in OUT/table.md (and each run's JSON in OUT/).
 #
 #   cargo build --release --locked -p sqdm-learner -p sqdm-client

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates docs/figures/*.png and docs/results/* (sweep.csv, table.md, summary.json,
-# comptime-*.csv): the paper's experiments, see docs/experiments.md.
+# comptime-*.csv): the paper's experiments, see docs/results/paper/README.md.
 #   scripts/reproduce.sh            # the full reproduction (R1, then R2 merged into the same docs/)
 #   scripts/reproduce.sh --reduced  # what CI runs as client/tests/reproduce.rs (R1 V+, ~1 min)
 # Extra arguments go to `sqdm-client reproduce` (e.g. --learner-jobs 1 --raw /tmp/raw).

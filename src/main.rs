@@ -59,7 +59,7 @@ struct ServeArgs {
     /// Points per Predict request at most.
     #[arg(long, env = "SQDM_MAX_POINTS", default_value_t = Limits::default().max_points)]
     max_points: usize,
-    /// Pixels per line a session's grid may have at most (docs/limits.md).
+    /// Pixels per line a session's grid may have at most (docs/design/limits.md).
     #[arg(long, env = "SQDM_MAX_PIXELS_PER_LINE", default_value_t = SessionLimits::default().max_pixels_per_line)]
     max_pixels_per_line: u32,
     /// Pixels (pixels per line x lines) a session's grid may have at most: bounds its stored

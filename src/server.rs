@@ -71,7 +71,7 @@ pub struct ServeConfig {
     /// Pixel chunks per second per session (pixelwise streaming); 0 = no limit.
     pub max_chunks_per_second: f64,
     /// Points per line, grid, inducing set and memory budget of one session
-    /// (docs/limits.md). Its `max_points` is `limits.max_points`'s.
+    /// (docs/design/limits.md). Its `max_points` is `limits.max_points`'s.
     pub session_limits: SessionLimits,
 }
 

@@ -787,7 +787,7 @@ pub fn case_table(s: &Summary) -> String {
     out
 }
 
-/// Per line of one scan, the evidence of docs/feedforward-robustness.md: what fed it forward
+/// Per line of one scan, the evidence of docs/results/robustness/README.md: what fed it forward
 /// (kind, the server's predictor), the RMS error against the reference of the feedforward used
 /// and of the candidates the scan's own measured lines offered (previous line, linear
 /// extrapolation), the measured line's own error (the ESC's lag bias), and the model's

@@ -115,7 +115,7 @@ pub struct LearnerOptions {
     /// Default (0.05, 0.02): sigma_n held near w / 20 (1 mV). A measured line's error is mostly
     /// the ESC's lag, smooth along the line, so the likelihood explains it as signal and fits
     /// sigma_n to ~0; FITC and SSGPR then extrapolate the lag into the next line and the ESC
-    /// loses the dip at short scan times (docs/experiments.md). Errors well under w cost the ESC
+    /// loses the dip at short scan times (docs/results/paper/README.md). Errors well under w cost the ESC
     /// nothing, so the feedforward need not resolve them.
     pub noise_prior_dip_widths: Option<(f64, f64)>,
     /// Further priors, sent as they are (GPML's: on the log hyperparameters or the mean).

@@ -156,7 +156,7 @@ async fn default_scan_fitc_beats_previous_line_on_full_r1() {
 }
 
 /// The noise prior the client sends by default (sigma_n near w / 20) keeps FITC on the dip at the
-/// shortest R1 scan time; without it sigma_n collapses and the scan aborts (docs/experiments.md,
+/// shortest R1 scan time; without it sigma_n collapses and the scan aborts (docs/results/paper/README.md,
 /// "Why FITC and SSGPR lose the dip at 5 min"). Full-size R1, V+, 5 min: ~2 s of fits in release.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn noise_prior_keeps_fitc_on_the_dip_at_5_min_on_r1() {

@@ -204,4 +204,4 @@ tests:
           - exp_labels: { severity: warning, job: sqdm-learner, instance: a }
             exp_annotations:
               summary: "30% of fits on a are skipped"
-              description: "More than 20 % of fits could not buy one evaluation before their line's deadline: the server holds more microscopes than its capacity (README, Deadlines and capacity). Move sessions to another replica or add cores (--fit-threads)."
+              description: "More than 20 % of fits could not buy one evaluation before their line's deadline: the server holds more microscopes than its capacity (docs/design/deadlines.md). Move sessions to another replica or add cores (--fit-threads)."

@@ -62,8 +62,8 @@ groups:
           summary: "{{ $value | humanizePercentage }} of fits on {{ $labels.instance }} are skipped"
           description: >-
             More than 20 % of fits could not buy one evaluation before their line's deadline:
-            the server holds more microscopes than its capacity (README, Deadlines and
-            capacity). Move sessions to another replica or add cores (--fit-threads).
+            the server holds more microscopes than its capacity (docs/design/deadlines.md).
+            Move sessions to another replica or add cores (--fit-threads).
 
       - alert: SqdmLearnerDown
         expr: up{job="sqdm-learner"} == 0

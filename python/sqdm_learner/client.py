@@ -353,7 +353,7 @@ class ScanStream:
     lacks go again as one chunk (after the lines), from ``pixels_received`` or from pixel 0; a
     line completed by chunks and not acknowledged goes again as a line, as above. Chunks sent
     while the stream is re-opening are sent by the resume. The server acknowledges a chunk with
-    its answer, but holds the line in progress in memory only (docs/durable-pixels.md): this
+    its answer, but holds the line in progress in memory only (docs/design/durable-pixels.md): this
     resend is what makes an acknowledged pixel survive a restart of the server.
 
     The stream keeps every line sent (the last version of each index) for this; that is one

@@ -2,7 +2,7 @@
 //!
 //! The GP is far more accurate than the previous line where it works, but at the shortest scan
 //! times it can extrapolate the ESC's lag and lose the dip where the instrument's previous-line
-//! feedforward still completes (`docs/feedforward-robustness.md`). The selector keeps, per target
+//! feedforward still completes (`docs/results/robustness/README.md`). The selector keeps, per target
 //! line, what each candidate (the GP's mean, the previous line, linear extrapolation) predicted;
 //! when the line is measured it scores each by its one-line-ahead RMS error against it, and the
 //! next line is served by the candidate with the smallest mean squared error over the last few
@@ -85,7 +85,7 @@ pub const DEFAULT_SELECTION_MARGIN: f64 = 0.5;
 
 /// Default of `selection_linear_margin`: on the development seeds (79, 103-106, 60-240 s) 0.4
 /// gave 0.97x the MSE of 1 (the smaller recent error wins) and two more completing scans, 0.7
-/// 0.95x and one more; R1 V- at 5 min then reaches nMSE < 1e-5 (`docs/feedforward-robustness.md`).
+/// 0.95x and one more; R1 V- at 5 min then reaches nMSE < 1e-5 (`docs/results/robustness/README.md`).
 pub const DEFAULT_LINEAR_MARGIN: f64 = 0.4;
 
 /// Default of `selection_lines`: two lines react within a line to a GP that starts to drift and
@@ -108,7 +108,7 @@ pub const MAX_LAG_GAIN: f64 = 20.0;
 /// constant `tau_s`, and a pixel's value is `V_FF + mean(u)` over the second half of its dwell.
 /// At short scan times (dwell ~ tau / 3) a measured line is the true line low-passed along x,
 /// the more so the worse its feedforward was; scoring predictors against it flatters
-/// extrapolators (`docs/feedforward-robustness.md`). [`EscLag::undo`] inverts that model.
+/// extrapolators (`docs/results/robustness/README.md`). [`EscLag::undo`] inverts that model.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EscLag {
     /// Dwell per pixel, s (> 0).

@@ -203,7 +203,7 @@ pub struct SessionConfig {
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left
 /// `max_evaluations` to the server. Measured on the development seeds at 60 and 90 s
-/// (`docs/feedforward-robustness.md`, "Compute per line"): a warm-started fit gains a median
+/// (`docs/results/robustness/README.md`, "Compute per line"): a warm-started fit gains a median
 /// ~2 nats, most of it in its first evaluations; 0.05 of the budget gave the MSE of fits using
 /// the whole budget, 0.02 1.05x. 0.03 was chosen while a 40 ms Nagle delay (since fixed) came
 /// on top of every fit; it keeps a line's compute at ~3 % of the backward scan.

@@ -568,7 +568,7 @@ mod tests {
         assert!(m.into_model().is_none());
     }
 
-    /// What one store write per pixel chunk would cost (docs/durable-pixels.md): a one-pixel
+    /// What one store write per pixel chunk would cost (docs/design/durable-pixels.md): a one-pixel
     /// record committed durably (as `commit_line` does: fsync'd before it returns) and, for
     /// comparison, committed without fsync (`Durability::None`, which redb rolls back at the
     /// next open after a crash, so it would not make a chunk survive a SIGKILL). Prints p50 and

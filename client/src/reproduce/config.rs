@@ -30,7 +30,7 @@ pub struct SurfacePlan {
     #[serde(default)]
     pub comptime_at: Vec<f64>,
     /// CG evaluations per fit on this surface, overriding the config's learner options (R2's
-    /// learner scans would otherwise cost hours of CPU; see docs/experiments.md).
+    /// learner scans would otherwise cost hours of CPU; see docs/results/paper/README.md).
     #[serde(default)]
     pub max_evaluations: Option<u32>,
 }

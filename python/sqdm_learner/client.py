@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from . import errors
 from ._stubs import pb2, pb2_grpc
+from .enums import PredictionKind
 from .types import (
     Grid,
     LastLineStored,
@@ -26,6 +27,7 @@ from .types import (
     Prediction,
     Resumed,
     ScanEvent,
+    SessionConfig,
     SessionInfo,
     SessionSummary,
     finite_values,
@@ -166,11 +168,12 @@ class Client:
                     raise err from None
                 time.sleep(delay)
 
-    def create_session(self, config: Any, *, affinity_key: str | None = None, timeout: float = 10.0) -> "Session":
+    def create_session(self, config: SessionConfig | Any, *, affinity_key: str | None = None,
+                       timeout: float = 10.0) -> "Session":
         """Creates a session (the server fills in every default of ``config``).
 
         Args:
-            config: A ``SessionConfig`` (see :func:`sqdm_learner.session_config`).
+            config: A :class:`SessionConfig` (or the ``SessionConfig`` message itself).
             affinity_key: The ``x-sqdm-session-id`` to send (16-64 of [A-Za-z0-9_-]); it
                 becomes the session id (prefixed ``rN-`` by a replica with a replica id; every
                 later call sends the id returned). Default: 32 random hex digits.
@@ -185,8 +188,10 @@ class Client:
         """
         key = affinity_key or uuid.uuid4().hex
         if not _AFFINITY_KEY.match(key):
-            raise ValueError(f"affinity_key={key!r}: must be 16-64 characters of [A-Za-z0-9_-]")
+            raise errors.InvalidInput(f"affinity_key={key!r}: must be 16-64 characters of [A-Za-z0-9_-]")
         md = [(AFFINITY_HEADER, key), *self.auth_metadata()]
+        if isinstance(config, SessionConfig):
+            config = config.to_proto()
         resp = self._unary("CreateSession", pb2.CreateSessionRequest(config=config), md, timeout, False)
         # Later calls carry the id the server returned: a replica started with --replica-id
         # prefixes it (`r1-<key>`), and the router routes on that prefix.
@@ -212,6 +217,9 @@ class Client:
 class Session:
     """One scan's session. Keep ``id`` and ``token`` (the token is shown once) to reattach.
 
+    As a context manager it closes the session on exit (a session already closed, or evicted,
+    is not an error there); without one, call :meth:`close`.
+
     Every call carries ``x-sqdm-session-id: <affinity_key>`` (the session id the server returned)
     so a router sends it to the replica holding the session.
     """
@@ -222,6 +230,18 @@ class Session:
         self.token = token
         self.config = config
         self.affinity_key = affinity_key
+        self.closed = False
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.closed:
+            return
+        try:
+            self.close()
+        except errors.NotFound:
+            self.closed = True  # evicted or closed elsewhere: what exit asks for already holds
 
     def __repr__(self) -> str:
         return f"Session(id={self.id!r})"
@@ -242,7 +262,7 @@ class Session:
         """Predicts at ``points`` (shape (n, 2), nm) from the current model.
 
         Raises:
-            ValueError: ``points`` is not a finite (n, 2) array.
+            InvalidInput: ``points`` is not a finite (n, 2) array.
             FailedPrecondition: No model yet (no line received), or the model cannot predict
                 there.
             InvalidArgument: A point more than 1e12 nm from 0.
@@ -262,6 +282,7 @@ class Session:
         """Ends the session; later calls on it raise :class:`NotFound`."""
         req = pb2.CloseSessionRequest(session_id=self.id, token=self.token)
         self.client._unary("CloseSession", req, self.metadata(), timeout, False)
+        self.closed = True
 
     def scan(self, *, open_timeout: float = 10.0, reconnect: ReconnectPolicy | None = None) -> "ScanStream":
         """Opens the Scan stream (see :class:`ScanStream`), retrying an unreachable server with
@@ -304,12 +325,12 @@ def _add_per_pixel(msg: Any, v: np.ndarray, valid: npt.ArrayLike | None,
     if valid is not None:
         ok = np.asarray(valid, dtype=bool)
         if ok.shape != v.shape:
-            raise ValueError(f"valid has shape {ok.shape}, values {v.shape}")
+            raise errors.InvalidInput(f"valid has shape {ok.shape}, values {v.shape}")
         msg.valid.extend(ok.tolist())
     if feedforward is not None:
         ff = finite_values(feedforward, "feedforward")
         if ff.shape != v.shape:
-            raise ValueError(f"feedforward has shape {ff.shape}, values {v.shape}")
+            raise errors.InvalidInput(f"feedforward has shape {ff.shape}, values {v.shape}")
         msg.feedforward.extend(ff.tolist())
 
 # The largest |V| the server accepts in a chunk (it refuses the chunk beyond).
@@ -413,7 +434,7 @@ class ScanStream:
                 server's lag correction then undoes that one. None = the mean it served.
 
         Raises:
-            ValueError: Non-finite values, or ``valid`` or ``feedforward`` of a different
+            InvalidInput: Non-finite values, or ``valid`` or ``feedforward`` of a different
                 length (checked here;
                 the server checks the count against the grid).
             ScanClosed: The stream was closed or cannot be resumed.
@@ -460,7 +481,7 @@ class ScanStream:
             budget_seconds: The line's fit budget if this chunk completes it (0 = default).
 
         After a reconnection the pixels of the line in progress the server lacks are sent
-        again (see the class). Raises ValueError for non-finite values or mismatched lengths
+        again (see the class). Raises InvalidInput for non-finite values or mismatched lengths
         (checked here), ScanClosed when the stream is closed.
         """
         v = finite_values(values)
@@ -477,15 +498,22 @@ class ScanStream:
 
     def next_pixel_prediction(self, *, timeout: float = 10.0,
                               on_other: Callable[[ScanEvent], None] | None = None) -> PixelPrediction:
-        """The next :class:`PixelPrediction` within ``timeout`` seconds; a :class:`LineRejected`
-        raises ValueError with the server's message; other events go to ``on_other``."""
+        """The next :class:`PixelPrediction` within ``timeout`` seconds; other events go to
+        ``on_other``.
+
+        Raises:
+            RpcError: The server refused the chunk: the subclass of its code
+                (:class:`InvalidArgument`, :class:`FailedPrecondition`,
+                :class:`ResourceExhausted`), with ``line_index`` and the server's message.
+            ResponseTimeout, ScanClosed: As :meth:`next`.
+        """
         deadline = time.monotonic() + timeout
         while True:
             ev = self.next(max(0.0, deadline - time.monotonic()))
             if isinstance(ev, PixelPrediction):
                 return ev
             if isinstance(ev, LineRejected):
-                raise ValueError(f"chunk of line {ev.line_index} rejected ({ev.code.name}): {ev.message}")
+                raise ev.error(self.session.client.target)
             if on_other is not None:
                 on_other(ev)
 
@@ -505,15 +533,16 @@ class ScanStream:
             raise item
         return item
 
-    def next_prediction(self, *, kind: str | None = None, target_line: int | None = None,
+    def next_prediction(self, *, kind: PredictionKind | str | None = None, target_line: int | None = None,
                         timeout: float = 30.0, on_other: Callable[[ScanEvent], None] | None = None
                         ) -> LinePrediction:
         """The next :class:`LinePrediction` matching ``kind``/``target_line``, within ``timeout``
         seconds overall; other events go to ``on_other`` (or are dropped)."""
+        want = None if kind is None else PredictionKind.parse(kind, "kind")
         deadline = time.monotonic() + timeout
         while True:
             ev = self.next(max(0.0, deadline - time.monotonic()))
-            if isinstance(ev, LinePrediction) and kind in (None, ev.kind) and target_line in (None, ev.target_line):
+            if isinstance(ev, LinePrediction) and want in (None, ev.kind) and target_line in (None, ev.target_line):
                 return ev
             if on_other is not None:
                 on_other(ev)
@@ -528,6 +557,35 @@ class ScanStream:
             conn.reader.join(timeout)
             if conn.reader.is_alive():
                 conn.call.cancel()
+
+    def events(self, timeout: float | None = None) -> Iterator[ScanEvent]:
+        """The stream's events as they come, until :meth:`close` ends the stream (``for ev in
+        scan`` is ``scan.events()``).
+
+        Args:
+            timeout: At most this long for each event, seconds; None waits as long as it takes.
+
+        Raises:
+            ResponseTimeout: No event within ``timeout`` (the stream stays usable).
+            ScanClosed, ReconnectFailed: The stream ended other than by :meth:`close` (the
+                session is gone, the server could not be reached again).
+        """
+        while True:
+            try:
+                if timeout is None:
+                    item = self._events.get()
+                    if isinstance(item, errors.ScanClosed):
+                        self._events.put(item)
+                        raise item
+                    ev = item
+                else:
+                    ev = self.next(timeout)
+            except errors._ClosedByClient:
+                return
+            yield ev
+
+    def __iter__(self) -> Iterator[ScanEvent]:
+        return self.events()
 
     def __enter__(self) -> "ScanStream":
         return self
@@ -552,7 +610,7 @@ class ScanStream:
                 ev: ScanEvent
                 if kind == "prediction":
                     pred = LinePrediction.from_proto(resp.prediction)
-                    if pred.kind == "provisional":
+                    if pred.kind is PredictionKind.PROVISIONAL:
                         self._ack(pred.source_line)
                     ev = pred
                 elif kind == "error":
@@ -578,7 +636,7 @@ class ScanStream:
             return
         with self._lock:
             if self._closing:
-                self._events.put(errors.ScanClosed("the stream was closed"))
+                self._events.put(errors._ClosedByClient("the stream was closed"))
                 return
             if self._conn is not conn:
                 conn.died_unadopted = True  # the adopter sees it and resumes

@@ -1,8 +1,14 @@
-"""The exceptions the client raises.
+"""The exceptions the client raises: one hierarchy, rooted at :class:`SqdmError`.
 
-Every failed call is an :class:`RpcError` subclass named after its gRPC status code, with the
-method, the code and the server's message (which names the offending field for INVALID_ARGUMENT),
-plus a hint for the codes a person at the microscope PC can act on.
+- :class:`InvalidInput`: an argument refused here, before anything is sent (the message names
+  it). Also a ``ValueError``.
+- :class:`RpcError`: the server refused, in a subclass named after the gRPC status code, with the
+  method, the code and the server's message (which names the offending field for
+  INVALID_ARGUMENT), plus a hint for the codes a person at the microscope PC can act on. A
+  refusal inside the Scan stream (a line or chunk the server did not take) is the same class
+  with ``method == "Scan"`` and its ``line_index`` set; see :meth:`LineRejected.error`.
+- :class:`ScanClosed` (and :class:`ReconnectFailed`): the Scan stream ended for good.
+- :class:`ResponseTimeout`: nothing arrived in time; the stream is still usable.
 """
 
 from __future__ import annotations
@@ -14,6 +20,10 @@ class SqdmError(Exception):
     """Base class of every error this package raises."""
 
 
+class InvalidInput(SqdmError, ValueError):
+    """An argument this client refused before sending anything; the message names it."""
+
+
 class RpcError(SqdmError):
     """A call failed with a gRPC status.
 
@@ -22,20 +32,25 @@ class RpcError(SqdmError):
         code: The :class:`grpc.StatusCode`.
         details: The server's (or the transport's) message.
         target: The address the client talks to.
+        line_index: For a refusal inside the Scan stream, the line it was about; else None.
     """
 
     hint = ""
 
-    def __init__(self, method: str, code: grpc.StatusCode, details: str, target: str = "") -> None:
+    def __init__(self, method: str, code: grpc.StatusCode, details: str, target: str = "",
+                 line_index: int | None = None) -> None:
         self.method, self.code, self.details, self.target = method, code, details or "", target
-        msg = f"{method} failed: {code.name}: {self.details or '(no message)'}"
+        self.line_index = line_index
+        what = method if line_index is None else f"{method} line {line_index}"
+        msg = f"{what} failed: {code.name}: {self.details or '(no message)'}"
         if self.hint:
             msg += f" ({self.hint.format(target=target or 'the server')})"
         super().__init__(msg)
 
 
-class InvalidArgument(RpcError):
-    """The request was malformed; the message names the field (INVALID_ARGUMENT)."""
+class InvalidArgument(RpcError, ValueError):
+    """The request was malformed; the message names the field (INVALID_ARGUMENT). Also a
+    ``ValueError``, as :class:`InvalidInput` is."""
 
 
 class NotFound(RpcError):
@@ -98,11 +113,17 @@ _BY_CODE: dict[grpc.StatusCode, type[RpcError]] = {
 }
 
 
+def from_status(method: str, code: grpc.StatusCode, details: str, target: str = "",
+                line_index: int | None = None) -> RpcError:
+    """The :class:`RpcError` subclass for a status code."""
+    return _BY_CODE.get(code, RpcError)(method, code, details, target, line_index)
+
+
 def from_grpc(method: str, err: grpc.RpcError, target: str = "") -> RpcError:
     """The :class:`RpcError` subclass for a raw ``grpc.RpcError``."""
     code = err.code() if hasattr(err, "code") else grpc.StatusCode.UNKNOWN
     details = err.details() if hasattr(err, "details") else str(err)
-    return _BY_CODE.get(code, RpcError)(method, code, details, target)
+    return from_status(method, code, details or "", target)
 
 
 class ScanClosed(SqdmError):
@@ -115,6 +136,10 @@ class ScanClosed(SqdmError):
     def __init__(self, message: str, cause: RpcError | None = None) -> None:
         super().__init__(message)
         self.cause = cause
+
+
+class _ClosedByClient(ScanClosed):
+    """The stream ended because this client closed it (iteration over the stream stops here)."""
 
 
 class ReconnectFailed(ScanClosed):

@@ -6,45 +6,38 @@ Each view keeps the message it came from as ``raw``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Sequence, TypeVar
 
 import grpc
 import numpy as np
 import numpy.typing as npt
 
 from ._stubs import pb2
+from .enums import (
+    Dip,
+    FeedforwardPolicy,
+    GuardReason,
+    KernelForm,
+    Method,
+    PredictionKind,
+    Predictor,
+    SessionState,
+    WireEnum,
+)
+from .errors import InvalidInput, RpcError, from_status
 
-_METHODS = {
-    "fitc": pb2.METHOD_FITC,
-    "ssgpr": pb2.METHOD_SSGPR,
-    "exact": pb2.METHOD_EXACT,
-    "sod_sliding_window": pb2.METHOD_SOD_SLIDING_WINDOW,
-    "sod_evolving": pb2.METHOD_SOD_EVOLVING,
-    "sod_clustered": pb2.METHOD_SOD_CLUSTERED,
-    "kronecker": pb2.METHOD_KRONECKER,
-}
-_DIPS = {"v_minus": pb2.DIP_V_MINUS, "v_plus": pb2.DIP_V_PLUS}
-_KERNELS = {"isotropic": pb2.KERNEL_FORM_ISOTROPIC, "ard": pb2.KERNEL_FORM_ARD}
-_FEEDFORWARD = {"gp": pb2.FEEDFORWARD_POLICY_GP, "select": pb2.FEEDFORWARD_POLICY_SELECT}
+W = TypeVar("W", bound=WireEnum)
 
 
-def _enum(arg: str, value: str | int | None, table: Mapping[str, Any]) -> Any:
+def _wire(cls: type[W], value: W | str | int | None, field: str) -> Any:
+    """The wire number of an enum argument (None = 0, the server's default). ``Any``: the
+    generated stubs type enum fields by their wrapper, which takes the number at run time."""
     if value is None:
         return 0
-    if isinstance(value, int):
+    if isinstance(value, int) and not isinstance(value, str):
         return value
-    key = value.lower().replace("-", "_")
-    if key not in table:
-        raise ValueError(f"{arg}={value!r}: expected one of {sorted(table)}")
-    return table[key]
-
-
-def _name(enum: Any, value: int, prefix: str) -> str:
-    try:
-        return enum.Name(value).removeprefix(prefix).lower()
-    except ValueError:
-        return str(value)
+    return cls.parse(value, field).proto
 
 
 def points_array(points: npt.ArrayLike, arg: str = "points") -> np.ndarray:
@@ -53,9 +46,9 @@ def points_array(points: npt.ArrayLike, arg: str = "points") -> np.ndarray:
     if a.ndim == 1 and a.size == 2:
         a = a.reshape(1, 2)
     if a.ndim != 2 or a.shape[1] != 2:
-        raise ValueError(f"{arg} must have shape (n, 2) (x, y in nm), got {a.shape}")
+        raise InvalidInput(f"{arg} must have shape (n, 2) (x, y in nm), got {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{arg} has non-finite entries")
+        raise InvalidInput(f"{arg} has non-finite entries")
     return a
 
 
@@ -84,111 +77,6 @@ class Hyperparameters:
         )
 
 
-def session_config(
-    pixels_per_line: int,
-    lines: int,
-    pitch_x: float,
-    pitch_y: float | None = None,
-    *,
-    origin: tuple[float, float] = (0.0, 0.0),
-    dip: str = "v_minus",
-    method: str = "fitc",
-    kernel: str | None = None,
-    active_lines: int = 0,
-    inducing_ratio: float = 0.0,
-    initial: Hyperparameters | None = None,
-    inducing_inputs: npt.ArrayLike | None = None,
-    optimize: bool | None = None,
-    max_evaluations: int = 0,
-    seed: int = 0,
-    label: str = "",
-    feedforward: str | None = None,
-    pixel_dwell_s: float = 0.0,
-    esc_tau_s: float = 0.0,
-    fit_budget_fraction: float = 0.0,
-    selection_linear_margin: float = 0.0,
-    bias_limits_v: tuple[float, float] | None = None,
-    max_step_v: float = 0.0,
-) -> Any:
-    """A ``SessionConfig`` message from keyword arguments (0 / None = the server's default).
-
-    Args:
-        pixels_per_line: Pixels per scan line (x), >= 2.
-        lines: Lines in the image (y), >= 2.
-        pitch_x: Pixel spacing along a line, nm.
-        pitch_y: Line spacing, nm (default: ``pitch_x``).
-        origin: Position of pixel 0 of line 0, nm.
-        dip: ``"v_minus"`` or ``"v_plus"``.
-        method: ``"fitc"``, ``"ssgpr"``, ``"exact"``, ``"sod_sliding_window"``,
-            ``"sod_evolving"``, ``"sod_clustered"`` or ``"kronecker"``.
-        kernel: ``"isotropic"``, ``"ard"`` or None (the method's default).
-        active_lines: Lines in the active training set.
-        inducing_ratio: Inducing inputs (FITC) or spectral points (SSGPR) per training point.
-        initial: Starting hyperparameters (else a data-driven guess).
-        inducing_inputs: Fixed FITC inducing inputs, shape (m, 2), nm.
-        optimize: Retrain the hyperparameters after each line (server default: True).
-        max_evaluations: CG function evaluations per fit.
-        seed: Seeds every random choice of the session.
-        label: A name a person recognises the scan by.
-        feedforward: ``"gp"`` (every prediction's mean is the GP's: the paper's method),
-            ``"select"`` or None (the server's default, select: per line the GP, the previous
-            line or linear extrapolation, whichever predicted the recent lines best).
-        pixel_dwell_s: The scan's pixel dwell, s, and ...
-        esc_tau_s: ... the ESC's time constant, s (both 0 = unknown, else both > 0): select then
-            scores its candidates against the measured lines with the ESC's lag undone.
-        fit_budget_fraction: Share of each line's ``budget_seconds`` a fit may use, in (0, 1];
-            0 = the server's default (0.03 under select when ``max_evaluations`` is 0, else 1:
-            the whole budget). Set 1, or ``max_evaluations``, for fits that use the budget.
-        selection_linear_margin: Select: linear extrapolation is chosen over the GP only below
-            this fraction of the GP's recent error, in (0, 1]; 0 = the server's default.
-        bias_limits_v: ``(min, max)``, volts: the instrument's bias limits; every mean the
-            server serves lies within them. None: the server derives its envelope from the
-            measured lines.
-        max_step_v: Largest change of a served mean from the line measured last, volts; 0 =
-            derived from the measured lines. A prediction beyond the envelope or the step is
-            replaced by the measured line (its ``guard`` says why).
-
-    Raises:
-        ValueError: An argument has an unknown name or a wrong shape (the message names it).
-    """
-    py = pitch_x if pitch_y is None else pitch_y
-    cfg = pb2.SessionConfig(
-        grid=pb2.GridGeometry(
-            pixels_per_line=int(pixels_per_line),
-            lines=int(lines),
-            pitch_x=float(pitch_x),
-            pitch_y=float(py),
-            origin_x=float(origin[0]),
-            origin_y=float(origin[1]),
-        ),
-        dip=_enum("dip", dip, _DIPS),
-        method=_enum("method", method, _METHODS),
-        kernel=_enum("kernel", kernel, _KERNELS),
-        feedforward=_enum("feedforward", feedforward, _FEEDFORWARD),
-        active_lines=int(active_lines),
-        inducing_ratio=float(inducing_ratio),
-        max_evaluations=int(max_evaluations),
-        pixel_dwell_s=float(pixel_dwell_s),
-        esc_tau_s=float(esc_tau_s),
-        fit_budget_fraction=float(fit_budget_fraction),
-        selection_linear_margin=float(selection_linear_margin),
-        max_step_v=float(max_step_v),
-        seed=int(seed),
-        label=label,
-    )
-    if initial is not None:
-        cfg.initial.CopyFrom(initial.to_proto())
-    if inducing_inputs is not None:
-        for x, y in points_array(inducing_inputs, "inducing_inputs"):
-            cfg.inducing_inputs.add(x=float(x), y=float(y))
-    if optimize is not None:
-        cfg.optimize = bool(optimize)
-    if bias_limits_v is not None:
-        lo, hi = bias_limits_v
-        cfg.bias_min_v, cfg.bias_max_v = float(lo), float(hi)
-    return cfg
-
-
 @dataclass(frozen=True)
 class Grid:
     """The raster: pixel (i, line) sits at (origin_x + i * pitch_x, origin_y + line * pitch_y), nm."""
@@ -211,6 +99,166 @@ class Grid:
 
 
 @dataclass(frozen=True)
+class SessionConfig:
+    """A session's config, typed; :meth:`to_proto` builds the ``SessionConfig`` message.
+
+    0 / None = the server's default. Build it directly, or from a grid's numbers with
+    :meth:`for_grid`; derive variants with :meth:`with_` (a checked ``dataclasses.replace``).
+
+    Attributes:
+        grid: The raster (pixels per line >= 2, lines >= 2, pitches in nm).
+        dip: The dip the ESC tracks.
+        method: The GP method.
+        kernel: Isotropic or ARD; None = the method's default.
+        feedforward: ``GP`` (the paper's method) or ``SELECT``; None = the server's default,
+            select: per line the GP, the previous line or linear extrapolation, whichever
+            predicted the recent lines best.
+        active_lines: Lines in the active training set.
+        inducing_ratio: Inducing inputs (FITC) or spectral points (SSGPR) per training point.
+        initial: Starting hyperparameters (else a data-driven guess).
+        inducing_inputs: Fixed FITC inducing inputs, shape (m, 2), nm.
+        optimize: Retrain the hyperparameters after each line (server default: True).
+        max_evaluations: CG function evaluations per fit.
+        seed: Seeds every random choice of the session.
+        label: A name a person recognises the scan by.
+        pixel_dwell_s, esc_tau_s: The scan's pixel dwell and the ESC's time constant, s (both 0 =
+            unknown, else both > 0): the server then undoes the ESC's lag in the measured lines.
+        fit_budget_fraction: Share of each line's ``budget_seconds`` a fit may use, in (0, 1];
+            0 = the server's default (0.03 under select when ``max_evaluations`` is 0, else 1).
+        selection_linear_margin: Select: linear extrapolation is chosen over the GP only below
+            this fraction of the GP's recent error, in (0, 1]; 0 = the server's default.
+        bias_limits_v: ``(min, max)``, volts: every mean the server serves lies within them.
+            None: the server derives its envelope from the measured lines.
+        max_step_v: Largest change of a served mean from the line measured last, volts; 0 =
+            derived from the measured lines.
+
+    Raises:
+        InvalidInput: A field of the wrong type, shape or sign (the message names it); the
+            server checks the rest and answers InvalidArgument naming the field.
+    """
+
+    grid: Grid
+    dip: Dip = Dip.V_MINUS
+    method: Method = Method.FITC
+    kernel: KernelForm | None = None
+    feedforward: FeedforwardPolicy | None = None
+    active_lines: int = 0
+    inducing_ratio: float = 0.0
+    initial: Hyperparameters | None = None
+    inducing_inputs: np.ndarray | None = None
+    optimize: bool | None = None
+    max_evaluations: int = 0
+    seed: int = 0
+    label: str = ""
+    pixel_dwell_s: float = 0.0
+    esc_tau_s: float = 0.0
+    fit_budget_fraction: float = 0.0
+    selection_linear_margin: float = 0.0
+    bias_limits_v: tuple[float, float] | None = None
+    max_step_v: float = 0.0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__  # frozen: normalise once, here
+        if not isinstance(self.grid, Grid):
+            raise InvalidInput(f"grid must be a Grid, got {type(self.grid).__name__}")
+        set_(self, "dip", Dip.parse(self.dip, "dip"))
+        set_(self, "method", Method.parse(self.method, "method"))
+        if self.kernel is not None:
+            set_(self, "kernel", KernelForm.parse(self.kernel, "kernel"))
+        if self.feedforward is not None:
+            set_(self, "feedforward", FeedforwardPolicy.parse(self.feedforward, "feedforward"))
+        for name in ("active_lines", "max_evaluations", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise InvalidInput(f"{name}={v!r}: must be an integer >= 0")
+        for name in ("inducing_ratio", "pixel_dwell_s", "esc_tau_s", "fit_budget_fraction",
+                     "selection_linear_margin", "max_step_v"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise InvalidInput(f"{name}={v!r}: must be a number")
+            if not np.isfinite(v) or v < 0:
+                raise InvalidInput(f"{name}={v!r}: must be finite and >= 0")
+        if self.inducing_inputs is not None:
+            set_(self, "inducing_inputs", points_array(self.inducing_inputs, "inducing_inputs"))
+        if self.bias_limits_v is not None:
+            lo, hi = (float(v) for v in self.bias_limits_v)
+            set_(self, "bias_limits_v", (lo, hi))
+        if not isinstance(self.label, str):
+            raise InvalidInput(f"label must be a str, got {type(self.label).__name__}")
+
+    @classmethod
+    def for_grid(cls, pixels_per_line: int, lines: int, pitch_x: float, pitch_y: float | None = None, *,
+                 origin: tuple[float, float] = (0.0, 0.0), **fields: Any) -> "SessionConfig":
+        """A config for a grid given by its numbers (``pitch_y`` defaults to ``pitch_x``)."""
+        py = pitch_x if pitch_y is None else pitch_y
+        grid = Grid(int(pixels_per_line), int(lines), float(pitch_x), float(py), float(origin[0]), float(origin[1]))
+        return cls(grid, **fields)
+
+    def with_(self, **changes: Any) -> "SessionConfig":
+        """A copy with ``changes`` applied and checked."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise InvalidInput(f"SessionConfig has no field {sorted(unknown)[0]!r}")
+        return replace(self, **changes)
+
+    def to_proto(self) -> Any:
+        """The ``SessionConfig`` message."""
+        g = self.grid
+        cfg = pb2.SessionConfig(
+            grid=pb2.GridGeometry(pixels_per_line=int(g.pixels_per_line), lines=int(g.lines),
+                                  pitch_x=float(g.pitch_x), pitch_y=float(g.pitch_y),
+                                  origin_x=float(g.origin_x), origin_y=float(g.origin_y)),
+            dip=_wire(Dip, self.dip, "dip"),
+            method=_wire(Method, self.method, "method"),
+            kernel=_wire(KernelForm, self.kernel, "kernel"),
+            feedforward=_wire(FeedforwardPolicy, self.feedforward, "feedforward"),
+            active_lines=int(self.active_lines),
+            inducing_ratio=float(self.inducing_ratio),
+            max_evaluations=int(self.max_evaluations),
+            pixel_dwell_s=float(self.pixel_dwell_s),
+            esc_tau_s=float(self.esc_tau_s),
+            fit_budget_fraction=float(self.fit_budget_fraction),
+            selection_linear_margin=float(self.selection_linear_margin),
+            max_step_v=float(self.max_step_v),
+            seed=int(self.seed),
+            label=self.label,
+        )
+        if self.initial is not None:
+            cfg.initial.CopyFrom(self.initial.to_proto())
+        if self.inducing_inputs is not None:
+            for x, y in self.inducing_inputs:
+                cfg.inducing_inputs.add(x=float(x), y=float(y))
+        if self.optimize is not None:
+            cfg.optimize = bool(self.optimize)
+        if self.bias_limits_v is not None:
+            cfg.bias_min_v, cfg.bias_max_v = self.bias_limits_v
+        return cfg
+
+
+def session_config(
+    pixels_per_line: int,
+    lines: int,
+    pitch_x: float,
+    pitch_y: float | None = None,
+    *,
+    origin: tuple[float, float] = (0.0, 0.0),
+    dip: Dip | str = Dip.V_MINUS,
+    method: Method | str = Method.FITC,
+    kernel: KernelForm | str | None = None,
+    feedforward: FeedforwardPolicy | str | None = None,
+    **fields: Any,
+) -> Any:
+    """The ``SessionConfig`` message of ``SessionConfig.for_grid(...)``: the keyword form, for
+    callers that build the message directly. Prefer :class:`SessionConfig`.
+
+    Raises:
+        InvalidInput: An unknown name or a wrong shape (the message names the argument).
+    """
+    return SessionConfig.for_grid(pixels_per_line, lines, pitch_x, pitch_y, origin=origin, dip=dip,
+                                  method=method, kernel=kernel, feedforward=feedforward, **fields).to_proto()
+
+
+@dataclass(frozen=True)
 class Prediction:
     """A prediction at arbitrary points (``Session.predict``).
 
@@ -228,7 +276,7 @@ class Prediction:
     variance: np.ndarray
     noise_variance: float
     model_version: int
-    guard: tuple[str, ...] = ()
+    guard: tuple[GuardReason, ...] = ()
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -238,7 +286,7 @@ class Prediction:
             np.asarray(p.variance, dtype=np.float64),
             p.noise_variance,
             p.model_version,
-            tuple(_name(pb2.GuardReason, g, "GUARD_REASON_") for g in p.guard),
+            tuple(GuardReason.from_proto(g) for g in p.guard),
             p,
         )
 
@@ -306,8 +354,8 @@ class SessionInfo:
 
     session_id: str
     config: Any
-    method: str
-    state: str
+    method: Method
+    state: SessionState
     lines_received: int
     last_line_index: int
     model_version: int
@@ -333,8 +381,8 @@ class SessionInfo:
         return cls(
             s.session_id,
             s.config,
-            _name(pb2.Method, s.config.method, "METHOD_"),
-            _name(pb2.SessionState, s.state, "SESSION_STATE_"),
+            Method.from_proto(s.config.method),
+            SessionState.from_proto(s.state),
             s.lines_received,
             s.last_line_index,
             s.model_version,
@@ -366,10 +414,10 @@ class SessionInfo:
         sf^2/m sum_r cos(w_r . (a - b)).
 
         Raises:
-            ValueError: The session is not an SSGPR session.
+            InvalidInput: The session is not an SSGPR session.
         """
-        if self.method != "ssgpr":
-            raise ValueError(f"spectral_frequencies() is for SSGPR sessions; this one is {self.method}")
+        if self.method is not Method.SSGPR:
+            raise InvalidInput(f"spectral_frequencies() is for SSGPR sessions; this one is {self.method}")
         return self.inducing_inputs / self.last_fit.length_scales()
 
 
@@ -379,8 +427,8 @@ class SessionSummary:
 
     session_id: str
     label: str
-    method: str
-    state: str
+    method: Method
+    state: SessionState
     lines_received: int
     lines: int
     model_version: int
@@ -390,8 +438,8 @@ class SessionSummary:
         return cls(
             s.session_id,
             s.label,
-            _name(pb2.Method, s.method, "METHOD_"),
-            _name(pb2.SessionState, s.state, "SESSION_STATE_"),
+            Method.from_proto(s.method),
+            SessionState.from_proto(s.state),
             s.lines_received,
             s.lines,
             s.model_version,
@@ -421,20 +469,20 @@ class LinePrediction:
 
     target_line: int
     source_line: int
-    kind: str
+    kind: PredictionKind
     mean: np.ndarray
     variance: np.ndarray
     noise_variance: float
     model_version: int
     points_used: int
     fit: FitSummary | None
-    predictor: str = "gp"
-    guard: str = "none"
+    predictor: Predictor = Predictor.GP
+    guard: GuardReason = GuardReason.NONE
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
     def from_proto(cls, p: Any) -> "LinePrediction":
-        kind = _name(pb2.PredictionKind, p.kind, "PREDICTION_KIND_")
+        kind = PredictionKind.from_proto(p.kind)
         return cls(
             p.target_line,
             p.source_line,
@@ -444,9 +492,9 @@ class LinePrediction:
             p.noise_variance,
             p.model_version,
             p.points_used,
-            FitSummary.from_proto(p.fit) if p.HasField("fit") and kind == "refined" else None,
-            _name(pb2.Predictor, p.predictor, "PREDICTOR_"),
-            _name(pb2.GuardReason, p.guard, "GUARD_REASON_"),
+            FitSummary.from_proto(p.fit) if p.HasField("fit") and kind is PredictionKind.REFINED else None,
+            Predictor.from_proto(p.predictor),
+            GuardReason.from_proto(p.guard),
             p,
         )
 
@@ -475,6 +523,11 @@ class LineRejected:
     def from_proto(cls, e: Any) -> "LineRejected":
         code = next((c for c in grpc.StatusCode if c.value[0] == e.code), grpc.StatusCode.UNKNOWN)
         return cls(e.line_index, code, e.message)
+
+    def error(self, target: str = "") -> RpcError:
+        """This refusal as the exception of its code (:class:`InvalidArgument`,
+        :class:`FailedPrecondition`, :class:`ResourceExhausted`, ...), with ``line_index`` set."""
+        return from_status("Scan", self.code, self.message, target, self.line_index)
 
 
 @dataclass(frozen=True)
@@ -542,8 +595,8 @@ class PixelPrediction:
     noise_variance: float
     model_version: int
     points_used: int
-    current_guard: str = "none"
-    next_guard: str = "none"
+    current_guard: GuardReason = GuardReason.NONE
+    next_guard: GuardReason = GuardReason.NONE
     raw: Any = field(repr=False, compare=False, default=None)
 
     @classmethod
@@ -559,8 +612,8 @@ class PixelPrediction:
             p.noise_variance,
             p.model_version,
             p.points_used,
-            _name(pb2.GuardReason, p.current_guard, "GUARD_REASON_"),
-            _name(pb2.GuardReason, p.next_guard, "GUARD_REASON_"),
+            GuardReason.from_proto(p.current_guard),
+            GuardReason.from_proto(p.next_guard),
             p,
         )
 
@@ -572,8 +625,8 @@ def finite_values(values: npt.ArrayLike, arg: str = "values") -> np.ndarray:
     """``values`` as a 1-D finite float64 array."""
     a = np.asarray(values, dtype=np.float64)
     if a.ndim != 1:
-        raise ValueError(f"{arg} must be one-dimensional, got shape {a.shape}")
+        raise InvalidInput(f"{arg} must be one-dimensional, got shape {a.shape}")
     bad = np.flatnonzero(~np.isfinite(a))
     if bad.size:
-        raise ValueError(f"{arg}[{bad[0]}] is {a[bad[0]]} (must be finite volts)")
+        raise InvalidInput(f"{arg}[{bad[0]}] is {a[bad[0]]} (must be finite volts)")
     return a

@@ -3,20 +3,22 @@
 The binary is `$SQDM_LEARNER_BIN` (scripts/test-python-client.sh builds it and sets it), else
 `$CARGO_TARGET_DIR/debug/sqdm-learner`. Servers listen on 127.0.0.1 only; each is stopped by its
 PID (SIGTERM, then SIGKILL after a bounded wait), and dies with the test process if that is
-killed (PR_SET_PDEATHSIG).
+killed: it is started through util-linux's `setpriv --pdeathsig KILL`, which sets
+PR_SET_PDEATHSIG and execs the server. (No `preexec_fn`: Python code between fork and exec in a
+process with threads, as pytest with gRPC and reader threads is, can deadlock the child before
+it ever prints its address.)
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -67,9 +69,10 @@ def port_of(addr: str) -> int:
     return int(addr.rsplit(":", 1)[1])
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+def die_with_parent(argv: list[str]) -> list[str]:
+    """``argv`` run so that the child gets SIGKILL when this process dies (where setpriv exists)."""
+    setpriv = shutil.which("setpriv")
+    return [setpriv, "--pdeathsig", "KILL", "--", *argv] if setpriv else argv
 
 
 def parse_serving(line: str) -> tuple[str, str]:
@@ -100,11 +103,11 @@ class Server:
         env = {k: v for k, v in os.environ.items() if not k.startswith("SQDM_")}
         env["RUST_LOG"] = "info"
         self.proc = subprocess.Popen(
-            [str(binary), "serve", "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", "127.0.0.1:0",
-             "--log-format", "json", "--drain-seconds", str(drain), "--unready-grace-seconds", "0.2",
-             "--fit-threads", "1", "--max-sessions", "8", *extra],
+            die_with_parent(
+                [str(binary), "serve", "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", "127.0.0.1:0",
+                 "--log-format", "json", "--drain-seconds", str(drain), "--unready-grace-seconds", "0.2",
+                 "--fit-threads", "1", "--max-sessions", "8", *extra]),
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd,
-            preexec_fn=_die_with_parent,
         )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()

@@ -141,7 +141,7 @@ def test_pixels_streamed_one_by_one_are_answered_and_the_last_completes_the_line
             assert prov.source_line == 1
             # A bad chunk is rejected naming the field; the stream goes on.
             stream.send_pixels(2, 3, [image[2][3]])
-            with pytest.raises(ValueError, match="first_pixel"):
+            with pytest.raises(sq.InvalidArgument, match="first_pixel"):
                 stream.next_pixel_prediction(timeout=10)
             stream.send_pixels(2, 0, image[2][:4])
             assert stream.next_pixel_prediction(timeout=10).first_pixel == 4
@@ -312,10 +312,10 @@ def test_sigterm_drains_and_exits_zero(server):
     stream = s.scan()
     stream.send_line(0, example.synthetic_surface(PIXELS, LINES, 2.5)[0])
     assert isinstance(stream.next(10), sq.LinePrediction)
-    start = time.monotonic()
     server.proc.send_signal(signal.SIGTERM)
     codes = []
-    while server.proc.poll() is None and time.monotonic() - start < DRAIN_SECONDS and 503 not in codes:
+    # Until the event it waits for: a 503, the listener closing (OSError) or the process exiting.
+    while server.proc.poll() is None and 503 not in codes:
         try:
             codes.append(server.http_get("/readyz")[0])
         except OSError:

@@ -86,6 +86,21 @@ def finish(stream: sq.ScanStream, seen: dict, from_chunk: int) -> None:
             send(stream, k, first, end)
             if (k, end) != (LINES - 1, PIXELS):
                 wait_pixels(stream, seen, k, end)
+    wait_last_line(stream, seen)
+
+
+def wait_last_line(stream: sq.ScanStream, seen: dict, *, timeout: float = 20.0) -> None:
+    """Events up to the acknowledgement of the grid's last line (``LastLineStored``): after it the
+    server holds every line."""
+    deadline = time.monotonic() + timeout
+    while True:
+        ev = stream.next(max(0.0, deadline - time.monotonic()))
+        if isinstance(ev, sq.LineRejected):
+            raise AssertionError(f"rejected: {ev}")
+        if isinstance(ev, sq.PixelPrediction):
+            seen[(ev.line_index, ev.first_pixel)] = ev
+        if isinstance(ev, sq.LastLineStored) and ev.line_index == LINES - 1:
+            return
 
 
 def reference(addr: str) -> dict:
@@ -112,15 +127,6 @@ def assert_same(seen: dict, ref: dict, start: tuple[int, int]) -> int:
             assert np.max(np.abs(a - b), initial=0.0) <= 1e-9, (key, np.max(np.abs(a - b)))
         compared += 1
     return compared
-
-
-def wait_lines(s: sq.Session, n: int, timeout: float = 20.0) -> sq.SessionInfo:
-    deadline = time.monotonic() + timeout
-    while True:
-        info = s.info()
-        if info.lines_received >= n or time.monotonic() > deadline:
-            return info
-        time.sleep(0.02)
 
 
 def test_a_reset_mid_line_resends_only_the_pixels_the_server_lacks(server, cut_proxy):
@@ -161,7 +167,7 @@ def test_a_reset_mid_line_resends_only_the_pixels_the_server_lacks(server, cut_p
             else:
                 assert resumed.resent_pixels is None, resumed
             finish(stream, seen, ACKED_CHUNKS + 3)
-        info = wait_lines(s, LINES)
+        info = s.info()  # the last line was acknowledged in finish()
         assert info.lines_received == LINES
         s.close()
     assert assert_same(seen, ref, (FAULT_LINE, sent_to + 1)) >= 10
@@ -202,7 +208,7 @@ def test_a_sigkill_mid_line_loses_no_acknowledged_pixel(start_server, tmp_path):
             assert r.lines_received == FAULT_LINE and r.line_in_progress == -1, r
             assert r.resent_pixels == (FAULT_LINE, 0, sent_to) and sent_to > acked, r
             finish(stream, seen, ACKED_CHUNKS + 1)
-        info = wait_lines(s, LINES)
+        info = s.info()  # the last line was acknowledged in finish()
         assert info.lines_received == LINES
         s.close()
     ref = reference(b.grpc_addr)

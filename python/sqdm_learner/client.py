@@ -168,7 +168,7 @@ class Client:
                     raise err from None
                 time.sleep(delay)
 
-    def create_session(self, config: SessionConfig | Any, *, affinity_key: str | None = None,
+    def create_session(self, config: SessionConfig | pb2.SessionConfig, *, affinity_key: str | None = None,
                        timeout: float = 10.0) -> "Session":
         """Creates a session (the server fills in every default of ``config``).
 

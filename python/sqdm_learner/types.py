@@ -201,7 +201,7 @@ class SessionConfig:
             raise InvalidInput(f"SessionConfig has no field {sorted(unknown)[0]!r}")
         return replace(self, **changes)
 
-    def to_proto(self) -> Any:
+    def to_proto(self) -> pb2.SessionConfig:
         """The ``SessionConfig`` message."""
         g = self.grid
         cfg = pb2.SessionConfig(
@@ -247,7 +247,7 @@ def session_config(
     kernel: KernelForm | str | None = None,
     feedforward: FeedforwardPolicy | str | None = None,
     **fields: Any,
-) -> Any:
+) -> pb2.SessionConfig:
     """The ``SessionConfig`` message of ``SessionConfig.for_grid(...)``: the keyword form, for
     callers that build the message directly. Prefer :class:`SessionConfig`.
 

@@ -8,13 +8,15 @@
 //!   `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
 //!   subset-of-data policies, the CG optimiser. Matrices in, results out: no async, no I/O.
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
-//!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),
-//!   `outcome` (predictions, line and fit outcomes, the `SessionInfo` view), `evolving` (the
-//!   evolving GP's scan-long set), `fit` (the fit job and applying it), `forecast` (the
-//!   feedforward policy: per line the GP, the previous line or linear extrapolation, by their
-//!   one-line-ahead errors, on lines with the ESC's lag undone when the client gave it),
-//!   `pixels` (the pixelwise path: chunks of a line in progress, a window sliding pixel by
-//!   pixel), `machine` (the `Session`). No async, no I/O, no proto.
+//!   [`session::SessionError`]: `config` (config as asked for, defaults, limits), `spec` (config
+//!   as run), `line` (line checks), `outcome` (predictions, line and fit outcomes, the
+//!   `SessionInfo` view), `conditioning` (the hyperparameters an active set is conditioned at),
+//!   `evolving` (the evolving GP's scan-long set), `fit` (the fit job and the fit state),
+//!   `forecast` (the feedforward policy: per line the GP, the previous line or linear
+//!   extrapolation, by their one-line-ahead errors, on lines with the ESC's lag undone when the
+//!   client gave it), `pixels` (the pixelwise path: chunks of a line in progress, a window
+//!   sliding pixel by pixel), `machine` (the `Session`, composing the parts, each of which owns
+//!   its state). No async, no I/O, no proto.
 //! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
 //!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
 //!   adapter and the disk store).
@@ -26,7 +28,7 @@
 //!   `StreamEvent`s and the fit scheduling behind it (a pool of low-priority worker threads
 //!   taking fits earliest deadline first, one fit per session, coalesced; ordering guarantees in
 //!   `service::stream`; the deadline policy, with its injectable clock, in `service::deadline`),
-//!   idle eviction. Domain types in and out; no tonic, no proto.
+//!   idle eviction, `Predict`. Domain types in and out; no tonic, no proto.
 //! - [`live`]: watching a scan in a browser: `live::feed`, the per-session feed the service
 //!   publishes lines, predictions, fits and pixel chunks to (bounded, never waited on), and
 //!   `live::page`, the HTTP side's live page, index and server-sent events (an adapter).

@@ -7,7 +7,7 @@ use std::sync::{Mutex, MutexGuard};
 use subtle::ConstantTimeEq;
 
 use super::deadline::Costs;
-use super::stream::Subscriber;
+use super::event::Subscriber;
 use crate::live::feed::{Feed, Frame, Snapshot};
 use crate::session::{LinePrediction, Session, SessionInfo, Timeliness};
 
@@ -88,6 +88,18 @@ impl Slot {
     /// The session's live feed.
     pub fn feed(&self) -> &Feed {
         &self.feed
+    }
+
+    /// The session's last fit, to the live feed, against its newest line's budget.
+    pub(super) fn publish_fit(&self, st: &SlotState) {
+        if let Some(k) = st.session.newest_line() {
+            let budget = st
+                .session
+                .lines()
+                .get(&k)
+                .map_or(0.0, |l| l.budget.as_secs_f64());
+            self.feed().fit(k, budget, st.session.last_fit());
+        }
     }
 
     /// A new watcher of the live feed and the snapshot it starts from; `None` once the session

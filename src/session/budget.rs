@@ -1,7 +1,7 @@
-//! What one session may hold: the operator's limits ([`SessionLimits`]) and the memory a session
-//! can grow to ([`Footprint`]), checked when the session is created (its worst case: every line
-//! of the grid stored, the largest active set and model its spec allows, one view) and again
-//! each time it grows (a new line stored, a larger model).
+//! What one session may hold: the memory a session can grow to ([`Footprint`]) against the
+//! operator's limits ([`SessionLimits`], from [`super::config`]), checked when the session is
+//! created (its worst case: every line of the grid stored, the largest active set and model its
+//! spec allows, one view) and again each time it grows (a new line stored, a larger model).
 //!
 //! The footprint is an upper estimate in bytes, from the sizes that dominate: per stored pixel
 //! its value, validity and feedforward (twice: the session's copy and the store's), per model
@@ -12,47 +12,10 @@
 //! method keeps alive at the same time, rounded up; `tests/limits.rs` checks the real server's
 //! peak RSS against the budget at the largest grids a config accepts.
 
+pub use super::config::{MIB, SessionLimits};
 use super::error::{SessionError, over_limit};
-use super::machine::Session;
 use super::spec::SessionSpec;
 use crate::gp::model::Method;
-
-/// One MiB.
-pub const MIB: u64 = 1 << 20;
-
-/// The operator's limits on one session (server flags; the defaults keep 64 sessions, the
-/// default `--max-sessions`, within 16 GiB).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SessionLimits {
-    /// Pixels per line at most (`--max-pixels-per-line`).
-    pub max_pixels_per_line: u32,
-    /// Pixels of the grid (pixels per line x lines) at most (`--max-grid-pixels`).
-    pub max_grid_pixels: u64,
-    /// FITC inducing inputs or SSGPR spectral points at most (`--max-inducing`): `m` grows
-    /// with the active set (`inducing_ratio` of it) only up to this.
-    pub max_inducing: usize,
-    /// Points of one `Predict` at most (`--max-points`).
-    pub max_points: usize,
-    /// Memory one session may grow to, bytes (`--session-memory-mib`).
-    pub memory_budget: u64,
-}
-
-impl Default for SessionLimits {
-    fn default() -> Self {
-        Self {
-            // Ten times the widest line of the paper's scans; the grid and the budget below
-            // bound what a wide line costs.
-            max_pixels_per_line: 4096,
-            // 2048 x 2048: a 100 MiB share of the budget for the lines at most.
-            max_grid_pixels: 1 << 22,
-            // Three times the paper's R2 setting (m = 333 for n = 1000).
-            max_inducing: 1024,
-            max_points: 100_000,
-            // 64 sessions x 256 MiB = 16 GiB: a 24 GiB machine keeps 8 GiB for the rest.
-            memory_budget: 256 * MIB,
-        }
-    }
-}
 
 /// Bytes one pixel of a line takes where it is kept: value (f64), validity (bool), feedforward
 /// (f64). Each line is kept twice: by the session and by the store, which keeps every line
@@ -229,45 +192,56 @@ impl SessionSpec {
     }
 }
 
-impl Session {
-    /// What the session holds now, by the same estimate as [`SessionSpec::footprint_bound`]:
+/// What a session holds now, as [`SessionSpec::footprint_of`] counts it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Holding {
+    /// Lines the session stores.
+    pub lines: u64,
+    /// Training points of its current model (0 before one).
+    pub model_points: usize,
+    /// Inducing inputs or spectral points its hyperparameters carry, if they carry any.
+    pub points: Option<usize>,
+}
+
+impl SessionSpec {
+    /// What a session holding `held` holds, by the same estimate as [`Self::footprint_bound`]:
     /// its lines with `extra_lines` more, `store_lines` lines in the store, the model of its
     /// current training set.
-    pub fn footprint(
+    pub fn footprint_of(
         &self,
         limits: &SessionLimits,
+        held: Holding,
         extra_lines: u64,
         store_lines: u64,
     ) -> Footprint {
-        let spec = &self.spec;
-        let ppl = u64::from(spec.grid.pixels_per_line);
-        let bound = spec.footprint_bound(limits);
-        let stored = self.lines.len() as u64 + extra_lines;
+        let ppl = u64::from(self.grid.pixels_per_line);
+        let bound = self.footprint_bound(limits);
+        let stored = held.lines + extra_lines;
         let n =
-            (self.model_points() as u64).max(u64::from(spec.active_lines.min(stored as u32)) * ppl);
-        let m = self
-            .hyp
-            .as_ref()
-            .and_then(|h| h.points.as_ref())
-            .map_or(spec.inducing_for(n as usize) as u64, |p| p.nrows() as u64);
-        let n_sod = (spec.sod_capacity() as u64).min(n);
+            (held.model_points as u64).max(u64::from(self.active_lines.min(stored as u32)) * ppl);
+        let m = held
+            .points
+            .map_or(self.inducing_for(n as usize) as u64, |p| p as u64);
+        let n_sod = (self.sod_capacity() as u64).min(n);
         Footprint {
             lines: (stored + store_lines) * (ppl * PIXEL_BYTES + LINE_BYTES),
-            model: model_bytes(spec, n, n_sod, m),
+            model: model_bytes(self, n, n_sod, m),
             pixels: bound.pixels,
             view: bound.view,
         }
     }
 
-    /// Checks that taking one more line (`new_line`: its index is not held yet; the store,
-    /// holding `store_lines`, keeps it either way) keeps the session within its memory budget.
+    /// Checks that a session holding `held` taking one more line (`new_line`: its index is not
+    /// held yet; the store, holding `store_lines`, keeps it either way) stays within its memory
+    /// budget.
     pub fn check_growth(
         &self,
         limits: &SessionLimits,
+        held: Holding,
         new_line: bool,
         store_lines: u64,
     ) -> Result<(), SessionError> {
-        let now = self.footprint(limits, u64::from(new_line), store_lines + 1);
+        let now = self.footprint_of(limits, held, u64::from(new_line), store_lines + 1);
         if now.total() > limits.memory_budget {
             return Err(over_limit(format!(
                 "the session would hold {now}, above the server's per-session memory budget of \
@@ -276,65 +250,5 @@ impl Session {
             )));
         }
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::session::spec::{Grid, SessionConfig, SessionDefaults};
-
-    fn spec(method: Method, ppl: u32, lines: u32) -> Result<SessionSpec, SessionError> {
-        let cfg = SessionConfig {
-            grid: Some(Grid {
-                pixels_per_line: ppl,
-                lines,
-                pitch_x: 1.0,
-                pitch_y: 1.0,
-                origin_x: 0.0,
-                origin_y: 0.0,
-            }),
-            method: Some(method),
-            ..Default::default()
-        };
-        SessionSpec::new(Some(&cfg), &SessionDefaults::default())
-    }
-
-    fn limit_message(r: Result<SessionSpec, SessionError>) -> String {
-        match r {
-            Err(SessionError::Limit(m)) => m,
-            other => panic!("expected a limit, got {other:?}"),
-        }
-    }
-
-    #[test]
-    fn the_paper_settings_fit_well_within_the_default_budget() {
-        let l = SessionLimits::default();
-        for method in [Method::Fitc, Method::Ssgpr, Method::SodSlidingWindow] {
-            let s = spec(method, 200, 200).unwrap();
-            let need = s.footprint_bound(&l).total();
-            assert!(need < l.memory_budget, "{method:?}: {need}");
-        }
-    }
-
-    #[test]
-    fn each_limit_is_named_with_its_flag() {
-        let m = limit_message(spec(Method::Fitc, 4097, 4));
-        assert!(m.contains("--max-pixels-per-line"), "{m}");
-        let m = limit_message(spec(Method::Fitc, 1024, 8192));
-        assert!(m.contains("--max-grid-pixels"), "{m}");
-        // FITC at 4096 pixels per line: m is capped at 1024, n = 5 x 4096: over the budget.
-        let m = limit_message(spec(Method::Fitc, 4096, 16));
-        assert!(m.contains("--session-memory-mib"), "{m}");
-        let m = limit_message(spec(Method::Exact, 2048, 4));
-        assert!(m.contains("--session-memory-mib"), "{m}");
-    }
-
-    #[test]
-    fn the_inducing_set_stops_growing_at_its_cap() {
-        let s = spec(Method::Fitc, 200, 200).unwrap();
-        assert_eq!(s.inducing_for(1000), 333);
-        assert_eq!(s.inducing_for(100_000), 1024);
-        assert_eq!(s.model_spec().max_inducing, 1024);
     }
 }

@@ -6,16 +6,19 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use faer::Mat;
 
+use super::conditioning::Conditioned;
 use super::error::SessionError;
-use super::machine::{Conditioned, Session};
+use super::line::ScanLine;
+use super::spec::SessionSpec;
+use crate::gp::model::{CheckedSpec, Dataset, Hyperparameters};
 use crate::gp::sod::EvolvingActiveSet;
 
 /// The evolving GP's active set over the whole scan, and where each of its points was measured.
 #[derive(Debug, Clone)]
 pub(super) struct EvolvingState {
-    pub(super) set: EvolvingActiveSet,
+    set: EvolvingActiveSet,
     /// `(line, pixel)` of every point in the set, by point id.
-    pub(super) origin: BTreeMap<u64, (u32, u32)>,
+    origin: BTreeMap<u64, (u32, u32)>,
 }
 
 impl EvolvingState {
@@ -30,22 +33,68 @@ impl EvolvingState {
         let v: BTreeSet<u32> = self.origin.values().map(|&(l, _)| l).collect();
         v.into_iter().collect()
     }
-}
 
-impl Session {
-    /// Evolving GP: offers the valid pixels of line `index` (just stored) to the scan-long active
-    /// set, judged under the current hyperparameters (a fit's result takes over here, at the next
-    /// line). Capacity n_I is `sod.active_size`, or `active_lines x pixels_per_line` (the paper's
-    /// two lines). While the set has no GP yet (the first line with valid pixels, or after a
-    /// rescan emptied it) every point is admitted unjudged: there is no model to judge by. A
-    /// rescanned line first takes its old points out of the set (they describe the surface as it
-    /// was before), then its new pixels are offered like any new line's and count as the newest.
-    /// On a GP failure midway the points handled so far stay admitted and the error is returned.
-    /// Returns the set's posterior with the hyperparameters it used.
-    pub(super) fn evolve(&mut self, index: u32, rescan: bool) -> Result<Conditioned, SessionError> {
-        let anchor = self.active_lines().first().copied().unwrap_or(0);
-        let g = self.spec.grid;
-        let line = &self.lines[&index];
+    /// Points in the set.
+    pub(super) fn len(&self) -> usize {
+        self.set.len()
+    }
+
+    /// The hyperparameters the set judges points under.
+    #[cfg(test)]
+    pub(super) fn hyperparameters(&self) -> &Hyperparameters {
+        self.set.hyperparameters()
+    }
+
+    /// Points of the set measured on line `k`.
+    #[cfg(test)]
+    pub(super) fn points_from(&self, k: u32) -> usize {
+        self.origin.values().filter(|o| o.0 == k).count()
+    }
+
+    /// The set as training data (oldest first); `None` while it is empty.
+    pub(super) fn dataset(&self) -> Option<Dataset> {
+        if self.set.is_empty() {
+            None
+        } else {
+            self.set.active().ok()
+        }
+    }
+
+    /// The set's GP as the model, for the active set whose lowest line is `anchor`; `None` before
+    /// the set has a GP.
+    pub(super) fn conditioned(&self, anchor: u32) -> Option<Conditioned> {
+        let p = self.set.posterior()?;
+        Some(Conditioned {
+            posterior: Box::new(p.clone()),
+            reused: false,
+            hyperparameters: self.set.hyperparameters().clone(),
+            anchor,
+            points_n: self.set.len(),
+        })
+    }
+
+    /// Offers the valid pixels of `line` (just stored; `rescan`: its index was stored before) to
+    /// the scan-long active set in `state` (made here for the first line with valid pixels),
+    /// judged under `h` (the session's hyperparameters: a fit's result takes over here, at the
+    /// next line). Capacity n_I is `sod.active_size`, or `active_lines x pixels_per_line` (the
+    /// paper's two lines). While the set has no GP yet (the first line with valid pixels, or
+    /// after a rescan emptied it) every point is admitted unjudged: there is no model to judge
+    /// by. A rescanned line first takes its old points out of the set (they describe the surface
+    /// as it was before), then its new pixels are offered like any new line's and count as the
+    /// newest. On a GP failure midway the points handled so far stay admitted and the error is
+    /// returned. Returns the set's posterior with the hyperparameters it used, for the active
+    /// set whose lowest line is `anchor`.
+    pub(super) fn offer_line(
+        state: &mut Option<Self>,
+        spec: &SessionSpec,
+        checked: &CheckedSpec,
+        line: &ScanLine,
+        h: Hyperparameters,
+        rescan: bool,
+        anchor: u32,
+    ) -> Result<Conditioned, SessionError> {
+        let g = spec.grid;
+        let index = line.index;
         let pixels: Vec<u32> = (0..g.pixels_per_line)
             .filter(|&i| line.valid[i as usize])
             .collect();
@@ -54,26 +103,18 @@ impl Session {
             let (px, py) = g.position(pixels[r], index);
             if c == 0 { px } else { py }
         });
-        let h = match &self.hyp {
-            Some(h) => h.clone(),
-            None => match self.active_dataset() {
-                Some(d) => self.hyperparameters_for(&d)?.0,
-                None => return Err(SessionError::NoValidPixel),
-            },
-        };
-        let ev = match &mut self.evolving {
+        let ev = match state {
             Some(ev) => ev,
             none => {
                 if pixels.is_empty() {
                     return Err(SessionError::NoValidPixel);
                 }
-                let capacity = self.spec.sod_capacity();
                 let set = EvolvingActiveSet::new(
-                    capacity,
+                    spec.sod_capacity(),
                     2,
-                    &self.spec.sod,
+                    &spec.sod,
                     h.clone(),
-                    self.checked.priors.clone(),
+                    checked.priors.clone(),
                 )?;
                 none.insert(EvolvingState {
                     set,

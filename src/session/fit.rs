@@ -1,11 +1,10 @@
-//! Hyperparameter fits: the job copied out of a session (so the fit runs without its lock) and
-//! applying the result when it comes back.
+//! Hyperparameter fits: the job copied out of a session (so the fit runs without its lock), and
+//! the fit's side of a session ([`FitState`]): what the next job runs against and how the last
+//! fit ended. The session applies a fit's result to its model (`Session::apply_fit`).
 
-use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
-use super::machine::Session;
-use super::outcome::{FitOutcome, FitStatus, FitSummary, PredictionKind};
+use super::outcome::{FitStatus, FitSummary};
 use crate::gp::GpError;
 use crate::gp::model::{
     self, CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, Posterior,
@@ -94,123 +93,113 @@ impl FitJob {
             line_budget.as_secs_f64() * 1e3
         ))
     }
-}
 
-impl Session {
-    /// A fit of the current active set, warm-started from the current hyperparameters. `None` if
-    /// the session does not optimise or has no model yet.
-    pub fn fit_job(&self) -> Option<FitJob> {
-        if !self.spec.optimize {
-            return None;
-        }
-        let init = self.hyp.clone()?;
-        let data = self.training_dataset()?;
-        Some(FitJob {
-            spec: self.checked.clone(),
-            data,
-            init,
-            budget: FitBudget {
-                max_evals: self.spec.max_evaluations as usize,
-                deadline: self.newest_deadline,
-            },
-            cap: self.newest_cap,
-            data_version: self.data_version,
-            points_anchor: self.points_anchor,
-            points_n: self.points_n,
-            preselected: self.evolving.is_some(),
-        })
-    }
-
-    /// Records how the last fit ended with respect to its deadline (the service's scheduling
-    /// decides it): the next prediction's and the view's `last_fit` carry it.
-    pub fn mark_fit(&mut self, status: FitStatus, reason: String) {
-        self.last_fit.status = status;
-        self.last_fit.reason = reason;
-    }
-
-    /// Records a fit that panicked: the model and its hyperparameters stay as they are.
-    pub fn fit_panicked(&mut self, why: &str) {
-        self.last_fit.failure = format!("the fit panicked: {why}");
-    }
-
-    /// Records a fit that was not run: the model and its hyperparameters stay as they are.
-    pub fn skip_fit(&mut self, reason: String) {
-        self.last_fit.evaluations = 0;
-        self.last_fit.fit_seconds = 0.0;
-        self.last_fit.deadline_hit = true;
-        self.last_fit.converged = false;
-        self.mark_fit(FitStatus::Skipped, reason);
-    }
-
-    /// Whether lines arrived since `job` was made.
-    pub fn is_stale(&self, job: &FitJob) -> bool {
-        job.data_version != self.data_version
-    }
-
-    /// Applies a finished fit. On success the fitted hyperparameters become the warm start; if
-    /// the data did not move on meanwhile they also become the model and the refined prediction
-    /// of the next line comes back in [`FitOutcome::Fitted`]. On failure the previous model stays
-    /// and `last_fit.failure` says why.
-    pub fn apply_fit(&mut self, job: &FitJob, result: FitResult) -> FitOutcome {
-        self.updated_at = SystemTime::now();
-        let (post, report) = match result {
-            Ok(ok) => ok,
-            Err(e) => {
-                self.last_fit.failure = format!("fit failed: {e}");
-                return FitOutcome::Failed(e);
-            }
-        };
-        let stale = self.is_stale(job);
-        let mut summary = FitSummary::from_report(&report);
-        if let Some(why) = job.early_end(&report) {
+    /// The summary of a fit of this job that ended with `report`.
+    pub(super) fn summary(&self, report: &FitReport) -> FitSummary {
+        let mut summary = FitSummary::from_report(report);
+        if let Some(why) = self.early_end(report) {
             summary.reason = why;
         }
-        let Some(newest) = self.newest else {
-            // A job is only made once a line arrived; nothing to apply it to otherwise.
-            return FitOutcome::Fitted(None);
-        };
-        let target = newest + 1;
-        if stale {
-            // Newer lines are waiting for the coalesced fit: keep only the warm start. Its point
-            // set was placed for the job's active set, so the next conditioning slides it from
-            // the job's anchor.
-            self.hyp = Some(report.hyperparameters);
-            self.points_anchor = job.points_anchor;
-            self.points_n = job.points_n;
-            self.last_fit = summary;
-            return FitOutcome::Stale;
+        summary
+    }
+}
+
+/// The fit's side of a session: what the next fit job runs against (the newest line's deadline
+/// and the session's cap on it) and how the last fit ended (before the first fit: the first
+/// model's hyperparameters).
+#[derive(Debug, Default)]
+pub(super) struct FitState {
+    /// When the newest line arrived and its budget: the fit deadline.
+    deadline: Option<Instant>,
+    /// `fit_budget_fraction` of the newest line's budget, and the budget (`None` for a
+    /// fraction of 1): how long the session's own cap lets a fit's optimiser run.
+    cap: Option<(Duration, Duration)>,
+    /// Summary of the last fit.
+    last: FitSummary,
+}
+
+impl FitState {
+    /// A line with `budget` arrived at `arrived`: the next fit runs against its deadline, capped
+    /// at `fraction` of its budget.
+    pub(super) fn line_arrived(&mut self, arrived: Instant, budget: Duration, fraction: f64) {
+        self.deadline = Some(arrived + budget);
+        self.cap = (fraction < 1.0).then(|| (budget.mul_f64(fraction), budget));
+    }
+
+    /// The next job's budget: `max_evals` evaluations, the newest line's deadline.
+    pub(super) fn budget(&self, max_evals: u32) -> FitBudget {
+        FitBudget {
+            max_evals: max_evals as usize,
+            deadline: self.deadline,
         }
-        if target >= self.spec.grid.lines {
-            self.hyp = Some(report.hyperparameters);
-            self.posterior = Some(Arc::from(post));
-            self.model_version += 1;
-            self.last_fit = summary;
-            return FitOutcome::Fitted(None);
+    }
+
+    /// The session's own cap on the next job ([`FitJob::cap`]).
+    pub(super) fn cap(&self) -> Option<(Duration, Duration)> {
+        self.cap
+    }
+
+    /// Summary of the last fit.
+    pub(super) fn summary(&self) -> &FitSummary {
+        &self.last
+    }
+
+    /// A fit ended with `summary`.
+    pub(super) fn ended(&mut self, summary: FitSummary) {
+        self.last = summary;
+    }
+
+    /// Why the last fit, conditioning or prediction failed.
+    pub(super) fn failure(&self) -> &str {
+        &self.last.failure
+    }
+
+    /// Records a failure; the model stays as it is.
+    pub(super) fn fail(&mut self, why: String) {
+        self.last.failure = why;
+    }
+
+    /// A model was built at `hyperparameters` with `nlml`: before the first fit they are what
+    /// the summary reports; after one, `clear_failure` clears the last failure.
+    pub(super) fn model_built(
+        &mut self,
+        hyperparameters: &Hyperparameters,
+        nlml: f64,
+        clear_failure: bool,
+    ) {
+        if self.last.hyperparameters.is_empty() {
+            self.last = FitSummary {
+                hyperparameters: hyperparameters.named(),
+                nlml,
+                ..FitSummary::default()
+            };
+        } else if clear_failure {
+            self.last.failure.clear();
         }
-        match self.predict_line(post.as_ref(), target) {
-            Ok(p) => {
-                self.hyp = Some(report.hyperparameters);
-                let post: Arc<dyn Posterior> = Arc::from(post);
-                self.posterior = Some(post.clone());
-                self.model_version += 1;
-                self.last_fit = summary;
-                match self.make_prediction(PredictionKind::Refined, newest, p, &*post) {
-                    Ok(pred) => {
-                        self.last_prediction = Some(pred.clone());
-                        FitOutcome::Fitted(Some(pred))
-                    }
-                    Err(e) => {
-                        self.last_fit.failure =
-                            format!("fitted model failed to predict line {target}: {e}");
-                        FitOutcome::Fitted(None)
-                    }
-                }
-            }
-            Err(e) => {
-                summary.failure = format!("fitted model failed to predict line {target}: {e}");
-                self.last_fit.failure = summary.failure;
-                FitOutcome::Fitted(None)
-            }
-        }
+    }
+
+    /// Restored with stored `hyperparameters`: the summary reports them.
+    pub(super) fn restored(&mut self, hyperparameters: &Hyperparameters) {
+        self.last.hyperparameters = hyperparameters.named();
+    }
+
+    /// Records how the last fit ended with respect to its deadline.
+    pub(super) fn mark(&mut self, status: FitStatus, reason: String) {
+        self.last.status = status;
+        self.last.reason = reason;
+    }
+
+    /// Records a fit that panicked.
+    pub(super) fn panicked(&mut self, why: &str) {
+        self.last.failure = format!("the fit panicked: {why}");
+    }
+
+    /// Records a fit that was not run.
+    pub(super) fn skip(&mut self, reason: String) {
+        self.last.evaluations = 0;
+        self.last.fit_seconds = 0.0;
+        self.last.deadline_hit = true;
+        self.last.converged = false;
+        self.mark(FitStatus::Skipped, reason);
     }
 }

@@ -21,7 +21,8 @@
 
 use std::collections::BTreeMap;
 
-use super::line::MAX_ABS_VOLTS;
+use super::config::Grid;
+use super::line::{MAX_ABS_VOLTS, ScanLine};
 
 /// Smallest widening of the measured range on each side of the derived envelope, V.
 pub const MIN_MARGIN_V: f64 = 0.1;
@@ -320,6 +321,47 @@ pub fn filled(values: &[f64], valid: &[bool]) -> Option<Vec<f64>> {
         out.push(values[j]);
     }
     Some(out)
+}
+
+/// The newest of `lines` at or below `upto` with a valid pixel, as measured, its invalid pixels
+/// filled from their neighbours: what the guard holds a prediction against and falls back to.
+pub fn measured_reference(lines: &BTreeMap<u32, ScanLine>, upto: u32) -> Option<Vec<f64>> {
+    lines
+        .range(..=upto)
+        .rev()
+        .find_map(|(_, l)| filled(&l.values, &l.valid))
+}
+
+/// What `Predict` at `points` is checked against: per point the measured value at the nearest
+/// pixel of the nearest of `lines` (in y; the newer on a tie) on `grid`. `None` without a
+/// reference.
+pub fn point_references(
+    grid: &Grid,
+    lines: &BTreeMap<u32, ScanLine>,
+    points: &[(f64, f64)],
+) -> Option<Vec<f64>> {
+    let g = grid;
+    let mut cache: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    let mut refs = Vec::with_capacity(points.len());
+    for &(x, y) in points {
+        let row = ((y - g.origin_y) / g.pitch_y).round();
+        let col = ((x - g.origin_x) / g.pitch_x).round();
+        let row = row.clamp(0.0, f64::from(g.lines - 1)) as u32;
+        let col = col.clamp(0.0, f64::from(g.pixels_per_line - 1)) as usize;
+        let below = lines.range(..=row).next_back().map(|(k, _)| *k);
+        let above = lines.range(row..).next().map(|(k, _)| *k);
+        let k = match (below, above) {
+            (Some(b), Some(a)) if a - row <= row - b => a,
+            (Some(b), _) => b,
+            (None, Some(a)) => a,
+            (None, None) => return None,
+        };
+        if !cache.contains_key(&k) {
+            cache.insert(k, measured_reference(lines, k)?);
+        }
+        refs.push(cache[&k][col]);
+    }
+    Some(refs)
 }
 
 #[cfg(test)]

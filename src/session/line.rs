@@ -3,8 +3,8 @@
 
 use std::time::Duration;
 
+use super::config::{Grid, SessionDefaults};
 use super::error::{SessionError, invalid};
-use super::spec::{Grid, SessionDefaults};
 
 /// Longest fit budget a line may ask for, seconds (a day).
 const MAX_BUDGET_SECONDS: f64 = 86_400.0;

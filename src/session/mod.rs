@@ -5,20 +5,27 @@
 //!
 //! Parts, bottom up:
 //! - [`error`]: [`SessionError`], what a config, a line or the GP can fail with.
-//! - [`spec`]: the config as asked for ([`SessionConfig`]) and as run ([`SessionSpec`]).
-//! - [`budget`]: the operator's limits on a session ([`SessionLimits`]) and the memory it can
-//!   grow to ([`budget::Footprint`]).
+//! - [`config`]: the config as asked for ([`SessionConfig`]), the server's defaults and the
+//!   operator's limits on a session ([`SessionLimits`]).
 //! - [`line`]: line checks ([`LineInput`] -> [`ScanLine`]).
-//! - [`outcome`]: predictions, fit summaries, line and fit outcomes, the [`SessionInfo`] view.
-//! - `evolving`: the evolving GP's scan-long active set.
 //! - [`forecast`]: the feedforward policy: per line the GP, the previous line or linear
 //!   extrapolation, by their one-line-ahead errors on the lines measured.
 //! - [`guard`]: the last check of every value served (finite, within the envelope, a bounded
 //!   step from the line measured last), with the measured line as the fallback.
-//! - [`fit`]: the fit job copied out of a session and applying its result.
-//! - [`machine`]: the [`Session`] itself.
+//! - [`spec`]: the config as run ([`SessionSpec`]).
+//! - [`budget`]: the memory a session can grow to ([`budget::Footprint`]).
+//! - [`outcome`]: predictions, fit summaries, line and fit outcomes, the [`SessionInfo`] view.
+//! - `conditioning`: the hyperparameters an active set is conditioned at, predictions from a
+//!   model.
+//! - `evolving`: the evolving GP's scan-long active set.
+//! - [`fit`]: the fit job copied out of a session, and the session's fit state.
+//! - [`pixels`]: the pixel path (chunks of a line in progress).
+//! - [`machine`]: the [`Session`] itself, composing the parts (each owns its state): the line
+//!   path, fits applied, restoring.
 
 pub mod budget;
+mod conditioning;
+pub mod config;
 pub mod error;
 mod evolving;
 pub mod fit;
@@ -30,22 +37,24 @@ pub mod outcome;
 pub mod pixels;
 pub mod spec;
 
-pub use budget::SessionLimits;
+pub use conditioning::predict_with;
+pub use config::SessionLimits;
+pub use config::{
+    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES,
+    PriorConfig, SessionConfig, SessionDefaults, SodConfig,
+};
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
 pub use forecast::{DEFAULT_LINEAR_MARGIN, EscLag, FeedforwardPolicy, Policy, Predictor, Selector};
 pub use guard::{Bounds, Guard, GuardLimits, GuardReason, ServedPath};
 pub use line::{LineInput, ScanLine, check_line};
-pub use machine::{Session, predict_with};
+pub use machine::Session;
 pub use outcome::{
     FitOutcome, FitStatus, FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind,
     SessionInfo, SessionState, Timeliness, epoch_seconds,
 };
 pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
-pub use spec::{
-    DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES,
-    NamedPrior, PriorConfig, SessionConfig, SessionDefaults, SessionSpec, SodConfig,
-};
+pub use spec::{NamedPrior, SessionSpec};
 
 #[cfg(test)]
 mod durable_tests;

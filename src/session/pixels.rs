@@ -23,11 +23,11 @@ use std::time::Instant;
 
 use faer::Mat;
 
+use super::config::SessionDefaults;
 use super::error::{SessionError, invalid};
 use super::guard::{self, GuardReason, ServedPath};
 use super::line::{LineInput, MAX_ABS_VOLTS, ScanLine, check_feedforward};
 use super::machine::Session;
-use super::spec::SessionDefaults;
 use super::spec::method_name;
 use crate::gp::exact::IncrementalExact;
 use crate::gp::fitc::{IncrementalFitc, IncrementalOptions, RefactorCounts};

@@ -15,6 +15,7 @@ use tracing::Instrument;
 
 use crate::auth::{Guard, SecurityConfig};
 use crate::proto::learner_server::Learner;
+use crate::proto::wire::Wire;
 use crate::proto::{self, scan_request, scan_response};
 use crate::service::{AFFINITY_HEADER, Service, ServiceError, Slot, StreamEvent, Subscriber};
 use crate::session::{LineInput, PixelsInput, SessionConfig, SessionError};
@@ -222,11 +223,7 @@ impl Learner for LearnerService {
             variance: p.variance,
             noise_variance: p.noise_variance,
             model_version: p.model_version,
-            guard: p
-                .guard
-                .iter()
-                .map(|g| proto::GuardReason::from(*g) as i32)
-                .collect(),
+            guard: p.guard.iter().map(|&g| Wire::wire_or_absent(g)).collect(),
         }))
     }
 

@@ -14,10 +14,15 @@
 //!   feedforward policy: per line the GP, the previous line or linear extrapolation, by their
 //!   one-line-ahead errors, on lines with the ESC's lag undone when the client gave it),
 //!   `pixels` (the pixelwise path: chunks of a line in progress, a window sliding pixel by
-//!   pixel), `machine` (the `Session`). No async, no I/O, no proto.
-//! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
-//!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
-//!   adapter and the disk store).
+//!   pixel), `machine` (the `Session`). No async, no I/O, no proto (only the API's names of its
+//!   enums, through `proto::wire`).
+//! - [`proto`]: the wire. The `sqdm-proto` crate (`proto/`: the generated types of
+//!   `proto/sqdm/learner/v1/learner.proto`, the affinity header, the table-driven enum
+//!   mapping), `proto::wire` (the GP's enums' tables) and `proto::convert`, the one mapping
+//!   between the wire and the session's types (used by the gRPC adapter and the disk store).
+//!
+//! The typed client (`LearnerSession`) is the `sqdm-learner-client` crate (`learner-client/`),
+//! which builds on `sqdm-proto` alone.
 //! - [`store`]: persistence behind the `Store` trait (commit a line before acknowledging it):
 //!   in memory, or on disk (redb, `--data-dir`, prost records; first-format files migrated at
 //!   open) so sessions survive a crash.
@@ -40,14 +45,11 @@
 //!   (rustls on the gRPC listener from PEM files).
 //! - [`server`]: `start(ServeConfig)` assembles gRPC (+ health, reflection) and HTTP; graceful
 //!   shutdown. `main.rs`: the `sqdm-learner serve` binary.
-//! - [`client`]: a typed async client (`LearnerSession`) over the generated one, for the
-//!   simulation, the load test and tests; it re-opens and resumes a session after a restart.
 //! - [`cli`]: what both binaries print when they fail (one paragraph, each cause once).
 #![warn(missing_docs)]
 
 pub mod auth;
 pub mod cli;
-pub mod client;
 pub use sqdm_gp as gp;
 pub mod grpc;
 pub mod gsf;

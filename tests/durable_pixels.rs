@@ -1,6 +1,6 @@
 //! Durable pixels: a scan streamed pixel by pixel survives a SIGKILL of the real binary (on its
 //! `--data-dir`) and a dropped connection in the middle of a line. The client
-//! (`sqdm_learner::client::LearnerSession`) keeps the chunks of the line in progress and, after
+//! (`sqdm_learner_client::ScanStream`) keeps the chunks of the line in progress and, after
 //! re-opening, resends what `ScanOpened` says the server lacks. Checked: every pixel the server
 //! acknowledged before the fault is held afterwards, and every answer after the fault (pixel
 //! predictions of the rest of the line and the next, provisional predictions, `Predict`) equals
@@ -14,9 +14,11 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use sqdm_learner::client::{self, LearnerSession, ReconnectPolicy, ScanEvent, scan_line};
 use sqdm_learner::proto;
 use sqdm_learner::server::{self, ServeConfig};
+use sqdm_learner_client::{
+    self as client, LearnerSession, ReconnectPolicy, ScanEvent, ScanStream, scan_line,
+};
 
 const PPL: u32 = 16;
 const LINES: u32 = 9;
@@ -107,13 +109,7 @@ struct Seen {
 
 /// Reads events until the pixel prediction of `line` at `first_pixel` (and, if `completes`,
 /// then the line's provisional prediction), recording them; a rejection fails the test.
-async fn expect(
-    s: &mut LearnerSession,
-    seen: &mut Seen,
-    line: u32,
-    first_pixel: u32,
-    completes: bool,
-) {
+async fn expect(s: &mut ScanStream, seen: &mut Seen, line: u32, first_pixel: u32, completes: bool) {
     let deadline = Instant::now() + WAIT;
     let mut got_pixels = false;
     loop {
@@ -145,14 +141,14 @@ async fn expect(
 }
 
 /// Sends chunk `c` and waits for its answers.
-async fn chunk(s: &mut LearnerSession, seen: &mut Seen, c: proto::ScanPixels) {
+async fn chunk(s: &mut ScanStream, seen: &mut Seen, c: proto::ScanPixels) {
     let (line, end) = (c.line_index, end_of(&c));
     s.send_pixels(c).await.unwrap();
     expect(s, seen, line, end, end == PPL).await;
 }
 
 /// Lines 0-1 as `line`s, then lines `FIRST_CHUNKED..upto` in chunks, each answer awaited.
-async fn scan_lines(s: &mut LearnerSession, seen: &mut Seen, upto: u32) -> Vec<proto::ScanLine> {
+async fn scan_lines(s: &mut ScanStream, seen: &mut Seen, upto: u32) -> Vec<proto::ScanLine> {
     let mut sent = Vec::new();
     for k in 0..FIRST_CHUNKED {
         let l = scan_line(k, values(k), 1.0);
@@ -175,7 +171,7 @@ async fn scan_lines(s: &mut LearnerSession, seen: &mut Seen, upto: u32) -> Vec<p
 
 /// The rest of the scan after the fault: the fault line from chunk `from`, the lines after it
 /// (the last one gets no provisional prediction: nothing beyond the grid), then `Predict`.
-async fn finish(s: &mut LearnerSession, seen: &mut Seen, from: usize, predict: Predictor) {
+async fn finish(s: &mut ScanStream, seen: &mut Seen, from: usize, predict: Predictor) {
     for c in chunks(FAULT_LINE).into_iter().skip(from) {
         chunk(s, seen, c).await;
     }
@@ -228,11 +224,11 @@ impl Predictor {
     }
 }
 
-async fn predictor(url: &str, s: &LearnerSession) -> Predictor {
+async fn predictor(url: &str, s: &ScanStream) -> Predictor {
     Predictor {
         client: client::connect(url).await.unwrap(),
-        id: s.id().to_string(),
-        token: s.token().to_string(),
+        id: s.handle().session_id.clone(),
+        token: s.handle().token.clone(),
     }
 }
 
@@ -245,15 +241,16 @@ async fn reference(method: proto::Method) -> Seen {
     .await
     .unwrap();
     let url = format!("http://{}", srv.grpc_addr);
-    let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
+    let session = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
         .await
         .unwrap();
-    s.open().await.unwrap();
+    let mut s = session.open().await.unwrap();
     let mut seen = Seen::default();
     scan_lines(&mut s, &mut seen, FAULT_LINE).await;
     let p = predictor(&url, &s).await;
     finish(&mut s, &mut seen, 0, p).await;
-    s.close().await.unwrap();
+    drop(s);
+    session.close().await.unwrap();
     srv.shutdown().await;
     seen
 }
@@ -333,10 +330,11 @@ async fn sigkill_mid_line(method: proto::Method, name: &str) {
     let _ = std::fs::remove_dir_all(&dir);
     let (mut child, addr) = start(None, &dir).await;
     let url = format!("http://{addr}");
-    let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
+    let session = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
         .await
         .unwrap();
-    assert_eq!(s.open().await.unwrap().pixels_per_line, PPL);
+    let mut s = session.open().await.unwrap();
+    assert_eq!(s.opened().pixels_per_line, PPL);
     let mut seen = Seen::default();
     let sent = scan_lines(&mut s, &mut seen, FAULT_LINE).await;
     let fault = chunks(FAULT_LINE);
@@ -376,7 +374,8 @@ async fn sigkill_mid_line(method: proto::Method, name: &str) {
     finish(&mut s, &mut after, ACKED_CHUNKS + 1, p).await;
     let compared = assert_same_after_fault(name, &reference, &after, resent_to);
     assert!(compared >= 10, "{compared} pixel predictions compared");
-    s.close().await.unwrap();
+    drop(s);
+    session.close().await.unwrap();
     child.start_kill().unwrap();
     let _ = child.wait().await;
     let _ = std::fs::remove_dir_all(&dir);
@@ -407,10 +406,10 @@ async fn a_reconnection_mid_line_resends_only_the_pixels_the_server_lacks() {
     .await
     .unwrap();
     let url = format!("http://{}", srv.grpc_addr);
-    let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
+    let session = LearnerSession::create(client::connect(&url).await.unwrap(), config(method))
         .await
         .unwrap();
-    s.open().await.unwrap();
+    let mut s = session.open().await.unwrap();
     let mut seen = Seen::default();
     let sent = scan_lines(&mut s, &mut seen, FAULT_LINE).await;
     let fault = chunks(FAULT_LINE);
@@ -450,7 +449,8 @@ async fn a_reconnection_mid_line_resends_only_the_pixels_the_server_lacks() {
     };
     let compared = assert_same_after_fault("reconnection", &reference, &after, from);
     assert!(compared >= 10, "{compared} pixel predictions compared");
-    s.close().await.unwrap();
+    drop(s);
+    session.close().await.unwrap();
     srv.shutdown().await;
 }
 
@@ -466,17 +466,17 @@ async fn a_chunk_on_a_superseded_stream_is_refused_and_ends_it() {
     .await
     .unwrap();
     let url = format!("http://{}", srv.grpc_addr);
-    let mut s = LearnerSession::create(
+    let session = LearnerSession::create(
         client::connect(&url).await.unwrap(),
         config(proto::Method::Fitc),
     )
     .await
     .unwrap();
-    s.open().await.unwrap();
+    let mut s = session.open().await.unwrap();
     let mut seen = Seen::default();
     scan_lines(&mut s, &mut seen, FIRST_CHUNKED).await;
     let mut c = client::connect(&url).await.unwrap();
-    let (old_tx, mut old_rx, _) = common::open_scan(&mut c, s.id(), s.token(), WAIT)
+    let (old_tx, mut old_rx, _) = common::open_scan(&mut c, session.id(), session.token(), WAIT)
         .await
         .unwrap();
     let pixels = |c: proto::ScanPixels| proto::ScanRequest {
@@ -494,9 +494,10 @@ async fn a_chunk_on_a_superseded_stream_is_refused_and_ends_it() {
         "{answer:?}"
     );
     // A second stream opens the session: it reports the pixel the first one delivered.
-    let (new_tx, mut new_rx, opened) = common::open_scan(&mut c, s.id(), s.token(), WAIT)
-        .await
-        .unwrap();
+    let (new_tx, mut new_rx, opened) =
+        common::open_scan(&mut c, session.id(), session.token(), WAIT)
+            .await
+            .unwrap();
     assert_eq!(
         (
             opened.line_in_progress,

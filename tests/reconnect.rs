@@ -1,4 +1,4 @@
-//! The Rust client (`sqdm_learner::client::LearnerSession`) rides out a server restart: the real
+//! The Rust client (`sqdm_learner_client::LearnerSession`) rides out a server restart: the real
 //! binary on its `--data-dir` is SIGKILLed by PID in the middle of a scan and started again on
 //! the same address; the session re-opens its Scan stream with bounded backoff, resends the
 //! lines after `ScanOpened.lines_received`, and the scan finishes with every line held.
@@ -9,8 +9,11 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use sqdm_learner::client::{self, ClientError, LearnerSession, ReconnectPolicy, scan_line};
 use sqdm_learner::proto;
+use sqdm_learner_client::{
+    self as client, ClientError, LearnerSession, ReconnectPolicy, ScanStream, SessionHandle,
+    scan_line,
+};
 
 const PPL: u32 = 16;
 const LINES: u32 = 12;
@@ -39,7 +42,7 @@ async fn start(addr: Option<SocketAddr>, data_dir: &Path) -> (tokio::process::Ch
 }
 
 /// Waits for the provisional prediction of `target`.
-async fn ack(s: &mut LearnerSession, target: u32) -> Result<(), ClientError> {
+async fn ack(s: &mut ScanStream, target: u32) -> Result<(), ClientError> {
     let p = s
         .next_prediction(target, Instant::now() + WAIT)
         .await?
@@ -54,11 +57,11 @@ async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir
     let _ = std::fs::remove_dir_all(&dir);
     let (mut server, addr) = start(None, &dir).await;
     let url = format!("http://{addr}");
-    let mut s = LearnerSession::create(client::connect(&url).await.unwrap(), config())
+    let mut session = LearnerSession::create(client::connect(&url).await.unwrap(), config())
         .await
         .unwrap();
-    assert!(s.id().starts_with("r0-"), "{}", s.id());
-    s.open().await.unwrap();
+    assert!(session.id().starts_with("r0-"), "{}", session.id());
+    let mut s = session.open().await.unwrap();
     let mut sent = Vec::new();
     for k in 0..5 {
         s.send_line(line(k)).await.unwrap();
@@ -109,7 +112,7 @@ async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir
     s.send_line(line(LINES - 1)).await.unwrap();
     let deadline = Instant::now() + WAIT;
     let info = loop {
-        let info = s.info().await.unwrap();
+        let info = session.info().await.unwrap();
         if info.lines_received == LINES || Instant::now() > deadline {
             break info;
         }
@@ -117,14 +120,16 @@ async fn a_scan_resumes_after_the_server_is_killed_and_restarted_on_its_data_dir
     };
     assert_eq!(info.lines_received, LINES, "every line is held");
     // A session that is gone is not transient: reopen says so at once.
-    s.close().await.unwrap();
-    let mut gone = LearnerSession::attach(
+    drop(s);
+    session.close().await.unwrap();
+    let gone = LearnerSession::attach(
         client::connect(&url).await.unwrap(),
-        info.session_id.clone(),
-        "0".repeat(64),
-        info.session_id.clone(),
+        SessionHandle::new(info.session_id.clone(), "0".repeat(64)),
     );
-    let e = gone.reopen(&ReconnectPolicy::default()).await.unwrap_err();
+    let e = gone
+        .open_with(&ReconnectPolicy::default())
+        .await
+        .unwrap_err();
     assert!(!e.is_transient(), "{e}");
     server.start_kill().unwrap();
     let _ = server.wait().await;

@@ -58,7 +58,7 @@ pub enum RunError {
     Feedforward(#[from] FeedforwardError),
     /// The learner could not be reached.
     #[error(transparent)]
-    Learner(#[from] sqdm_learner::client::ClientError),
+    Learner(#[from] sqdm_learner_client::ClientError),
     /// The in-process learner did not start.
     #[error("starting the learner: {0}")]
     Serve(#[from] sqdm_learner::server::ServeError),

@@ -17,8 +17,12 @@
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::time::{Duration, Instant};
 
-use sqdm_learner::client::{ClientError, LearnerSession, ReconnectPolicy, ScanEvent, scan_line};
-use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
+use sqdm_learner_client::proto::{self, GridGeometry, SessionConfig};
+use sqdm_learner_client::{
+    ClientError, CreateOptions, LearnerSession, ReconnectPolicy, ScanEvent, ScanStream, scan_line,
+};
+
+use crate::step;
 use tokio::runtime::Handle;
 use tonic::transport::Channel;
 
@@ -29,7 +33,7 @@ use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
 
 /// The generated gRPC client on a tonic channel, as every learner source holds it.
-pub type LearnerClient = sqdm_learner::proto::learner_client::LearnerClient<Channel>;
+pub type LearnerClient = proto::learner_client::LearnerClient<Channel>;
 
 /// The kernel's form over (x, y).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -260,7 +264,8 @@ pub struct LearnerFeedforward {
     pub pixelwise: bool,
     /// The ESC's time constant, s, sent with the pixel dwell when `options.esc_lag`.
     pub esc_tau_s: f64,
-    session: Option<LearnerSession>,
+    /// The scan's session and its open stream.
+    session: Option<(LearnerSession, ScanStream)>,
     outage: Option<Outage>,
     /// Times the stream was re-opened after a break.
     pub reconnects: u32,
@@ -288,7 +293,7 @@ struct Outage {
 /// Reads the answers of the chunks sent until none is outstanding or `deadline` passes; the
 /// pixel prediction answering the last chunk if it is the one `expect`s (line, first pixel).
 async fn read_chunk_answers(
-    session: &mut LearnerSession,
+    session: &mut ScanStream,
     outstanding: &mut usize,
     expect: Option<(u32, u32)>,
     deadline: Instant,
@@ -374,7 +379,7 @@ impl LearnerFeedforward {
     /// policy's backoff between tries, and resends the lines before `line` that the server
     /// lacks. The budget left for the line itself when the stream is back; `None` if it is not.
     fn try_resume(&mut self, measured: &[Vec<f64>], line: usize, backward_s: f64) -> Option<f64> {
-        let (Some(o), Some(session)) = (self.outage.as_mut(), self.session.as_mut()) else {
+        let (Some(o), Some((_, session))) = (self.outage.as_mut(), self.session.as_mut()) else {
             return None;
         };
         if o.gave_up {
@@ -499,7 +504,7 @@ impl Feedforward for LearnerFeedforward {
         self.width = grid.width;
         let config = self.session_config(grid, dip, backward_s);
         let client = self.client.clone();
-        let create = sqdm_learner::client::CreateOptions {
+        let create = CreateOptions {
             api_key: self
                 .options
                 .access
@@ -509,9 +514,9 @@ impl Feedforward for LearnerFeedforward {
             affinity_key: None,
         };
         let session = self.handle.block_on(async move {
-            let mut s = LearnerSession::create_with(client, config, &create).await?;
-            s.open().await?;
-            Ok(s)
+            let s = LearnerSession::create_with(client, config, &create).await?;
+            let stream = s.open().await?;
+            Ok((s, stream))
         });
         self.session = Some(session.map_err(err)?);
         Ok(())
@@ -536,7 +541,7 @@ impl Feedforward for LearnerFeedforward {
                 None => return Ok(unavailable(backward_s)),
             }
         }
-        let session = self
+        let (_, session) = self
             .session
             .as_mut()
             .ok_or_else(|| FeedforwardError::Learner("predict_next before start".into()))?;
@@ -549,13 +554,13 @@ impl Feedforward for LearnerFeedforward {
                 self.handle.block_on(async {
                     // The chunks' own answers come first on the stream.
                     read_chunk_answers(session, outstanding, None, deadline).await?;
-                    session.answers(line as u32 + 1, sent, deadline).await
+                    step::answers(session, line as u32 + 1, sent, deadline).await
                 })
             }
             _ => {
                 let mut l = scan_line(line as u32, values, budget_s);
                 l.feedforward = used;
-                self.handle.block_on(session.line_with_deadline(l))
+                self.handle.block_on(step::line_with_deadline(session, l))
             }
         };
         let answers = match answers {
@@ -658,7 +663,7 @@ impl Feedforward for LearnerFeedforward {
         if !self.pixelwise || self.outage.is_some() {
             return Ok(None);
         }
-        let session = self
+        let (_, session) = self
             .session
             .as_mut()
             .ok_or_else(|| FeedforwardError::Learner("pixel_measured before start".into()))?;
@@ -713,7 +718,8 @@ impl Feedforward for LearnerFeedforward {
         if self.options.access.keep_open {
             return;
         }
-        if let Some(s) = self.session.take() {
+        if let Some((s, stream)) = self.session.take() {
+            drop(stream);
             // Closing is a courtesy (the server evicts idle sessions): its failure changes
             // nothing about the scan.
             if let Err(e) = self.handle.block_on(s.close()) {

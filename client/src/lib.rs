@@ -5,7 +5,8 @@
 //!   extremum seeking controller (the feedback part); [`surface`]: test surfaces from
 //!   electrostatics; [`image`]: PNG maps and plots.
 //! - [`feedforward`]: where `V_FF` comes from (none, previous line, linear); [`learner`]: the
-//!   learner service as a source (over `sqdm_learner::client::LearnerSession`); [`source`]: the
+//!   learner service as a source (over `sqdm_learner_client`'s session and stream; [`step`]:
+//!   a line sent and its predictions awaited until its deadline); [`source`]: the
 //!   list of every source and how each is built; [`oracle`]: the true next line (the limit).
 //! - [`scan`]: one simulated 2DOF scan; [`report`]: its MSE and per-line record.
 //! - [`run`]: a scan end to end (settings, a learner in this process, images and report);
@@ -31,6 +32,6 @@ pub mod reproduce;
 pub mod run;
 pub mod scan;
 pub mod source;
+pub mod step;
 pub mod surface;
-pub mod surface_file;
 pub mod sweep;

@@ -34,16 +34,17 @@ use hdrhistogram::Histogram;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
-use sqdm_learner::client::{
-    ClientError, LearnerSession, LineAnswers, ReconnectPolicy, ScanEvent, scan_line,
+use sqdm_learner_client::proto::{self, GridGeometry, SessionConfig};
+use sqdm_learner_client::{
+    ClientError, LearnerSession, ReconnectPolicy, ScanEvent, ScanStream, scan_line,
 };
-use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use thiserror::Error;
 use tokio::sync::Mutex;
 
 use crate::learner::LearnerClient;
 use crate::plant::{Dip, PlantConfig, SimRng};
 use crate::source::Source;
+use crate::step::{self, LineAnswers, Timed};
 use crate::surface::{Grid, Surface, SurfaceConfig, SurfaceError, SurfaceKind};
 
 /// Why the load test could not run (failed calls during it are counted, not returned).
@@ -111,7 +112,7 @@ impl Default for LoadConfig {
             duration_s: 10.0,
             line_period_s: 1.0,
             pixels: 32,
-            method: Source::Fitc,
+            method: Source::FITC,
             noise_v: 2e-4,
             seed: 1,
             budget_s: None,
@@ -591,18 +592,7 @@ async fn microscope(
                 .map(|v| v + noise.map(|n| n.sample(&mut rng)).unwrap_or(0.0))
                 .collect()
         };
-        if let Err(e) = scan_image(
-            &mut session,
-            &client,
-            &g,
-            &cfg,
-            end,
-            &tally,
-            &mut noisy,
-            &mut st,
-        )
-        .await
-        {
+        if let Err(e) = scan_image(&session, &g, &cfg, end, &tally, &mut noisy, &mut st).await {
             tally.lock().await.error(e.to_string());
         }
         disconnect_at = st.disconnect_at;
@@ -656,16 +646,13 @@ impl ImageState {
 
 /// Drops the session's stream (the server sees the client go) and waits `disconnect_for_s`.
 async fn disconnect(
-    session: &mut LearnerSession,
-    client: LearnerClient,
+    stream: &mut ScanStream,
     cfg: &LoadConfig,
     st: &ImageState,
     line: u32,
     tally: &Mutex<Tally>,
 ) {
-    let id = session.id().to_string();
-    // A session created by `create` has its id as its affinity key.
-    *session = LearnerSession::attach(client, id.clone(), session.token().to_string(), id);
+    stream.disconnect();
     tally.lock().await.event(serde_json::json!({
         "kind": "disconnect", "microscope": st.id, "image": st.image, "line": line,
         "for_s": cfg.disconnect_for_s,
@@ -676,7 +663,7 @@ async fn disconnect(
 /// Re-opens the stream with bounded backoff (until the run's end) and resends the lines the
 /// server lacks; counts acknowledged lines it no longer held.
 async fn resume(
-    session: &mut LearnerSession,
+    session: &mut ScanStream,
     st: &ImageState,
     end: Instant,
     tally: &Mutex<Tally>,
@@ -705,8 +692,7 @@ async fn resume(
 /// Streams one image's lines, one every `line_period_s`, until the image or the time is up.
 #[allow(clippy::too_many_arguments)]
 async fn scan_image(
-    session: &mut LearnerSession,
-    client: &LearnerClient,
+    session: &LearnerSession,
     g: &Grid,
     cfg: &LoadConfig,
     end: Instant,
@@ -718,7 +704,7 @@ async fn scan_image(
     // A refined prediction after the budget is late: wait for one until 80 % of the rest of the
     // period (the next line goes out on time regardless).
     let wait = budget + 0.8 * (cfg.line_period_s - budget);
-    session.open().await?;
+    let session = &mut session.open().await?;
     let warm_budget = budget.min(1.0);
     for line in 0..g.height {
         let t_line = Instant::now();
@@ -734,7 +720,6 @@ async fn scan_image(
         let (answers, t_sent) = if pixelwise {
             pixel_line(
                 session,
-                client,
                 st,
                 line as u32,
                 values,
@@ -764,7 +749,7 @@ async fn scan_image(
                 Err(e) => return Err(e),
             };
             if !st.pixels && !warm && st.disconnect_due() {
-                disconnect(session, client.clone(), cfg, st, line as u32, tally).await;
+                disconnect(session, cfg, st, line as u32, tally).await;
                 resume(session, st, end, tally, "disconnect").await?;
             }
             (answers, t_line)
@@ -837,9 +822,7 @@ async fn scan_image(
             if let Some(e) = &answers.rejected {
                 t.error(format!("line {} rejected: {}", e.line_index, e.message));
             }
-            let ms = |a: &Option<sqdm_learner::client::Timed>| {
-                a.as_ref().map(|p| p.after.as_secs_f64() * 1e3)
-            };
+            let ms = |a: &Option<Timed>| a.as_ref().map(|p| p.after.as_secs_f64() * 1e3);
             t.event(serde_json::json!({
                 "kind": "line", "microscope": st.id, "image": st.image, "line": line,
                 "pixelwise": pixelwise, "provisional_ms": ms(&answers.provisional),
@@ -866,7 +849,7 @@ enum PixelAck {
 
 /// Waits for the `PixelPrediction` that says the server holds pixels `..end` of `line`.
 async fn pixel_ack(
-    session: &mut LearnerSession,
+    session: &mut ScanStream,
     line: u32,
     end: u32,
     deadline: Instant,
@@ -904,8 +887,7 @@ fn pixels_held(message: &str) -> Option<usize> {
 /// answers and when the line was completed.
 #[allow(clippy::too_many_arguments)]
 async fn pixel_line(
-    session: &mut LearnerSession,
-    client: &LearnerClient,
+    session: &mut ScanStream,
     st: &mut ImageState,
     line: u32,
     values: Vec<f64>,
@@ -1008,7 +990,7 @@ async fn pixel_line(
             Err(e) => return Err(e),
         }
         if !last && j + 1 == chunks as u32 / 2 && st.disconnect_due() {
-            disconnect(session, client.clone(), cfg, st, line, tally).await;
+            disconnect(session, cfg, st, line, tally).await;
             resume(session, st, end, tally, "disconnect").await?;
             probing = true;
         }
@@ -1029,7 +1011,7 @@ async fn pixel_line(
     let answers = if last_line {
         LineAnswers::default()
     } else {
-        match session.answers(line + 1, t_sent, until).await {
+        match step::answers(session, line + 1, t_sent, until).await {
             Ok(a) => a,
             Err(e) if e.is_transient() => {
                 tally
@@ -1047,7 +1029,7 @@ async fn pixel_line(
 
 /// Sends one line and waits for the next line's answers until `until`.
 async fn line_step(
-    session: &mut LearnerSession,
+    session: &mut ScanStream,
     l: proto::ScanLine,
     last: bool,
     t_line: Instant,
@@ -1058,7 +1040,7 @@ async fn line_step(
     if last {
         return Ok(LineAnswers::default());
     }
-    session.answers(target, t_line, until).await
+    step::answers(session, target, t_line, until).await
 }
 
 /// The server's /metrics text (plain HTTP/1.0 on `addr`); `None` if it cannot be read.
@@ -1194,12 +1176,12 @@ mod tests {
     #[test]
     fn a_source_without_a_learner_method_or_no_microscope_is_refused() {
         let no_learner = LoadConfig {
-            method: Source::Previous,
+            method: Source::PREVIOUS,
             ..Default::default()
         };
         assert!(matches!(
             no_learner.check(),
-            Err(LoadError::NotALearnerMethod(Source::Previous))
+            Err(LoadError::NotALearnerMethod(Source::PREVIOUS))
         ));
         let none = LoadConfig {
             microscopes: 0,

@@ -18,8 +18,8 @@ use sqdm_client::reproduce::ReproduceConfig;
 use sqdm_client::run::{Job, Settings, jobs_or_cores, local_learner, run_job, write_outputs};
 use sqdm_client::scan::ScanConfig;
 use sqdm_client::source::Source;
+use sqdm_client::surface::MapFile;
 use sqdm_client::surface::SurfaceKind;
-use sqdm_client::surface_file::MapFile;
 use sqdm_client::sweep::SweepConfig;
 use sqdm_learner::server::RunningServer;
 
@@ -301,7 +301,7 @@ async fn learner(
         return Ok((None, None));
     }
     match server {
-        Some(url) => Ok((Some(sqdm_learner::client::connect(url).await?), None)),
+        Some(url) => Ok((Some(sqdm_learner_client::connect(url).await?), None)),
         None => {
             let (s, c) = local_learner().await?;
             eprintln!(
@@ -672,7 +672,7 @@ mod tests {
         };
         assert_eq!(
             (a.ff, a.surface, a.dip),
-            (Source::Fitc, SurfaceKind::R1, Dip::Plus)
+            (Source::FITC, SurfaceKind::R1, Dip::Plus)
         );
         for (spelling, dip) in [
             ("minus", Dip::Minus),
@@ -686,7 +686,7 @@ mod tests {
             let Cmd::Scan(a) = parse(&["scan", "--dip", spelling, "--ff", "sod-sw"]) else {
                 panic!("not a scan")
             };
-            assert_eq!((a.dip, a.ff), (dip, Source::SodSw), "{spelling}");
+            assert_eq!((a.dip, a.ff), (dip, Source::SOD_SW), "{spelling}");
         }
         let Cmd::Sweep(a) = parse(&[
             "sweep",
@@ -713,7 +713,7 @@ mod tests {
         let Cmd::Load(a) = parse(&["load", "--method", "ssgpr"]) else {
             panic!("not load")
         };
-        assert_eq!(a.method, Source::Ssgpr);
+        assert_eq!(a.method, Source::SSGPR);
         let Cmd::Family(a) = parse(&[
             "family",
             "--seeds",
@@ -728,7 +728,7 @@ mod tests {
         assert_eq!(a.seeds.0, [201, 202, 203]);
         assert_eq!(
             a.sources,
-            [Source::Previous, Source::Robust, Source::Oracle]
+            [Source::PREVIOUS, Source::ROBUST, Source::ORACLE]
         );
         assert_eq!(a.dips, [Dip::Plus]);
         assert_eq!(a.surfaces, [SurfaceKind::Random]);

@@ -84,7 +84,7 @@ pub async fn start_local_learner() -> Result<RunningServer, RunError> {
 /// A learner started in this process and a client of it.
 pub async fn local_learner() -> Result<(RunningServer, LearnerClient), RunError> {
     let server = start_local_learner().await?;
-    let client = sqdm_learner::client::connect(&format!("http://{}", server.grpc_addr)).await?;
+    let client = sqdm_learner_client::connect(&format!("http://{}", server.grpc_addr)).await?;
     Ok((server, client))
 }
 
@@ -98,7 +98,7 @@ pub fn feedforward(
 ) -> Result<Box<dyn crate::feedforward::Feedforward>, RunError> {
     let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
     Ok(match job.source {
-        Source::Oracle => Box::new(crate::oracle::Oracle::new(surface, job.dip)),
+        Source::ORACLE => Box::new(crate::oracle::Oracle::new(surface, job.dip)),
         _ => job.source.build(
             learner,
             &job.learner,

@@ -108,7 +108,7 @@ async fn where_the_gp_overshoots_the_default_policy_still_completes_like_the_pre
         learner: Default::default(),
     };
     let mut out = Vec::new();
-    for src in [Source::Previous, Source::Fitc, Source::Robust] {
+    for src in [Source::PREVIOUS, Source::FITC, Source::ROBUST] {
         let c = src.method().map(|_| client.clone());
         let (r, _) = run_job(s.clone(), job(src), c, |_, _| {}).await.unwrap();
         out.push(r);

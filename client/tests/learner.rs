@@ -41,10 +41,10 @@ async fn fitc_beats_previous_line(
     t: f64,
     client: LearnerClient,
 ) -> (sqdm_client::report::Report, sqdm_client::scan::ScanOutcome) {
-    let (prev, _) = run_job(s.clone(), job(Source::Previous, t), None, |_, _| {})
+    let (prev, _) = run_job(s.clone(), job(Source::PREVIOUS, t), None, |_, _| {})
         .await
         .unwrap();
-    let (fitc, outcome) = run_job(s.clone(), job(Source::Fitc, t), Some(client), |_, _| {})
+    let (fitc, outcome) = run_job(s.clone(), job(Source::FITC, t), Some(client), |_, _| {})
         .await
         .unwrap();
     assert!(
@@ -170,7 +170,7 @@ async fn noise_prior_keeps_fitc_on_the_dip_at_5_min_on_r1() {
             .map(|&(_, v)| v)
             .collect()
     };
-    let mut with = job(Source::Fitc, 300.0);
+    let mut with = job(Source::FITC, 300.0);
     with.scan.seed = 1;
     let mut without = with.clone();
     without.learner.noise_prior_dip_widths = None;

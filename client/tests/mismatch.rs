@@ -221,13 +221,13 @@ fn a_source_that_tells_the_learner_nothing_reuses_the_scans_of_the_same_physical
         .iter()
         .map(|s| m(s))
         .collect();
-    assert_eq!(stands_in(&esc, 0, Source::Previous), None);
-    assert_eq!(stands_in(&esc, 1, Source::Previous), Some(0));
-    assert_eq!(stands_in(&esc, 2, Source::Previous), None);
-    assert_eq!(stands_in(&esc, 3, Source::Previous), Some(2));
-    assert_eq!(stands_in(&esc, 4, Source::Oracle), Some(0));
+    assert_eq!(stands_in(&esc, 0, Source::PREVIOUS), None);
+    assert_eq!(stands_in(&esc, 1, Source::PREVIOUS), Some(0));
+    assert_eq!(stands_in(&esc, 2, Source::PREVIOUS), None);
+    assert_eq!(stands_in(&esc, 3, Source::PREVIOUS), Some(2));
+    assert_eq!(stands_in(&esc, 4, Source::ORACLE), Some(0));
     for k in 0..esc.len() {
-        assert_eq!(stands_in(&esc, k, Source::Robust), None);
+        assert_eq!(stands_in(&esc, k, Source::ROBUST), None);
     }
 }
 
@@ -325,7 +325,7 @@ async fn the_learner_is_told_the_stated_time_constant() {
     let (server, client) = local_learner().await.unwrap();
     let s = random(3, 12);
     for (f, want) in [("true", 0.04), ("tau:4", 0.16), ("tau:0.25+slew:0.5", 0.01)] {
-        for source in [Source::Robust, Source::Previous] {
+        for source in [Source::ROBUST, Source::PREVIOUS] {
             let job = Job {
                 dip: Dip::Plus,
                 source,
@@ -340,7 +340,7 @@ async fn the_learner_is_told_the_stated_time_constant() {
             let ff = feedforward(&s, &job, learner).unwrap();
             let told = ff.stated_esc_tau_s();
             match source {
-                Source::Previous => assert_eq!(told, None),
+                Source::PREVIOUS => assert_eq!(told, None),
                 _ => assert!((told.unwrap() - want).abs() < 1e-15, "{f}: {told:?}"),
             }
             // The ESC the scan runs keeps the true time constant.

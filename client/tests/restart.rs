@@ -138,7 +138,7 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let (first, addr, _) = Learner::serving(&bin, None, &data);
     let logs = Arc::new(Mutex::new(vec![first.log.clone()]));
     let server = Arc::new(Mutex::new(Some(first)));
-    let client = sqdm_learner::client::connect(&format!("http://{addr}"))
+    let client = sqdm_learner_client::connect(&format!("http://{addr}"))
         .await
         .unwrap_or_else(|e| {
             panic!(
@@ -156,7 +156,7 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let surface = Arc::new(Surface::build(&cfg, &PlantConfig::default()).unwrap());
     let job = Job {
         dip: Dip::Plus,
-        source: Source::Fitc,
+        source: Source::FITC,
         plant: PlantConfig::default(),
         esc: EscConfig::default(),
         // 24 lines, 5 s a line: the learner has a 2.5 s backward scan per line (the lines
@@ -266,7 +266,7 @@ async fn the_load_test_resumes_its_sessions_after_a_learner_restart() {
     let data = std::env::temp_dir().join(format!("sqdm-load-restart-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
     let (mut server, addr, http) = Learner::serving(&bin, None, &data);
-    let client = sqdm_learner::client::connect(&format!("http://{addr}"))
+    let client = sqdm_learner_client::connect(&format!("http://{addr}"))
         .await
         .unwrap_or_else(|e| panic!("{e}; the server wrote:\n{}", server.log()));
     // 80 lines of 0.25 s: every image outlasts the 12 s run, so each microscope keeps one

@@ -1,15 +1,16 @@
-//! The typed session client (`sqdm_learner::client::LearnerSession`) against a learner in this
+//! The typed session client (`sqdm_learner_client`) against a learner in this
 //! process on loopback: the sequence the simulation and the load test use, resuming a stream,
 //! a rejected line, API keys and the affinity key.
 
 use std::time::{Duration, Instant};
 
+use sqdm_client::step::{answers, line_with_deadline};
 use sqdm_learner::auth::{Secret, SecurityConfig};
-use sqdm_learner::client::{
-    ClientError, CreateOptions, LearnerSession, affinity_key, connect, scan_line,
-};
-use sqdm_learner::proto::{self, GridGeometry, SessionConfig};
 use sqdm_learner::server::{RunningServer, ServeConfig};
+use sqdm_learner_client::proto::{self, GridGeometry, SessionConfig};
+use sqdm_learner_client::{
+    ClientError, CreateOptions, LearnerSession, SessionHandle, affinity_key, connect, scan_line,
+};
 
 const PPL: usize = 8;
 
@@ -50,15 +51,15 @@ async fn server(api_keys: Vec<Secret>) -> RunningServer {
 async fn lines_get_predictions_in_time_and_a_reopened_stream_says_where_to_resume() {
     let srv = server(vec![]).await;
     let client = connect(&format!("http://{}", srv.grpc_addr)).await.unwrap();
-    let mut s = LearnerSession::create(client.clone(), config())
+    let session = LearnerSession::create(client.clone(), config())
         .await
         .unwrap();
-    let opened = s.open().await.unwrap();
+    let mut s = session.open().await.unwrap();
+    let opened = s.opened().clone();
     assert_eq!((opened.lines_received, opened.last_line_index), (0, -1));
     for y in 0..3 {
         // A generous budget: the refined prediction of a 8-pixel grid comes long before it.
-        let a = s
-            .line_with_deadline(scan_line(y as u32, line(y), 5.0))
+        let a = line_with_deadline(&mut s, scan_line(y as u32, line(y), 5.0))
             .await
             .unwrap();
         let best = a.best().expect("a prediction within 5 s");
@@ -71,32 +72,29 @@ async fn lines_get_predictions_in_time_and_a_reopened_stream_says_where_to_resum
         }
     }
     // A new stream on the same session: the server holds three lines.
-    let again = s.open().await.unwrap();
+    let mut s = session.open().await.unwrap();
+    let again = s.opened();
     assert_eq!((again.lines_received, again.last_line_index), (3, 2));
-    assert_eq!(s.opened(), Some(&again));
-    // The same session from its id and token alone.
-    let mut other = LearnerSession::attach(
-        client,
-        s.id().to_string(),
-        s.token().to_string(),
-        s.id().to_string(),
-    );
+    // The same session from its handle alone, as another process would read it.
+    let saved = serde_json::to_string(session.handle()).unwrap();
+    let handle: SessionHandle = serde_json::from_str(&saved).unwrap();
+    let mut other = LearnerSession::attach(client, handle);
     assert_eq!(other.info().await.unwrap().lines_received, 3);
     // A line of the wrong length is rejected; the stream stays open for the next line.
-    let a = s
-        .line_with_deadline(scan_line(3, vec![0.5; PPL - 1], 5.0))
+    let a = line_with_deadline(&mut s, scan_line(3, vec![0.5; PPL - 1], 5.0))
         .await
         .unwrap();
     let e = a.rejected.clone().expect("the short line is rejected");
     assert_eq!(e.line_index, 3);
+    assert_eq!(e.code, tonic::Code::InvalidArgument as u32);
     assert!(e.message.contains("values"), "{}", e.message);
     assert!(a.best().is_none());
-    let a = s
-        .line_with_deadline(scan_line(3, line(3), 5.0))
+    let a = line_with_deadline(&mut s, scan_line(3, line(3), 5.0))
         .await
         .unwrap();
     assert!(a.best().is_some());
-    s.close().await.unwrap();
+    drop(s);
+    session.close().await.unwrap();
     assert!(matches!(
         other.info().await,
         Err(ClientError::Status {
@@ -111,17 +109,15 @@ async fn lines_get_predictions_in_time_and_a_reopened_stream_says_where_to_resum
 async fn answers_missed_by_a_deadline_are_not_lost_to_the_next_wait() {
     let srv = server(vec![]).await;
     let client = connect(&format!("http://{}", srv.grpc_addr)).await.unwrap();
-    let mut s = LearnerSession::create(client, config()).await.unwrap();
-    s.open().await.unwrap();
+    let session = LearnerSession::create(client, config()).await.unwrap();
+    let mut s = session.open().await.unwrap();
     let sent = Instant::now();
     s.send_line(scan_line(0, line(0), 5.0)).await.unwrap();
     // A deadline already past: only what is there already, and no error.
-    let first = s
-        .answers(1, sent, Instant::now() - Duration::from_millis(1))
+    let first = answers(&mut s, 1, sent, Instant::now() - Duration::from_millis(1))
         .await
         .unwrap();
-    let rest = s
-        .answers(1, sent, Instant::now() + Duration::from_secs(5))
+    let rest = answers(&mut s, 1, sent, Instant::now() + Duration::from_secs(5))
         .await
         .unwrap();
     // Between the two waits each prediction of line 1 arrives exactly once.
@@ -134,7 +130,8 @@ async fn answers_missed_by_a_deadline_are_not_lost_to_the_next_wait() {
         first.refined.is_some() != rest.refined.is_some(),
         "{first:?} {rest:?}"
     );
-    s.close().await.unwrap();
+    drop(s);
+    session.close().await.unwrap();
     srv.shutdown().await;
 }
 
@@ -157,11 +154,11 @@ async fn create_carries_the_api_key_and_the_affinity_key_becomes_the_session_id(
         api_key: Some("test-key-0123".into()),
         affinity_key: Some(key.clone()),
     };
-    let mut s = LearnerSession::create_with(client, config(), &opts)
+    let s = LearnerSession::create_with(client, config(), &opts)
         .await
         .unwrap();
     assert_eq!(s.id(), key);
-    s.open().await.unwrap();
+    assert_eq!(s.open().await.unwrap().opened().lines_received, 0);
     s.close().await.unwrap();
     srv.shutdown().await;
 }

@@ -23,7 +23,7 @@ use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
 
 use super::feed::{LiveEvent, MAX_WATCHERS, Snapshot};
-use crate::http::{HttpState, SessionView};
+use crate::http::view::{HttpState, SessionView};
 use crate::service::Slot;
 
 const PAGE: &str = include_str!("assets/live.html");

@@ -1,12 +1,13 @@
-//! Wire <-> domain: `TryFrom` for what a client sends (an unknown enum value is an error naming
-//! the field), `From` for what the server sends. NaN never leaves the server: an NLML that could
+//! Wire <-> domain: the session's enums by one table each ([`Wire`]), `TryFrom` for what a
+//! client sends (an unknown enum value is an error naming the field), `From` for what the server
+//! sends. NaN never leaves the server: an NLML that could
 //! not be evaluated is sent as 0 (the failure text says why).
 
-use crate::gp::model::{KernelForm, Method};
+use super::wire::Wire;
 use crate::gp::prior::Prior;
 use crate::session::{
     Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
-    LineInput, LinePrediction, PixelPrediction, PixelsInput, PredictionKind, Predictor,
+    LineInput, LinePrediction, PixelPrediction, PixelsInput, Policy, PredictionKind, Predictor,
     PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
     epoch_seconds,
 };
@@ -15,95 +16,78 @@ fn invalid(msg: String) -> SessionError {
     SessionError::Invalid(msg)
 }
 
-fn method_from_proto(v: i32) -> Result<Option<Method>, SessionError> {
-    use super::Method as P;
-    Ok(Some(match P::try_from(v) {
-        Ok(P::Unspecified) => return Ok(None),
-        Ok(P::Fitc) => Method::Fitc,
-        Ok(P::Ssgpr) => Method::Ssgpr,
-        Ok(P::Exact) => Method::Exact,
-        Ok(P::SodSlidingWindow) => Method::SodSlidingWindow,
-        Ok(P::SodEvolving) => Method::SodEvolving,
-        Ok(P::SodClustered) => Method::SodClustered,
-        Ok(P::Kronecker) => Method::Kronecker,
-        Err(_) => return Err(invalid(format!("config.method {v} is not a known Method"))),
-    }))
+/// The domain value of the config's enum `field` (`config.method`), `None` if not set.
+fn decode<D: Wire>(field: &str, v: i32) -> Result<Option<D>, SessionError> {
+    D::from_wire(v).map_err(|e| invalid(format!("{field} {e}")))
 }
 
-impl From<Method> for super::Method {
-    fn from(m: Method) -> Self {
-        match m {
-            Method::Fitc => Self::Fitc,
-            Method::Ssgpr => Self::Ssgpr,
-            Method::Exact => Self::Exact,
-            Method::SodSlidingWindow => Self::SodSlidingWindow,
-            Method::SodEvolving => Self::SodEvolving,
-            Method::SodClustered => Self::SodClustered,
-            Method::Kronecker => Self::Kronecker,
-        }
+sqdm_proto::wire_enum! {
+    impl Wire for Dip => super::Dip {
+        Unspecified => Unspecified,
+        VMinus => VMinus,
+        VPlus => VPlus,
     }
 }
 
-impl From<Dip> for super::Dip {
-    fn from(d: Dip) -> Self {
-        match d {
-            Dip::Unspecified => Self::Unspecified,
-            Dip::VMinus => Self::VMinus,
-            Dip::VPlus => Self::VPlus,
-        }
+sqdm_proto::wire_enum! {
+    impl Wire for SessionState => super::SessionState {
+        Waiting => Waiting,
+        Active => Active,
+        Fitting => Fitting,
+        Complete => Complete,
     }
 }
 
-impl From<SessionState> for super::SessionState {
-    fn from(s: SessionState) -> Self {
-        match s {
-            SessionState::Waiting => Self::Waiting,
-            SessionState::Active => Self::Active,
-            SessionState::Fitting => Self::Fitting,
-            SessionState::Complete => Self::Complete,
-        }
+sqdm_proto::wire_enum! {
+    impl Wire for PredictionKind => super::PredictionKind {
+        Provisional => Provisional,
+        Refined => Refined,
+    } absent => Unspecified
+}
+
+sqdm_proto::wire_enum! {
+    impl Wire for FeedforwardPolicy => super::FeedforwardPolicy {
+        Gp => Gp,
+        Select => Select,
+    } absent => Unspecified
+}
+
+sqdm_proto::wire_enum! {
+    impl Wire for Predictor => super::Predictor {
+        Gp => Gp,
+        PreviousLine => PreviousLine,
+        Linear => Linear,
+        MeasuredLine => MeasuredLine,
+    } absent => Unspecified
+}
+
+sqdm_proto::wire_enum! {
+    impl Wire for GuardReason => super::GuardReason {
+        NonFiniteMean => NonFiniteMean,
+        Variance => Variance,
+        Envelope => Envelope,
+        Step => Step,
+    } absent => None
+}
+
+sqdm_proto::wire_enum! {
+    impl Wire for FitStatus => super::FitStatus {
+        None => Unspecified,
+        Complete => Complete,
+        Cut => Cut,
+        Shared => Shared,
+        Skipped => Skipped,
+        Late => Late,
     }
 }
 
-impl From<PredictionKind> for super::PredictionKind {
-    fn from(k: PredictionKind) -> Self {
-        match k {
-            PredictionKind::Provisional => Self::Provisional,
-            PredictionKind::Refined => Self::Refined,
-        }
+/// The API's name of a feedforward policy (its parameters are not part of the name).
+pub fn policy_name(p: Policy) -> &'static str {
+    match p {
+        Policy::Gp => FeedforwardPolicy::Gp,
+        Policy::Select { .. } => FeedforwardPolicy::Select,
     }
-}
-
-impl From<FeedforwardPolicy> for super::FeedforwardPolicy {
-    fn from(f: FeedforwardPolicy) -> Self {
-        match f {
-            FeedforwardPolicy::Gp => Self::Gp,
-            FeedforwardPolicy::Select => Self::Select,
-        }
-    }
-}
-
-impl From<Predictor> for super::Predictor {
-    fn from(p: Predictor) -> Self {
-        match p {
-            Predictor::Gp => Self::Gp,
-            Predictor::PreviousLine => Self::PreviousLine,
-            Predictor::Linear => Self::Linear,
-            Predictor::MeasuredLine => Self::MeasuredLine,
-        }
-    }
-}
-
-impl From<Option<GuardReason>> for super::GuardReason {
-    fn from(r: Option<GuardReason>) -> Self {
-        match r {
-            None => Self::None,
-            Some(GuardReason::NonFiniteMean) => Self::NonFiniteMean,
-            Some(GuardReason::Variance) => Self::Variance,
-            Some(GuardReason::Envelope) => Self::Envelope,
-            Some(GuardReason::Step) => Self::Step,
-        }
-    }
+    .wire_name()
 }
 
 fn named<T>(values: &[(Predictor, T)], f: impl Fn(&T) -> f64) -> Vec<super::NamedValue> {
@@ -122,35 +106,10 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
     /// Decodes the enums (an unknown value names its field); every other check is
     /// [`SessionSpec::new`]'s.
     fn try_from(c: &super::SessionConfig) -> Result<Self, SessionError> {
-        let dip = match super::Dip::try_from(c.dip) {
-            Ok(super::Dip::Unspecified) => Dip::Unspecified,
-            Ok(super::Dip::VMinus) => Dip::VMinus,
-            Ok(super::Dip::VPlus) => Dip::VPlus,
-            Err(_) => return Err(invalid(format!("config.dip {} is not a known Dip", c.dip))),
-        };
-        let method = method_from_proto(c.method)?;
-        let feedforward = match super::FeedforwardPolicy::try_from(c.feedforward) {
-            Ok(super::FeedforwardPolicy::Unspecified) => None,
-            Ok(super::FeedforwardPolicy::Gp) => Some(FeedforwardPolicy::Gp),
-            Ok(super::FeedforwardPolicy::Select) => Some(FeedforwardPolicy::Select),
-            Err(_) => {
-                return Err(invalid(format!(
-                    "config.feedforward {} is not a known FeedforwardPolicy",
-                    c.feedforward
-                )));
-            }
-        };
-        let kernel = match super::KernelForm::try_from(c.kernel) {
-            Ok(super::KernelForm::Unspecified) => None,
-            Ok(super::KernelForm::Isotropic) => Some(KernelForm::Isotropic),
-            Ok(super::KernelForm::Ard) => Some(KernelForm::Ard),
-            Err(_) => {
-                return Err(invalid(format!(
-                    "config.kernel {} is not a known KernelForm",
-                    c.kernel
-                )));
-            }
-        };
+        let dip = decode("config.dip", c.dip)?.unwrap_or_default();
+        let method = decode("config.method", c.method)?;
+        let feedforward = decode("config.feedforward", c.feedforward)?;
+        let kernel = decode("config.kernel", c.kernel)?;
         Ok(Self {
             grid: c.grid.as_ref().map(|g| Grid {
                 pixels_per_line: g.pixels_per_line,
@@ -222,13 +181,9 @@ impl From<&SessionConfig> for super::SessionConfig {
                 origin_x: g.origin_x,
                 origin_y: g.origin_y,
             }),
-            dip: super::Dip::from(c.dip) as i32,
-            method: c.method.map_or(0, |m| super::Method::from(m) as i32),
-            kernel: match c.kernel {
-                None => super::KernelForm::Unspecified,
-                Some(KernelForm::Isotropic) => super::KernelForm::Isotropic,
-                Some(KernelForm::Ard) => super::KernelForm::Ard,
-            } as i32,
+            dip: c.dip.wire(),
+            method: Wire::wire_or_absent(c.method),
+            kernel: Wire::wire_or_absent(c.kernel),
             active_lines: c.active_lines,
             inducing_ratio: c.inducing_ratio,
             initial: c.initial.as_ref().map(|h| super::Hyperparameters {
@@ -265,9 +220,7 @@ impl From<&SessionConfig> for super::SessionConfig {
                 active_size: s.active_size,
             }),
             label: c.label.clone(),
-            feedforward: c
-                .feedforward
-                .map_or(0, |f| super::FeedforwardPolicy::from(f) as i32),
+            feedforward: Wire::wire_or_absent(c.feedforward),
             selection_lines: c.selection_lines,
             selection_margin: c.selection_margin,
             transport_margin_seconds: c.transport_margin_seconds,
@@ -355,8 +308,8 @@ impl From<PixelPrediction> for super::PixelPrediction {
             noise_variance: p.noise_variance,
             model_version: p.model_version,
             points_used: p.points_used,
-            current_guard: super::GuardReason::from(p.current_guard) as i32,
-            next_guard: super::GuardReason::from(p.next_guard) as i32,
+            current_guard: Wire::wire_or_absent(p.current_guard),
+            next_guard: Wire::wire_or_absent(p.next_guard),
         }
     }
 }
@@ -378,21 +331,8 @@ impl From<&FitSummary> for super::FitSummary {
             deadline_hit: f.deadline_hit,
             converged: f.converged,
             failure: f.failure.clone(),
-            status: super::FitStatus::from(f.status) as i32,
+            status: f.status.wire(),
             reason: f.reason.clone(),
-        }
-    }
-}
-
-impl From<FitStatus> for super::FitStatus {
-    fn from(s: FitStatus) -> Self {
-        match s {
-            FitStatus::None => Self::Unspecified,
-            FitStatus::Complete => Self::Complete,
-            FitStatus::Cut => Self::Cut,
-            FitStatus::Shared => Self::Shared,
-            FitStatus::Skipped => Self::Skipped,
-            FitStatus::Late => Self::Late,
         }
     }
 }
@@ -403,15 +343,15 @@ impl From<LinePrediction> for super::LinePrediction {
         Self {
             target_line: p.target_line,
             source_line: p.source_line,
-            kind: super::PredictionKind::from(p.kind) as i32,
+            kind: p.kind.wire(),
             fit: Some((&p.fit).into()),
             mean: p.mean,
             variance: p.variance,
             noise_variance: p.noise_variance,
             model_version: p.model_version,
             points_used: p.points_used,
-            predictor: super::Predictor::from(p.predictor) as i32,
-            guard: super::GuardReason::from(p.guard) as i32,
+            predictor: p.predictor.wire(),
+            guard: Wire::wire_or_absent(p.guard),
         }
     }
 }
@@ -421,7 +361,7 @@ impl From<&SessionInfo> for super::SessionInfo {
         Self {
             session_id: i.session_id.clone(),
             config: Some((&i.spec).into()),
-            state: super::SessionState::from(i.state) as i32,
+            state: i.state.wire(),
             lines_received: i.lines_received,
             last_line_index: i.last_line.map_or(-1, |v| v as i32),
             model_version: i.model_version,
@@ -464,9 +404,9 @@ impl From<&SessionInfo> for super::SessionSummary {
         Self {
             session_id: i.session_id.clone(),
             label: i.spec.label.clone(),
-            method: super::Method::from(i.spec.method) as i32,
-            dip: super::Dip::from(i.spec.dip) as i32,
-            state: super::SessionState::from(i.state) as i32,
+            method: i.spec.method.wire(),
+            dip: i.spec.dip.wire(),
+            state: i.state.wire(),
             lines_received: i.lines_received,
             lines: i.spec.grid.lines,
             model_version: i.model_version,
@@ -626,6 +566,37 @@ mod tests {
         assert_eq!(
             spec(&c).unwrap_err().to_string(),
             "config.priors[0] needs `gaussian` or `clamped`"
+        );
+    }
+
+    /// Every row of a table reads back as itself, and the absent value as `None`.
+    fn round_trips<D: Wire + PartialEq + std::fmt::Debug>() {
+        for &(d, p) in D::TABLE {
+            assert!(d.to_wire() == p);
+            assert_eq!(D::from_wire(d.wire()), Ok(Some(d)));
+        }
+        if let Some(a) = D::ABSENT {
+            assert_eq!(D::from_wire(sqdm_proto::ProtoEnum::value(a)), Ok(None));
+        }
+    }
+
+    #[test]
+    fn every_enum_table_maps_both_ways() {
+        round_trips::<crate::gp::model::Method>();
+        round_trips::<crate::gp::model::KernelForm>();
+        round_trips::<Dip>();
+        round_trips::<SessionState>();
+        round_trips::<PredictionKind>();
+        round_trips::<FeedforwardPolicy>();
+        round_trips::<Predictor>();
+        round_trips::<GuardReason>();
+        round_trips::<FitStatus>();
+        assert_eq!(FitStatus::None.wire_name(), "FIT_STATUS_UNSPECIFIED");
+        assert_eq!(
+            SessionState::from_wire(proto::SessionState::Closed as i32)
+                .unwrap_err()
+                .to_string(),
+            "5 is not a known SessionState"
         );
     }
 

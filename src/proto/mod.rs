@@ -1,16 +1,10 @@
-//! The wire: the generated types of `proto/sqdm/learner/v1/learner.proto` and, in [`convert`],
-//! their mapping to the session's domain types. Both edges that speak protobuf use it: the gRPC
-//! adapter and the disk store (which keeps configs as encoded `SessionConfig`s).
+//! The wire: the `sqdm-proto` crate's generated types of `proto/sqdm/learner/v1/learner.proto`,
+//! re-exported, and their mapping to the domain types: [`wire`] (the mapping trait, and the
+//! tables of the GP's enums) and [`convert`] (the session's enums and messages). Both edges that
+//! speak protobuf use it: the gRPC adapter and the disk store (which keeps configs as encoded
+//! `SessionConfig`s).
 
-#[allow(missing_docs, clippy::all)]
-mod generated {
-    tonic::include_proto!("sqdm.learner.v1");
-}
-pub use generated::*;
+pub use sqdm_proto::*;
 
-pub mod codec;
 pub mod convert;
-
-/// The encoded file descriptor set, for gRPC server reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] =
-    tonic::include_file_descriptor_set!("sqdm_learner_descriptor");
+pub mod wire;

@@ -115,9 +115,7 @@ fn random_hex<const N: usize>() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Request metadata a Kubernetes/Envoy deployment hashes to route every call of a session to
-/// one replica (deploy/README.md). On CreateSession its value becomes the session id.
-pub const AFFINITY_HEADER: &str = "x-sqdm-session-id";
+pub use sqdm_proto::AFFINITY_HEADER;
 
 /// A client-chosen session id must be 16-64 characters of `[A-Za-z0-9_-]` (a UUID or 128-bit
 /// hex fits): it appears in URLs, logs and store keys, and a short one would collide.

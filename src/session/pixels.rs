@@ -34,8 +34,8 @@ use crate::gp::fitc::{IncrementalFitc, IncrementalOptions, RefactorCounts};
 use crate::gp::model::{Hyperparameters, Method, Predictive};
 use crate::gp::ssgpr::IncrementalSsgpr;
 
-/// The methods with a pixel path, as the API names them (for the error that refuses the rest).
-const PIXEL_METHODS: &str = "METHOD_FITC, METHOD_SSGPR or METHOD_SOD_SLIDING_WINDOW";
+/// The methods with a pixel path (named by the error that refuses the rest).
+const PIXEL_METHODS: [Method; 3] = [Method::Fitc, Method::Ssgpr, Method::SodSlidingWindow];
 
 /// Whether `m` has a pixel path: the methods of [`PIXEL_METHODS`], one [`PixelModel`] each.
 fn has_pixel_path(m: Method) -> bool {
@@ -164,9 +164,11 @@ impl PixelModel {
 
 /// The error for a chunk on a session whose method has no pixel path.
 fn no_pixel_path(m: Method) -> SessionError {
+    let [first @ .., last] = PIXEL_METHODS.map(method_name);
     invalid(format!(
-        "pixels: the pixel path needs config.method {PIXEL_METHODS} (an incremental posterior \
+        "pixels: the pixel path needs config.method {} or {last} (an incremental posterior \
          over a sliding window), this session uses {}",
+        first.join(", "),
         method_name(m)
     ))
 }

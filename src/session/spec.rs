@@ -734,13 +734,5 @@ impl SessionSpec {
 
 /// The API's name of a GP method.
 pub fn method_name(m: Method) -> &'static str {
-    match m {
-        Method::Fitc => "METHOD_FITC",
-        Method::Ssgpr => "METHOD_SSGPR",
-        Method::Exact => "METHOD_EXACT",
-        Method::SodSlidingWindow => "METHOD_SOD_SLIDING_WINDOW",
-        Method::SodEvolving => "METHOD_SOD_EVOLVING",
-        Method::SodClustered => "METHOD_SOD_CLUSTERED",
-        Method::Kronecker => "METHOD_KRONECKER",
-    }
+    crate::proto::wire::Wire::wire_name(m)
 }

@@ -81,15 +81,15 @@ pub struct ReproduceConfig {
 
 /// Every method the paper compares, in its figures' order.
 pub const PAPER_METHODS: [Source; 9] = [
-    Source::None,
-    Source::Previous,
-    Source::Linear,
-    Source::SodSw,
-    Source::SodEvolving,
-    Source::SodClustered,
-    Source::Kronecker,
-    Source::Fitc,
-    Source::Ssgpr,
+    Source::NONE,
+    Source::PREVIOUS,
+    Source::LINEAR,
+    Source::SOD_SW,
+    Source::SOD_EVOLVING,
+    Source::SOD_CLUSTERED,
+    Source::KRONECKER,
+    Source::FITC,
+    Source::SSGPR,
 ];
 
 impl Default for ReproduceConfig {
@@ -126,7 +126,7 @@ impl ReproduceConfig {
                 SurfacePlan {
                     surface: SurfaceKind::R2,
                     dips: vec![Dip::Plus, Dip::Minus],
-                    methods: vec![Source::None, Source::Previous, Source::Linear],
+                    methods: vec![Source::NONE, Source::PREVIOUS, Source::LINEAR],
                     times_s: r2_times.clone(),
                     comptime: false,
                     band: None,
@@ -172,7 +172,7 @@ impl ReproduceConfig {
             SurfacePlan {
                 surface: SurfaceKind::R1,
                 dips: vec![Dip::Plus],
-                methods: vec![Source::None, Source::Previous, Source::Linear],
+                methods: vec![Source::NONE, Source::PREVIOUS, Source::LINEAR],
                 times_s: vec![300.0, 1200.0, 2400.0],
                 comptime: false,
                 band: None,
@@ -183,7 +183,7 @@ impl ReproduceConfig {
             SurfacePlan {
                 surface: SurfaceKind::R1,
                 dips: vec![Dip::Plus],
-                methods: vec![Source::Fitc],
+                methods: vec![Source::FITC],
                 times_s: vec![1200.0],
                 comptime: true,
                 band: None,

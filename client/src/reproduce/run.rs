@@ -255,7 +255,7 @@ async fn measure_comptime(
         .filter(|p| p.comptime || !p.comptime_at.is_empty())
     {
         let (s, factor) = surfaces[&p.key()].clone();
-        let fitc = Source::Fitc.to_string();
+        let fitc = Source::FITC.to_string();
         let fitc_plus = |d: &&Done| {
             d.report.surface == s.name && d.report.dip == Dip::Plus && d.report.method == fitc
         };
@@ -287,7 +287,7 @@ async fn measure_comptime(
                         s.name,
                         minutes(t)
                     );
-                    let job = job(cfg, p, Dip::Plus, Source::Fitc, t, factor);
+                    let job = job(cfg, p, Dip::Plus, Source::FITC, t, factor);
                     rerun = scan_once(s.clone(), job, client.cloned(), t).await?;
                     (&rerun, true)
                 }

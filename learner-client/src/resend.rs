@@ -1,4 +1,4 @@
-//! What a [`super::LearnerSession`] keeps of its pixel chunks so that a resumed stream loses none
+//! What a [`ScanStream`](crate::ScanStream) keeps of its pixel chunks so that a resumed stream loses none
 //! (the protocol's rule, `ScanOpened` in the proto): the chunks of the line in progress, as one
 //! coalesced partial line, until the line is complete; then that line, until the server
 //! acknowledges it. After a re-open the server's `ScanOpened` says what it holds, and
@@ -8,7 +8,7 @@
 //! undoes the ESC's lag causally, so pixels `a..c` sent as one chunk leave the model as chunks
 //! `a..b` and `b..c` do (only the answers differ: one prediction instead of two).
 
-use crate::proto;
+use sqdm_proto as proto;
 
 /// The largest |V| the server accepts (a chunk beyond it is refused, so it is not kept).
 const MAX_ABS_VOLTS: f64 = 100.0;

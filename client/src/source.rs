@@ -107,6 +107,20 @@ const LEARNER_NAMES: [(proto::Method, [&str; 4]); 7] = [
     ),
 ];
 
+/// What `--help` says of each learner method's paper source.
+const LEARNER_HELP: [(proto::Method, &str); 7] = [
+    (proto::Method::Fitc, "FITC on the learner"),
+    (proto::Method::Ssgpr, "SSGPR on the learner"),
+    (proto::Method::Exact, "Exact GP on the learner's active set"),
+    (
+        proto::Method::SodSlidingWindow,
+        "Subset of data, sliding window",
+    ),
+    (proto::Method::SodEvolving, "Subset of data, evolving GP"),
+    (proto::Method::SodClustered, "Subset of data, clustered"),
+    (proto::Method::Kronecker, "Kronecker method"),
+];
+
 /// The names of the simple sources.
 const SIMPLE_NAMES: [(Method, &str); 4] = [
     (Method::None, "none"),
@@ -246,26 +260,32 @@ impl Source {
 
     /// What `--help` says of the source.
     fn help(self) -> &'static str {
-        match self.method {
-            Method::None => "ESC only",
-            Method::Previous => "Previous line",
-            Method::Linear => "Linear extrapolation from the last two lines",
-            Method::Oracle => "The true next line",
-            Method::Learner(_) => match (self.policy, self.pixelwise) {
-                (Policy::Paper, false) => "The learner's method (the GP's mean: the paper)",
-                (Policy::Robust, false) => {
-                    "FITC with the server's default feedforward policy (per-line selection \
-                     between the GP and simple predictors)"
-                }
-                (Policy::Paper, true) => {
-                    "Streamed pixel by pixel: each line starts with the line-wise prediction, \
-                     and after every pixel the learner's answer refreshes the pixels ahead"
-                }
-                (Policy::Robust, true) => {
-                    "`fitc-pixel` on the robust default: each line starts with the server's \
-                     selected prediction"
-                }
-            },
+        let m = match self.method {
+            Method::None => return "ESC only",
+            Method::Previous => return "Previous line",
+            Method::Linear => return "Linear extrapolation from the last two lines",
+            Method::Oracle => return "The true next line",
+            Method::Learner(m) => m,
+        };
+        match (self.policy, self.pixelwise) {
+            (Policy::Paper, false) => LEARNER_HELP
+                .iter()
+                .find(|(l, _)| *l == m)
+                .map_or("A learner method", |(_, h)| h),
+            (Policy::Robust, false) => {
+                "The method with the server's default feedforward policy (per-line selection \
+                 between the GP and simple predictors); the method sources keep the paper's \
+                 GP-only one"
+            }
+            (Policy::Paper, true) => {
+                "The method streamed pixel by pixel: each line starts with the line-wise \
+                 prediction, and after every pixel the learner's answer refreshes the pixels \
+                 ahead"
+            }
+            (Policy::Robust, true) => {
+                "Pixel by pixel on the robust default: each line starts with the server's \
+                 selected prediction, and the pixel answers refresh the pixels ahead"
+            }
         }
     }
 

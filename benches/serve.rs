@@ -27,6 +27,7 @@ use common::{PPL, config, quantile, surface};
 use std::time::{Duration, Instant};
 
 use sqdm_learner::gp::model;
+use sqdm_learner::gp::types::Posterior;
 use sqdm_learner::proto::{self, scan_request, scan_response};
 use sqdm_learner::server::{self, ServeConfig};
 use sqdm_learner::session::{
@@ -95,7 +96,7 @@ fn main() {
     let (mut t_gp, mut t_session, mut t_grpc) = (Vec::new(), Vec::new(), Vec::new());
     let mut t_fresh = Vec::new();
     let mut reused_lines = 0;
-    let mut prev: Option<Box<dyn model::Posterior>> = None;
+    let mut prev: Option<Box<dyn Posterior>> = None;
     let mut server_sum = 0.0;
     let mut t_server = Vec::new();
     let mut max_diff: f64 = 0.0;

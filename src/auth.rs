@@ -22,6 +22,8 @@ use subtle::ConstantTimeEq;
 use tonic::Status;
 use tonic::metadata::MetadataMap;
 
+use crate::session::rate::TokenBucket;
+
 /// A secret string (API key, token, PEM key) whose `Debug` and `Display` never show it.
 #[derive(Clone, PartialEq, Eq)]
 pub struct Secret(String);
@@ -122,12 +124,6 @@ impl SecurityConfig {
     }
 }
 
-#[derive(Debug)]
-struct Bucket {
-    tokens: f64,
-    at: Instant,
-}
-
 /// Which API key a request presented: its index in the configured list, or `None` when no keys
 /// are configured (every caller is the same anonymous principal).
 pub type Principal = Option<usize>;
@@ -136,7 +132,7 @@ pub type Principal = Option<usize>;
 #[derive(Debug)]
 pub struct Guard {
     cfg: SecurityConfig,
-    buckets: Mutex<HashMap<String, Bucket>>,
+    buckets: Mutex<HashMap<String, TokenBucket>>,
     /// Sessions created per principal (pruned of dead ones at each check). Its lock also makes
     /// check-then-create atomic per server, so concurrent creates cannot overshoot the quota.
     owners: Mutex<HashMap<Principal, Vec<String>>>,
@@ -224,23 +220,16 @@ impl Guard {
             return Ok(());
         };
         let now = Instant::now();
+        let (rate, full) = (l.per_second, f64::from(l.burst));
         let mut map = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
         // Bound the map: forget buckets that have refilled (they equal a fresh one).
         if map.len() > 10_000 {
-            let full = f64::from(l.burst);
-            map.retain(|_, b| {
-                b.tokens + now.duration_since(b.at).as_secs_f64() * l.per_second < full
-            });
+            map.retain(|_, b| b.tokens_at(now, rate, full) < full);
         }
-        let b = map.entry(bucket).or_insert(Bucket {
-            tokens: f64::from(l.burst),
-            at: now,
-        });
-        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * l.per_second)
-            .min(f64::from(l.burst));
-        b.at = now;
-        if b.tokens >= 1.0 {
-            b.tokens -= 1.0;
+        let b = map
+            .entry(bucket)
+            .or_insert_with(|| TokenBucket::full(full, now));
+        if b.take(now, rate, full) {
             Ok(())
         } else {
             Err(Status::resource_exhausted(format!(

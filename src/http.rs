@@ -412,7 +412,7 @@ pub fn scan_gsf_bytes(id: &str, session: &crate::session::Session) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gp::model::Method;
+    use crate::gp::types::Method;
     use crate::proto;
 
     /// The JSON view spells every enum as the gRPC API does.

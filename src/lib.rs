@@ -4,8 +4,8 @@
 //! # Layout
 //! Floors, bottom up; each module uses only the floors below it (no circles).
 //! - [`gp`]: pure maths, the `sqdm-gp` crate (`gp/`, faer + rand only, so Cargo enforces it):
-//!   kernels, exact GP, FITC, SSGPR (each with its pixel-by-pixel sliding window:
-//!   `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
+//!   kernels, exact GP, FITC, SSGPR (each with its pixel-by-pixel sliding window, one
+//!   `IncrementalModel`: `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
 //!   subset-of-data policies, the CG optimiser. Matrices in, results out: no async, no I/O.
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
 //!   [`session::SessionError`]: `spec` (config as asked for and as run), `line` (line checks),
@@ -13,8 +13,9 @@
 //!   evolving GP's scan-long set), `fit` (the fit job and applying it), `forecast` (the
 //!   feedforward policy: per line the GP, the previous line or linear extrapolation, by their
 //!   one-line-ahead errors, on lines with the ESC's lag undone when the client gave it),
-//!   `pixels` (the pixelwise path: chunks of a line in progress, a window sliding pixel by
-//!   pixel), `machine` (the `Session`). No async, no I/O, no proto.
+//!   `pixels/` (the pixelwise path, one file a job: model dispatch, chunk checks, window sync,
+//!   off-lock rebuilds), `rate` (the one token bucket), `machine` (the `Session`). No async, no
+//!   I/O, no proto.
 //! - [`proto`]: the wire. The generated types of `proto/sqdm/learner/v1/learner.proto` and
 //!   `proto::convert`, the one mapping between them and the session's types (used by the gRPC
 //!   adapter and the disk store).

@@ -16,7 +16,7 @@ use std::sync::Mutex;
 
 use thiserror::Error;
 
-use crate::gp::model::Hyperparameters;
+use crate::gp::types::Hyperparameters;
 use crate::session::{ScanLine, SessionConfig};
 
 /// A store operation failed.

@@ -19,9 +19,12 @@ use std::time::{Duration, Instant};
 use criterion::Criterion;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
-use sqdm_gp::fitc::{FitcEvaluator, FitcOptions, evenly_spread_subset, inducing_count};
+use sqdm_gp::fitc::{FitcEvaluator, FitcOptions, evenly_spread_subset};
 use sqdm_gp::kernel::{Jitter, SeKernel, scaled_exp_neg_half};
-use sqdm_gp::model::{self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec};
+use sqdm_gp::model::{self as gpm};
+use sqdm_gp::spec::ModelSpec;
+use sqdm_gp::spec::inducing_count;
+use sqdm_gp::types::{Dataset, FitBudget, Hyperparameters, Method};
 
 /// The synthetic surface in volts at tip position (x, y) in nm (pixel pitch 1 nm): a smooth
 /// background, one molecule-sized bump and a small deterministic high-frequency term standing
@@ -81,7 +84,7 @@ const SIZES: [Size; 2] = [
 /// A per-line update: the model of lines 0..5 (fitted to convergence) is the warm start for
 /// lines 1..6; the update fits with the default budget and predicts line 6.
 struct LineUpdate {
-    spec: gpm::CheckedSpec,
+    spec: sqdm_gp::spec::CheckedSpec,
     data: Dataset,
     warm: Hyperparameters,
     next: Mat<f64>,

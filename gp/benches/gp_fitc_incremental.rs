@@ -15,10 +15,11 @@ use std::time::{Duration, Instant};
 use criterion::Criterion;
 use faer::Mat;
 use sqdm_gp::exact::{ExactPosterior, IncrementalExact};
-use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, IncrementalOptions, evenly_spread_subset};
-use sqdm_gp::model::{Dataset, Hyperparameters, Posterior};
+use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, evenly_spread_subset};
+use sqdm_gp::incremental::{IncrementalModel, IncrementalOptions, WindowPosterior};
 use sqdm_gp::prior::Priors;
 use sqdm_gp::ssgpr::{IncrementalSsgpr, SsgprPosterior};
+use sqdm_gp::types::{Dataset, Hyperparameters, Posterior};
 
 const WIDTH: usize = 200;
 const LINES: usize = 5;
@@ -204,67 +205,67 @@ fn print_row(name: &str, w: &[Duration], c: &[Duration]) {
     );
 }
 
-/// The summary rows of one pixel model, `$new` an empty model with a window of `$n`, on the full
-/// window `($x, $y)`: pixel in (oldest out) + next pixel predicted, the tracked rest-of-line +
-/// next-line answer, and `$fresh` (pixel index -> a fresh conditioning + predict). A macro, as
-/// the models share no trait.
-macro_rules! model_summary {
-    ($label:literal, $prefix:literal, $new:expr, $fresh:expr, $x:expr, $y:expr, $n:expr) => {{
-        let n = $n;
-        let mut inc = $new;
-        inc.reset_window($x.as_ref(), $y).expect("window");
-        let (w_inc, c_inc) = samples(1000, |i| {
-            let p = pos(n + i);
-            inc.push(&p, surface(p[0], p[1])).expect("push");
-            black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
-        });
-        let refactors = inc.refactors();
-        let mut inc2 = $new;
-        inc2.reset_window($x.as_ref(), $y).expect("window");
-        let mut line = usize::MAX;
-        let (w_tr, c_tr) = samples(600, |i| {
-            let k = n + i;
-            if k / WIDTH != line {
-                line = k / WIDTH;
-                inc2.track(rest_and_next(k).as_ref()).expect("track");
-            }
-            let p = pos(k);
-            inc2.push(&p, surface(p[0], p[1])).expect("push");
-            black_box(
-                inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
-                    .expect("tracked"),
-            );
-        });
-        let (w_fr, c_fr) = samples(20, |i| {
-            black_box($fresh(n + i));
-        });
-        print_row(
-            concat!($prefix, "_incremental_update_predict_next"),
-            &w_inc,
-            &c_inc,
+/// The summary rows of one pixel model, `new` an empty model with a window of `n`, on the full
+/// window `(x, y)`: pixel in (oldest out) + next pixel predicted, the tracked rest-of-line +
+/// next-line answer, and `fresh` (pixel index -> a fresh conditioning + predict).
+fn model_summary<M: IncrementalModel, P>(
+    label: &str,
+    prefix: &str,
+    new: impl Fn() -> M,
+    fresh: impl Fn(usize) -> P,
+    x: &Mat<f64>,
+    y: &[f64],
+    n: usize,
+) {
+    let mut inc = new();
+    inc.reset_window(x.as_ref(), y).expect("window");
+    let (w_inc, c_inc) = samples(1000, |i| {
+        let p = pos(n + i);
+        inc.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(inc.predict(one(n + i + 1).as_ref()).expect("predict"));
+    });
+    let refactors = inc.refactors();
+    let mut inc2 = new();
+    inc2.reset_window(x.as_ref(), y).expect("window");
+    let mut line = usize::MAX;
+    let (w_tr, c_tr) = samples(600, |i| {
+        let k = n + i;
+        if k / WIDTH != line {
+            line = k / WIDTH;
+            inc2.track(rest_and_next(k).as_ref()).expect("track");
+        }
+        let p = pos(k);
+        inc2.push(&p, surface(p[0], p[1])).expect("push");
+        black_box(
+            inc2.predict_tracked(k % WIDTH + 1..2 * WIDTH)
+                .expect("tracked"),
         );
-        print_row(
-            concat!($prefix, "_incremental_update_predict_tracked_rest_and_next"),
-            &w_tr,
-            &c_tr,
-        );
-        print_row(
-            concat!($prefix, "_fresh_condition_predict_next"),
-            &w_fr,
-            &c_fr,
-        );
-        println!(
-            concat!(
-                "R2 ",
-                $label,
-                " ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: \
-                 {:?}; memory with the tracked set {} KiB"
-            ),
-            pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
-            refactors,
-            inc2.memory_bytes() / 1024
-        );
-    }};
+    });
+    let (w_fr, c_fr) = samples(20, |i| {
+        black_box(fresh(n + i));
+    });
+    print_row(
+        &format!("{prefix}_incremental_update_predict_next"),
+        &w_inc,
+        &c_inc,
+    );
+    print_row(
+        &format!("{prefix}_incremental_update_predict_tracked_rest_and_next"),
+        &w_tr,
+        &c_tr,
+    );
+    print_row(
+        &format!("{prefix}_fresh_condition_predict_next"),
+        &w_fr,
+        &c_fr,
+    );
+    println!(
+        "R2 {label} ratio fresh/incremental (p50 cpu) = {:.0}x; refactors during the 1000 pixels: \
+         {:?}; memory with the tracked set {} KiB",
+        pct(&c_fr, 0.5) / pct(&c_inc, 0.5),
+        refactors,
+        inc2.memory_bytes() / 1024
+    );
 }
 
 /// The SSGPR and sliding-window exact pixel models, each against its own fresh conditioning.
@@ -272,36 +273,40 @@ fn summary_ssgpr_sod() {
     let (x, y, n) = window_data();
     let opts = IncrementalOptions::default();
     let h = ssgpr_hyp();
-    model_summary!(
+    model_summary(
         "SSGPR",
         "ssgpr",
-        IncrementalSsgpr::new(&h, n, opts).expect("model"),
-        |k| SsgprPosterior::new(
-            &Dataset {
-                x: x.clone(),
-                y: y.clone(),
-            },
-            &h,
-            &Priors::default()
-        )
-        .expect("fresh")
-        .predict(one(k).as_ref())
-        .expect("predict"),
-        x,
-        &y,
-        n
-    );
-    model_summary!(
-        "SoD",
-        "sod",
-        IncrementalExact::new(&hyp(), 2, n, opts).expect("model"),
-        |k| ExactPosterior::new(x.as_ref(), &y, &hyp(), &Priors::default())
+        || IncrementalSsgpr::new(&h, n, opts).expect("model"),
+        |k| {
+            SsgprPosterior::new(
+                &Dataset {
+                    x: x.clone(),
+                    y: y.clone(),
+                },
+                &h,
+                &Priors::default(),
+            )
             .expect("fresh")
             .predict(one(k).as_ref())
-            .expect("predict"),
-        x,
+            .expect("predict")
+        },
+        &x,
         &y,
-        n
+        n,
+    );
+    model_summary(
+        "SoD",
+        "sod",
+        || IncrementalExact::new(&hyp(), 2, n, opts).expect("model"),
+        |k| {
+            ExactPosterior::new(x.as_ref(), &y, &hyp(), &Priors::default())
+                .expect("fresh")
+                .predict(one(k).as_ref())
+                .expect("predict")
+        },
+        &x,
+        &y,
+        n,
     );
 }
 

@@ -21,10 +21,10 @@ use criterion::Criterion;
 use faer::Mat;
 use sqdm_gp::exact;
 use sqdm_gp::kron::{GridData, KronPosterior, nlml_and_gradient};
-use sqdm_gp::model::{
-    self as gpm, Dataset, FitBudget, Hyperparameters, Method, ModelSpec, Posterior,
-};
+use sqdm_gp::model::{self as gpm};
 use sqdm_gp::prior::Priors;
+use sqdm_gp::spec::ModelSpec;
+use sqdm_gp::types::{Dataset, FitBudget, Hyperparameters, Method, Posterior};
 
 /// The surface of `benches/gp_fitc.rs`: tip position (x, y) in nm, pixel pitch 1 nm.
 fn surface(x: f64, y: f64, width: f64) -> f64 {
@@ -75,7 +75,7 @@ const LOST: [(usize, usize); 3] = [(0, 5), (1, 20), (1, 40)];
 /// Kronecker gets lines 4, 5 (its active set); the sliding window gets lines 1..6 and keeps
 /// the last two lines itself.
 struct LineUpdate {
-    spec: gpm::CheckedSpec,
+    spec: sqdm_gp::spec::CheckedSpec,
     data: Dataset,
     warm: Hyperparameters,
     next: Mat<f64>,

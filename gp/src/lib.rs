@@ -16,20 +16,20 @@
 //! model                              the dispatcher: Method -> &dyn GpMethod
 //! exact fitc ssgpr kron sod          the methods (sod -> exact: SoD is the exact GP on a subset;
 //!                                    no other arrow between methods)
-//! method                             the GpMethod trait
+//! method  incremental                the GpMethod trait; the IncrementalModel trait and the
+//!                                    sliding Window its models share
 //! minimize  kernel                   CG + the hyperparameter driver; the SE kernel, jitter, start
 //! spec                               ModelSpec -> CheckedSpec
 //! prior                              priors on the flat parameter vector
 //! types  linalg                      shared data types + Posterior; Cholesky, log-det, constants
 //! error                              GpError: never a panic
 //! ```
-//! The old paths stay: [`model`] re-exports the types (`gp::model::Hyperparameters`, ...), and
-//! `fitc::inducing_count` the spec's helper.
 #![warn(missing_docs)]
 
 pub mod error;
 pub mod exact;
 pub mod fitc;
+pub mod incremental;
 pub mod kernel;
 pub mod kron;
 mod linalg;

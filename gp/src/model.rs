@@ -1,7 +1,7 @@
 //! The one interface the session layer uses: a checked model spec, a dataset, hyperparameters in,
 //! a posterior (for predictions) and a fit report out. Each method lives in its own module and
 //! implements [`GpMethod`]; this file only picks the implementation (the top of the crate's
-//! layers). The shared types are re-exported here, where callers have always found them.
+//! layers). The types it speaks live in [`crate::types`] and [`crate::spec`].
 
 use super::exact::Exact;
 use super::fitc::Fitc;
@@ -10,12 +10,9 @@ use super::sod::SubsetOfData;
 use super::ssgpr::Ssgpr;
 
 use super::error::Result;
-pub use super::method::GpMethod;
-pub use super::spec::{CheckedSpec, ModelSpec, SodSpec};
-pub use super::types::{
-    Dataset, FitBudget, FitReport, Hyperparameters, KernelForm, Method, ParamLayout, Posterior,
-    PosteriorSummary, Predictive,
-};
+use super::method::GpMethod;
+use super::spec::CheckedSpec;
+use super::types::{Dataset, FitBudget, FitReport, Hyperparameters, Method, Posterior};
 
 /// The implementation of `method`.
 pub fn implementation(method: Method) -> &'static dyn GpMethod {

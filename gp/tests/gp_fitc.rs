@@ -8,8 +8,8 @@ use sqdm_gp::exact::{self, ExactPosterior};
 
 use sqdm_gp::fitc::{FitcEvaluator, FitcOptions};
 use sqdm_gp::kernel::Jitter;
-use sqdm_gp::model::{Hyperparameters, Posterior};
 use sqdm_gp::prior::{ParamRef, Prior, Priors};
+use sqdm_gp::types::{Hyperparameters, Posterior};
 
 fn data(seed: u64, n: usize) -> (Mat<f64>, Vec<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -85,7 +85,7 @@ fn fitc_grad_case(ard: bool, jitter: Jitter, priors: &Priors) {
     let z = inducing(7, m);
     let h0 = hyp(ard);
     let n_ell = h0.log_ell.len();
-    let layout = sqdm_gp::model::ParamLayout { n_ell, d: 2, m };
+    let layout = sqdm_gp::types::ParamLayout { n_ell, d: 2, m };
     let mut theta = [h0.log_ell.as_slice(), &[h0.log_sf, h0.log_sn, h0.mean]].concat();
     for k in 0..m {
         theta.extend([z[(k, 0)], z[(k, 1)]]);
@@ -165,7 +165,7 @@ fn exact_grad_case(ard: bool, priors: &Priors) {
     let (x, y) = data(11, 30);
     let h0 = hyp(ard);
     let n_ell = h0.log_ell.len();
-    let layout = sqdm_gp::model::ParamLayout { n_ell, d: 2, m: 0 };
+    let layout = sqdm_gp::types::ParamLayout { n_ell, d: 2, m: 0 };
     let theta = [h0.log_ell.as_slice(), &[h0.log_sf, h0.log_sn, h0.mean]].concat();
     let eval = |v: &[f64], g: Option<&mut [f64]>| -> f64 {
         let (h, _) = split(v, n_ell);
@@ -196,7 +196,7 @@ fn exact_gradient_matches_finite_differences() {
 fn clamped_parameter_has_zero_gradient() {
     let (x, y) = data(3, 20);
     let h = hyp(false);
-    let layout = sqdm_gp::model::ParamLayout {
+    let layout = sqdm_gp::types::ParamLayout {
         n_ell: 1,
         d: 2,
         m: 0,
@@ -354,7 +354,9 @@ fn fitc_agrees_with_gpy() {
 // Fitting: recovery of known hyperparameters, deadline, errors.
 
 use sqdm_gp::kernel::SeKernel;
-use sqdm_gp::model::{self as gpm, Dataset, FitBudget, Method, ModelSpec};
+use sqdm_gp::model::{self as gpm};
+use sqdm_gp::spec::ModelSpec;
+use sqdm_gp::types::{Dataset, FitBudget, Method};
 
 /// `n` points on a jittered grid over [0, 10]^2, targets drawn from the GP with
 /// ell = 1.5, sf = 1, sn = 0.1, mean 0.5.
@@ -400,7 +402,10 @@ fn assert_recovered(what: &str, h: &Hyperparameters) {
 #[test]
 fn exact_fit_recovers_known_hyperparameters() {
     let data = gp_draw(21, 14);
-    for form in [gpm::KernelForm::Isotropic, gpm::KernelForm::Ard] {
+    for form in [
+        sqdm_gp::types::KernelForm::Isotropic,
+        sqdm_gp::types::KernelForm::Ard,
+    ] {
         let mut spec = ModelSpec::new(Method::Exact);
         spec.kernel = form;
         let spec = spec.check().unwrap();
@@ -704,7 +709,11 @@ fn shifted(z: &Mat<f64>, dy: f64) -> Mat<f64> {
     })
 }
 
-fn assert_same_prediction(what: &str, a: &gpm::Predictive, b: &gpm::Predictive) {
+fn assert_same_prediction(
+    what: &str,
+    a: &sqdm_gp::types::Predictive,
+    b: &sqdm_gp::types::Predictive,
+) {
     assert_close(&format!("{what}: mean"), &a.mean, &b.mean, 1e-9);
     assert_close(&format!("{what}: var"), &a.var, &b.var, 1e-9);
     assert_eq!(a.noise_var, b.noise_var);

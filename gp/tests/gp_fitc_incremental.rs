@@ -5,8 +5,9 @@
 use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, IncrementalOptions};
-use sqdm_gp::model::{Hyperparameters, Posterior};
+use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc};
+use sqdm_gp::incremental::{IncrementalModel, IncrementalOptions, WindowPosterior};
+use sqdm_gp::types::{Hyperparameters, Posterior};
 
 mod common;
 
@@ -184,7 +185,7 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     h.mean = 0.35;
     let z2 = Mat::from_fn(z.nrows(), 2, |i, j| z[(i, j)] + 0.5);
     let before = inc.generation();
-    inc.set_hyperparameters(&h, z2.as_ref()).unwrap();
+    inc.set_hyperparameters(&h, Some(z2.as_ref())).unwrap();
     assert_eq!(inc.generation(), before + 1);
     assert_eq!(inc.refactors().requested, 1);
     assert_eq!(inc.hyperparameters().mean, 0.35);
@@ -193,7 +194,7 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     // Bad hyperparameters: refused, the old model stays.
     let mut bad = h.clone();
     bad.log_sn = f64::NAN;
-    assert!(inc.set_hyperparameters(&bad, z2.as_ref()).is_err());
+    assert!(inc.set_hyperparameters(&bad, Some(z2.as_ref())).is_err());
     assert_eq!(inc.hyperparameters().mean, 0.35);
 }
 

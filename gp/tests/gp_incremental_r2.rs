@@ -16,10 +16,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use sqdm_gp::exact::{ExactPosterior, IncrementalExact};
-use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc, IncrementalOptions};
-use sqdm_gp::model::{Dataset, Hyperparameters, Posterior, Predictive};
+use sqdm_gp::fitc::{FitcEvaluator, IncrementalFitc};
+use sqdm_gp::incremental::{IncrementalModel, IncrementalOptions, WindowPosterior};
 use sqdm_gp::prior::Priors;
 use sqdm_gp::ssgpr::{IncrementalSsgpr, SsgprPosterior};
+use sqdm_gp::types::{Dataset, Hyperparameters, Posterior, Predictive};
 
 /// Pixels per line (R2).
 const W: usize = 200;

@@ -7,8 +7,10 @@ use rand_chacha::ChaCha8Rng;
 use sqdm_gp::GpError;
 use sqdm_gp::exact::{self, ExactPosterior};
 use sqdm_gp::kron::{GridData, KronPosterior, nlml_and_gradient};
-use sqdm_gp::model::{self, Dataset, Hyperparameters, Method, ModelSpec, Posterior};
+use sqdm_gp::model;
 use sqdm_gp::prior::{ParamRef, Prior, Priors};
+use sqdm_gp::spec::ModelSpec;
+use sqdm_gp::types::{Dataset, Hyperparameters, Method, Posterior};
 
 /// The reference: the exact GP (`gp::exact`, dense Cholesky) on the observed points.
 struct Dense {
@@ -251,7 +253,7 @@ fn bad_hyperparameters_and_test_points_are_errors_not_nans() {
 
 #[test]
 fn fit_lowers_the_nlml_and_keeps_clamped_parameters() {
-    use sqdm_gp::model::FitBudget;
+    use sqdm_gp::types::FitBudget;
     let g = grid(2, 25, &[(0, 3), (1, 17)], 13);
     let data = g.to_dataset().unwrap();
     let mut spec = ModelSpec::new(Method::Kronecker);

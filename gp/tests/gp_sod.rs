@@ -5,13 +5,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sqdm_gp::exact::ExactPosterior;
 use sqdm_gp::kernel::SeKernel;
-use sqdm_gp::model::{
-    self, Dataset, FitBudget, Hyperparameters, Method, ModelSpec, Posterior, SodSpec,
-};
+use sqdm_gp::model;
 use sqdm_gp::prior::{ParamRef, Prior, Priors};
 use sqdm_gp::sod::{
     self, Admission, ClusteredPosterior, EvolvingActiveSet, evolving_active_set, kmeans_covariance,
 };
+use sqdm_gp::spec::{ModelSpec, SodSpec};
+use sqdm_gp::types::{Dataset, FitBudget, Hyperparameters, Method, Posterior};
 
 /// `lines` scan lines of `px` pixels in acquisition order (line-major), a smooth surface.
 fn scan(lines: usize, px: usize, seed: u64) -> Dataset {
@@ -82,7 +82,7 @@ fn sliding_window_takes_an_explicit_size_and_all_points_when_short() {
     let data = scan(2, 6, 2);
     let h = hyp(vec![0.0], 1.0, 0.1, 0.0);
     let mut spec = ModelSpec::new(Method::SodSlidingWindow);
-    spec.kernel = model::KernelForm::Isotropic;
+    spec.kernel = sqdm_gp::types::KernelForm::Isotropic;
     spec.sod = SodSpec {
         active_size: 5,
         ..SodSpec::default()
@@ -153,7 +153,7 @@ fn evolving_gp_admits_on_error_or_std_and_evicts_the_oldest() {
     let idx = evolving_active_set(&data, 3, &evolving_spec(), &h, &Priors::default()).unwrap();
     assert_eq!(idx, vec![2, 3, 4]);
     let mut spec = ModelSpec::new(Method::SodEvolving);
-    spec.kernel = model::KernelForm::Isotropic;
+    spec.kernel = sqdm_gp::types::KernelForm::Isotropic;
     spec.sod = evolving_spec();
     let post = model::condition(&spec.check().unwrap(), &data, &h).unwrap();
     let (x, y) = rows(&data, &idx);

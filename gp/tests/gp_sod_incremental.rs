@@ -7,9 +7,9 @@ use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sqdm_gp::exact::{ExactPosterior, IncrementalExact};
-use sqdm_gp::fitc::IncrementalOptions;
-use sqdm_gp::model::{Hyperparameters, Posterior};
+use sqdm_gp::incremental::{IncrementalModel, IncrementalOptions, WindowPosterior};
 use sqdm_gp::prior::Priors;
+use sqdm_gp::types::{Hyperparameters, Posterior};
 
 mod common;
 
@@ -193,7 +193,7 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     h.log_ell = vec![2.0f64.ln()];
     h.mean = 0.35;
     let before = inc.generation();
-    inc.set_hyperparameters(&h).unwrap();
+    inc.set_hyperparameters(&h, None).unwrap();
     assert_eq!(inc.generation(), before + 1);
     assert_eq!(inc.refactors().requested, 1);
     assert_eq!(inc.hyperparameters(), &h);
@@ -206,7 +206,7 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     assert!(max_gap(&direct.var, &tracked.var) < 1e-9);
     let mut bad = h.clone();
     bad.log_sn = f64::NAN;
-    assert!(inc.set_hyperparameters(&bad).is_err());
+    assert!(inc.set_hyperparameters(&bad, None).is_err());
     assert_eq!(inc.hyperparameters(), &h);
 }
 

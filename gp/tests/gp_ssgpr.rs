@@ -9,9 +9,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use sqdm_gp::minimize::Objective;
-use sqdm_gp::model::{self, Dataset, FitBudget, Hyperparameters, KernelForm, Method, ModelSpec};
+use sqdm_gp::model;
 use sqdm_gp::prior::{ParamRef, Prior, Priors};
+use sqdm_gp::spec::ModelSpec;
 use sqdm_gp::ssgpr::{self, SsgprObjective};
+use sqdm_gp::types::{Dataset, FitBudget, Hyperparameters, KernelForm, Method};
 
 fn truth(a: f64, b: f64) -> f64 {
     (0.9 * a).sin() + 0.5 * (1.3 * b).cos() + 0.3
@@ -38,7 +40,7 @@ fn random_hyp(n_ell: usize, m: usize, seed: u64) -> Hyperparameters {
     }
 }
 
-fn spec(kernel: KernelForm, priors: Priors) -> model::CheckedSpec {
+fn spec(kernel: KernelForm, priors: Priors) -> sqdm_gp::spec::CheckedSpec {
     let mut s = ModelSpec::new(Method::Ssgpr);
     s.kernel = kernel;
     s.priors = priors;

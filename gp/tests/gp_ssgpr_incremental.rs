@@ -7,10 +7,10 @@ use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use sqdm_gp::fitc::IncrementalOptions;
-use sqdm_gp::model::{Dataset, Hyperparameters, Posterior};
+use sqdm_gp::incremental::{IncrementalModel, IncrementalOptions, WindowPosterior};
 use sqdm_gp::prior::Priors;
 use sqdm_gp::ssgpr::{IncrementalSsgpr, SsgprPosterior};
+use sqdm_gp::types::{Dataset, Hyperparameters, Posterior};
 
 mod common;
 
@@ -201,7 +201,7 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     h.log_ell = vec![2.0f64.ln()];
     h.mean = 0.35;
     let before = inc.generation();
-    inc.set_hyperparameters(&h).unwrap();
+    inc.set_hyperparameters(&h, None).unwrap();
     assert_eq!(inc.generation(), before + 1);
     assert_eq!(inc.refactors().requested, 1);
     assert_eq!(inc.hyperparameters(), &h);
@@ -216,10 +216,10 @@ fn new_hyperparameters_refactor_onto_the_same_window() {
     // Bad hyperparameters: refused, the old model stays.
     let mut bad = h.clone();
     bad.log_sn = f64::NAN;
-    assert!(inc.set_hyperparameters(&bad).is_err());
+    assert!(inc.set_hyperparameters(&bad, None).is_err());
     let mut no_points = h.clone();
     no_points.points = None;
-    assert!(inc.set_hyperparameters(&no_points).is_err());
+    assert!(inc.set_hyperparameters(&no_points, None).is_err());
     assert_eq!(inc.hyperparameters(), &h);
 }
 

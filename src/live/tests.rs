@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::{broadcast, mpsc};
 
 use super::feed::{FRAMES_PER_SESSION, LiveEvent};
-use crate::gp::model::Method;
+use crate::gp::types::Method;
 use crate::metrics::Metrics;
 use crate::service::{Service, ServiceConfig, StreamEvent};
 use crate::session::{Grid, LineInput, SessionConfig};

@@ -2,8 +2,8 @@
 //! the field), `From` for what the server sends. NaN never leaves the server: an NLML that could
 //! not be evaluated is sent as 0 (the failure text says why).
 
-use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
+use crate::gp::types::{KernelForm, Method};
 use crate::session::{
     Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
     LineInput, LinePrediction, PixelPrediction, PixelsInput, PredictionKind, Predictor,

@@ -570,7 +570,7 @@ mod tests {
     use tokio::sync::mpsc;
 
     use super::*;
-    use crate::gp::model::Method;
+    use crate::gp::types::Method;
     use crate::session::{FitStatus, Grid, LineInput, LineOutcome, PredictionKind, SessionState};
     use crate::store::MemoryStore;
 

@@ -15,7 +15,7 @@
 use super::error::{SessionError, over_limit};
 use super::machine::Session;
 use super::spec::SessionSpec;
-use crate::gp::model::Method;
+use crate::gp::types::Method;
 
 /// One MiB.
 pub const MIB: u64 = 1 << 20;
@@ -148,7 +148,7 @@ impl SessionSpec {
             return self.inducing_inputs.len();
         }
         match self.method {
-            Method::Fitc | Method::Ssgpr => crate::gp::fitc::inducing_count(n, self.inducing_ratio)
+            Method::Fitc | Method::Ssgpr => crate::gp::spec::inducing_count(n, self.inducing_ratio)
                 .min(self.max_inducing.max(1)),
             _ => 0,
         }

@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use super::*;
-use crate::gp::model::Method;
+use crate::gp::types::Method;
 
 const PPL: u32 = 12;
 const LINES: u32 = 9;

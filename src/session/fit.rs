@@ -7,10 +7,10 @@ use std::time::{Duration, Instant, SystemTime};
 use super::machine::Session;
 use super::outcome::{FitOutcome, FitStatus, FitSummary, PredictionKind};
 use crate::gp::GpError;
-use crate::gp::model::{
-    self, CheckedSpec, Dataset, FitBudget, FitReport, Hyperparameters, Posterior,
-};
+use crate::gp::model;
 use crate::gp::sod;
+use crate::gp::spec::CheckedSpec;
+use crate::gp::types::{Dataset, FitBudget, FitReport, Hyperparameters, Posterior};
 
 /// A finished fit: the fitted posterior and its report, or why it failed.
 pub type FitResult = Result<(Box<dyn Posterior>, FitReport), GpError>;

@@ -21,7 +21,7 @@
 
 use std::collections::BTreeMap;
 
-use super::line::MAX_ABS_VOLTS;
+use super::line::{MAX_ABS_VOLTS, ScanLine};
 
 /// Smallest widening of the measured range on each side of the derived envelope, V.
 pub const MIN_MARGIN_V: f64 = 0.1;
@@ -286,6 +286,16 @@ pub fn guard_points(
             Some(why)
         })
         .collect()
+}
+
+/// The newest stored line at or below `upto` with a valid pixel, as measured, its invalid
+/// pixels filled from their neighbours: what the guard holds a prediction against and falls
+/// back to.
+pub(crate) fn measured_reference(lines: &BTreeMap<u32, ScanLine>, upto: u32) -> Option<Vec<f64>> {
+    lines
+        .range(..=upto)
+        .rev()
+        .find_map(|(_, l)| filled(&l.values, &l.valid))
 }
 
 /// `values` with every invalid pixel replaced by its nearest valid neighbour in the line (the

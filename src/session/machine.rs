@@ -18,15 +18,18 @@ use faer::Mat;
 use super::error::SessionError;
 use super::evolving::EvolvingState;
 use super::forecast::{Predictor, Selector};
-use super::guard::{Bounds, Guard, GuardReason, ServedPath, filled};
+use super::guard::{Bounds, Guard, GuardReason, ServedPath, measured_reference};
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{
     FitSummary, LineOutcome, LinePrediction, Phase, PredictionKind, SessionInfo, SessionState,
 };
-use super::pixels::PixelState;
+use super::pixels::{PixelRebuild, PixelState, PixelsInput, PixelsOutcome, SessionView};
 use super::spec::{SessionDefaults, SessionSpec};
 use crate::gp::GpError;
-use crate::gp::model::{self, CheckedSpec, Dataset, Hyperparameters, Method, Posterior};
+use crate::gp::incremental::RefactorCounts;
+use crate::gp::model;
+use crate::gp::spec::CheckedSpec;
+use crate::gp::types::{Dataset, Hyperparameters, Method, Posterior, Predictive};
 
 /// A model conditioned on the active set, with what it was built from.
 pub(super) struct Conditioned {
@@ -80,7 +83,7 @@ pub struct Session {
     pub(super) guard: Guard,
 }
 
-fn finite_prediction(p: &model::Predictive) -> bool {
+fn finite_prediction(p: &Predictive) -> bool {
     p.noise_var.is_finite()
         && p.mean.iter().all(|v| v.is_finite())
         && p.var.iter().all(|v| v.is_finite())
@@ -227,12 +230,7 @@ impl Session {
     /// path, with the feedforward the client sent; or under SELECT with the mean served),
     /// else as measured. Panics if `k` is not stored.
     pub(super) fn training_values(&self, k: u32) -> &[f64] {
-        let line = &self.lines[&k];
-        self.pixels
-            .corrected_line(k)
-            .or_else(|| self.selector.corrected(k))
-            .filter(|c| c.len() == line.values.len())
-            .unwrap_or(&line.values)
+        self.pixels.training_values(&self.lines[&k], &self.selector)
     }
 
     /// The training data: the valid pixels of the active set. `None` if there is none.
@@ -310,7 +308,7 @@ impl Session {
         &self,
         post: &dyn Posterior,
         target: u32,
-    ) -> Result<model::Predictive, SessionError> {
+    ) -> Result<Predictive, SessionError> {
         let xs = self.spec.grid.line_inputs(target);
         let p = post.predict(xs.as_ref())?;
         // Non-finite values are the guard's to replace (`make_prediction`); a wrong shape is a
@@ -398,7 +396,8 @@ impl Session {
             self.last_fit.failure = format!("conditioning on line {index} failed: {e}");
         }
         if let Some(l) = &pixel_line {
-            self.pixels_after_line(l, rescan);
+            let (pixels, view) = self.pixel_parts();
+            pixels.after_line(l, rescan, &view);
         }
         if target >= self.spec.grid.lines {
             return LineOutcome::EndOfGrid {
@@ -466,7 +465,7 @@ impl Session {
         &mut self,
         kind: PredictionKind,
         source: u32,
-        p: model::Predictive,
+        p: Predictive,
         post: &dyn Posterior,
     ) -> Result<LinePrediction, SessionError> {
         let line = |k: Option<u32>| {
@@ -524,10 +523,7 @@ impl Session {
     /// pixels filled from their neighbours: what the guard holds a prediction against and falls
     /// back to.
     pub(super) fn measured_reference(&self, upto: u32) -> Option<Vec<f64>> {
-        self.lines
-            .range(..=upto)
-            .rev()
-            .find_map(|(_, l)| filled(&l.values, &l.valid))
+        measured_reference(&self.lines, upto)
     }
 
     /// The guard's bounds in force (`None` before a valid pixel, without bias limits).
@@ -571,7 +567,7 @@ impl Session {
     }
 
     /// Predicts at arbitrary points from the current model.
-    pub fn predict_points(&self, points: &[(f64, f64)]) -> Result<model::Predictive, SessionError> {
+    pub fn predict_points(&self, points: &[(f64, f64)]) -> Result<Predictive, SessionError> {
         let post = self.posterior.clone().ok_or(SessionError::NoModel)?;
         predict_with(post.as_ref(), points)
     }
@@ -721,15 +717,85 @@ impl Session {
             Phase::Complete => SessionState::Complete,
         }
     }
+
+    /// The pixel path's state and what it reads of the session (disjoint borrows).
+    fn pixel_parts(&mut self) -> (&mut PixelState, SessionView<'_>) {
+        let active_lines = self.active_lines();
+        let view = SessionView {
+            spec: &self.spec,
+            fixed_inducing: self.checked.fixed_inducing.as_ref(),
+            hyp: self.hyp.as_ref(),
+            lines: &self.lines,
+            active_lines,
+            selector: &mut self.selector,
+            guard: &mut self.guard,
+            has_posterior: self.posterior.is_some(),
+            model_version: self.model_version,
+        };
+        (&mut self.pixels, view)
+    }
+
+    /// Takes a chunk of pixels (see [`PixelState`]'s rules in `pixels`): stored on the line in
+    /// progress, pushed into the pixel window, the rest of the line and the next one predicted.
+    /// A bad chunk is `Err` and changes nothing.
+    pub fn accept_pixels(
+        &mut self,
+        chunk: PixelsInput,
+        arrived: Instant,
+        defaults: &SessionDefaults,
+    ) -> Result<PixelsOutcome, SessionError> {
+        let (pixels, mut view) = self.pixel_parts();
+        let outcome = pixels.accept(chunk, arrived, defaults, &mut view)?;
+        self.updated_at = SystemTime::now();
+        Ok(outcome)
+    }
+
+    /// The line in progress on the pixel path: its index and pixels received.
+    pub fn line_in_progress(&self) -> Option<(u32, u32)> {
+        self.pixels.line_in_progress()
+    }
+
+    /// Whether the pixel path is in use (a chunk was received).
+    pub fn pixel_path_in_use(&self) -> bool {
+        self.pixels.in_use()
+    }
+
+    /// Points in the pixel path's window (0 if it is not in use).
+    pub fn pixel_window_points(&self) -> usize {
+        self.pixels.window_points()
+    }
+
+    /// Bytes the pixel path holds: bounded by the window (O(n (m + d) + m^2 + m ns)).
+    pub fn pixel_memory_bytes(&self) -> usize {
+        self.pixels.memory_bytes()
+    }
+
+    /// Refactorisations of the pixel path's model so far (`None` if it is not in use).
+    pub fn pixel_refactors(&self) -> Option<RefactorCounts> {
+        self.pixels.refactors()
+    }
+
+    /// After a fit moved the hyperparameters: a copy of the pixel window to condition afresh
+    /// off the lock ([`PixelRebuild::run`]). `None` if the pixel path is not in use or already
+    /// at them.
+    pub fn pixel_rebuild_job(&mut self) -> Option<PixelRebuild> {
+        let (pixels, view) = self.pixel_parts();
+        pixels.rebuild_job(&view)
+    }
+
+    /// Swaps in a rebuilt pixel model; `false` if the session moved on meanwhile.
+    pub fn install_pixel_rebuild(&mut self, rebuilt: PixelRebuild) -> bool {
+        self.pixels.install(rebuilt, self.hyp.as_ref())
+    }
 }
 
 /// Predicts at `points` with `post`, refusing non-finite output.
 pub fn predict_with(
     post: &dyn Posterior,
     points: &[(f64, f64)],
-) -> Result<model::Predictive, SessionError> {
+) -> Result<Predictive, SessionError> {
     if points.is_empty() {
-        return Ok(model::Predictive {
+        return Ok(Predictive {
             mean: Vec::new(),
             var: Vec::new(),
             noise_var: (2.0 * post.hyperparameters().log_sn).exp(),

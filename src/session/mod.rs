@@ -16,6 +16,10 @@
 //! - [`guard`]: the last check of every value served (finite, within the envelope, a bounded
 //!   step from the line measured last), with the measured line as the fallback.
 //! - [`fit`]: the fit job copied out of a session and applying its result.
+//! - [`rate`]: the token bucket of every rate limit (the chunk rate here, `auth`'s request
+//!   rates).
+//! - [`pixels`]: the pixel path (chunks of a line in progress, a window sliding pixel by pixel),
+//!   its state behind narrow methods that take what they read of the session as arguments.
 //! - [`machine`]: the [`Session`] itself.
 
 pub mod budget;
@@ -28,6 +32,7 @@ pub mod line;
 pub mod machine;
 pub mod outcome;
 pub mod pixels;
+pub mod rate;
 pub mod spec;
 
 pub use budget::SessionLimits;

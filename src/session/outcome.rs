@@ -7,7 +7,7 @@ use super::forecast::Predictor;
 use super::guard::{Bounds, GuardReason};
 use super::spec::SessionSpec;
 use crate::gp::GpError;
-use crate::gp::model::FitReport;
+use crate::gp::types::FitReport;
 
 /// Whether a prediction came before or after retraining.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -14,8 +14,9 @@ use super::forecast::{
 };
 use super::guard::{GuardLimits, MAX_STEP_V};
 use super::line::MAX_ABS_VOLTS;
-use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
+use crate::gp::spec::{CheckedSpec, ModelSpec, SodSpec};
+use crate::gp::types::{KernelForm, Method};
 
 /// Upper bound on `pixels_per_line` and on `lines`: keeps one session's memory and its image
 /// bounded whatever a client asks for.

@@ -4,8 +4,9 @@ use std::time::Instant;
 
 use super::*;
 use crate::gp::GpError;
-use crate::gp::model::{self, KernelForm, Method};
+use crate::gp::model;
 use crate::gp::prior::Prior;
+use crate::gp::types::{KernelForm, Method};
 
 pub(crate) fn config(ppl: u32, lines: u32) -> SessionConfig {
     SessionConfig {
@@ -867,7 +868,7 @@ fn fresh_prediction(
     measured: &[((f64, f64), f64, bool)],
     cap: usize,
     xs: &[(f64, f64)],
-) -> model::Predictive {
+) -> crate::gp::types::Predictive {
     let ok: Vec<_> = measured.iter().filter(|m| m.2).collect();
     let ok = &ok[ok.len().saturating_sub(cap)..];
     let x = faer::Mat::from_fn(
@@ -878,14 +879,15 @@ fn fresh_prediction(
     let y: Vec<f64> = ok.iter().map(|m| m.1).collect();
     let h = s.hyperparameters().unwrap();
     let priors = crate::gp::prior::Priors::default();
-    let post: Box<dyn model::Posterior> = match s.spec().method {
+    let post: Box<dyn crate::gp::types::Posterior> = match s.spec().method {
         Method::Fitc => Box::new(
             crate::gp::fitc::FitcEvaluator::default()
                 .posterior(x.as_ref(), &y, h.points.as_ref().unwrap().as_ref(), h, 0.0)
                 .unwrap(),
         ),
         Method::Ssgpr => Box::new(
-            crate::gp::ssgpr::SsgprPosterior::new(&model::Dataset { x, y }, h, &priors).unwrap(),
+            crate::gp::ssgpr::SsgprPosterior::new(&crate::gp::types::Dataset { x, y }, h, &priors)
+                .unwrap(),
         ),
         Method::SodSlidingWindow => {
             Box::new(crate::gp::exact::ExactPosterior::new(x.as_ref(), &y, h, &priors).unwrap())
@@ -1449,7 +1451,7 @@ fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
     let job = s.fit_job().expect("a fit");
     let mut h = s.hyperparameters().unwrap().clone();
     h.log_sf += 0.1;
-    let report = crate::gp::model::FitReport {
+    let report = crate::gp::types::FitReport {
         hyperparameters: h,
         ..job.run().unwrap().1
     };

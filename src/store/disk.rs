@@ -24,7 +24,7 @@ use redb::{Database, ReadableTable, ReadableTableMetadata, TableDefinition};
 use super::legacy::{self, FORMAT_V1};
 use super::record::{LineRecord, ModelRecord, SessionRecord, encode};
 use super::{ModelState, Store, StoreError, StoredSession};
-use crate::gp::model::Hyperparameters;
+use crate::gp::types::Hyperparameters;
 use crate::proto;
 use crate::session::{ScanLine, SessionConfig};
 

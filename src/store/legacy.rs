@@ -7,7 +7,7 @@ use std::time::Duration;
 use faer::Mat;
 
 use super::ModelState;
-use crate::gp::model::Hyperparameters;
+use crate::gp::types::Hyperparameters;
 use crate::session::ScanLine;
 
 /// The format tag of the files this module reads.

@@ -8,7 +8,7 @@ use faer::Mat;
 use prost::Message;
 
 use super::ModelState;
-use crate::gp::model::Hyperparameters;
+use crate::gp::types::Hyperparameters;
 use crate::proto;
 use crate::session::ScanLine;
 

@@ -20,7 +20,7 @@
 //! rotations to the rows of `[V_2..; V_1]` (since `K(X_2.., xs) = [L22, l21] [V_2..; V_1]`), and
 //! `u` the same way; O(n ns) per change. A tracked prediction is then O(n) per point, no solve.
 
-use std::collections::VecDeque;
+use std::ops::Range;
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
@@ -28,11 +28,10 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::factor;
 use crate::error::{GpError, Result};
+use crate::incremental::{IncrementalOptions, Window, WindowFactors, WindowPosterior};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{
-    check_data, check_inputs, check_point, check_tracked_range, col_mut, col_ref, dot,
-};
-use crate::types::{Hyperparameters, IncrementalOptions, Predictive, RefactorCounts};
+use crate::linalg::{check_inputs, check_tracked_range, col_mut, col_ref, dot};
+use crate::types::{Hyperparameters, Predictive};
 
 /// The tracked test set.
 #[derive(Debug, Clone)]
@@ -44,16 +43,15 @@ struct Tracked {
 }
 
 /// The exact GP conditioned on a sliding window of at most `capacity` points, updated one
-/// point at a time in O(n^2) (plus O(n ns) for a tracked test set).
+/// point at a time in O(n^2) (plus O(n ns) for a tracked test set; see
+/// [`crate::incremental::IncrementalModel`]).
 #[derive(Debug, Clone)]
 pub struct IncrementalExact {
     hyp: Hyperparameters,
     kern: SeKernel,
     sn2: f64,
     d: usize,
-    capacity: usize,
-    opts: IncrementalOptions,
-    window: VecDeque<(Vec<f64>, f64)>,
+    window: Window,
     /// Lower factor in `store[off..off + n, off..off + n]`, zeros above its diagonal; 0 x 0 while
     /// nothing is factored.
     store: Mat<f64>,
@@ -63,9 +61,6 @@ pub struct IncrementalExact {
     /// `L^-1 (y - c)` at `u[off..off + n]`.
     u: Vec<f64>,
     tracked: Option<Tracked>,
-    updates: usize,
-    generation: u64,
-    counts: RefactorCounts,
 }
 
 impl IncrementalExact {
@@ -91,254 +86,13 @@ impl IncrementalExact {
             kern,
             sn2,
             d,
-            capacity,
-            opts,
-            window: VecDeque::with_capacity(capacity + 1),
+            window: Window::new(capacity, d, opts),
             store: Mat::zeros(0, 0),
             off: 0,
             jitter: 0.0,
             u: Vec::new(),
             tracked: None,
-            updates: 0,
-            generation: 0,
-            counts: RefactorCounts::default(),
         })
-    }
-
-    /// Points in the window.
-    pub fn len(&self) -> usize {
-        self.window.len()
-    }
-
-    /// Whether the window is empty.
-    pub fn is_empty(&self) -> bool {
-        self.window.is_empty()
-    }
-
-    /// The most points the window holds.
-    pub fn capacity(&self) -> usize {
-        self.capacity
-    }
-
-    /// The hyperparameters in use (without points).
-    pub fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
-    }
-
-    /// Rank-one changes (appends and drops) since the last refactorisation.
-    pub fn updates_since_refactor(&self) -> usize {
-        self.updates
-    }
-
-    /// Refactorisations so far, by cause (`fallback`: an appended pivot too small).
-    pub fn refactors(&self) -> RefactorCounts {
-        self.counts
-    }
-
-    /// Increments on every refactorisation.
-    pub fn generation(&self) -> u64 {
-        self.generation
-    }
-
-    /// The window's points (oldest first) as `(x, y)`: what a fresh conditioning would use.
-    pub fn window(&self) -> (Mat<f64>, Vec<f64>) {
-        let x = Mat::from_fn(self.window.len(), self.d, |i, j| self.window[i].0[j]);
-        (x, self.window.iter().map(|p| p.1).collect())
-    }
-
-    /// Bytes held by the window, the factor store and the tracked set: O(capacity^2 +
-    /// capacity ns).
-    pub fn memory_bytes(&self) -> usize {
-        let f = std::mem::size_of::<f64>();
-        let points =
-            self.window.len() * ((self.d + 1) * f + std::mem::size_of::<(Vec<f64>, f64)>());
-        let s = self.store.nrows();
-        let tracked = self.tracked.as_ref().map_or(0, |t| {
-            (t.xs.nrows() * self.d + t.vt.nrows() * t.vt.ncols()) * f
-        });
-        points + (s * s + self.u.len()) * f + tracked
-    }
-
-    /// New hyperparameters after a fit: the window is conditioned afresh on them. On error
-    /// nothing changes.
-    pub fn set_hyperparameters(&mut self, hyp: &Hyperparameters) -> Result<()> {
-        let mut next = Self::new(hyp, self.d, self.capacity, self.opts)?;
-        next.window = self.window.clone();
-        next.tracked = self.tracked.as_ref().map(|t| Tracked {
-            xs: t.xs.clone(),
-            vt: Mat::zeros(0, 0),
-        });
-        next.generation = self.generation;
-        next.counts = self.counts;
-        next.rebuild()?;
-        next.counts.requested += 1;
-        *self = next;
-        Ok(())
-    }
-
-    /// Replaces the window by the last `capacity` rows of `(x, y)` and conditions it afresh. On
-    /// error the window is empty.
-    pub fn reset_window(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
-        check_data(x, y, self.d)?;
-        let skip = y.len().saturating_sub(self.capacity);
-        self.window = (skip..y.len())
-            .map(|i| ((0..self.d).map(|j| x[(i, j)]).collect(), y[i]))
-            .collect();
-        let r = self.rebuild();
-        if r.is_err() {
-            self.window.clear();
-            self.unfactor();
-        }
-        self.counts.requested += 1;
-        r
-    }
-
-    /// Conditions the window afresh (same hyperparameters).
-    pub fn refactor(&mut self) -> Result<()> {
-        self.rebuild()?;
-        self.counts.requested += 1;
-        Ok(())
-    }
-
-    /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
-    /// non-finite value or a wrong dimension without changing anything.
-    pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
-        check_point(x, y, self.d)?;
-        if !self.factored() {
-            self.window.push_back((x.to_vec(), y));
-            self.trim();
-            return self.rebuild();
-        }
-        let appended = self.append(x, y);
-        self.window.push_back((x.to_vec(), y));
-        if !appended {
-            self.trim();
-            self.counts.fallback += 1;
-            return self.rebuild();
-        }
-        if self.window.len() > self.capacity {
-            self.drop_oldest();
-        }
-        if self.updates >= self.opts.max_updates {
-            self.counts.stability += 1;
-            return self.rebuild();
-        }
-        Ok(())
-    }
-
-    /// Drops the oldest point (no-op on an empty window).
-    pub fn pop_oldest(&mut self) -> Result<()> {
-        match self.window.len() {
-            0 => Ok(()),
-            1 => {
-                self.window.clear();
-                self.rebuild()
-            }
-            _ if self.factored() => {
-                self.drop_oldest();
-                Ok(())
-            }
-            _ => {
-                self.window.pop_front();
-                self.rebuild()
-            }
-        }
-    }
-
-    /// Mean and latent variance at `xs` (ns x d) from the current factor: O(n^2 ns).
-    pub fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
-        check_inputs(xs, self.d, "test inputs")?;
-        let ns = xs.nrows();
-        if !self.factored() {
-            return self.prior(ns);
-        }
-        let (x, _) = self.window();
-        let n = x.nrows();
-        let mut v = self.kern.cross(x.as_ref(), xs);
-        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
-        let u = &self.u[self.off..self.off + n];
-        let (mut mean, mut var) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
-        for j in 0..ns {
-            let c = col_ref(v.as_ref(), j);
-            mean.push(self.hyp.mean + dot(c, u));
-            var.push((self.kern.sf2 - sq(c)).max(0.0));
-        }
-        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
-    }
-
-    /// Tracks `xs` (ns x d): [`Self::predict_tracked`] then answers for any range of its rows
-    /// in O(n |range|) after an O(n ns) update per change. Replaces the previous set.
-    pub fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
-        check_inputs(xs, self.d, "test inputs")?;
-        let mut tr = Tracked {
-            xs: xs.to_owned(),
-            vt: Mat::zeros(0, 0),
-        };
-        if self.factored() {
-            self.fill_tracked(&mut tr);
-        }
-        self.tracked = Some(tr);
-        Ok(())
-    }
-
-    /// The tracked test inputs, if any.
-    pub fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
-        self.tracked.as_ref().map(|t| t.xs.as_ref())
-    }
-
-    /// Mean and latent variance at rows `range` of the tracked set: O(n |range|).
-    pub fn predict_tracked(&self, range: std::ops::Range<usize>) -> Result<Predictive> {
-        let tr = self
-            .tracked
-            .as_ref()
-            .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
-        check_tracked_range(&range, tr.xs.nrows())?;
-        if !self.factored() {
-            return self.prior(range.len());
-        }
-        let n = self.window.len();
-        let mut mean = vec![0.0; range.len()];
-        let mut q = vec![0.0; range.len()];
-        for i in 0..n {
-            let col = &col_ref(tr.vt.as_ref(), self.off + i)[range.clone()];
-            let ui = self.u[self.off + i];
-            for ((m, qq), v) in mean.iter_mut().zip(q.iter_mut()).zip(col) {
-                *m += v * ui;
-                *qq += v * v;
-            }
-        }
-        let mean = mean.into_iter().map(|m| self.hyp.mean + m).collect();
-        let var = q
-            .into_iter()
-            .map(|q| (self.kern.sf2 - q).max(0.0))
-            .collect();
-        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
-    }
-
-    /// Takes over `old`'s refactorisation counts and generation, plus one requested
-    /// refactorisation (this model was conditioned afresh in its place).
-    pub fn carry_counts(&mut self, old: &Self) {
-        self.counts = old.counts;
-        self.counts.requested += 1;
-        self.generation = old.generation + 1;
-    }
-
-    /// Stops tracking (a set no one asks for is not updated on the way to the next `track`).
-    pub fn untrack(&mut self) {
-        self.tracked = None;
-    }
-
-    fn factored(&self) -> bool {
-        self.store.nrows() > 0 && !self.window.is_empty()
-    }
-
-    fn unfactor(&mut self) {
-        self.store = Mat::zeros(0, 0);
-        self.u.clear();
-        self.off = 0;
-        if let Some(tr) = self.tracked.as_mut() {
-            tr.vt = Mat::zeros(0, 0);
-        }
     }
 
     /// The active block of the factor.
@@ -356,16 +110,11 @@ impl IncrementalExact {
         )
     }
 
-    fn trim(&mut self) {
-        while self.window.len() > self.capacity {
-            self.window.pop_front();
-        }
-    }
-
     /// Size of the factor store: the window plus room for `slack` drops before the block is
     /// moved back to the corner.
     fn store_size(&self) -> usize {
-        self.capacity + (self.capacity / 8).max(8)
+        let c = self.window.capacity();
+        c + (c / 8).max(8)
     }
 
     /// Appends `(x, y)` to the factor (the window not yet): `false` if the new pivot is not
@@ -376,7 +125,7 @@ impl IncrementalExact {
             self.compact();
         }
         let o = self.off;
-        let (xw, _) = self.window();
+        let (xw, _) = self.window.points();
         let xm = Mat::from_fn(1, self.d, |_, j| x[j]);
         let mut l = self.kern.cross(xw.as_ref(), xm.as_ref());
         solve_lower_triangular_in_place(self.l(), l.as_mut(), Par::Seq);
@@ -384,7 +133,7 @@ impl IncrementalExact {
         let d2 = self.kern.sf2 + self.sn2 + self.jitter - sq(lv);
         // Below this (or NaN) the pivot is mostly rounding: refactor instead.
         let scale = self.kern.sf2 + self.sn2;
-        if d2.is_nan() || d2 <= self.opts.downdate_tol * scale {
+        if d2.is_nan() || d2 <= self.window.options().downdate_tol * scale {
             return false;
         }
         let piv = d2.sqrt();
@@ -412,7 +161,7 @@ impl IncrementalExact {
                 *t = s / piv;
             }
         }
-        self.updates += 1;
+        self.window.count_updates(1);
         true
     }
 
@@ -458,7 +207,7 @@ impl IncrementalExact {
         }
         self.off += 1;
         self.window.pop_front();
-        self.updates += 1;
+        self.window.count_updates(1);
     }
 
     /// Moves the active block back to the store's corner (columns in increasing order: a
@@ -491,25 +240,136 @@ impl IncrementalExact {
         self.off = 0;
     }
 
-    /// Conditions the window afresh with the exact GP's own factorisation (the fresh
-    /// conditioning's code path, its jitter included) and refills the tracked set. On error the
-    /// window stays and the factor is dropped (predictions are the prior until the next
-    /// successful rebuild).
-    fn rebuild(&mut self) -> Result<()> {
-        self.generation += 1;
-        self.updates = 0;
-        if self.window.is_empty() {
-            self.unfactor();
-            return Ok(());
+    /// `V^T` of the tracked set from scratch: O(n^2 ns).
+    fn fill_tracked(&self, tr: &mut Tracked) {
+        let (x, _) = self.window.points();
+        let n = x.nrows();
+        let mut v = self.kern.cross(x.as_ref(), tr.xs.as_ref());
+        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
+        let mut vt = Mat::zeros(tr.xs.nrows(), self.store.nrows());
+        vt.as_mut()
+            .subcols_mut(self.off, n)
+            .copy_from(v.transpose());
+        tr.vt = vt;
+    }
+}
+
+impl WindowPosterior for IncrementalExact {
+    /// Without points.
+    fn hyperparameters(&self) -> &Hyperparameters {
+        &self.hyp
+    }
+
+    /// O(capacity^2 + capacity ns).
+    fn memory_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f64>();
+        let points =
+            self.window.len() * ((self.d + 1) * f + std::mem::size_of::<(Vec<f64>, f64)>());
+        let s = self.store.nrows();
+        let tracked = self.tracked.as_ref().map_or(0, |t| {
+            (t.xs.nrows() * self.d + t.vt.nrows() * t.vt.ncols()) * f
+        });
+        points + (s * s + self.u.len()) * f + tracked
+    }
+
+    /// O(n^2 ns).
+    fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
+        check_inputs(xs, self.d, "test inputs")?;
+        let ns = xs.nrows();
+        if !self.factored() {
+            return self.prior(ns);
         }
-        let (x, y) = self.window();
-        let f = match factor(x.as_ref(), &y, &self.hyp) {
-            Ok(f) => f,
-            Err(e) => {
-                self.unfactor();
-                return Err(e);
-            }
+        let (x, _) = self.window.points();
+        let n = x.nrows();
+        let mut v = self.kern.cross(x.as_ref(), xs);
+        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
+        let u = &self.u[self.off..self.off + n];
+        let (mut mean, mut var) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
+        for j in 0..ns {
+            let c = col_ref(v.as_ref(), j);
+            mean.push(self.hyp.mean + dot(c, u));
+            var.push((self.kern.sf2 - sq(c)).max(0.0));
+        }
+        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
+    }
+
+    /// Afterwards O(n |range|) per prediction after an O(n ns) update per change.
+    fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
+        check_inputs(xs, self.d, "test inputs")?;
+        let mut tr = Tracked {
+            xs: xs.to_owned(),
+            vt: Mat::zeros(0, 0),
         };
+        if self.factored() {
+            self.fill_tracked(&mut tr);
+        }
+        self.tracked = Some(tr);
+        Ok(())
+    }
+
+    fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
+        self.tracked.as_ref().map(|t| t.xs.as_ref())
+    }
+
+    /// O(n |range|).
+    fn predict_tracked(&self, range: Range<usize>) -> Result<Predictive> {
+        let tr = self
+            .tracked
+            .as_ref()
+            .ok_or_else(|| GpError::InvalidInput("no tracked test set".into()))?;
+        check_tracked_range(&range, tr.xs.nrows())?;
+        if !self.factored() {
+            return self.prior(range.len());
+        }
+        let n = self.window.len();
+        let mut mean = vec![0.0; range.len()];
+        let mut q = vec![0.0; range.len()];
+        for i in 0..n {
+            let col = &col_ref(tr.vt.as_ref(), self.off + i)[range.clone()];
+            let ui = self.u[self.off + i];
+            for ((m, qq), v) in mean.iter_mut().zip(q.iter_mut()).zip(col) {
+                *m += v * ui;
+                *qq += v * v;
+            }
+        }
+        let mean = mean.into_iter().map(|m| self.hyp.mean + m).collect();
+        let var = q
+            .into_iter()
+            .map(|q| (self.kern.sf2 - q).max(0.0))
+            .collect();
+        Predictive::checked(mean, var, self.sn2, "incremental exact prediction")
+    }
+
+    fn untrack(&mut self) {
+        self.tracked = None;
+    }
+}
+
+impl WindowFactors for IncrementalExact {
+    type Extra = ();
+
+    fn window_state(&self) -> &Window {
+        &self.window
+    }
+
+    fn window_state_mut(&mut self) -> &mut Window {
+        &mut self.window
+    }
+
+    /// `inducing` is ignored.
+    fn at(&self, hyp: &Hyperparameters, _inducing: Option<MatRef<'_, f64>>) -> Result<Self> {
+        Self::new(hyp, self.d, self.window.capacity(), self.window.options())
+    }
+
+    fn factored(&self) -> bool {
+        self.store.nrows() > 0 && !self.window.is_empty()
+    }
+
+    /// With the exact GP's own factorisation (the fresh conditioning's code path, its jitter
+    /// included); refills the tracked set.
+    fn condition(&mut self) -> Result<()> {
+        let (x, y) = self.window.points();
+        let f = factor(x.as_ref(), &y, &self.hyp)?;
         let n = y.len();
         let s = self.store_size();
         if self.store.nrows() != s {
@@ -534,17 +394,36 @@ impl IncrementalExact {
         Ok(())
     }
 
-    /// `V^T` of the tracked set from scratch: O(n^2 ns).
-    fn fill_tracked(&self, tr: &mut Tracked) {
-        let (x, _) = self.window();
-        let n = x.nrows();
-        let mut v = self.kern.cross(x.as_ref(), tr.xs.as_ref());
-        solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
-        let mut vt = Mat::zeros(tr.xs.nrows(), self.store.nrows());
-        vt.as_mut()
-            .subcols_mut(self.off, n)
-            .copy_from(v.transpose());
-        tr.vt = vt;
+    fn unfactor(&mut self) {
+        self.store = Mat::zeros(0, 0);
+        self.u.clear();
+        self.off = 0;
+        if let Some(tr) = self.tracked.as_mut() {
+            tr.vt = Mat::zeros(0, 0);
+        }
+    }
+
+    /// The factor grows by a row; over capacity the oldest leaves by Givens rotations.
+    fn push_update(&mut self, x: &[f64], y: f64) -> bool {
+        let appended = self.append(x, y);
+        self.window.push(x, y);
+        if appended && self.window.len() > self.window.capacity() {
+            self.drop_oldest();
+        }
+        appended
+    }
+
+    /// Never fails (a rank-one update keeps definiteness); the last point leaves an empty
+    /// window, unfactored.
+    fn pop_update(&mut self) -> bool {
+        if self.window.len() == 1 {
+            self.window.pop_front();
+            self.window.start_refactor();
+            self.unfactor();
+        } else {
+            self.drop_oldest();
+        }
+        true
     }
 }
 

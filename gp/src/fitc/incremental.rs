@@ -23,33 +23,32 @@
 //! one triangular solve with two right-hand sides, one pass of faer's update over `La`, where
 //! two rank-one changes read the m x m factor (larger than the cache at m = 333) twice as often.
 
-use std::collections::VecDeque;
-
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
+use std::ops::Range;
+
 use faer::{Mat, MatRef, Par};
 
 use super::evaluator::FitcEvaluator;
 use crate::error::{GpError, Result};
+use crate::incremental::{Entry, IncrementalOptions, Window, WindowFactors, WindowPosterior};
 use crate::kernel::{SeKernel, se_and_noise};
 use crate::linalg::{
-    TrackedChange, check_data, check_inputs, check_point, check_tracked_range, col_mut, col_ref,
-    dot, rank_change,
+    TrackedChange, check_inputs, check_tracked_range, col_mut, col_ref, dot, rank_change,
 };
 use crate::types::{Hyperparameters, Predictive};
-pub use crate::types::{IncrementalOptions, RefactorCounts};
 
-/// One point of the window with its fixed-hyperparameter quantities.
-#[derive(Debug, Clone)]
-struct Point {
-    x: Vec<f64>,
-    y: f64,
+/// What the model keeps of a window point.
+#[derive(Debug, Clone, Default)]
+pub struct Projection {
     /// `Luu^-1 k_u(x)`.
     v: Vec<f64>,
     /// The FITC diagonal `g`.
     g: f64,
 }
+
+type Point = Entry<Projection>;
 
 /// The factors of the current window (absent while it is empty and nothing was factored).
 #[derive(Debug, Clone)]
@@ -76,22 +75,29 @@ struct Tracked {
     m: Vec<f64>,
 }
 
+impl Tracked {
+    fn unfilled(xs: Mat<f64>) -> Self {
+        Self {
+            xs,
+            t: Mat::zeros(0, 0),
+            nystrom: Vec::new(),
+            q: Vec::new(),
+            m: Vec::new(),
+        }
+    }
+}
+
 /// FITC conditioned on a sliding window of at most `capacity` points, updated one point at a
-/// time in O(m^2).
+/// time in O(m^2) (see [`crate::incremental::IncrementalModel`]).
 #[derive(Debug, Clone)]
 pub struct IncrementalFitc {
     hyp: Hyperparameters,
     z: Mat<f64>,
     kern: SeKernel,
     sn2: f64,
-    capacity: usize,
-    opts: IncrementalOptions,
-    window: VecDeque<Point>,
+    window: Window<Projection>,
     factor: Option<Factor>,
     tracked: Option<Tracked>,
-    updates: usize,
-    generation: u64,
-    counts: RefactorCounts,
 }
 
 impl IncrementalFitc {
@@ -117,35 +123,10 @@ impl IncrementalFitc {
             z: z.to_owned(),
             kern,
             sn2,
-            capacity,
-            opts,
-            window: VecDeque::with_capacity(capacity + 1),
+            window: Window::new(capacity, d, opts),
             factor: None,
             tracked: None,
-            updates: 0,
-            generation: 0,
-            counts: RefactorCounts::default(),
         })
-    }
-
-    /// Points in the window.
-    pub fn len(&self) -> usize {
-        self.window.len()
-    }
-
-    /// Whether the window is empty.
-    pub fn is_empty(&self) -> bool {
-        self.window.is_empty()
-    }
-
-    /// The most points the window holds.
-    pub fn capacity(&self) -> usize {
-        self.capacity
-    }
-
-    /// The hyperparameters in use.
-    pub fn hyperparameters(&self) -> &Hyperparameters {
-        &self.hyp
     }
 
     /// The inducing inputs in use.
@@ -153,31 +134,117 @@ impl IncrementalFitc {
         self.z.as_ref()
     }
 
-    /// Rank-one changes since the last refactorisation.
-    pub fn updates_since_refactor(&self) -> usize {
-        self.updates
+    fn prior(&self, ns: usize) -> Result<Predictive> {
+        Predictive::checked(
+            vec![self.hyp.mean; ns],
+            vec![self.kern.sf2; ns],
+            self.sn2,
+            "incremental FITC prior",
+        )
     }
 
-    /// Refactorisations so far (each also increments it), by cause.
-    pub fn refactors(&self) -> RefactorCounts {
-        self.counts
+    /// The point's `v` and `g`; a tracked test input (the pixel the scan predicted before it
+    /// came) already has its `v = Luu^-1 k_u(x)` as a column of `T`.
+    fn point(&self, luu: &Mat<f64>, x: &[f64], y: f64) -> Point {
+        let tracked = self.tracked.as_ref().and_then(|tr| {
+            let d = x.len();
+            (0..tr.xs.nrows())
+                .find(|&j| (0..d).all(|c| tr.xs[(j, c)] == x[c]))
+                .filter(|_| tr.t.ncols() == tr.xs.nrows())
+                .map(|j| col_ref(tr.t.as_ref(), j).to_vec())
+        });
+        let v = tracked.unwrap_or_else(|| {
+            let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
+            let mut v = Mat::zeros(self.z.nrows(), 1);
+            self.kern
+                .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
+            solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
+            col_ref(v.as_ref(), 0).to_vec()
+        });
+        let g = (self.kern.sf2 - sq(&v)).max(0.0) + self.sn2;
+        Point {
+            x: x.to_vec(),
+            y,
+            extra: Projection { v, g },
+        }
     }
 
-    /// Increments on every refactorisation.
-    pub fn generation(&self) -> u64 {
-        self.generation
+    /// `La La^T += sum_c sign_c w_c w_c^T` and `b += sum_c sign_c v_c r_c / g_c` for the
+    /// window points `changes` (one, or an add then a drop), in one pass of faer's update over
+    /// `La`, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
+    /// positive definite (the caller refactors; `La` may then be clobbered).
+    fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
+        let f = self.factor.as_mut().expect("rank_change needs a factor");
+        let r = changes.len();
+        debug_assert!((1..=2).contains(&r));
+        let m = f.luu.nrows();
+        let scale: Vec<f64> = changes
+            .iter()
+            .map(|&(i, _)| 1.0 / self.window[i].extra.g.sqrt())
+            .collect();
+        let w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].extra.v[k] * scale[c]);
+        // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
+        let rho: Vec<f64> = changes
+            .iter()
+            .zip(&scale)
+            .map(|(&(i, _), sc)| (self.window[i].y - self.hyp.mean) * sc)
+            .collect();
+        let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
+        let tracked = match (self.tracked.as_mut(), f.alpha.as_mut()) {
+            (Some(tr), Some(alpha)) => Some(TrackedChange {
+                weights: alpha,
+                t: tr.t.as_ref(),
+                q: &mut tr.q,
+                mean: &mut tr.m,
+            }),
+            _ => None,
+        };
+        let tol = self.window.options().downdate_tol;
+        if !rank_change(f.la.as_mut(), w, &sign, &rho, tol, tracked) {
+            return false;
+        }
+        // `is_nan` too: a NaN pivot fails every comparison.
+        if (0..m).any(|k| f.la[(k, k)].is_nan() || f.la[(k, k)] < 1.0 - 1e-8) {
+            return false;
+        }
+        for (c, &(i, _)) in changes.iter().enumerate() {
+            let coef = sign[c] * rho[c] * scale[c];
+            for (bk, vk) in f.b.iter_mut().zip(&self.window[i].extra.v) {
+                *bk += vk * coef;
+            }
+        }
+        self.window.count_updates(r);
+        true
     }
 
-    /// The window's points (oldest first) as `(x, y)`: what a fresh conditioning would use.
-    pub fn window(&self) -> (Mat<f64>, Vec<f64>) {
-        let d = self.z.ncols();
-        let x = Mat::from_fn(self.window.len(), d, |i, j| self.window[i].x[j]);
-        (x, self.window.iter().map(|p| p.y).collect())
+    /// `T`, the Nyström part and `q` of the tracked set from scratch: O(m^2 ns).
+    fn fill_tracked(&self, f: &Factor, tr: &mut Tracked) {
+        let ns = tr.xs.nrows();
+        let mut t = Mat::zeros(self.z.nrows(), ns);
+        self.kern
+            .cross_into(self.z.as_ref(), tr.xs.as_ref(), t.as_mut());
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        tr.nystrom = (0..ns)
+            .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
+            .collect();
+        let mut u = t.clone();
+        solve_lower_triangular_in_place(f.la.as_ref(), u.as_mut(), Par::Seq);
+        tr.q = (0..ns).map(|j| sq(col_ref(u.as_ref(), j))).collect();
+        let alpha = f.alpha.as_deref().expect("alpha while tracking");
+        tr.m = (0..ns)
+            .map(|j| dot(col_ref(t.as_ref(), j), alpha))
+            .collect();
+        tr.t = t;
+    }
+}
+
+impl WindowPosterior for IncrementalFitc {
+    fn hyperparameters(&self) -> &Hyperparameters {
+        &self.hyp
     }
 
-    /// Bytes held by the window, the factors and the tracked set (the per-session memory bound:
-    /// O(capacity (m + d) + m^2 + m ns)).
-    pub fn memory_bytes(&self) -> usize {
+    /// O(capacity (m + d) + m^2 + m ns).
+    fn memory_bytes(&self) -> usize {
         let (m, d) = (self.z.nrows(), self.z.ncols());
         let f = std::mem::size_of::<f64>();
         let points = self.window.len() * ((m + d + 2) * f + std::mem::size_of::<Point>());
@@ -189,110 +256,8 @@ impl IncrementalFitc {
         points + factor + tracked + m * d * f
     }
 
-    /// New hyperparameters (and inducing inputs) after a fit: the window is conditioned afresh.
-    /// On error nothing changes.
-    pub fn set_hyperparameters(&mut self, hyp: &Hyperparameters, z: MatRef<'_, f64>) -> Result<()> {
-        let mut next = Self::new(hyp, z, self.capacity, self.opts)?;
-        next.window = self.window.clone();
-        next.tracked = self.tracked.as_ref().map(|t| Tracked {
-            xs: t.xs.clone(),
-            t: Mat::zeros(0, 0),
-            nystrom: Vec::new(),
-            q: Vec::new(),
-            m: Vec::new(),
-        });
-        next.generation = self.generation;
-        next.counts = self.counts;
-        next.rebuild()?;
-        next.counts.requested += 1;
-        *self = next;
-        Ok(())
-    }
-
-    /// Replaces the window by the last `capacity` rows of `(x, y)` and conditions it afresh (one
-    /// O(n m^2) factorisation instead of n updates). On error the window is empty.
-    pub fn reset_window(&mut self, x: MatRef<'_, f64>, y: &[f64]) -> Result<()> {
-        let d = self.z.ncols();
-        check_data(x, y, d)?;
-        let skip = y.len().saturating_sub(self.capacity);
-        self.window = (skip..y.len())
-            .map(|i| Point {
-                x: (0..d).map(|j| x[(i, j)]).collect(),
-                y: y[i],
-                v: Vec::new(),
-                g: 0.0,
-            })
-            .collect();
-        let r = self.rebuild();
-        if r.is_err() {
-            self.window.clear();
-            self.factor = None;
-        }
-        self.counts.requested += 1;
-        r
-    }
-
-    /// Conditions the window afresh (same hyperparameters).
-    pub fn refactor(&mut self) -> Result<()> {
-        self.rebuild()?;
-        self.counts.requested += 1;
-        Ok(())
-    }
-
-    /// Adds `(x, y)` and, if the window is then over capacity, drops its oldest point. Refuses a
-    /// non-finite value or a wrong dimension without changing anything.
-    pub fn push(&mut self, x: &[f64], y: f64) -> Result<()> {
-        check_point(x, y, self.z.ncols())?;
-        let Some(f) = self.factor.as_ref() else {
-            self.window.push_back(Point {
-                x: x.to_vec(),
-                y,
-                v: Vec::new(),
-                g: 0.0,
-            });
-            self.trim();
-            return self.rebuild();
-        };
-        let point = self.point(&f.luu, x, y);
-        self.window.push_back(point);
-        let last = self.window.len() - 1;
-        // In with the oldest out: one rank-two change.
-        let ok = if self.window.len() > self.capacity {
-            self.rank_change(&[(last, 1.0), (0, -1.0)])
-        } else {
-            self.rank_change(&[(last, 1.0)])
-        };
-        if !ok {
-            self.trim();
-            self.counts.fallback += 1;
-            return self.rebuild();
-        }
-        self.trim();
-        if self.updates >= self.opts.max_updates {
-            self.counts.stability += 1;
-            return self.rebuild();
-        }
-        Ok(())
-    }
-
-    /// Drops the oldest point (no-op on an empty window).
-    pub fn pop_oldest(&mut self) -> Result<()> {
-        if self.window.is_empty() {
-            return Ok(());
-        }
-        if self.factor.is_none() || !self.rank_change(&[(0, -1.0)]) {
-            self.window.pop_front();
-            if self.factor.is_some() {
-                self.counts.fallback += 1;
-            }
-            return self.rebuild();
-        }
-        self.window.pop_front();
-        Ok(())
-    }
-
-    /// Mean and latent variance at `xs` (ns x d) from the current factors: O(m^2 ns).
-    pub fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
+    /// O(m^2 ns).
+    fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         let d = self.z.ncols();
         check_inputs(xs, d, "test inputs")?;
         let ns = xs.nrows();
@@ -322,17 +287,10 @@ impl IncrementalFitc {
         Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
     }
 
-    /// Tracks `xs` (ns x d): [`Self::predict_tracked`] then answers for any range of its rows in
-    /// O(m + m ns) per rank-one change instead of O(m^2 ns) per call. Replaces the previous set.
-    pub fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
+    /// Afterwards O(m + m ns) per rank-one change instead of O(m^2 ns) per prediction.
+    fn track(&mut self, xs: MatRef<'_, f64>) -> Result<()> {
         check_inputs(xs, self.z.ncols(), "test inputs")?;
-        let mut tracked = Tracked {
-            xs: xs.to_owned(),
-            t: Mat::zeros(0, 0),
-            nystrom: Vec::new(),
-            q: Vec::new(),
-            m: Vec::new(),
-        };
+        let mut tracked = Tracked::unfilled(xs.to_owned());
         if let Some(mut f) = self.factor.take() {
             if f.alpha.is_none() {
                 f.alpha = Some(alpha_of(&f));
@@ -344,13 +302,12 @@ impl IncrementalFitc {
         Ok(())
     }
 
-    /// The tracked test inputs, if any.
-    pub fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
+    fn tracked_inputs(&self) -> Option<MatRef<'_, f64>> {
         self.tracked.as_ref().map(|t| t.xs.as_ref())
     }
 
-    /// Mean and latent variance at rows `range` of the tracked set: O(m^2 + m |range|).
-    pub fn predict_tracked(&self, range: std::ops::Range<usize>) -> Result<Predictive> {
+    /// O(m^2 + m |range|).
+    fn predict_tracked(&self, range: Range<usize>) -> Result<Predictive> {
         let tr = self
             .tracked
             .as_ref()
@@ -367,129 +324,55 @@ impl IncrementalFitc {
         Predictive::checked(mean, var, self.sn2, "incremental FITC prediction")
     }
 
-    fn prior(&self, ns: usize) -> Result<Predictive> {
-        Predictive::checked(
-            vec![self.hyp.mean; ns],
-            vec![self.kern.sf2; ns],
-            self.sn2,
-            "incremental FITC prior",
-        )
-    }
-
-    /// Drops the oldest points beyond capacity (before a rebuild).
-    fn trim(&mut self) {
-        while self.window.len() > self.capacity {
-            self.window.pop_front();
+    fn untrack(&mut self) {
+        self.tracked = None;
+        if let Some(f) = self.factor.as_mut() {
+            f.alpha = None;
         }
     }
+}
 
-    /// The point's `v` and `g`; a tracked test input (the pixel the scan predicted before it
-    /// came) already has its `v = Luu^-1 k_u(x)` as a column of `T`.
-    fn point(&self, luu: &Mat<f64>, x: &[f64], y: f64) -> Point {
-        let tracked = self.tracked.as_ref().and_then(|tr| {
-            let d = x.len();
-            (0..tr.xs.nrows())
-                .find(|&j| (0..d).all(|c| tr.xs[(j, c)] == x[c]))
-                .filter(|_| tr.t.ncols() == tr.xs.nrows())
-                .map(|j| col_ref(tr.t.as_ref(), j).to_vec())
-        });
-        let v = tracked.unwrap_or_else(|| {
-            let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
-            let mut v = Mat::zeros(self.z.nrows(), 1);
-            self.kern
-                .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
-            solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
-            col_ref(v.as_ref(), 0).to_vec()
-        });
-        let g = (self.kern.sf2 - sq(&v)).max(0.0) + self.sn2;
-        Point {
-            x: x.to_vec(),
-            y,
-            v,
-            g,
-        }
+impl WindowFactors for IncrementalFitc {
+    type Extra = Projection;
+
+    fn window_state(&self) -> &Window<Projection> {
+        &self.window
     }
 
-    /// `La La^T += sum_c sign_c w_c w_c^T` and `b += sum_c sign_c v_c r_c / g_c` for the
-    /// window points `changes` (one, or an add then a drop), in one pass of faer's update over
-    /// `La`, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
-    /// positive definite (the caller refactors; `La` may then be clobbered).
-    fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
-        let f = self.factor.as_mut().expect("rank_change needs a factor");
-        let r = changes.len();
-        debug_assert!((1..=2).contains(&r));
-        let m = f.luu.nrows();
-        let scale: Vec<f64> = changes
-            .iter()
-            .map(|&(i, _)| 1.0 / self.window[i].g.sqrt())
-            .collect();
-        let w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].v[k] * scale[c]);
-        // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
-        let rho: Vec<f64> = changes
-            .iter()
-            .zip(&scale)
-            .map(|(&(i, _), sc)| (self.window[i].y - self.hyp.mean) * sc)
-            .collect();
-        let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
-        let tracked = match (self.tracked.as_mut(), f.alpha.as_mut()) {
-            (Some(tr), Some(alpha)) => Some(TrackedChange {
-                weights: alpha,
-                t: tr.t.as_ref(),
-                q: &mut tr.q,
-                mean: &mut tr.m,
-            }),
-            _ => None,
-        };
-        let tol = self.opts.downdate_tol;
-        if !rank_change(f.la.as_mut(), w, &sign, &rho, tol, tracked) {
-            return false;
-        }
-        // `is_nan` too: a NaN pivot fails every comparison.
-        if (0..m).any(|k| f.la[(k, k)].is_nan() || f.la[(k, k)] < 1.0 - 1e-8) {
-            return false;
-        }
-        for (c, &(i, _)) in changes.iter().enumerate() {
-            let coef = sign[c] * rho[c] * scale[c];
-            for (bk, vk) in f.b.iter_mut().zip(&self.window[i].v) {
-                *bk += vk * coef;
-            }
-        }
-        self.updates += r;
-        true
+    fn window_state_mut(&mut self) -> &mut Window<Projection> {
+        &mut self.window
     }
 
-    /// Conditions the window afresh with the evaluator (the fresh-conditioning code path) and
-    /// refreshes every point's `v`, `g` and the tracked set. On error the window stays and the
-    /// factor is dropped (predictions fall back to the prior until the next successful rebuild).
-    fn rebuild(&mut self) -> Result<()> {
-        self.generation += 1;
-        self.updates = 0;
-        if self.window.is_empty() {
-            self.factor = None;
-            if let Some(tr) = self.tracked.as_mut() {
-                tr.t = Mat::zeros(0, 0);
-            }
-            return Ok(());
-        }
-        let (x, y) = self.window();
+    /// At `inducing`, else `hyp.points`.
+    fn at(&self, hyp: &Hyperparameters, inducing: Option<MatRef<'_, f64>>) -> Result<Self> {
+        let z = inducing
+            .or(hyp.points.as_ref().map(Mat::as_ref))
+            .ok_or_else(|| GpError::InvalidInput("FITC needs inducing inputs".into()))?;
+        Self::new(hyp, z, self.window.capacity(), self.window.options())
+    }
+
+    fn factored(&self) -> bool {
+        self.factor.is_some()
+    }
+
+    /// With the evaluator (the fresh-conditioning code path); refreshes every point's `v`, `g`
+    /// and the tracked set.
+    fn condition(&mut self) -> Result<()> {
+        let (x, y) = self.window.points();
         let mut ev = FitcEvaluator::default();
-        let post = match ev.posterior(x.as_ref(), &y, self.z.as_ref(), &self.hyp, 0.0) {
-            Ok(p) => p,
-            Err(e) => {
-                self.factor = None;
-                return Err(e);
-            }
-        };
+        let post = ev.posterior(x.as_ref(), &y, self.z.as_ref(), &self.hyp, 0.0)?;
         let fac = &*post.factor;
         for (i, pt) in self.window.iter_mut().enumerate() {
-            pt.v = col_ref(fac.v.as_ref(), i).to_vec();
-            pt.g = fac.g[i];
+            pt.extra = Projection {
+                v: col_ref(fac.v.as_ref(), i).to_vec(),
+                g: fac.g[i],
+            };
         }
         let m = self.z.nrows();
         let mut b = vec![0.0; m];
-        for pt in &self.window {
-            let c = (pt.y - self.hyp.mean) / pt.g;
-            for (bk, vk) in b.iter_mut().zip(&pt.v) {
+        for pt in self.window.iter() {
+            let c = (pt.y - self.hyp.mean) / pt.extra.g;
+            for (bk, vk) in b.iter_mut().zip(&pt.extra.v) {
                 *bk += vk * c;
             }
         }
@@ -508,41 +391,32 @@ impl IncrementalFitc {
         Ok(())
     }
 
-    /// `T`, the Nyström part and `q` of the tracked set from scratch: O(m^2 ns).
-    fn fill_tracked(&self, f: &Factor, tr: &mut Tracked) {
-        let ns = tr.xs.nrows();
-        let mut t = Mat::zeros(self.z.nrows(), ns);
-        self.kern
-            .cross_into(self.z.as_ref(), tr.xs.as_ref(), t.as_mut());
-        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
-        tr.nystrom = (0..ns)
-            .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
-            .collect();
-        let mut u = t.clone();
-        solve_lower_triangular_in_place(f.la.as_ref(), u.as_mut(), Par::Seq);
-        tr.q = (0..ns).map(|j| sq(col_ref(u.as_ref(), j))).collect();
-        let alpha = f.alpha.as_deref().expect("alpha while tracking");
-        tr.m = (0..ns)
-            .map(|j| dot(col_ref(t.as_ref(), j), alpha))
-            .collect();
-        tr.t = t;
-    }
-
-    /// Takes over `old`'s refactorisation counts and generation, plus one requested
-    /// refactorisation (this model was conditioned afresh in its place, at new hyperparameters).
-    pub fn carry_counts(&mut self, old: &Self) {
-        self.counts = old.counts;
-        self.counts.requested += 1;
-        self.generation = old.generation + 1;
-    }
-
-    /// Stops tracking (a scan line ended: a set no one asks for is not refreshed on the way to
-    /// the next [`Self::track`]).
-    pub fn untrack(&mut self) {
-        self.tracked = None;
-        if let Some(f) = self.factor.as_mut() {
-            f.alpha = None;
+    fn unfactor(&mut self) {
+        self.factor = None;
+        if let Some(tr) = self.tracked.as_mut() {
+            tr.t = Mat::zeros(0, 0);
         }
+    }
+
+    /// In with the oldest out: one rank-two change.
+    fn push_update(&mut self, x: &[f64], y: f64) -> bool {
+        let f = self.factor.as_ref().expect("push_update needs a factor");
+        let point = self.point(&f.luu, x, y);
+        self.window.push_entry(point);
+        let last = self.window.len() - 1;
+        if self.window.len() > self.window.capacity() {
+            self.rank_change(&[(last, 1.0), (0, -1.0)])
+        } else {
+            self.rank_change(&[(last, 1.0)])
+        }
+    }
+
+    fn pop_update(&mut self) -> bool {
+        if !self.rank_change(&[(0, -1.0)]) {
+            return false;
+        }
+        self.window.pop_front();
+        true
     }
 }
 

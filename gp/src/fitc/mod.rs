@@ -45,9 +45,8 @@ use std::time::Instant;
 
 use faer::{Mat, MatRef, Par};
 
-pub use crate::spec::inducing_count;
 pub use evaluator::{FitcEvaluator, FitcWorkspace};
-pub use incremental::{IncrementalFitc, IncrementalOptions, RefactorCounts};
+pub use incremental::IncrementalFitc;
 pub use posterior::FitcPosterior;
 
 use crate::error::{GpError, Result};

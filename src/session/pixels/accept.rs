@@ -1,0 +1,205 @@
+//! A chunk in, its prediction out: the chunk stored on the line in progress, pushed into the
+//! window pixel by pixel, and the rest of the line and the next one predicted from the tracked
+//! set, through the guard.
+
+use std::time::Instant;
+
+use super::super::error::SessionError;
+use super::super::guard::{self, ServedPath, measured_reference};
+use super::super::line::LineInput;
+use super::super::spec::SessionDefaults;
+use super::{LineInProgress, PixelPrediction, PixelState, PixelsInput, PixelsOutcome, SessionView};
+
+impl PixelState {
+    /// Takes a chunk of pixels: checks it, stores it on the line in progress, updates the
+    /// incremental posterior pixel by pixel and predicts the rest of the line and the next one.
+    /// A bad chunk is `Err` and changes nothing. A stored chunk may still get no prediction:
+    /// `NoModel` before the session has hyperparameters (before its first line).
+    pub(crate) fn accept(
+        &mut self,
+        chunk: PixelsInput,
+        arrived: Instant,
+        defaults: &SessionDefaults,
+        view: &mut SessionView<'_>,
+    ) -> Result<PixelsOutcome, SessionError> {
+        self.check_chunk(view.spec, &chunk)?;
+        self.take_chunk_token(arrived, defaults)?;
+        let g = view.spec.grid;
+        let n = g.pixels_per_line as usize;
+        let (index, first) = (chunk.line_index, chunk.first_pixel as usize);
+        let valid = if chunk.valid.is_empty() {
+            vec![true; chunk.values.len()]
+        } else {
+            chunk.valid
+        };
+        let starting = self.line.is_none();
+        if starting {
+            let with_ff = !chunk.feedforward.is_empty();
+            self.line = Some(LineInProgress {
+                index,
+                values: Vec::with_capacity(n),
+                valid: Vec::with_capacity(n),
+                feedforward: with_ff.then(|| Vec::with_capacity(n)),
+                train: Vec::with_capacity(n),
+                corrected: with_ff && view.selector.lag().is_some() && view.has_posterior,
+            });
+        }
+        // The incremental model first (built on the pixels before this chunk, refactored if the
+        // hyperparameters moved), then the chunk, pixel by pixel. A rescanned line's old pixels
+        // leave the window when its first chunk comes (the window is rebuilt without them).
+        let mut model = self.sync_incremental(view, false);
+        if starting && view.lines.contains_key(&index) && model.is_ok() {
+            model = self.rebuild_window(view);
+        }
+        self.chunks += 1;
+        let lag = view.selector.lag();
+        let line = self.line.as_mut().expect("line in progress");
+        line.values.extend_from_slice(&chunk.values);
+        line.valid.extend_from_slice(&valid);
+        match (&mut line.feedforward, lag) {
+            (Some(ff), Some(lag)) if line.corrected => {
+                ff.extend_from_slice(&chunk.feedforward);
+                // The undo is causal: the pixels before this chunk come out as they did.
+                let undone = lag.undo(&line.values, ff);
+                line.train.extend_from_slice(&undone[first..]);
+            }
+            (ff, _) => {
+                if let Some(ff) = ff {
+                    ff.extend_from_slice(&chunk.feedforward);
+                }
+                line.train.extend_from_slice(&chunk.values);
+            }
+        }
+        let filled = line.values.len();
+        if model.is_ok()
+            && let Some(inc) = self.inc.as_mut()
+        {
+            for (k, (&v, &ok)) in line.train[first..].iter().zip(&valid).enumerate() {
+                if ok {
+                    let (x, y) = g.position((first + k) as u32, index);
+                    self.pushed += 1;
+                    if let Err(e) = inc.push(&[x, y], v) {
+                        self.epoch += 1;
+                        model = Err(e.into());
+                        break;
+                    }
+                }
+            }
+        }
+        let completed = (filled == n).then(|| {
+            let l = self.line.take().expect("line in progress");
+            self.completed = Some(l.index);
+            if l.corrected {
+                self.corrected.insert(l.index, l.train);
+                let keep = view.spec.active_lines as usize + 2;
+                while self.corrected.len() > keep {
+                    self.corrected.pop_first();
+                }
+                if let Some(ff) = l.feedforward {
+                    // SELECT scores the line against its lag undone with what was really used.
+                    view.selector.feedforward_used(l.index, ff);
+                }
+            } else {
+                self.corrected.remove(&l.index);
+            }
+            LineInput {
+                index: l.index,
+                values: l.values,
+                valid: l.valid,
+                budget_seconds: chunk.budget_seconds,
+                feedforward: Vec::new(),
+            }
+        });
+        let prediction = if chunk.no_prediction {
+            None
+        } else {
+            // The line's pixels so far, for the guard's reference of the next line.
+            let so_far = match (&completed, &self.line) {
+                (Some(c), _) => guard::filled(&c.values, &c.valid),
+                (None, Some(l)) => guard::filled(&l.values, &l.valid),
+                (None, None) => None,
+            };
+            Some(model.and_then(|()| self.pixel_prediction(view, index, filled as u32, so_far)))
+        };
+        Ok(PixelsOutcome {
+            prediction,
+            completed,
+        })
+    }
+
+    /// The rest of line `index` from pixel `from` and the next line, from the tracked set.
+    ///
+    /// Both pass the guard: the rest of this line is held against the line measured before it
+    /// (the newest stored one for the scan's first line), the next line against `so_far`, the
+    /// pixels of this line measured so far (invalid ones filled), followed by that line.
+    fn pixel_prediction(
+        &mut self,
+        view: &mut SessionView<'_>,
+        index: u32,
+        from: u32,
+        so_far: Option<Vec<f64>>,
+    ) -> Result<PixelPrediction, SessionError> {
+        let g = view.spec.grid;
+        let n = g.pixels_per_line as usize;
+        let next = (index + 1 < g.lines).then_some(index + 1);
+        let tracked = self.inc.as_ref().and_then(|i| i.tracked_inputs());
+        if self.tracked != Some(index) || tracked.is_none() {
+            self.track_line(view, index)?;
+        }
+        let inc = self.inc.as_mut().ok_or(SessionError::NoModel)?;
+        let cur = inc.predict_tracked(from as usize..n)?;
+        let nxt = match next {
+            Some(_) => Some(inc.predict_tracked(n..2 * n)?),
+            None => None,
+        };
+        let points_used = inc.len() as u32;
+        let (mut current_mean, mut current_variance) = (cur.mean, cur.var);
+        let (mut next_mean, mut next_variance) = nxt.map(|p| (p.mean, p.var)).unwrap_or_default();
+        // The guard, as on the line path: the line measured last (before the one in progress)
+        // is the reference of the rest of this line; for the next line the pixels of this one
+        // measured so far come first.
+        let reference = index
+            .checked_sub(1)
+            .and_then(|k| measured_reference(view.lines, k))
+            .or_else(|| measured_reference(view.lines, u32::MAX))
+            .ok_or(SessionError::NoValidPixel)?;
+        let fallback = view.selector.baseline_mse();
+        let current_guard = view.guard.apply(
+            ServedPath::Pixel,
+            &mut current_mean,
+            &mut current_variance,
+            &reference[from as usize..],
+            fallback,
+        );
+        let next_guard = match next {
+            Some(_) => {
+                let mut next_ref = reference.clone();
+                if let Some(done) = so_far.filter(|d| d.len() <= next_ref.len()) {
+                    next_ref[..done.len()].copy_from_slice(&done);
+                }
+                view.guard.apply(
+                    ServedPath::Pixel,
+                    &mut next_mean,
+                    &mut next_variance,
+                    &next_ref,
+                    fallback,
+                )
+            }
+            None => None,
+        };
+        Ok(PixelPrediction {
+            line_index: index,
+            first_pixel: from,
+            current_mean,
+            current_variance,
+            next_line: next,
+            next_mean,
+            next_variance,
+            noise_variance: cur.noise_var,
+            model_version: view.model_version,
+            points_used,
+            current_guard,
+            next_guard,
+        })
+    }
+}

@@ -4,8 +4,8 @@
 //! # Layout
 //! Floors, bottom up; each module uses only the floors below it (no circles).
 //! - [`gp`]: pure maths, the `sqdm-gp` crate (`gp/`, faer + rand only, so Cargo enforces it):
-//!   kernels, exact GP, FITC, SSGPR (each with its pixel-by-pixel sliding window:
-//!   `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
+//!   kernels, exact GP, FITC, SSGPR (each with its pixel-by-pixel sliding window, one
+//!   `IncrementalModel`: `IncrementalExact`, `IncrementalFitc`, `IncrementalSsgpr`), Kronecker,
 //!   subset-of-data policies, the CG optimiser. Matrices in, results out: no async, no I/O.
 //! - [`session`]: one scan's learner as a plain state machine, in domain types only, with its own
 //!   [`session::SessionError`]: `config` (config as asked for, defaults, limits), `spec` (config
@@ -14,8 +14,8 @@
 //!   `evolving` (the evolving GP's scan-long set), `fit` (the fit job and the fit state),
 //!   `forecast` (the feedforward policy: per line the GP, the previous line or linear
 //!   extrapolation, by their one-line-ahead errors, on lines with the ESC's lag undone when the
-//!   client gave it), `pixels` (the pixelwise path: chunks of a line in progress, a window
-//!   sliding pixel by pixel), `machine` (the `Session`, composing the parts, each of which owns
+//!   client gave it), `pixels/` (the pixelwise path, one file a job: model dispatch, chunk checks,
+//!   window sync, off-lock rebuilds), `rate` (the one token bucket), `machine` (the `Session`, composing the parts, each of which owns
 //!   its state). No async, no I/O, no proto (only the API's names of its enums, through
 //!   `proto::wire`).
 //! - [`proto`]: the wire. The `sqdm-proto` crate (`proto/`: the generated types of

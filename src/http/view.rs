@@ -204,7 +204,7 @@ impl From<&SessionInfo> for SessionView {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gp::model::Method;
+    use crate::gp::types::Method;
     use crate::session::{Dip, Policy, SessionState};
 
     /// The JSON view spells every enum as the gRPC API does.

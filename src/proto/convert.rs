@@ -582,8 +582,8 @@ mod tests {
 
     #[test]
     fn every_enum_table_maps_both_ways() {
-        round_trips::<crate::gp::model::Method>();
-        round_trips::<crate::gp::model::KernelForm>();
+        round_trips::<crate::gp::types::Method>();
+        round_trips::<crate::gp::types::KernelForm>();
         round_trips::<Dip>();
         round_trips::<SessionState>();
         round_trips::<PredictionKind>();

@@ -2,7 +2,7 @@
 //! [`sqdm_proto::wire_enum!`]), and the tables of the GP's enums. The session's enums have
 //! theirs in [`convert`](super::convert); the session names a method by [`Wire::wire_name`].
 
-use crate::gp::model::{KernelForm, Method};
+use crate::gp::types::{KernelForm, Method};
 
 sqdm_proto::wire_enum! {
     /// A domain enum with its wire enum: `to_wire`, `wire_name` (the API's name, as the

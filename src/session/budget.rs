@@ -15,7 +15,7 @@
 pub use super::config::{MIB, SessionLimits};
 use super::error::{SessionError, over_limit};
 use super::spec::SessionSpec;
-use crate::gp::model::Method;
+use crate::gp::types::Method;
 
 /// Bytes one pixel of a line takes where it is kept: value (f64), validity (bool), feedforward
 /// (f64). Each line is kept twice: by the session and by the store, which keeps every line
@@ -111,7 +111,7 @@ impl SessionSpec {
             return self.inducing_inputs.len();
         }
         match self.method {
-            Method::Fitc | Method::Ssgpr => crate::gp::fitc::inducing_count(n, self.inducing_ratio)
+            Method::Fitc | Method::Ssgpr => crate::gp::spec::inducing_count(n, self.inducing_ratio)
                 .min(self.max_inducing.max(1)),
             _ => 0,
         }

@@ -8,7 +8,9 @@ use super::config::Grid;
 use super::error::SessionError;
 use super::spec::SessionSpec;
 use crate::gp::GpError;
-use crate::gp::model::{self, CheckedSpec, Dataset, Hyperparameters, Method, Posterior};
+use crate::gp::model;
+use crate::gp::spec::CheckedSpec;
+use crate::gp::types::{Dataset, Hyperparameters, Method, Posterior};
 
 /// A model conditioned on the active set, with what it was built from.
 pub(super) struct Conditioned {
@@ -92,7 +94,7 @@ pub(super) fn predict_line(
     grid: &Grid,
     post: &dyn Posterior,
     target: u32,
-) -> Result<model::Predictive, SessionError> {
+) -> Result<crate::gp::types::Predictive, SessionError> {
     let xs = grid.line_inputs(target);
     let p = post.predict(xs.as_ref())?;
     if p.mean.len() != grid.pixels_per_line as usize || p.var.len() != p.mean.len() {
@@ -101,7 +103,7 @@ pub(super) fn predict_line(
     Ok(p)
 }
 
-fn finite_prediction(p: &model::Predictive) -> bool {
+fn finite_prediction(p: &crate::gp::types::Predictive) -> bool {
     p.noise_var.is_finite()
         && p.mean.iter().all(|v| v.is_finite())
         && p.var.iter().all(|v| v.is_finite())
@@ -111,9 +113,9 @@ fn finite_prediction(p: &model::Predictive) -> bool {
 pub fn predict_with(
     post: &dyn Posterior,
     points: &[(f64, f64)],
-) -> Result<model::Predictive, SessionError> {
+) -> Result<crate::gp::types::Predictive, SessionError> {
     if points.is_empty() {
-        return Ok(model::Predictive {
+        return Ok(crate::gp::types::Predictive {
             mean: Vec::new(),
             var: Vec::new(),
             noise_var: (2.0 * post.hyperparameters().log_sn).exp(),

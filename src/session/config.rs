@@ -7,8 +7,8 @@ use std::time::Duration;
 use faer::Mat;
 
 use super::forecast::FeedforwardPolicy;
-use crate::gp::model::{KernelForm, Method};
 use crate::gp::prior::Prior;
+use crate::gp::types::{KernelForm, Method};
 
 /// Upper bound on `pixels_per_line` and on `lines`: keeps one session's memory and its image
 /// bounded whatever a client asks for.

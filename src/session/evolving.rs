@@ -10,8 +10,9 @@ use super::conditioning::Conditioned;
 use super::error::SessionError;
 use super::line::ScanLine;
 use super::spec::SessionSpec;
-use crate::gp::model::{CheckedSpec, Dataset, Hyperparameters};
 use crate::gp::sod::EvolvingActiveSet;
+use crate::gp::spec::CheckedSpec;
+use crate::gp::types::{Dataset, Hyperparameters};
 
 /// The evolving GP's active set over the whole scan, and where each of its points was measured.
 #[derive(Debug, Clone)]

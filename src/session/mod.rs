@@ -19,7 +19,10 @@
 //!   model.
 //! - `evolving`: the evolving GP's scan-long active set.
 //! - [`fit`]: the fit job copied out of a session, and the session's fit state.
-//! - [`pixels`]: the pixel path (chunks of a line in progress).
+//! - [`rate`]: the token bucket of every rate limit (the chunk rate here, `auth`'s request
+//!   rates).
+//! - [`pixels`]: the pixel path (chunks of a line in progress, a window sliding pixel by pixel),
+//!   its state behind narrow methods that take what they read of the session as arguments.
 //! - [`machine`]: the [`Session`] itself, composing the parts (each owns its state): the line
 //!   path, fits applied, restoring.
 
@@ -35,6 +38,7 @@ pub mod line;
 pub mod machine;
 pub mod outcome;
 pub mod pixels;
+pub mod rate;
 pub mod spec;
 
 pub use conditioning::predict_with;

@@ -17,8 +17,9 @@ use super::forecast::{
 };
 use super::guard::{GuardLimits, MAX_STEP_V};
 use super::line::MAX_ABS_VOLTS;
-use crate::gp::model::{CheckedSpec, KernelForm, Method, ModelSpec, SodSpec};
 use crate::gp::prior::{ParamRef, Prior, Priors};
+use crate::gp::spec::{CheckedSpec, ModelSpec, SodSpec};
+use crate::gp::types::{KernelForm, Method};
 
 /// A prior on a named parameter (the name kept to echo the config back).
 #[derive(Debug, Clone, PartialEq)]

@@ -10,7 +10,7 @@ use std::time::Instant;
 use tokio::sync::mpsc;
 
 use super::*;
-use crate::gp::model::Method;
+use crate::gp::types::Method;
 use crate::session::{
     FitStatus, Grid, LineInput, LineOutcome, PredictionKind, SessionConfig, SessionSpec,
     SessionState,

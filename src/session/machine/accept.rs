@@ -6,7 +6,8 @@ use std::time::{Instant, SystemTime};
 
 use super::Session;
 use crate::gp::GpError;
-use crate::gp::model::{self, Dataset, Hyperparameters, Method, Posterior};
+use crate::gp::model;
+use crate::gp::types::{Dataset, Hyperparameters, Method, Posterior};
 use crate::session::conditioning::{Conditioned, WarmStart, predict_line};
 use crate::session::error::SessionError;
 use crate::session::evolving::EvolvingState;
@@ -127,7 +128,8 @@ impl Session {
                 .fail(format!("conditioning on line {index} failed: {e}"));
         }
         if let Some(l) = &pixel_line {
-            self.pixels_after_line(l, rescan);
+            let (pixels, view) = self.pixel_parts();
+            pixels.after_line(l, rescan, &view);
         }
         if target >= self.spec.grid.lines {
             return LineOutcome::EndOfGrid {
@@ -164,7 +166,7 @@ impl Session {
         &mut self,
         kind: PredictionKind,
         source: u32,
-        p: model::Predictive,
+        p: crate::gp::types::Predictive,
         post: &dyn Posterior,
     ) -> Result<LinePrediction, SessionError> {
         let line = |k: Option<u32>| {

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::SystemTime;
 
 use super::Session;
-use crate::gp::model::Posterior;
+use crate::gp::types::Posterior;
 use crate::session::conditioning::predict_line;
 use crate::session::fit::{FitJob, FitResult};
 use crate::session::outcome::{FitOutcome, FitStatus, PredictionKind};

@@ -23,6 +23,7 @@ use faer::Mat;
 
 mod accept;
 mod fitting;
+mod pixels;
 mod restore;
 
 use super::budget::{Footprint, Holding, SessionLimits};
@@ -37,7 +38,8 @@ use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{FitSummary, LinePrediction, Phase, SessionInfo, SessionState};
 use super::pixels::PixelState;
 use super::spec::SessionSpec;
-use crate::gp::model::{self, CheckedSpec, Dataset, Hyperparameters, Posterior};
+use crate::gp::spec::CheckedSpec;
+use crate::gp::types::{Dataset, Hyperparameters, Posterior};
 
 /// One scan's learner.
 #[derive(Debug)]
@@ -214,12 +216,7 @@ impl Session {
     /// path, with the feedforward the client sent; or under SELECT with the mean served),
     /// else as measured. Panics if `k` is not stored.
     pub(super) fn training_values(&self, k: u32) -> &[f64] {
-        let line = &self.lines[&k];
-        self.pixels
-            .corrected_line(k)
-            .or_else(|| self.selector.corrected(k))
-            .filter(|c| c.len() == line.values.len())
-            .unwrap_or(&line.values)
+        self.pixels.training_values(&self.lines[&k], &self.selector)
     }
 
     /// The training data: the valid pixels of the active set. `None` if there is none.
@@ -297,7 +294,10 @@ impl Session {
     }
 
     /// Predicts at arbitrary points from the current model.
-    pub fn predict_points(&self, points: &[(f64, f64)]) -> Result<model::Predictive, SessionError> {
+    pub fn predict_points(
+        &self,
+        points: &[(f64, f64)],
+    ) -> Result<crate::gp::types::Predictive, SessionError> {
         let post = self.posterior.clone().ok_or(SessionError::NoModel)?;
         predict_with(post.as_ref(), points)
     }

@@ -1,7 +1,8 @@
 //! A session restored from the store: its lines replayed, then its model rebuilt at once.
 
 use super::Session;
-use crate::gp::model::{self, Hyperparameters, Method};
+use crate::gp::model;
+use crate::gp::types::{Hyperparameters, Method};
 use crate::session::conditioning::Conditioned;
 use crate::session::error::SessionError;
 use crate::session::line::ScanLine;

@@ -546,7 +546,7 @@ fn a_fits_pixel_model_is_rebuilt_off_the_pixel_path_and_swapped_in() {
     let job = s.fit_job().expect("a fit");
     let mut h = s.hyperparameters().unwrap().clone();
     h.log_sf += 0.1;
-    let report = crate::gp::model::FitReport {
+    let report = crate::gp::types::FitReport {
         hyperparameters: h,
         ..job.run().unwrap().1
     };

@@ -101,6 +101,10 @@ const LAG_CHECK_STEPS: i32 = 4;
 /// A time constant replaces the one in force only if it makes consecutive corrected lines
 /// this much more alike (the one in force, and the stated one first, win near-ties).
 const LAG_CHECK_TOLERANCE: f64 = 1.1;
+/// Adjacent pairs of served lines from which a time constant in force shorter than the stated
+/// one keeps near-ties: with two or three the amplified noise alone can make a shorter one
+/// look 10-20 % better under the right one, and that should not stand for the whole scan.
+pub(super) const LAG_CHECK_FIRM_PAIRS: usize = 4;
 
 impl Selector {
     /// Checks the lag in force against the measured lines and replaces it where they
@@ -112,9 +116,18 @@ impl Selector {
     /// a residue of its own feedforward error, which differs from line to line. So among the
     /// stated time constant times a quarter to four, the one in force is the one that makes the
     /// corrected lines of the last [`LAG_CHECK_LINES`] served lines most alike (mean squared
-    /// change of valid pixels between adjacent lines), with near-ties to the stated one, then
-    /// to the one in force. Noise, amplified more by the longer time constants, tilts the
-    /// choice towards less correction: the safe side. Needs two adjacent pairs.
+    /// change of valid pixels between adjacent lines). Noise, amplified more by the longer time
+    /// constants, tilts the choice towards less correction: the safe side. Needs two adjacent
+    /// pairs.
+    ///
+    /// Near-ties go to the stated time constant, then to the one in force; except that, from
+    /// [`LAG_CHECK_FIRM_PAIRS`] pairs on, a time constant in force shorter than the stated one
+    /// (put there because the lines showed over-correction) keeps them before the stated one. The evidence against a lag comes
+    /// from lines fed forward badly: once a well-corrected GP feeds forward within a few mV,
+    /// every time constant undoes about the same small error and the costs tie. Going back to
+    /// the stated lag on such a tie would over-correct again, and the next line with a large
+    /// error (a steep part of the surface) would then be corrected with the wrong lag, trained
+    /// on and fed forward.
     pub(super) fn check_lag(&mut self) {
         let Some(stated) = self.stated else {
             return;
@@ -160,9 +173,13 @@ impl Selector {
             }
         }
         let current = self.lag.unwrap_or(stated);
-        let pick = if stated_cost <= LAG_CHECK_TOLERANCE * best.1 {
+        let current_ties = cost(current) <= LAG_CHECK_TOLERANCE * best.1;
+        let firm = pairs.len() >= LAG_CHECK_FIRM_PAIRS && current.tau_s < stated.tau_s;
+        let pick = if firm && current_ties {
+            current
+        } else if stated_cost <= LAG_CHECK_TOLERANCE * best.1 {
             stated
-        } else if cost(current) <= LAG_CHECK_TOLERANCE * best.1 {
+        } else if current_ties {
             current
         } else {
             best.0

@@ -507,3 +507,63 @@ fn under_a_mis_stated_lag_the_served_line_stays_as_good_as_the_measured_one() {
         }
     }
 }
+
+/// An ESC four times faster than stated. The first lines, fed forward with the measured line,
+/// show the over-correction and the check moves to a shorter time constant; the lines after
+/// are fed forward within half a millivolt, so every time constant undoes about the same small
+/// error and the costs tie. The time constant found stays in force through the ties (going
+/// back to the stated one would over-correct the next badly fed line).
+#[test]
+fn a_lag_found_shorter_than_stated_stays_in_force_while_the_lines_carry_no_evidence() {
+    let (dwell, stated, real) = (0.044, 0.16, 0.04);
+    let truth = |k: u32| -> Vec<f64> {
+        (0..32)
+            .map(|i| {
+                let (x, y) = (i as f64, f64::from(k));
+                -1.0 + 0.03 * (x / 4.0 + y / 2.5).sin() + 0.015 * (x / 2.0 - y / 3.0).cos()
+            })
+            .collect()
+    };
+    let mut s = Selector::new(
+        Policy::Select {
+            lines: 2,
+            margin: 0.5,
+        },
+        Some(EscLag {
+            pixel_dwell_s: dwell,
+            tau_s: stated,
+        }),
+    );
+    let mut prev = lagged(&truth(0), &[truth(0)[0]; 32], dwell, real);
+    s.observe(0, &prev, &[], None);
+    let mut taus = Vec::new();
+    for k in 1..40u32 {
+        s.choose(k, prev.clone(), Some(&prev), None);
+        // Lines 1-8: the measured line fed forward (errors of a line's change, 10-30 mV);
+        // then a feedforward 0.5 mV off the truth.
+        let ff: Vec<f64> = if k <= 8 {
+            prev.clone()
+        } else {
+            truth(k)
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + 5e-4 * (i as f64 / 3.0).sin())
+                .collect()
+        };
+        let m = lagged(&truth(k), &ff, dwell, real);
+        s.observe(k, &m, &[], Some(&ff));
+        taus.push(s.lag().unwrap().tau_s);
+        prev = m;
+    }
+    // Served lines 1-2 make one adjacent pair: the stated lag stands.
+    assert_eq!(&taus[..2], &[stated; 2], "{taus:?}");
+    let found = taus
+        .iter()
+        .position(|t| *t < stated)
+        .expect("the over-correction shows");
+    assert!(found < 12, "{taus:?}");
+    assert!(
+        taus[found..].iter().all(|t| *t < stated),
+        "the lag in force went back to the stated one: {taus:?}"
+    );
+}

@@ -1,20 +1,6 @@
-//! The learner service as a feedforward source: one gRPC session and Scan stream per scan.
-//!
-//! Each completed line goes out with `budget_seconds` = the backward-scan time. The server answers
-//! at once with a PROVISIONAL prediction of the next line, then with a REFINED one after retraining.
-//! The scan takes the REFINED one if it arrives within the backward-scan time, measured in
-//! wall-clock time from sending the line, else the PROVISIONAL one, else (nothing in time) the
-//! previous line.
-//!
-//! A server restart (or a replica down behind the router) does not end the scan: when the stream
-//! breaks with a transient error (UNAVAILABLE, a reset stream), the line goes on the fallback
-//! feedforward (the previous line, marked `learner_unavailable` in lines.csv) and each later line
-//! first tries to re-open the session's stream for at most its backward-scan time, with the
-//! reconnect policy's backoff between tries, until the policy's deadline (then the scan finishes
-//! without the learner); once it is back, the lines the server lacks (after
-//! `ScanOpened.lines_received`) are resent and the learner predicts again.
+//! A learner session as the scan's feedforward: each line sent with its budget, the answers
+//! awaited until the backward-scan time, and the stream re-opened after a transient failure.
 
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::time::{Duration, Instant};
 
 use sqdm_learner_client::proto::{self, GridGeometry, SessionConfig};
@@ -22,226 +8,16 @@ use sqdm_learner_client::{
     ClientError, CreateOptions, LearnerSession, ReconnectPolicy, ScanEvent, ScanStream, scan_line,
 };
 
+use super::LearnerClient;
+use super::options::LearnerOptions;
 use crate::step;
 use tokio::runtime::Handle;
-use tonic::transport::Channel;
 
 use crate::feedforward::{
     Feedforward, FeedforwardError, FfKind, LearnerLineStats, PixelAnswer, Prediction,
 };
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
-
-/// The generated gRPC client on a tonic channel, as every learner source holds it.
-pub type LearnerClient = proto::learner_client::LearnerClient<Channel>;
-
-/// The kernel's form over (x, y).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-#[value(rename_all = "kebab-case")]
-pub enum KernelForm {
-    /// One length scale for x and y.
-    #[value(alias = "iso")]
-    Isotropic,
-    /// A length scale per axis.
-    Ard,
-}
-
-impl KernelForm {
-    fn to_proto(self) -> proto::KernelForm {
-        match self {
-            KernelForm::Isotropic => proto::KernelForm::Isotropic,
-            KernelForm::Ard => proto::KernelForm::Ard,
-        }
-    }
-}
-
-impl Serialize for KernelForm {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let v = clap::ValueEnum::to_possible_value(self)
-            .ok_or_else(|| serde::ser::Error::custom("kernel form without a name"))?;
-        s.serialize_str(v.get_name())
-    }
-}
-
-/// By hand so that a typo names the field and the choices, where serde's derived message would
-/// name only the value.
-impl<'de> Deserialize<'de> for KernelForm {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let s = String::deserialize(d)?;
-        <KernelForm as clap::ValueEnum>::from_str(&s, false).map_err(|_| {
-            serde::de::Error::custom(format!(
-                "kernel {s:?} is not a kernel form: use \"isotropic\" (or \"iso\") or \"ard\""
-            ))
-        })
-    }
-}
-
-/// The session's feedforward policy, as the client asks for it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-#[value(rename_all = "kebab-case")]
-pub enum FeedforwardPolicy {
-    /// The GP's mean (the paper's method).
-    Gp,
-    /// Per line the GP, the previous line or linear extrapolation, by recent one-line-ahead
-    /// error (the server's default).
-    Select,
-}
-
-impl FeedforwardPolicy {
-    fn to_proto(self) -> proto::FeedforwardPolicy {
-        match self {
-            FeedforwardPolicy::Gp => proto::FeedforwardPolicy::Gp,
-            FeedforwardPolicy::Select => proto::FeedforwardPolicy::Select,
-        }
-    }
-}
-
-/// Session options the client sends to the learner (0 / absent = the server's defaults, except
-/// the noise prior, which the client sets from the plant by default).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LearnerOptions {
-    /// Kernel form: "isotropic" ("iso"), "ard", or absent = the method's default (isotropic for
-    /// FITC and SSGPR, ARD otherwise, as the paper). Any other name is an error.
-    pub kernel: Option<KernelForm>,
-    /// Lines in the active training set.
-    pub active_lines: u32,
-    /// Inducing inputs (FITC) or spectral points (SSGPR) per training point.
-    pub inducing_ratio: f64,
-    /// CG evaluations per fit.
-    pub max_evaluations: u32,
-    /// A Gaussian prior on log sigma_n: (sigma_n in V, std of its log); overrides
-    /// `noise_prior_dip_widths`.
-    pub noise_prior: Option<(f64, f64)>,
-    /// The same prior with sigma_n as a fraction of the plant's dip width w, used when
-    /// `noise_prior` is absent; `null` = no prior (sigma_n by maximum likelihood alone).
-    /// Default (0.05, 0.02): sigma_n held near w / 20 (1 mV). A measured line's error is mostly
-    /// the ESC's lag, smooth along the line, so the likelihood explains it as signal and fits
-    /// sigma_n to ~0; FITC and SSGPR then extrapolate the lag into the next line and the ESC
-    /// loses the dip at short scan times (docs/results/paper/README.md). Errors well under w cost the ESC
-    /// nothing, so the feedforward need not resolve them.
-    pub noise_prior_dip_widths: Option<(f64, f64)>,
-    /// Further priors, sent as they are (GPML's: on the log hyperparameters or the mean).
-    pub priors: Vec<PriorOption>,
-    /// The session's feedforward policy: "gp" (the GP's mean: the paper), "select", or absent =
-    /// the source's own (`gp` for the method sources, the server's default for `robust`).
-    pub feedforward: Option<FeedforwardPolicy>,
-    /// Lines the selection's error is averaged over; 0 = the server's default.
-    pub selection_lines: u32,
-    /// Fraction of the previous line's recent MSE another predictor must beat; 0 = default.
-    pub selection_margin: f64,
-    /// Tell the server the pixel dwell and the ESC's time constant (`pixel_dwell_s`,
-    /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
-    /// Default true; false sends 0 (unknown), the behaviour before.
-    pub esc_lag: bool,
-    /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
-    /// default (a cap of 0.03 under SELECT when `max_evaluations` is 0, else the whole budget).
-    pub fit_budget_fraction: f64,
-    /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
-    /// (`selection_linear_margin`); 0 = the server's default.
-    pub selection_linear_margin: f64,
-    /// How the session is created and left: not a learner setting, never in a report.
-    #[serde(skip)]
-    pub access: SessionAccess,
-}
-
-/// How a scan's session is created and left.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct SessionAccess {
-    /// The API key CreateSession presents (a server started with keys needs one).
-    pub api_key: Option<sqdm_learner::auth::Secret>,
-    /// Leave the session open when the scan ends (for its live page); else it is closed.
-    pub keep_open: bool,
-}
-
-impl Default for LearnerOptions {
-    fn default() -> Self {
-        Self {
-            kernel: None,
-            active_lines: 0,
-            inducing_ratio: 0.0,
-            max_evaluations: 0,
-            noise_prior: None,
-            noise_prior_dip_widths: Some((0.05, 0.02)),
-            priors: Vec::new(),
-            feedforward: None,
-            selection_lines: 0,
-            selection_margin: 0.0,
-            esc_lag: true,
-            fit_budget_fraction: 0.0,
-            selection_linear_margin: 0.0,
-            access: SessionAccess::default(),
-        }
-    }
-}
-
-/// One prior of [`LearnerOptions::priors`]: exactly one of `gaussian` and `clamped`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PriorOption {
-    /// `log_ell`, `log_ell_x`, `log_ell_y`, `log_sf`, `log_sn` or `mean`.
-    pub parameter: String,
-    /// A normal prior: (mean, std) of the parameter (log space for the log ones).
-    #[serde(default)]
-    pub gaussian: Option<(f64, f64)>,
-    /// The parameter held at this value.
-    #[serde(default)]
-    pub clamped: Option<f64>,
-}
-
-impl LearnerOptions {
-    /// The prior on log sigma_n sent for a plant of dip width `dip_width_v`: (sigma_n in V, std).
-    pub fn noise_prior_for(&self, dip_width_v: f64) -> Option<(f64, f64)> {
-        self.noise_prior.or_else(|| {
-            self.noise_prior_dip_widths
-                .map(|(fraction, std)| (fraction * dip_width_v, std))
-        })
-    }
-
-    fn apply(&self, c: &mut SessionConfig, dip_width_v: f64) {
-        c.kernel = self
-            .kernel
-            .map_or(proto::KernelForm::Unspecified, KernelForm::to_proto) as i32;
-        c.active_lines = self.active_lines;
-        c.inducing_ratio = self.inducing_ratio;
-        c.max_evaluations = self.max_evaluations;
-        c.feedforward = self.feedforward.map_or(
-            proto::FeedforwardPolicy::Unspecified,
-            FeedforwardPolicy::to_proto,
-        ) as i32;
-        c.selection_lines = self.selection_lines;
-        c.selection_margin = self.selection_margin;
-        c.fit_budget_fraction = self.fit_budget_fraction;
-        c.selection_linear_margin = self.selection_linear_margin;
-        if let Some((sn, std)) = self.noise_prior_for(dip_width_v) {
-            c.priors.push(proto::Prior {
-                parameter: "log_sn".into(),
-                kind: Some(proto::prior::Kind::Gaussian(proto::GaussianPrior {
-                    mean: sn.ln(),
-                    std,
-                })),
-            });
-        }
-        for p in &self.priors {
-            let kind = match (p.gaussian, p.clamped) {
-                (Some((mean, std)), None) => {
-                    Some(proto::prior::Kind::Gaussian(proto::GaussianPrior {
-                        mean,
-                        std,
-                    }))
-                }
-                (None, Some(v)) => Some(proto::prior::Kind::Clamped(v)),
-                // Neither or both: sent without a kind, which the server refuses naming the field.
-                _ => None,
-            };
-            c.priors.push(proto::Prior {
-                parameter: p.parameter.clone(),
-                kind,
-            });
-        }
-    }
-}
 
 /// A learner session as feedforward. Blocking: call it from a thread outside the runtime
 /// (`spawn_blocking`), it drives its gRPC calls on `handle`.
@@ -458,7 +234,7 @@ impl LearnerFeedforward {
 /// (`scan.rs`): the values this source gave for it if they were a whole finite line, else the
 /// previous measured line (the scan's fallback); empty for line 0 (a constant the source never
 /// saw: the server's own rule).
-fn used_feedforward(
+pub(super) fn used_feedforward(
     fed: Option<&(usize, Vec<f64>)>,
     measured: &[Vec<f64>],
     width: usize,
@@ -477,7 +253,7 @@ fn used_feedforward(
 
 /// `(pixel_dwell_s, esc_tau_s)` to send, when `options.esc_lag` and both are known: the dwell
 /// is `backward_s / width` (forward and backward halves of a line take the same time).
-fn esc_lag_fields(
+pub(super) fn esc_lag_fields(
     options: &LearnerOptions,
     grid: &Grid,
     backward_s: f64,
@@ -726,127 +502,5 @@ impl Feedforward for LearnerFeedforward {
                 tracing::debug!("closing the learner session: {e}");
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn log_sn_priors(o: &LearnerOptions, w: f64) -> Vec<proto::Prior> {
-        let mut c = SessionConfig::default();
-        o.apply(&mut c, w);
-        c.priors
-            .into_iter()
-            .filter(|p| p.parameter == "log_sn")
-            .collect()
-    }
-
-    #[test]
-    fn the_default_noise_prior_follows_the_dip_width_and_an_explicit_one_wins() {
-        let d = LearnerOptions::default();
-        let (wide, narrow) = (log_sn_priors(&d, 0.04), log_sn_priors(&d, 0.02));
-        assert_eq!((wide.len(), narrow.len()), (1, 1));
-        let mean = |p: &proto::Prior| match &p.kind {
-            Some(proto::prior::Kind::Gaussian(g)) => g.mean,
-            k => panic!("{k:?}"),
-        };
-        // Twice the width, twice sigma_n.
-        assert!((mean(&wide[0]) - mean(&narrow[0]) - 2f64.ln()).abs() < 1e-12);
-        let explicit = LearnerOptions {
-            noise_prior: Some((3e-4, 0.5)),
-            ..Default::default()
-        };
-        let p = log_sn_priors(&explicit, 0.04);
-        assert_eq!(p.len(), 1);
-        assert!((mean(&p[0]) - 3e-4f64.ln()).abs() < 1e-12);
-        let off = LearnerOptions {
-            noise_prior_dip_widths: None,
-            ..Default::default()
-        };
-        assert!(log_sn_priors(&off, 0.02).is_empty());
-    }
-
-    #[test]
-    fn a_config_without_the_field_keeps_the_default_and_null_turns_it_off() {
-        let o: LearnerOptions = serde_json::from_str(r#"{"kernel": "ard"}"#).unwrap();
-        assert_eq!(o.kernel, Some(KernelForm::Ard));
-        assert_eq!(
-            o.noise_prior_dip_widths,
-            LearnerOptions::default().noise_prior_dip_widths
-        );
-        let o: LearnerOptions =
-            serde_json::from_str(r#"{"noise_prior_dip_widths": null}"#).unwrap();
-        assert_eq!(o.noise_prior_dip_widths, None);
-    }
-
-    /// The feedforward sent back with line k is what the scan used for it: this source's
-    /// prediction of line k if it was a whole finite line, else the scan's fallback (line k - 1);
-    /// nothing for line 0 (the server's own rule) or for a prediction of another line.
-    #[test]
-    fn the_feedforward_sent_with_a_line_is_the_one_the_scan_used() {
-        let measured = vec![vec![0.1, 0.2], vec![0.3, 0.4], vec![0.5, 0.6]];
-        assert!(used_feedforward(None, &measured[..1], 2).is_empty());
-        let fed = (2, vec![0.45, 0.55]);
-        assert_eq!(used_feedforward(Some(&fed), &measured, 2), vec![0.45, 0.55]);
-        // No prediction (the learner was unreachable), or one for another line: the fallback.
-        assert_eq!(used_feedforward(None, &measured, 2), measured[1]);
-        let other = (1, vec![0.45, 0.55]);
-        assert_eq!(used_feedforward(Some(&other), &measured, 2), measured[1]);
-        // A prediction the scan refused (wrong length, not finite): the fallback too.
-        for bad in [vec![0.45], vec![0.45, f64::NAN]] {
-            assert_eq!(used_feedforward(Some(&(2, bad)), &measured, 2), measured[1]);
-        }
-    }
-
-    #[test]
-    fn the_pixel_dwell_and_the_escs_time_constant_are_sent_unless_turned_off() {
-        let grid = Grid {
-            width: 48,
-            height: 48,
-            pitch_x_nm: 0.1,
-            pitch_y_nm: 0.1,
-            origin_x_nm: 0.0,
-            origin_y_nm: 0.0,
-        };
-        let o = LearnerOptions::default();
-        let (dwell, tau) = esc_lag_fields(&o, &grid, 0.625, 0.04).unwrap();
-        assert!((dwell - 0.625 / 48.0).abs() < 1e-15 && tau == 0.04);
-        let off: LearnerOptions = serde_json::from_str(r#"{"esc_lag": false}"#).unwrap();
-        assert_eq!(esc_lag_fields(&off, &grid, 0.625, 0.04), None);
-        assert_eq!(esc_lag_fields(&o, &grid, 0.0, 0.04), None);
-    }
-
-    #[test]
-    fn the_feedforward_policy_is_sent_only_when_set() {
-        let mut c = SessionConfig::default();
-        LearnerOptions::default().apply(&mut c, 0.02);
-        assert_eq!(c.feedforward, proto::FeedforwardPolicy::Unspecified as i32);
-        let o: LearnerOptions = serde_json::from_str(
-            r#"{"feedforward": "select", "selection_lines": 3, "selection_margin": 0.8}"#,
-        )
-        .unwrap();
-        o.apply(&mut c, 0.02);
-        assert_eq!(c.feedforward, proto::FeedforwardPolicy::Select as i32);
-        assert_eq!((c.selection_lines, c.selection_margin), (3, 0.8));
-        let e = serde_json::from_str::<LearnerOptions>(r#"{"feedforward": "best"}"#).unwrap_err();
-        assert!(e.to_string().contains("gp"), "{e}");
-    }
-
-    #[test]
-    fn a_kernel_name_that_is_not_a_form_is_an_error_naming_the_field() {
-        let e = serde_json::from_str::<LearnerOptions>(r#"{"kernel": "isotropc"}"#).unwrap_err();
-        let msg = e.to_string();
-        assert!(msg.contains("kernel \"isotropc\""), "{msg}");
-        assert!(msg.contains("ard"), "{msg}");
-        let o: LearnerOptions = serde_json::from_str(r#"{"kernel": "iso"}"#).unwrap();
-        assert_eq!(o.kernel, Some(KernelForm::Isotropic));
-        let mut c = SessionConfig::default();
-        o.apply(&mut c, 0.02);
-        assert_eq!(c.kernel, proto::KernelForm::Isotropic as i32);
-        // Written back under its full name, and read again.
-        let json = serde_json::to_string(&o).unwrap();
-        assert!(json.contains(r#""kernel":"isotropic""#), "{json}");
-        assert_eq!(serde_json::from_str::<LearnerOptions>(&json).unwrap(), o);
     }
 }

@@ -1,0 +1,155 @@
+//! What the family benchmark scans: its command-line arguments, the seed lists they parse, and
+//! the sources and number of scans they imply.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::esc::EscMismatch;
+use crate::plant::Dip;
+use crate::source::Source;
+use crate::surface::SurfaceKind;
+
+/// `sqdm-client family`: the benchmark in one command.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FamilyArgs {
+    /// Seeds of the random surfaces (and of the noise and the learner): `1-20`, `3,5,9-12`.
+    #[arg(long, default_value = "1-8", value_parser = parse_seeds)]
+    pub seeds: SeedList,
+    /// Surfaces: `random` (one per seed), `r1`, `r2` (one case each, with the first seed).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "random")]
+    pub surfaces: Vec<SurfaceKind>,
+    /// Pixels per line and lines of the random surfaces.
+    #[arg(long, default_value_t = 48)]
+    pub pixels: usize,
+    /// Dips: plus, minus.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "plus,minus")]
+    pub dips: Vec<Dip>,
+    /// Feedforward sources (any of `sqdm-client scan --ff`).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "previous,fitc,oracle"
+    )]
+    pub sources: Vec<Source>,
+    /// The scan-time ladder, s.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "60,90,120,180,240,360,480,960"
+    )]
+    pub times: Vec<f64>,
+    /// Normalised-MSE threshold of "good".
+    #[arg(long, default_value_t = 1e-5)]
+    pub threshold: f64,
+    /// The source the others are compared with.
+    #[arg(long, value_enum, default_value = "previous")]
+    pub baseline: Source,
+    /// Scans at once.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Scans not started after this many minutes are skipped (and counted in the summary).
+    #[arg(long, default_value_t = 15.0)]
+    pub max_minutes: f64,
+    /// Learner gRPC URL; absent = one started in this process.
+    #[arg(long, env = "SQDM_SERVER")]
+    pub server: Option<String>,
+    /// JSON overrides `{"plant":{..},"esc":{..},"scan":{..},"surface":{..},"learner":{..}}`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Only re-summarise this CSV (from an earlier run) into --out; no scans.
+    #[arg(long)]
+    pub summarise: Option<PathBuf>,
+    /// Output directory: family.csv, family.json, family.md, family-*.png.
+    #[arg(long, default_value = "family-out")]
+    pub out: PathBuf,
+    /// Also write each scan's per-line record (lines.csv) under --out/scans/.
+    #[arg(long)]
+    pub per_line: bool,
+    /// How the simulated ESC differs from what the learner is told, one dimension of the
+    /// benchmark: `true` (as stated), `tau:F` (stated time constant = F x the true one),
+    /// `slew:S` (integrator rate-limited to S V/s), `pole2:T` (a T s low-pass on the
+    /// demodulated signal), `+`-joined for several; e.g. `true,tau:0.25,tau:4,slew:0.5`.
+    #[arg(long, value_delimiter = ',', default_value = "true")]
+    pub esc: Vec<EscMismatch>,
+    /// The envelope a fed-forward value is held against: the range of the lines measured
+    /// before it, widened on each side by that range's width and by at least this, V (the
+    /// learner's derived envelope; 0.1 V = 5 dip widths, more than the surfaces' largest
+    /// line-to-line change, 3 widths, plus the ESC's capture range, 2).
+    #[arg(long, default_value_t = 0.1)]
+    pub envelope_margin_v: f64,
+}
+
+/// A list of seeds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeedList(pub Vec<u64>);
+
+/// Parses `1-20`, `3,5,9-12`.
+pub fn parse_seeds(s: &str) -> Result<SeedList, String> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let bad = || format!("bad seed range `{part}` (e.g. 1-20 or 3,5,9-12)");
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b): (u64, u64) =
+                    (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+                if b < a || b - a > 100_000 {
+                    return Err(bad());
+                }
+                out.extend(a..=b);
+            }
+            None => out.push(part.parse().map_err(|_| bad())?),
+        }
+    }
+    if out.is_empty() {
+        return Err("no seeds".into());
+    }
+    Ok(SeedList(out))
+}
+
+/// The sources scanned: `a.sources`, with the baseline first if it is not among them.
+pub fn sources(a: &FamilyArgs) -> Vec<Source> {
+    let mut sources = a.sources.clone();
+    if !sources.contains(&a.baseline) {
+        sources.insert(0, a.baseline);
+    }
+    sources
+}
+
+/// For the `k`th mismatch of `esc` and `src`: the earlier mismatch whose scans stand in for its
+/// own, when `src` tells the learner nothing (so only the physical ESC matters) and an earlier
+/// one has the same physical ESC.
+pub fn stands_in(esc: &[EscMismatch], k: usize, src: Source) -> Option<usize> {
+    if src.method().is_some() {
+        return None;
+    }
+    let p = esc[k].physical();
+    esc[..k].iter().position(|m| m.physical() == p)
+}
+
+/// Some source of `a` needs a learner.
+pub fn needs_learner(a: &FamilyArgs) -> bool {
+    sources(a).iter().any(|s| s.method().is_some())
+}
+
+/// Scans in the benchmark.
+pub fn len(a: &FamilyArgs) -> usize {
+    let cases: usize = a
+        .surfaces
+        .iter()
+        .map(|k| match k {
+            SurfaceKind::Random => a.seeds.0.len(),
+            _ => 1,
+        })
+        .sum();
+    let per_case: usize = sources(a)
+        .iter()
+        .map(|&src| {
+            (0..a.esc.len())
+                .filter(|&k| stands_in(&a.esc, k, src).is_none())
+                .count()
+        })
+        .sum();
+    cases * a.dips.len() * per_case * a.times.len()
+}

@@ -1,0 +1,251 @@
+//! Running the ladder: building the surfaces, scanning every case, source and scan time
+//! (stopping a source's ladder once it is settled), and re-summarising an earlier run's CSV.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use super::config::{FamilyArgs, sources, stands_in};
+use super::output::{candidates_csv, write_all};
+use super::rows::{FamilyRow, rows_from_csv};
+use super::summary::{Summary, summarise};
+use crate::error::RunError;
+use crate::esc::EscMismatch;
+use crate::learner::LearnerClient;
+use crate::run::{Job, Settings, run_job};
+use crate::scan::ScanConfig;
+use crate::source::Source;
+use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
+
+/// What [`run`] produced (and wrote to `--out`).
+#[derive(Debug)]
+pub struct FamilyOutcome {
+    /// Every scan that ran, sorted by surface, dip, source and scan time.
+    pub rows: Vec<FamilyRow>,
+    /// Their summary.
+    pub summary: Summary,
+    /// Scans not started at the time bound.
+    pub skipped: usize,
+    /// Scans that failed (an error, not an abort), with the error.
+    pub failures: Vec<String>,
+    /// Wall-clock seconds.
+    pub elapsed_s: f64,
+}
+
+/// Re-summarises the CSV of an earlier run into `a.out`.
+pub fn resummarise(a: &FamilyArgs, csv: &Path) -> Result<Summary, RunError> {
+    let text = std::fs::read_to_string(csv).map_err(|source| RunError::Read {
+        path: csv.to_path_buf(),
+        source,
+    })?;
+    let rows =
+        rows_from_csv(&text).map_err(|e| RunError::Config(format!("{}: {e}", csv.display())))?;
+    let s = summarise(&rows, &a.baseline.to_string(), a.threshold);
+    write_all(
+        &a.out,
+        &rows,
+        &s,
+        serde_json::json!({"summarised_from": csv}),
+    )?;
+    Ok(s)
+}
+
+/// The surfaces of `a`: one random surface per seed, one R1/R2 with the first seed.
+fn surfaces(a: &FamilyArgs, o: &Settings) -> Result<Vec<(u64, Arc<Surface>)>, RunError> {
+    let mut out = Vec::new();
+    for &kind in &a.surfaces {
+        match kind {
+            SurfaceKind::Random => {
+                for &seed in &a.seeds.0 {
+                    let cfg = SurfaceConfig {
+                        kind,
+                        pixels_x: Some(a.pixels),
+                        pixels_y: Some(a.pixels),
+                        seed,
+                        ..o.surface.clone()
+                    };
+                    out.push((seed, Arc::new(Surface::build(&cfg, &o.plant)?)));
+                }
+            }
+            SurfaceKind::R1 | SurfaceKind::R2 => {
+                out.push((a.seeds.0[0], Arc::new(o.surface(kind)?)));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the benchmark and writes `a.out`; `learner` serves the learner sources (the caller
+/// connects it when [`needs_learner`] says so); `on_done` is called after each scan.
+pub async fn run(
+    a: &FamilyArgs,
+    learner: Option<LearnerClient>,
+    on_done: impl Fn() + Clone + Send + 'static,
+) -> Result<FamilyOutcome, RunError> {
+    if a.times.iter().any(|t| !(*t > 0.0)) {
+        return Err(RunError::Config("--times must be > 0".into()));
+    }
+    if !(a.threshold > 0.0) {
+        return Err(RunError::Config("--threshold must be > 0".into()));
+    }
+    if !(a.envelope_margin_v >= 0.0 && a.envelope_margin_v.is_finite()) {
+        return Err(RunError::Config("--envelope-margin-v must be >= 0".into()));
+    }
+    if a.esc.is_empty() {
+        return Err(RunError::Config("--esc names no ESC".into()));
+    }
+    for (k, m) in a.esc.iter().enumerate() {
+        if a.esc[..k].contains(m) {
+            return Err(RunError::Config(format!("--esc lists {m} twice")));
+        }
+    }
+    let o = match &a.config {
+        Some(p) => Settings::read(p)?,
+        None => Settings::default(),
+    };
+    let surfaces = surfaces(a, &o)?;
+    let sources = sources(a);
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(a.max_minutes.max(0.0) * 60.0);
+    let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
+    let mut tasks = Vec::new();
+    // Scans a source that tells the learner nothing would repeat under another stated time
+    // constant: (surface, dip, source, the mismatch scanned, the one it stands for).
+    let mut copies = Vec::new();
+    for (seed, s) in &surfaces {
+        for &dip in &a.dips {
+            for (k, mismatch) in a.esc.iter().enumerate() {
+                for &src in &sources {
+                    if let Some(j) = stands_in(&a.esc, k, src) {
+                        copies.push((s.name.clone(), dip, src, a.esc[j], *mismatch));
+                        continue;
+                    }
+                    for &t in &a.times {
+                        let mismatch = *mismatch;
+                        let margin = a.envelope_margin_v;
+                        let job = Job {
+                            dip,
+                            source: src,
+                            plant: o.plant.clone(),
+                            esc: mismatch.apply(&o.esc),
+                            scan: ScanConfig {
+                                scan_time_s: t,
+                                seed: *seed,
+                                ..o.scan.clone()
+                            },
+                            learner: o.learner.clone(),
+                        };
+                        let (s, sem, client, done, seed) = (
+                            s.clone(),
+                            sem.clone(),
+                            learner.clone(),
+                            on_done.clone(),
+                            *seed,
+                        );
+                        let per_line = a.per_line.then(|| {
+                            let esc = if mismatch == EscMismatch::default() {
+                                String::new()
+                            } else {
+                                format!("-{mismatch}")
+                            };
+                            a.out.join("scans").join(format!(
+                                "{}-{}{esc}-{}-{}",
+                                s.name,
+                                dip.tag(),
+                                src,
+                                t
+                            ))
+                        });
+                        // Permits are taken here, in order, so the time bound skips the last cases
+                        // whole rather than random scans of every case. The semaphore is never
+                        // closed.
+                        let permit = sem
+                            .acquire_owned()
+                            .await
+                            .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
+                        tasks.push(tokio::spawn(async move {
+                            let _permit = permit;
+                            if Instant::now() > deadline {
+                                done();
+                                return Ok(None);
+                            }
+                            let r = run_job(
+                                s.clone(),
+                                job,
+                                client.filter(|_| src.method().is_some()),
+                                |_, _| {},
+                            )
+                            .await;
+                            done();
+                            let (report, outcome) = r?;
+                            if let Some(dir) = per_line {
+                                report.write(&dir).map_err(RunError::io(&dir))?;
+                                let path = dir.join("candidates.csv");
+                                candidates_csv(&report, &outcome, s.reference(dip))
+                                    .and_then(|csv| std::fs::write(&path, csv))
+                                    .map_err(RunError::io(&path))?;
+                            }
+                            Ok::<_, RunError>(Some(FamilyRow::from_scan(
+                                &report, &outcome, seed, &mismatch, margin,
+                            )))
+                        }));
+                    }
+                }
+            }
+        }
+    }
+    let (mut rows, mut skipped, mut failures) = (Vec::new(), 0usize, Vec::new());
+    for t in tasks {
+        match t.await? {
+            Ok(Some(r)) => rows.push(r),
+            Ok(None) => skipped += 1,
+            Err(e) => failures.push(e.to_string()),
+        }
+    }
+    for (surface, dip, src, from, to) in copies {
+        let (from, to, src) = (from.to_string(), to.to_string(), src.to_string());
+        let same: Vec<FamilyRow> = rows
+            .iter()
+            .filter(|r| {
+                r.surface == surface && r.dip == dip.tag() && r.source == src && r.esc == from
+            })
+            .map(|r| FamilyRow {
+                esc: to.clone(),
+                ..r.clone()
+            })
+            .collect();
+        rows.extend(same);
+    }
+    let esc_rank = |r: &FamilyRow| {
+        a.esc
+            .iter()
+            .position(|m| m.to_string() == r.esc)
+            .unwrap_or(usize::MAX)
+    };
+    rows.sort_by(|x, y| {
+        (&x.surface, &x.dip, esc_rank(x), &x.source)
+            .cmp(&(&y.surface, &y.dip, esc_rank(y), &y.source))
+            .then(x.scan_time_s.total_cmp(&y.scan_time_s))
+    });
+    let summary = summarise(&rows, &a.baseline.to_string(), a.threshold);
+    let seeds: BTreeSet<u64> = surfaces.iter().map(|(k, _)| *k).collect();
+    let elapsed_s = started.elapsed().as_secs_f64();
+    let meta = serde_json::json!({
+        "seeds": seeds, "pixels": a.pixels, "surfaces": a.surfaces, "dips": a.dips,
+        "sources": sources.iter().map(Source::to_string).collect::<Vec<_>>(),
+        "times_s": a.times, "jobs": a.jobs, "elapsed_s": elapsed_s,
+        "esc": a.esc.iter().map(EscMismatch::to_string).collect::<Vec<_>>(),
+        "envelope_margin_v": a.envelope_margin_v,
+        "skipped_scans": skipped, "failed_scans": failures.len(),
+        "learner": o.learner,
+    });
+    write_all(&a.out, &rows, &summary, meta)?;
+    Ok(FamilyOutcome {
+        rows,
+        summary,
+        skipped,
+        failures,
+        elapsed_s,
+    })
+}

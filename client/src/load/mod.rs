@@ -25,7 +25,8 @@
 //! sizes at line periods from real scan times.
 //!
 //! Parts: [`config`] (parameters and checks), [`run`] (the test), [`microscope`] (one
-//! microscope's images), [`pixels`] (lines as pixel chunks), [`report`] (results and the tally),
+//! microscope's images), [`pixels`] (lines as pixel chunks),
+//! [`resume`] (what the server kept, disconnect and resume), [`report`] (results and the tally),
 //! [`metrics`] (what the server's /metrics says).
 
 pub mod config;
@@ -33,6 +34,7 @@ pub mod metrics;
 pub mod microscope;
 pub mod pixels;
 pub mod report;
+pub mod resume;
 pub mod run;
 
 pub use config::{LoadConfig, LoadError, Preset, check_loopback};

@@ -3,13 +3,13 @@
 
 use std::time::{Duration, Instant};
 
-use sqdm_learner_client::proto::{self};
+use sqdm_learner_client::proto;
 use sqdm_learner_client::{ClientError, ScanEvent, ScanStream, scan_line};
 use tokio::sync::Mutex;
 
 use super::config::LoadConfig;
-use super::microscope::{ImageState, disconnect, resume};
 use super::report::Tally;
+use super::resume::{ImageState, disconnect, resume};
 use crate::step::{self, LineAnswers};
 
 /// The answer to one pixel chunk.

@@ -1,10 +1,10 @@
-//! The FITC evaluator: NLML and its gradient (the module doc of [`super`] has the formulas) on a
-//! preallocated workspace, and the posterior built from its last forward pass.
+//! The FITC evaluator: the forward pass (factorisations and the NLML, formulas in the doc of
+//! [`super`]) on a preallocated workspace, and the posterior built from its last forward pass.
+//! The gradient is the backward pass in [`super::gradient`].
 
 use std::sync::{Arc, Mutex};
 
 use faer::linalg::matmul::triangular::{BlockStructure, matmul as tri_matmul};
-use faer::linalg::triangular_inverse::invert_lower_triangular;
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
@@ -12,125 +12,24 @@ use faer::{Accum, Mat, MatRef};
 
 use super::FitcOptions;
 use super::posterior::{FitcFactor, FitcPosterior};
+use super::workspace::{FitcWorkspace, ensure};
 use crate::error::{GpError, Result};
-use crate::kernel::{Jitter, SeKernel, se_and_noise};
+use crate::kernel::{SeKernel, se_and_noise};
 use crate::linalg::{
     LN_2PI, check_data, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major,
     col_mut, col_ref, half_logdet, tenfold_jitters,
 };
 use crate::types::{Hyperparameters, PosteriorSummary};
 
-/// Preallocated buffers of one FITC model: reused across evaluations so the per-line update does
-/// not reallocate in the optimiser's loop (they are resized only when n or m change).
-#[derive(Debug)]
-pub struct FitcWorkspace {
-    kuu: Mat<f64>,
-    luu: Mat<f64>,
-    la: Mat<f64>,
-    guu: Mat<f64>,
-    ainv: Mat<f64>,
-    kuf: Mat<f64>,
-    v: Mat<f64>,
-    c: Mat<f64>,
-    t: Mat<f64>,
-    g: Vec<f64>,
-    r: Vec<f64>,
-    al: Vec<f64>,
-    u: Vec<f64>,
-    /// `w = Kuu^-1 Kuf al`, which is also the predictive weight vector `alpha`.
-    w: Mat<f64>,
-    s: Mat<f64>,
-    jitter: f64,
-}
-
-impl Default for FitcWorkspace {
-    fn default() -> Self {
-        let e = || Mat::zeros(0, 0);
-        Self {
-            kuu: e(),
-            luu: e(),
-            la: e(),
-            guu: e(),
-            ainv: e(),
-            kuf: e(),
-            v: e(),
-            c: e(),
-            t: e(),
-            g: Vec::new(),
-            r: Vec::new(),
-            al: Vec::new(),
-            u: Vec::new(),
-            w: e(),
-            s: e(),
-            jitter: 0.0,
-        }
-    }
-}
-
-fn ensure(mat: &mut Mat<f64>, r: usize, c: usize) {
-    if mat.nrows() != r || mat.ncols() != c {
-        *mat = Mat::zeros(r, c);
-    }
-}
-
-/// Accumulators of the gradient reductions over `E = G .* K`, one column of `E` at a time, kept
-/// per inducing input `k` so the loops are elementwise (SIMD) rather than serial sums. Slot 0 is
-/// for `Kuf` (columns are training points), slot 1 for `Kuu` (columns are inducing inputs).
-struct Reduction {
-    /// The current column of `E`.
-    e: Vec<f64>,
-    /// `sum_cols E` per slot.
-    rows: [Vec<f64>; 2],
-    /// `sum_cols E (z_j - p_j)^2` per slot and axis (index `slot * d + j`).
-    ell: Vec<Vec<f64>>,
-    /// `sum_cols E p_j` per slot and axis.
-    pz: Vec<Vec<f64>>,
-}
-
-impl Reduction {
-    fn new(m: usize, d: usize) -> Self {
-        Self {
-            e: vec![0.0; m],
-            rows: [vec![0.0; m], vec![0.0; m]],
-            ell: vec![vec![0.0; m]; 2 * d],
-            pz: vec![vec![0.0; m]; 2 * d],
-        }
-    }
-
-    /// Adds the column in `self.e`, whose point has coordinates `p(j)`.
-    #[inline(always)]
-    fn accumulate(&mut self, zc: &[&[f64]], p: impl Fn(usize) -> f64, slot: usize) {
-        let d = zc.len();
-        for (r, e) in self.rows[slot].iter_mut().zip(&self.e) {
-            *r += e;
-        }
-        for (j, zj) in zc.iter().enumerate() {
-            let pj = p(j);
-            let ell = &mut self.ell[slot * d + j];
-            let pz = &mut self.pz[slot * d + j];
-            for (((l, q), e), zk) in ell
-                .iter_mut()
-                .zip(pz.iter_mut())
-                .zip(&self.e)
-                .zip(zj.iter())
-            {
-                let t = zk - pj;
-                *l += e * t * t;
-                *q += e * pj;
-            }
-        }
-    }
-}
-
 /// Whether the CPU has AVX2 and FMA (cached by std).
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+pub(super) fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// Dot product with eight accumulators, so it vectorises (a serial sum cannot be reordered).
 #[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let mut acc = [0.0f64; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());
@@ -148,7 +47,7 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 pub struct FitcEvaluator {
     /// Numerical options.
     pub opts: FitcOptions,
-    ws: FitcWorkspace,
+    pub(super) ws: FitcWorkspace,
     /// What the workspace's factors were computed for.
     last: Option<LastForward>,
     reused: bool,
@@ -205,10 +104,10 @@ impl LastForward {
 }
 
 /// The hyperparameters of one FITC evaluation, unpacked.
-struct Params {
-    kern: SeKernel,
-    sn2: f64,
-    mean: f64,
+pub(super) struct Params {
+    pub(super) kern: SeKernel,
+    pub(super) sn2: f64,
+    pub(super) mean: f64,
 }
 
 impl FitcEvaluator {
@@ -430,204 +329,6 @@ impl FitcEvaluator {
             },
             nlml,
         ))
-    }
-
-    /// The gradient, from the state [`Self::forward`] left (see the module doc for the formulas).
-    fn backward(
-        &mut self,
-        x: MatRef<'_, f64>,
-        z: MatRef<'_, f64>,
-        p: &Params,
-        n_ell: usize,
-        grad: &mut [f64],
-        with_z: bool,
-    ) -> Result<()> {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2_fma() {
-            // SAFETY: the CPU supports the features `backward_avx2` is compiled for.
-            return unsafe { self.backward_avx2(x, z, p, n_ell, grad, with_z) };
-        }
-        self.backward_body(x, z, p, n_ell, grad, with_z)
-    }
-
-    /// [`Self::backward`] compiled for AVX2 (see [`Self::forward_avx2`]).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn backward_avx2(
-        &mut self,
-        x: MatRef<'_, f64>,
-        z: MatRef<'_, f64>,
-        p: &Params,
-        n_ell: usize,
-        grad: &mut [f64],
-        with_z: bool,
-    ) -> Result<()> {
-        self.backward_body(x, z, p, n_ell, grad, with_z)
-    }
-
-    #[inline(always)]
-    fn backward_body(
-        &mut self,
-        x: MatRef<'_, f64>,
-        z: MatRef<'_, f64>,
-        p: &Params,
-        n_ell: usize,
-        grad: &mut [f64],
-        with_z: bool,
-    ) -> Result<()> {
-        let (n, d, m) = (x.nrows(), x.ncols(), z.nrows());
-        let par = self.opts.par;
-        let ws = &mut self.ws;
-        ensure(&mut ws.t, m, n);
-        ensure(&mut ws.guu, m, m);
-        ensure(&mut ws.ainv, m, m);
-
-        // al = (r - V^T s) / g.
-        let s = col_ref(ws.s.as_ref(), 0);
-        for i in 0..n {
-            let vs = dot(col_ref(ws.v.as_ref(), i), s);
-            ws.al[i] = (ws.r[i] - vs) / ws.g[i];
-        }
-        // c <- La^-1 V Lambda^-1/2; u = al^2 + colsum(c.^2) / g.
-        solve_lower_triangular_in_place(ws.la.as_ref(), ws.c.as_mut(), par);
-        for i in 0..n {
-            let ci = col_ref(ws.c.as_ref(), i);
-            let q = dot(ci, ci);
-            ws.u[i] = ws.al[i] * ws.al[i] + q / ws.g[i];
-        }
-        // c <- A^-1 V Lambda^-1 + V diag(u - 1/g);  t = V diag(u - 1/g).
-        solve_upper_triangular_in_place(ws.la.transpose(), ws.c.as_mut(), par);
-        for i in 0..n {
-            let gi = ws.g[i];
-            let sc = 1.0 / gi.sqrt();
-            let d2 = ws.u[i] - 1.0 / gi;
-            let vi = col_ref(ws.v.as_ref(), i);
-            let ti = col_mut(ws.t.as_mut(), i);
-            for (tk, vk) in ti.iter_mut().zip(vi) {
-                *tk = vk * d2;
-            }
-            for (ck, tk) in col_mut(ws.c.as_mut(), i).iter_mut().zip(ti.iter()) {
-                *ck = *ck * sc + tk;
-            }
-        }
-        // Guf + w al^T = Luu^-T c.
-        solve_upper_triangular_in_place(ws.luu.transpose(), ws.c.as_mut(), par);
-
-        // Guu = 1/2 [w w^T + Luu^-T (A^-1 - I - V D V^T) Luu^-1].
-        tri_matmul(
-            ws.guu.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Replace,
-            ws.t.as_ref(),
-            BlockStructure::Rectangular,
-            ws.v.transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            par,
-        );
-        // + A^-1 = La^-T La^-1 (lower half), with La^-1 in `ainv`.
-        ws.ainv.fill(0.0);
-        invert_lower_triangular(ws.ainv.as_mut(), ws.la.as_ref(), par);
-        tri_matmul(
-            ws.guu.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            ws.ainv.transpose(),
-            BlockStructure::TriangularUpper,
-            ws.ainv.as_ref(),
-            BlockStructure::TriangularLower,
-            1.0,
-            par,
-        );
-        for j in 0..m {
-            ws.guu[(j, j)] -= 1.0;
-            for i in 0..j {
-                ws.guu[(i, j)] = ws.guu[(j, i)];
-            }
-        }
-        solve_upper_triangular_in_place(ws.luu.transpose(), ws.guu.as_mut(), par);
-        solve_upper_triangular_in_place(ws.luu.transpose(), ws.guu.as_mut().transpose_mut(), par);
-        let w = col_ref(ws.w.as_ref(), 0);
-        for j in 0..m {
-            for i in 0..m {
-                ws.guu[(i, j)] = 0.5 * (ws.guu[(i, j)] + w[i] * w[j]);
-            }
-        }
-        // Symmetrise (rounding in the two solves).
-        for j in 0..m {
-            for i in 0..j {
-                let a = 0.5 * (ws.guu[(i, j)] + ws.guu[(j, i)]);
-                ws.guu[(i, j)] = a;
-                ws.guu[(j, i)] = a;
-            }
-        }
-
-        // Reductions: <Guf, dKuf> and <Guu, dKuu> for every parameter at once.
-        let inv_ell2 = &p.kern.inv_ell2;
-        let zc: Vec<&[f64]> = (0..d).map(|j| col_ref(z, j)).collect();
-        let mut red = Reduction::new(m, d);
-        for i in 0..n {
-            let ali = ws.al[i];
-            let ci = col_ref(ws.c.as_ref(), i);
-            let ki = col_ref(ws.kuf.as_ref(), i);
-            for k in 0..m {
-                red.e[k] = (ci[k] - w[k] * ali) * ki[k];
-            }
-            red.accumulate(&zc, |j| x[(i, j)], 0);
-        }
-        let mut trace_guu = 0.0;
-        for l in 0..m {
-            trace_guu += ws.guu[(l, l)];
-            let gl = col_ref(ws.guu.as_ref(), l);
-            let kl = col_ref(ws.kuu.as_ref(), l);
-            for k in 0..m {
-                red.e[k] = gl[k] * kl[k];
-            }
-            red.accumulate(&zc, |j| zc[j][l], 1);
-        }
-        let ell: Vec<f64> = (0..d)
-            .map(|j| red.ell[j].iter().sum::<f64>() + red.ell[d + j].iter().sum::<f64>())
-            .collect();
-        let sum_uf: f64 = red.rows[0].iter().sum();
-        let sum_uu: f64 = red.rows[1].iter().sum();
-        let (rows_p, rows_s) = (&red.rows[0], &red.rows[1]);
-        let mut sum_gd = 0.0;
-        let mut sum_al = 0.0;
-        for i in 0..n {
-            sum_gd += 0.5 * (1.0 / ws.g[i] - ws.u[i]);
-            sum_al += ws.al[i];
-        }
-
-        grad.fill(0.0);
-        if n_ell == 1 {
-            grad[0] = (0..d).map(|j| ell[j] * inv_ell2[j]).sum();
-        } else {
-            for j in 0..d {
-                grad[j] = ell[j] * inv_ell2[j];
-            }
-        }
-        let jitter_term = match self.opts.jitter {
-            Jitter::Relative(_) => 2.0 * ws.jitter * trace_guu,
-            Jitter::Absolute(_) => 0.0,
-        };
-        grad[n_ell] = 2.0 * (sum_uf + sum_uu) + 2.0 * p.kern.sf2 * sum_gd + jitter_term;
-        grad[n_ell + 1] = 2.0 * p.sn2 * sum_gd;
-        grad[n_ell + 2] = -sum_al;
-        if with_z {
-            let base = n_ell + 3;
-            for k in 0..m {
-                for j in 0..d {
-                    let zk = z[(k, j)];
-                    grad[base + k * d + j] = -inv_ell2[j]
-                        * (zk * rows_p[k] - red.pz[j][k]
-                            + 2.0 * (zk * rows_s[k] - red.pz[d + j][k]));
-                }
-            }
-        }
-        if grad.iter().any(|v| !v.is_finite()) {
-            return Err(GpError::NonFinite("FITC gradient"));
-        }
-        Ok(())
     }
 
     /// The posterior at `hyp` with inducing inputs `z`; its NLML is this evaluation's plus

@@ -37,17 +37,20 @@
 //! `1e-6` is available as [`Jitter::Absolute`] for comparisons.
 
 mod evaluator;
+mod gradient;
 mod incremental;
 mod posterior;
 mod update;
+mod workspace;
 
 use std::time::Instant;
 
 use faer::{Mat, MatRef, Par};
 
-pub use evaluator::{FitcEvaluator, FitcWorkspace};
+pub use evaluator::FitcEvaluator;
 pub use incremental::IncrementalFitc;
 pub use posterior::FitcPosterior;
+pub use workspace::FitcWorkspace;
 
 use crate::error::{GpError, Result};
 use crate::kernel::{Jitter, initial_se};

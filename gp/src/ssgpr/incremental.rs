@@ -28,7 +28,8 @@ use faer::linalg::triangular_solve::{
 };
 use faer::{Accum, Mat, MatRef, Par};
 
-use super::{Core, features, frequencies, unpack};
+use super::evidence::Core;
+use super::features::{features, frequencies, unpack};
 use crate::error::{GpError, Result};
 use crate::incremental::{IncrementalOptions, Window, WindowFactors, WindowPosterior};
 use crate::linalg::{

@@ -238,7 +238,7 @@ pub(super) fn with_priors(
     Ok(f)
 }
 
-/// The SSGPR NLML as a function of the flat parameter vector, for [`minimize`].
+/// The SSGPR NLML as a function of the flat parameter vector, for [`minimize`](crate::minimize::minimize).
 #[derive(Debug)]
 pub struct SsgprObjective<'a> {
     data: &'a Dataset,

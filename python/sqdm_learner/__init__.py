@@ -26,7 +26,9 @@ proto/sqdm/learner/v1/learner.proto when the package is built and ship inside it
 from ._stubs import pb2, pb2_grpc
 from ._stubs import source as _source
 from .enums import Dip, FeedforwardPolicy, GuardReason, KernelForm, Method, PredictionKind, Predictor, SessionState
-from .client import AFFINITY_HEADER, NO_RECONNECT, Client, ReconnectPolicy, ScanStream, Session
+from .client import AFFINITY_HEADER, Client, Session
+from .reconnect import NO_RECONNECT, ReconnectPolicy
+from .scan import ScanStream
 from .errors import (
     AlreadyExists,
     DeadlineExceeded,

@@ -10,7 +10,10 @@
 # Environment: DURATION (s, default 3600), MICROSCOPES (8), PIXEL_MICROSCOPES (4), KILL_AT (s after
 # the load starts, default DURATION/2), DOWN_S (s the server stays dead, default 3),
 # DISCONNECT_AT (s, default DURATION/3), DISCONNECT_FOR (s, default 30), SAMPLE_S (RSS sample
-# period, default 10), SQDM_BIN_DIR (default target/release), METHOD (fitc).
+# period, default 10), SQDM_BIN_DIR (default target/release), METHOD (fitc), IMAGE_LINES (lines
+# per image, default 200: the whole 45-min R2 image; fewer end each image and start a new
+# session sooner, so the run sees many whole images), STAGGER (1: microscopes start spread over
+# one image's time, so images end spread out; default 0), SERVER_ARGS (more `serve` flags).
 #
 # OUT gets: rss.csv (Unix time, server pid, VmRSS KiB, 1-min load average, server CPU s),
 # events.jsonl (the load client's per-line, error and resume records), load.json (its report),
@@ -29,7 +32,10 @@ DISCONNECT_AT="${DISCONNECT_AT:-$((DURATION / 3))}"
 DISCONNECT_FOR="${DISCONNECT_FOR:-30}"
 SAMPLE_S="${SAMPLE_S:-10}"
 METHOD="${METHOD:-fitc}"
-[ $# -eq 1 ] || { sed -n '2,19p' "$0"; exit 2; }
+IMAGE_LINES="${IMAGE_LINES:-200}"
+STAGGER="${STAGGER:-0}"
+SERVER_ARGS="${SERVER_ARGS:-}"
+[ $# -eq 1 ] || { sed -n '2,22p' "$0"; exit 2; }
 OUT=$1
 for b in sqdm-learner sqdm-client; do
     [ -x "$BIN/$b" ] || { echo "soak: $BIN/$b missing: build it first (see the header)" >&2; exit 1; }
@@ -50,8 +56,9 @@ trap cleanup EXIT
 # for its JSON "serving" line, which names the addresses it bound.
 start_server() {
     local log="$OUT/server-$3.log"
+    # shellcheck disable=SC2086 # SERVER_ARGS is a list of flags
     "$BIN/sqdm-learner" serve --grpc-addr "$1" --http-addr "$2" --log-format json \
-        --data-dir "$DATA/store" > "$log" 2>&1 &
+        --data-dir "$DATA/store" $SERVER_ARGS > "$log" 2>&1 &
     server=$!
     echo "$server" > "$DATA/pid"
     for _ in $(seq 300); do
@@ -84,9 +91,12 @@ echo "soak: server $server on grpc $GRPC, http $HTTP; load average $(cut -d' ' -
 ) > "$OUT/rss.csv" &
 sampler=$!
 
+stagger=()
+[ "$STAGGER" = 1 ] && stagger=(--stagger)
 load_start=$(date +%s.%N)
 "$BIN/sqdm-client" load --server "http://$GRPC" --preset r2 --method "$METHOD" \
     --microscopes "$MICROSCOPES" --pixel-microscopes "$PIXEL_MICROSCOPES" \
+    --image-lines "$IMAGE_LINES" "${stagger[@]}" \
     --duration "$DURATION" --disconnect-at "$DISCONNECT_AT" --disconnect-for "$DISCONNECT_FOR" \
     --events "$OUT/events.jsonl" --out "$OUT/load.json" > "$OUT/load.txt" 2>&1 &
 load=$!
@@ -109,6 +119,9 @@ pixel_microscopes=$PIXEL_MICROSCOPES
 disconnect_at=$DISCONNECT_AT
 disconnect_for=$DISCONNECT_FOR
 method=$METHOD
+image_lines=$IMAGE_LINES
+stagger=$STAGGER
+server_args=$SERVER_ARGS
 bin=$BIN
 commit=$(git -C "$ROOT" rev-parse --short HEAD)
 nproc=$(nproc)

@@ -86,6 +86,7 @@ def main() -> int:
     lines_out = [e for e in lines if outside(e["t"])]
     frac = lambda ls: (sum(1 for e in ls if e["on_time"]) / len(ls)) if ls else None
     resumes = [e for e in events if e["kind"] == "resume"]
+    ends = [e for e in events if e["kind"] == "image_end"]
     px = [e for e in events if e["kind"] == "pixels_after_resume"]
     summary = {
         "run": {k: times[k] for k in times if k not in ("kill", "serving_again", "load_start")},
@@ -106,6 +107,9 @@ def main() -> int:
                  "acknowledged_pixels": sum(e["lost"] for e in px),
                  "lines_missing_at_image_end": load["lines_missing_at_close"],
                  "resumes": len(resumes), "pixel_resumes_checked": len(px)},
+        "images": {"ended": len(ends), "complete": sum(1 for e in ends if e.get("complete")),
+                   "lines_per_image": int(times.get("image_lines", 200)),
+                   "stagger": times.get("stagger", "0") == "1"},
         "pixels": {"chunks": load["pixel_chunks"], "answered_in_time": load["pixel_answered"],
                    "latency_ms_p50_p99_max": load["pixel_ms"]},
         "client": {k: load[k] for k in ("lines", "predicted_lines", "refined_on_time",
@@ -121,6 +125,9 @@ def main() -> int:
         f"- Machine: {times['nproc']} cores, 1-min load average min/mean/max "
         + (f"{summary['load_average_1min']['min']}/{summary['load_average_1min']['mean']}/"
            f"{summary['load_average_1min']['max']}" if loads else "n/a"),
+        f"- Images: {summary['images']['complete']} complete of {len(ends)} ended, "
+        f"{summary['images']['lines_per_image']} lines each"
+        + (", microscopes staggered" if summary["images"]["stagger"] else ""),
         f"- SIGKILL at +{summary['restart']['window_s'][0]} s; serving again "
         f"{summary['restart']['serving_again_after_s']} s later",
     ]

@@ -140,6 +140,30 @@ async fn load_test_counts_lines_and_latencies() {
     server.shutdown().await;
 }
 
+/// With `image_lines`, each image ends after that many lines and the next starts on a new
+/// session: in 2 s of 0.1 s lines a 3-line image ends several times per microscope, where the
+/// whole 12-line surface would end at most once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn load_test_with_short_images_closes_each_and_starts_the_next() {
+    let (server, client) = learner().await;
+    let cfg = sqdm_client::load::LoadConfig {
+        microscopes: 2,
+        duration_s: 2.0,
+        line_period_s: 0.1,
+        pixels: 12,
+        image_lines: Some(3),
+        ..Default::default()
+    };
+    let r = sqdm_client::load::run(client, cfg).await.unwrap();
+    assert_eq!(r.errors, 0, "{:?}", r.error_samples);
+    assert!(r.images_completed >= 4, "{r:?}");
+    // Every line sent belongs to an image of 3 lines: at most one unfinished image each.
+    assert!(r.lines_sent <= 3 * (r.images_completed + 2), "{r:?}");
+    assert!(r.lines_sent >= 3 * r.images_completed, "{r:?}");
+    assert_eq!(r.lines_missing_at_close, 0, "{r:?}");
+    server.shutdown().await;
+}
+
 /// The default `scan` (R1 63 x 63, V+, 20 min, FITC) against previous-line feedforward. Ignored in
 /// debug CI: the learner's fits take ~0.5 s a line in release, so this is ~35 s of wall time there
 /// and several minutes in a debug build. Run with `cargo test --release -p sqdm-client --test

@@ -243,6 +243,15 @@ pub(crate) struct LoadArgs {
     /// Append one JSON record per counted line, error and resume to this file (Unix times).
     #[arg(long)]
     pub(crate) events: Option<PathBuf>,
+    /// Lines per image (default: as many as pixels per line): each image ends after this many
+    /// lines, its session closes and a new one starts, at the same line period, so a long run
+    /// at R2 speed sees many whole images.
+    #[arg(long)]
+    pub(crate) image_lines: Option<usize>,
+    /// Start microscope i i/N of an image's scan time after the first, so images end spread
+    /// over time instead of all at once.
+    #[arg(long)]
+    pub(crate) stagger: bool,
 }
 
 impl Common {

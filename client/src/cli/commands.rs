@@ -277,6 +277,8 @@ pub(crate) async fn load(a: LoadArgs) -> anyhow::Result<()> {
         disconnect_at_s: a.disconnect_at,
         disconnect_for_s: a.disconnect_for,
         events_path: a.events.clone(),
+        image_lines: a.image_lines,
+        stagger: a.stagger,
         ..Default::default()
     };
     cfg.check()?;

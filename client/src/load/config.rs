@@ -66,6 +66,15 @@ pub struct LoadConfig {
     pub disconnect_for_s: f64,
     /// One JSON record per counted line, error and resume is appended here; `None`: none.
     pub events_path: Option<PathBuf>,
+    /// Lines of each image (the session's grid is `pixels x image_lines`): the image ends after
+    /// them, its session closes and the next image starts with a new one, at the same line
+    /// period. Successive images take successive bands of the microscope's surface. `None`:
+    /// `pixels` lines, the whole surface.
+    pub image_lines: Option<usize>,
+    /// Microscope `i` starts `i / microscopes` of an image's scan time after the first, so
+    /// images end spread over time rather than all at once (a lab's microscopes do not start
+    /// together).
+    pub stagger: bool,
 }
 
 impl Default for LoadConfig {
@@ -87,6 +96,8 @@ impl Default for LoadConfig {
             disconnect_at_s: None,
             disconnect_for_s: 5.0,
             events_path: None,
+            image_lines: None,
+            stagger: false,
         }
     }
 }
@@ -115,6 +126,19 @@ impl LoadConfig {
     /// The fit budget of each line, s.
     pub fn budget(&self) -> f64 {
         self.budget_s.unwrap_or(self.line_period_s / 2.0)
+    }
+
+    /// Lines of each image.
+    pub fn lines_per_image(&self) -> usize {
+        self.image_lines.unwrap_or(self.pixels.max(2))
+    }
+
+    /// How long one image's lines take to send, s: the warm-up lines at `min(budget, 1 s)`,
+    /// the rest at the line period.
+    pub fn image_seconds(&self) -> f64 {
+        let n = self.lines_per_image();
+        let warm = self.warmup_lines.min(n - 1);
+        warm as f64 * self.budget().min(1.0) + (n - warm) as f64 * self.line_period_s
     }
 }
 
@@ -171,6 +195,14 @@ impl LoadConfig {
                 "pixel microscopes must be <= microscopes ({}), got {}",
                 self.microscopes, self.pixel_microscopes
             )));
+        }
+        if let Some(n) = self.image_lines {
+            let most = self.pixels.max(2);
+            if !(2..=most).contains(&n) {
+                return Err(LoadError::Config(format!(
+                    "image lines must be in [2, {most}] (the surface's lines), got {n}"
+                )));
+            }
         }
         if self.pixel_chunk == 0 {
             return Err(LoadError::Config("pixel chunk must be >= 1, got 0".into()));

@@ -59,13 +59,23 @@ pub(super) async fn microscope(
 ) {
     let mut rng = SimRng::seed_from_u64(cfg.seed ^ (id << 32));
     let noise = Normal::new(0.0, cfg.noise_v.max(0.0)).ok();
-    let g = surface.grid;
+    let surface_grid = surface.grid;
+    // Each image is `lines_per_image` lines of the surface's width; the session's grid too.
+    let g = Grid {
+        height: cfg.lines_per_image().min(surface_grid.height),
+        ..surface_grid
+    };
     let reference = surface.reference(Dip::Plus);
     let mut image = 0u64;
     let mut disconnect_at = cfg
         .disconnect_at_s
         .filter(|_| id == 0)
         .map(|s| start + Duration::from_secs_f64(s));
+    if cfg.stagger {
+        let delay = cfg.image_seconds() * id as f64 / cfg.microscopes as f64;
+        let at = (start + Duration::from_secs_f64(delay)).min(end);
+        tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await;
+    }
     while Instant::now() < end {
         let config = session_config(&g, method, cfg.max_evaluations, id, image);
         let mut session = match LearnerSession::create(client.clone(), config).await {
@@ -84,9 +94,12 @@ pub(super) async fn microscope(
             acked_lines: 0,
             disconnect_at,
         };
+        // Successive images scan successive bands of the surface.
+        let band = (image as usize * g.height) % (surface_grid.height - g.height + 1);
         image += 1;
         let mut noisy = |line: usize| -> Vec<f64> {
-            reference[line * g.width..(line + 1) * g.width]
+            let row = band + line;
+            reference[row * g.width..(row + 1) * g.width]
                 .iter()
                 .map(|v| v + noise.map(|n| n.sample(&mut rng)).unwrap_or(0.0))
                 .collect()
@@ -95,6 +108,11 @@ pub(super) async fn microscope(
             tally.lock().await.error(e.to_string());
         }
         disconnect_at = st.disconnect_at;
+        let complete = st
+            .sent
+            .last()
+            .is_some_and(|l| l.line_index as usize + 1 == g.height);
+        tally.lock().await.images_completed += u64::from(complete);
         // Every acknowledged line should be held (each resume resent what the server lacked).
         // Lines sent but not acknowledged yet may still be in flight, so they are not judged.
         if let Ok(info) = session.info().await {
@@ -102,7 +120,7 @@ pub(super) async fn microscope(
             let mut t = tally.lock().await;
             t.lines_missing_at_close += u64::from(missing);
             t.event(serde_json::json!({
-                "kind": "image_end", "microscope": id, "image": st.image,
+                "kind": "image_end", "microscope": id, "image": st.image, "complete": complete,
                 "lines_sent": st.sent.len(), "acked_lines": st.acked_lines,
                 "lines_held": info.lines_received,
             }));

@@ -6,7 +6,8 @@
 //! if it arrives within the budget, late if it arrives after (the client waits on until most of
 //! the rest of the period), missing if it never comes (the server skipped the fit or withheld a
 //! late result; the next prediction's `FitSummary` says which). When a microscope's image is
-//! complete it closes the session and starts the next image. A transient failure (a restart, a
+//! complete it closes the session and starts the next image; `image_lines` makes images shorter
+//! than the surface (successive bands of it), so a long run at R2 speed sees many of them. A transient failure (a restart, a
 //! replica down behind the router) is counted as an error and the session resumed with bounded
 //! backoff.
 //!
@@ -90,6 +91,22 @@ mod tests {
             ..LoadConfig::default()
         });
         assert!(e.contains("duration must be > 0 s, got -1"), "{e}");
+        for n in [0, 1, 33] {
+            let e = msg(LoadConfig {
+                image_lines: Some(n),
+                ..LoadConfig::default()
+            });
+            assert!(e.contains("image lines must be in [2, 32]"), "{e}");
+            assert!(e.contains(&format!("got {n}")), "{e}");
+        }
+        assert!(
+            LoadConfig {
+                image_lines: Some(32),
+                ..LoadConfig::default()
+            }
+            .check()
+            .is_ok()
+        );
     }
 
     #[test]

@@ -83,6 +83,9 @@ pub struct LoadReport {
     /// Acknowledged lines the session did not hold when its image ended (each resume resends
     /// what the server lacks, so this is 0 unless the server lost some for good).
     pub lines_missing_at_close: u64,
+    /// Images scanned to their last line (each then closed and followed by a new session).
+    #[serde(default)]
+    pub images_completed: u64,
 }
 
 #[derive(Default)]
@@ -111,6 +114,7 @@ pub(super) struct Tally {
     pub(super) lines_lost: u64,
     pub(super) pixels_lost: u64,
     pub(super) lines_missing_at_close: u64,
+    pub(super) images_completed: u64,
     pub(super) events: Option<std::io::BufWriter<std::fs::File>>,
 }
 

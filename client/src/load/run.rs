@@ -171,5 +171,6 @@ pub async fn run(client: LearnerClient, cfg: LoadConfig) -> Result<LoadReport, L
         lines_lost: t.lines_lost,
         pixels_lost: t.pixels_lost,
         lines_missing_at_close: t.lines_missing_at_close,
+        images_completed: t.images_completed,
     })
 }

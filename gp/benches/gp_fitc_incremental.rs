@@ -8,6 +8,10 @@
 //! other two pixel models at the same size: SSGPR (`IncrementalSsgpr`, m = 333 spectral points,
 //! the session's default ratio 1/3, i.e. 666 features) and the sliding-window exact GP
 //! (`IncrementalExact`, n = 1000), each against its own fresh conditioning in the same run.
+//!
+//! `GP_FITC_INC_BENCH=profile-fitc` (or `-ssgpr`, `-sod`) runs only `GP_INC_PIXELS` (default
+//! 200) pixels of one model after its window is full, each through [`pixel`], so a profiler can
+//! count that function alone (`valgrind --tool=callgrind --toggle-collect='*pixel*'`).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -328,8 +332,52 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
+/// One pixel in (the oldest out) and the next predicted: the unit a profiler counts.
+#[inline(never)]
+fn pixel<M: IncrementalModel>(inc: &mut M, k: usize) -> f64 {
+    let p = pos(k);
+    inc.push(&p, surface(p[0], p[1])).expect("push");
+    inc.predict(one(k + 1).as_ref()).expect("predict").mean[0]
+}
+
+/// `GP_INC_PIXELS` pixels of `inc` (a full window of `n`) through [`pixel`].
+fn profile<M: IncrementalModel>(mut inc: M, n: usize) {
+    let pixels = std::env::var("GP_INC_PIXELS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200);
+    let mut acc = 0.0;
+    for i in 0..pixels {
+        acc += pixel(&mut inc, n + i);
+    }
+    println!(
+        "{pixels} pixels, mean of the predictions {:.6}",
+        acc / pixels as f64
+    );
+}
+
 fn main() {
-    if std::env::var("GP_FITC_INC_BENCH").as_deref() != Ok("summary") {
+    let mode = std::env::var("GP_FITC_INC_BENCH").unwrap_or_default();
+    if let Some(model) = mode.strip_prefix("profile-") {
+        let (x, y, n) = window_data();
+        let opts = IncrementalOptions::default();
+        match model {
+            "fitc" => profile(setup(opts.max_updates).0, n),
+            "ssgpr" => {
+                let mut inc = IncrementalSsgpr::new(&ssgpr_hyp(), n, opts).expect("model");
+                inc.reset_window(x.as_ref(), &y).expect("window");
+                profile(inc, n)
+            }
+            "sod" => {
+                let mut inc = IncrementalExact::new(&hyp(), 2, n, opts).expect("model");
+                inc.reset_window(x.as_ref(), &y).expect("window");
+                profile(inc, n)
+            }
+            other => panic!("GP_FITC_INC_BENCH=profile-{other}: fitc, ssgpr or sod"),
+        }
+        return;
+    }
+    if mode != "summary" {
         let mut c = Criterion::default().configure_from_args();
         bench(&mut c);
         c.final_summary();

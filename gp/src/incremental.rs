@@ -132,9 +132,9 @@ impl<E: Default> Window<E> {
         });
     }
 
-    /// Drops the oldest point, if any.
-    pub fn pop_front(&mut self) {
-        self.points.pop_front();
+    /// Drops the oldest point, if any, and returns it (a model may reuse its buffers).
+    pub fn pop_front(&mut self) -> Option<Entry<E>> {
+        self.points.pop_front()
     }
 
     /// Counts `r` rank-one changes of the factors.

@@ -21,11 +21,13 @@
 //! minimize  kernel                   CG + the hyperparameter driver; the SE kernel, jitter, start
 //! spec                               ModelSpec -> CheckedSpec
 //! prior                              priors on the flat parameter vector
+//! cholupdate                         one-pass rank-one/two changes of a Cholesky factor
 //! types  linalg                      shared data types + Posterior; Cholesky, log-det, constants
 //! error                              GpError: never a panic
 //! ```
 #![warn(missing_docs)]
 
+mod cholupdate;
 pub mod error;
 pub mod exact;
 pub mod fitc;

@@ -13,7 +13,10 @@
 //!
 //! The factor lives in a square store a little larger than the window: the active block slides
 //! down the diagonal as the oldest point leaves (no O(n^2) copy per pixel) and is moved back
-//! to the corner once every `slack` drops.
+//! to the corner once every `slack` drops; the window's inputs slide the same way in a store of
+//! rows, so no change copies the window. The pixel a one-point prediction asked for keeps its
+//! `L^-1 k(X, x)` for when it arrives (the append's solve), so a pixel reads the factor twice:
+//! the drop's rotations and the prediction's solve.
 //!
 //! A *tracked* test set keeps `V = L^-1 K(X, xs)` (stored transposed, one contiguous column per
 //! window point): an append adds a row `(k(x, xs) - V^T l) / pivot`, a drop applies the same
@@ -21,6 +24,7 @@
 //! `u` the same way; O(n ns) per change. A tracked prediction is then O(n) per point, no solve.
 
 use std::ops::Range;
+use std::sync::Mutex;
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
@@ -60,7 +64,22 @@ pub struct IncrementalExact {
     jitter: f64,
     /// `L^-1 (y - c)` at `u[off..off + n]`.
     u: Vec<f64>,
+    /// The window's inputs at rows `off..off + n` (store size x d).
+    xstore: Mat<f64>,
     tracked: Option<Tracked>,
+    /// The last one-point prediction: its input, the factor's generation and offset and
+    /// window length it was made at, and `L^-1 k(X, x)`.
+    memo: Memo,
+}
+
+/// See [`IncrementalExact::memo`].
+#[derive(Debug, Default)]
+struct Memo(Mutex<Option<(Vec<f64>, (u64, usize, usize), Vec<f64>)>>);
+
+impl Clone for Memo {
+    fn clone(&self) -> Self {
+        Self(Mutex::new(self.0.lock().ok().and_then(|g| g.clone())))
+    }
 }
 
 impl IncrementalExact {
@@ -91,8 +110,20 @@ impl IncrementalExact {
             off: 0,
             jitter: 0.0,
             u: Vec::new(),
+            xstore: Mat::zeros(0, 0),
             tracked: None,
+            memo: Memo::default(),
         })
+    }
+
+    /// The window's inputs, oldest first (n x d).
+    fn xw(&self) -> MatRef<'_, f64> {
+        self.xstore.as_ref().subrows(self.off, self.window.len())
+    }
+
+    /// Where the factor is now: a memo made elsewhere is not for it.
+    fn state(&self) -> (u64, usize, usize) {
+        (self.window.generation(), self.off, self.window.len())
     }
 
     /// The active block of the factor.
@@ -125,10 +156,19 @@ impl IncrementalExact {
             self.compact();
         }
         let o = self.off;
-        let (xw, _) = self.window.points();
-        let xm = Mat::from_fn(1, self.d, |_, j| x[j]);
-        let mut l = self.kern.cross(xw.as_ref(), xm.as_ref());
-        solve_lower_triangular_in_place(self.l(), l.as_mut(), Par::Seq);
+        let xm = MatRef::from_row_major_slice(x, 1, self.d);
+        let memo = self.memo.0.lock().ok().and_then(|mut g| {
+            g.take()
+                .filter(|(mx, st, v)| mx == x && *st == self.state() && v.len() == n)
+        });
+        let l = match memo {
+            Some((_, _, v)) => Mat::from_fn(n, 1, |i, _| v[i]),
+            None => {
+                let mut l = self.kern.cross(self.xw(), xm);
+                solve_lower_triangular_in_place(self.l(), l.as_mut(), Par::Seq);
+                l
+            }
+        };
         let lv = col_ref(l.as_ref(), 0);
         let d2 = self.kern.sf2 + self.sn2 + self.jitter - sq(lv);
         // Below this (or NaN) the pivot is mostly rounding: refactor instead.
@@ -142,6 +182,9 @@ impl IncrementalExact {
             self.store[(o + j, o + n)] = 0.0;
         }
         self.store[(o + n, o + n)] = piv;
+        for j in 0..self.d {
+            self.xstore[(o + n, j)] = x[j];
+        }
         let r = y - self.hyp.mean;
         self.u[o + n] = (r - dot(lv, &self.u[o..o + n])) / piv;
         if let Some(tr) = self.tracked.as_mut().filter(|t| t.vt.ncols() > 0) {
@@ -185,11 +228,7 @@ impl IncrementalExact {
             let (c, s) = (lkk / r, v[k] / r);
             self.store[(kk, kk)] = r;
             let col = &mut col_mut(self.store.as_mut(), kk)[kk + 1..o + n];
-            for (li, vi) in col.iter_mut().zip(&mut v[k + 1..]) {
-                let (a, b) = (*li, *vi);
-                *li = c * a + s * b;
-                *vi = c * b - s * a;
-            }
+            rotate(col, &mut v[k + 1..], c, s);
             let a = self.u[kk];
             self.u[kk] = c * a + s * ue;
             ue = c * ue - s * a;
@@ -231,6 +270,9 @@ impl IncrementalExact {
             }
         }
         self.u.copy_within(o..o + n, 0);
+        for j in 0..self.d {
+            col_mut(self.xstore.as_mut(), j).copy_within(o..o + n, 0);
+        }
         if let Some(tr) = self.tracked.as_mut().filter(|t| t.vt.ncols() > 0) {
             for j in 0..n {
                 let src = col_ref(tr.vt.as_ref(), o + j).to_vec();
@@ -242,9 +284,8 @@ impl IncrementalExact {
 
     /// `V^T` of the tracked set from scratch: O(n^2 ns).
     fn fill_tracked(&self, tr: &mut Tracked) {
-        let (x, _) = self.window.points();
-        let n = x.nrows();
-        let mut v = self.kern.cross(x.as_ref(), tr.xs.as_ref());
+        let n = self.window.len();
+        let mut v = self.kern.cross(self.xw(), tr.xs.as_ref());
         solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
         let mut vt = Mat::zeros(tr.xs.nrows(), self.store.nrows());
         vt.as_mut()
@@ -279,10 +320,15 @@ impl WindowPosterior for IncrementalExact {
         if !self.factored() {
             return self.prior(ns);
         }
-        let (x, _) = self.window.points();
-        let n = x.nrows();
-        let mut v = self.kern.cross(x.as_ref(), xs);
+        let n = self.window.len();
+        let mut v = self.kern.cross(self.xw(), xs);
         solve_lower_triangular_in_place(self.l(), v.as_mut(), Par::Seq);
+        if ns == 1
+            && let Ok(mut g) = self.memo.0.lock()
+        {
+            let x = (0..self.d).map(|j| xs[(0, j)]).collect();
+            *g = Some((x, self.state(), col_ref(v.as_ref(), 0).to_vec()));
+        }
         let u = &self.u[self.off..self.off + n];
         let (mut mean, mut var) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
         for j in 0..ns {
@@ -381,6 +427,10 @@ impl WindowFactors for IncrementalExact {
             .as_mut()
             .submatrix_mut(0, 0, n, n)
             .copy_from(&f.l);
+        if self.xstore.nrows() != s {
+            self.xstore = Mat::zeros(s, self.d);
+        }
+        self.xstore.as_mut().subrows_mut(0, n).copy_from(&x);
         self.off = 0;
         self.jitter = f.jitter;
         let mut u = Mat::from_fn(n, 1, |i, _| y[i] - self.hyp.mean);
@@ -424,6 +474,32 @@ impl WindowFactors for IncrementalExact {
             self.drop_oldest();
         }
         true
+    }
+}
+
+/// `[col, v] <- [c col + s v, c v - s col]` elementwise: the drop's rotation of one column.
+fn rotate(col: &mut [f64], v: &mut [f64], c: f64, s: f64) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the features `rotate_avx2` is compiled for.
+        return unsafe { rotate_avx2(col, v, c, s) };
+    }
+    rotate_body(col, v, c, s)
+}
+
+/// [`rotate`] compiled for AVX2 (no FMA contraction happens implicitly).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rotate_avx2(col: &mut [f64], v: &mut [f64], c: f64, s: f64) {
+    rotate_body(col, v, c, s)
+}
+
+#[inline(always)]
+fn rotate_body(col: &mut [f64], v: &mut [f64], c: f64, s: f64) {
+    for (li, vi) in col.iter_mut().zip(v.iter_mut()) {
+        let (a, b) = (*li, *vi);
+        *li = c * a + s * b;
+        *vi = c * b - s * a;
     }
 }
 

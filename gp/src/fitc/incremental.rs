@@ -19,24 +19,29 @@
 //! Nyström part `k** - |t_j|^2`, `q_j = t_j^T A^-1 t_j` and the means `t_j^T A^-1 b` up to
 //! date by Woodbury at O(m ns) per change, so its predictions cost no solve per pixel.
 //!
-//! A pixel in with the oldest out is one rank-two change (`+w_new w_new^T - w_old w_old^T`):
-//! one triangular solve with two right-hand sides, one pass of faer's update over `La`, where
-//! two rank-one changes read the m x m factor (larger than the cache at m = 333) twice as often.
+//! A pixel in with the oldest out is one rank-two change (`+w_new w_new^T - w_old w_old^T`)
+//! in one pass over `La` ([`crate::cholupdate`]), which also keeps `s = La^-1 b` (so a
+//! prediction solves for its own columns only) and yields the drop's `|La^-1 w|^2`; two
+//! rank-one changes would read the m x m factor (larger than L2 at m = 333) twice. The pixel a
+//! one-point prediction asked for keeps its `Luu^-1 k_u(x)` for when it arrives, the leaving
+//! point's buffers hold the next one, and the change's columns live in the model: no solve with
+//! `Luu` and no allocation on the way in.
 
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
 use std::ops::Range;
 
-use faer::{Mat, MatRef, Par};
+use std::sync::Mutex;
+
+use faer::{Mat, MatMut, MatRef, Par};
 
 use super::evaluator::FitcEvaluator;
+use crate::cholupdate::{TrackedChange, rank_change};
 use crate::error::{GpError, Result};
 use crate::incremental::{Entry, IncrementalOptions, Window, WindowFactors, WindowPosterior};
 use crate::kernel::{SeKernel, se_and_noise};
-use crate::linalg::{
-    TrackedChange, check_inputs, check_tracked_range, col_mut, col_ref, dot, rank_change,
-};
+use crate::linalg::{check_inputs, check_tracked_range, col_mut, col_ref, dot};
 use crate::types::{Hyperparameters, Predictive};
 
 /// What the model keeps of a window point.
@@ -57,6 +62,8 @@ struct Factor {
     la: Mat<f64>,
     /// `sum_i v_i r_i / g_i`.
     b: Vec<f64>,
+    /// `La^-1 b`, moved by every rank change.
+    s: Vec<f64>,
     /// `A^-1 b`, kept while a test set is tracked (its means are `mean + t_j^T alpha`).
     alpha: Option<Vec<f64>>,
 }
@@ -87,6 +94,46 @@ impl Tracked {
     }
 }
 
+/// The last one-point prediction's input and `Luu^-1 k_u(x)`: on a scan that pixel comes next.
+#[derive(Debug, Default)]
+struct Memo(Mutex<Option<(Vec<f64>, Vec<f64>)>>);
+
+impl Memo {
+    fn put(&self, x: impl Iterator<Item = f64>, v: &[f64]) {
+        if let Ok(mut g) = self.0.lock() {
+            let (gx, gv) = g.get_or_insert_with(Default::default);
+            gx.clear();
+            gx.extend(x);
+            gv.clear();
+            gv.extend_from_slice(v);
+        }
+    }
+
+    /// Writes the memo's `v` into `out` if it is for `x`.
+    fn take_for(&self, x: &[f64], out: &mut [f64]) -> bool {
+        let Ok(g) = self.0.lock() else { return false };
+        match g.as_ref() {
+            Some((gx, gv)) if gx == x && gv.len() == out.len() => {
+                out.copy_from_slice(gv);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    fn clear(&self) {
+        if let Ok(mut g) = self.0.lock() {
+            *g = None;
+        }
+    }
+}
+
+impl Clone for Memo {
+    fn clone(&self) -> Self {
+        Self(Mutex::new(self.0.lock().ok().and_then(|g| g.clone())))
+    }
+}
+
 /// FITC conditioned on a sliding window of at most `capacity` points, updated one point at a
 /// time in O(m^2) (see [`crate::incremental::IncrementalModel`]).
 #[derive(Debug, Clone)]
@@ -98,6 +145,11 @@ pub struct IncrementalFitc {
     window: Window<Projection>,
     factor: Option<Factor>,
     tracked: Option<Tracked>,
+    memo: Memo,
+    /// The columns of a rank change (m x 2).
+    cols: Mat<f64>,
+    /// The last point to leave the window: its buffers take the next one.
+    spare: Option<Point>,
 }
 
 impl IncrementalFitc {
@@ -126,6 +178,9 @@ impl IncrementalFitc {
             window: Window::new(capacity, d, opts),
             factor: None,
             tracked: None,
+            memo: Memo::default(),
+            cols: Mat::zeros(z.nrows(), 2),
+            spare: None,
         })
     }
 
@@ -143,53 +198,57 @@ impl IncrementalFitc {
         )
     }
 
-    /// The point's `v` and `g`; a tracked test input (the pixel the scan predicted before it
-    /// came) already has its `v = Luu^-1 k_u(x)` as a column of `T`.
-    fn point(&self, luu: &Mat<f64>, x: &[f64], y: f64) -> Point {
+    /// The point's `v` and `g`, in the spare point's buffers if there is one; a tracked test
+    /// input (the pixel the scan predicted before it came) already has its `v = Luu^-1 k_u(x)`
+    /// as a column of `T`, and the last one-point prediction's input has it in the memo.
+    fn point(&mut self, x: &[f64], y: f64) -> Point {
+        let m = self.z.nrows();
+        let mut pt = self.spare.take().unwrap_or_default();
+        pt.x.clear();
+        pt.x.extend_from_slice(x);
+        pt.y = y;
+        let v = &mut pt.extra.v;
+        v.resize(m, 0.0);
         let tracked = self.tracked.as_ref().and_then(|tr| {
             let d = x.len();
             (0..tr.xs.nrows())
                 .find(|&j| (0..d).all(|c| tr.xs[(j, c)] == x[c]))
                 .filter(|_| tr.t.ncols() == tr.xs.nrows())
-                .map(|j| col_ref(tr.t.as_ref(), j).to_vec())
+                .map(|j| col_ref(tr.t.as_ref(), j))
         });
-        let v = tracked.unwrap_or_else(|| {
-            let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
-            let mut v = Mat::zeros(self.z.nrows(), 1);
-            self.kern
-                .cross_into(self.z.as_ref(), xm.as_ref(), v.as_mut());
-            solve_lower_triangular_in_place(luu.as_ref(), v.as_mut(), Par::Seq);
-            col_ref(v.as_ref(), 0).to_vec()
-        });
-        let g = (self.kern.sf2 - sq(&v)).max(0.0) + self.sn2;
-        Point {
-            x: x.to_vec(),
-            y,
-            extra: Projection { v, g },
+        if let Some(col) = tracked {
+            v.copy_from_slice(col);
+        } else if !self.memo.take_for(x, v) {
+            let luu = &self.factor.as_ref().expect("point needs a factor").luu;
+            let xm = MatRef::from_row_major_slice(x, 1, x.len());
+            let vm = MatMut::from_column_major_slice_mut(v, m, 1);
+            self.kern.cross_into(self.z.as_ref(), xm, vm);
+            let vm = MatMut::from_column_major_slice_mut(v, m, 1);
+            solve_lower_triangular_in_place(luu.as_ref(), vm, Par::Seq);
         }
+        pt.extra.g = (self.kern.sf2 - sq(v)).max(0.0) + self.sn2;
+        pt
     }
 
     /// `La La^T += sum_c sign_c w_c w_c^T` and `b += sum_c sign_c v_c r_c / g_c` for the
-    /// window points `changes` (one, or an add then a drop), in one pass of faer's update over
-    /// `La`, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
+    /// window points `changes` (one, or an add then a drop), in one pass over `La` that moves
+    /// `s` too, with the tracked set and `alpha` by Woodbury. `false` if the result would not be
     /// positive definite (the caller refactors; `La` may then be clobbered).
     fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
         let f = self.factor.as_mut().expect("rank_change needs a factor");
         let r = changes.len();
         debug_assert!((1..=2).contains(&r));
-        let m = f.luu.nrows();
-        let scale: Vec<f64> = changes
-            .iter()
-            .map(|&(i, _)| 1.0 / self.window[i].extra.g.sqrt())
-            .collect();
-        let w = Mat::from_fn(m, r, |k, c| self.window[changes[c].0].extra.v[k] * scale[c]);
-        // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
-        let rho: Vec<f64> = changes
-            .iter()
-            .zip(&scale)
-            .map(|(&(i, _), sc)| (self.window[i].y - self.hyp.mean) * sc)
-            .collect();
-        let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
+        let (mut scale, mut rho, mut sign) = ([0.0; 2], [0.0; 2], [0.0; 2]);
+        for (c, &(i, sg)) in changes.iter().enumerate() {
+            let pt = &self.window[i];
+            scale[c] = 1.0 / pt.extra.g.sqrt();
+            // rho_c = (y - mean) / sqrt(g): b changes by sum_c sign_c w_c rho_c.
+            rho[c] = (pt.y - self.hyp.mean) * scale[c];
+            sign[c] = sg;
+            for (wk, vk) in col_mut(self.cols.as_mut(), c).iter_mut().zip(&pt.extra.v) {
+                *wk = vk * scale[c];
+            }
+        }
         let tracked = match (self.tracked.as_mut(), f.alpha.as_mut()) {
             (Some(tr), Some(alpha)) => Some(TrackedChange {
                 weights: alpha,
@@ -200,10 +259,20 @@ impl IncrementalFitc {
             _ => None,
         };
         let tol = self.window.options().downdate_tol;
-        if !rank_change(f.la.as_mut(), w, &sign, &rho, tol, tracked) {
+        let w = self.cols.as_mut().subcols_mut(0, r);
+        if !rank_change(
+            f.la.as_mut(),
+            w,
+            &sign[..r],
+            &rho[..r],
+            tol,
+            Some(f.s.as_mut_slice()),
+            tracked,
+        ) {
             return false;
         }
         // `is_nan` too: a NaN pivot fails every comparison.
+        let m = f.la.nrows();
         if (0..m).any(|k| f.la[(k, k)].is_nan() || f.la[(k, k)] < 1.0 - 1e-8) {
             return false;
         }
@@ -264,19 +333,20 @@ impl WindowPosterior for IncrementalFitc {
         let Some(f) = self.factor.as_ref() else {
             return self.prior(ns);
         };
-        // Columns 0..ns: t = Luu^-1 k*, then La^-1 t; column ns: b, then s = La^-1 b (one
-        // solve with ns + 1 right-hand sides reads La once).
+        // t = Luu^-1 k*, then La^-1 t; the mean is (La^-1 t)^T s, s = La^-1 b kept current.
         let m = self.z.nrows();
-        let mut t = Mat::zeros(m, ns + 1);
-        self.kern
-            .cross_into(self.z.as_ref(), xs, t.as_mut().subcols_mut(0, ns));
-        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut().subcols_mut(0, ns), Par::Seq);
+        let mut t = Mat::zeros(m, ns);
+        self.kern.cross_into(self.z.as_ref(), xs, t.as_mut());
+        solve_lower_triangular_in_place(f.luu.as_ref(), t.as_mut(), Par::Seq);
+        if ns == 1 {
+            let x = (0..xs.ncols()).map(|j| xs[(0, j)]);
+            self.memo.put(x, col_ref(t.as_ref(), 0));
+        }
         let mut var: Vec<f64> = (0..ns)
             .map(|j| self.kern.sf2 - sq(col_ref(t.as_ref(), j)))
             .collect();
-        col_mut(t.as_mut(), ns).copy_from_slice(&f.b);
         solve_lower_triangular_in_place(f.la.as_ref(), t.as_mut(), Par::Seq);
-        let s = col_ref(t.as_ref(), ns);
+        let s = &f.s;
         let mean = (0..ns)
             .map(|j| {
                 let u = col_ref(t.as_ref(), j);
@@ -376,9 +446,11 @@ impl WindowFactors for IncrementalFitc {
                 *bk += vk * c;
             }
         }
+        self.memo.clear();
         let mut f = Factor {
             luu: fac.luu.clone(),
             la: fac.la.clone(),
+            s: la_solve(fac.la.as_ref(), &b),
             b,
             alpha: None,
         };
@@ -393,6 +465,7 @@ impl WindowFactors for IncrementalFitc {
 
     fn unfactor(&mut self) {
         self.factor = None;
+        self.memo.clear();
         if let Some(tr) = self.tracked.as_mut() {
             tr.t = Mat::zeros(0, 0);
         }
@@ -400,12 +473,14 @@ impl WindowFactors for IncrementalFitc {
 
     /// In with the oldest out: one rank-two change.
     fn push_update(&mut self, x: &[f64], y: f64) -> bool {
-        let f = self.factor.as_ref().expect("push_update needs a factor");
-        let point = self.point(&f.luu, x, y);
+        let point = self.point(x, y);
         self.window.push_entry(point);
         let last = self.window.len() - 1;
         if self.window.len() > self.window.capacity() {
-            self.rank_change(&[(last, 1.0), (0, -1.0)])
+            let ok = self.rank_change(&[(last, 1.0), (0, -1.0)]);
+            // The window's trim would drop it; its buffers take the next point.
+            self.spare = self.window.pop_front();
+            ok
         } else {
             self.rank_change(&[(last, 1.0)])
         }
@@ -418,6 +493,17 @@ impl WindowFactors for IncrementalFitc {
         self.window.pop_front();
         true
     }
+}
+
+/// `La^-1 b`.
+fn la_solve(la: MatRef<'_, f64>, b: &[f64]) -> Vec<f64> {
+    let mut s = b.to_vec();
+    solve_lower_triangular_in_place(
+        la,
+        MatMut::from_column_major_slice_mut(&mut s, b.len(), 1),
+        Par::Seq,
+    );
+    s
 }
 
 /// `A^-1 b` from the factor: two triangular solves.

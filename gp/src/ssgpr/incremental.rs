@@ -7,8 +7,8 @@
 //! [`super::SsgprPosterior`] (the one fresh-conditioning code path, used for every refactor).
 //! Adding or dropping a point is a rank-one update or downdate of `L` by `phi_i` (faer's
 //! `rank_r_update_clobber`, O(m^2)) and an O(m) change of `b`; a pixel in with the oldest out is
-//! one rank-two change. Predictions are `mean + (L^-1 phi*)^T (L^-1 b)` and
-//! `sn^2 |L^-1 phi*|^2`.
+//! one rank-two change, in one pass over `L` that also keeps `s = L^-1 b`
+//! ([`crate::cholupdate`]). Predictions are `mean + (L^-1 phi*)^T s` and `sn^2 |L^-1 phi*|^2`.
 //!
 //! A downdate that would lose positive definiteness (`1 - phi^T A^-1 phi <= tol`; in exact
 //! arithmetic `A - phi phi^T >= lambda I`), a failed faer update or a pivot below
@@ -30,11 +30,10 @@ use faer::{Accum, Mat, MatRef, Par};
 
 use super::evidence::Core;
 use super::features::{features, frequencies, unpack};
+use crate::cholupdate::{TrackedChange, rank_change};
 use crate::error::{GpError, Result};
 use crate::incremental::{IncrementalOptions, Window, WindowFactors, WindowPosterior};
-use crate::linalg::{
-    TrackedChange, check_inputs, check_tracked_range, col_mut, col_ref, dot, rank_change,
-};
+use crate::linalg::{check_inputs, check_tracked_range, col_mut, col_ref, dot};
 use crate::types::{Hyperparameters, Predictive};
 
 /// The factor of the current window (absent while the window is empty).
@@ -44,6 +43,8 @@ struct Factor {
     l: Mat<f64>,
     /// `Phi^T (y - mean)`.
     b: Vec<f64>,
+    /// `L^-1 b`, moved by every rank change.
+    s: Vec<f64>,
     /// `A^-1 b`, kept while a test set is tracked (its means are `mean + phi_j^T beta`).
     beta: Option<Vec<f64>>,
 }
@@ -73,6 +74,8 @@ pub struct IncrementalSsgpr {
     window: Window,
     factor: Option<Factor>,
     tracked: Option<Tracked>,
+    /// The columns of a rank change (2m x 2).
+    cols: Mat<f64>,
 }
 
 impl IncrementalSsgpr {
@@ -108,6 +111,7 @@ impl IncrementalSsgpr {
             window: Window::new(capacity, d, opts),
             factor: None,
             tracked: None,
+            cols: Mat::zeros(2 * m, 2),
         })
     }
 
@@ -121,32 +125,40 @@ impl IncrementalSsgpr {
         )
     }
 
-    /// The features of window point `i` (2m).
-    fn phi(&self, i: usize) -> Vec<f64> {
+    /// The features of window point `i` into column `c` of the change's columns.
+    fn phi_into(&mut self, i: usize, c: usize) {
         let x = &self.window[i].x;
-        let xm = Mat::from_fn(1, x.len(), |_, j| x[j]);
-        let p = features(xm.as_ref(), self.w.as_ref());
-        (0..p.ncols()).map(|k| p[(0, k)]).collect()
+        let p = features(MatRef::from_row_major_slice(x, 1, x.len()), self.w.as_ref());
+        for (k, o) in col_mut(self.cols.as_mut(), c).iter_mut().enumerate() {
+            *o = p[(0, k)];
+        }
     }
 
     /// `L L^T += sum_c sign_c phi_c phi_c^T` and `b += sum_c sign_c phi_c r_c` for the window
-    /// points `changes` (one, or an add then a drop), in one pass of faer's update, with the
-    /// tracked set and `beta` by Woodbury. `false` if the result would not be positive definite
+    /// points `changes` (one, or an add then a drop), in one pass over `L` that moves `s` too,
+    /// with the tracked set and `beta` by Woodbury. `false` if the result would not be positive definite
     /// (the caller refactors; `L` may then be clobbered).
     fn rank_change(&mut self, changes: &[(usize, f64)]) -> bool {
         let r = changes.len();
         debug_assert!((1..=2).contains(&r));
-        let phis: Vec<Vec<f64>> = changes.iter().map(|&(i, _)| self.phi(i)).collect();
-        let rho: Vec<f64> = changes
-            .iter()
-            .map(|&(i, _)| self.window[i].y - self.hyp.mean)
-            .collect();
-        let sign: Vec<f64> = changes.iter().map(|c| c.1).collect();
+        let (mut rho, mut sign) = ([0.0; 2], [0.0; 2]);
+        for (c, &(i, sg)) in changes.iter().enumerate() {
+            self.phi_into(i, c);
+            rho[c] = self.window[i].y - self.hyp.mean;
+            sign[c] = sg;
+        }
         let sqrt_lambda = self.lambda.sqrt();
         let tol = self.window.options().downdate_tol;
         let f = self.factor.as_mut().expect("rank_change needs a factor");
         let mm = f.l.nrows();
-        let w = Mat::from_fn(mm, r, |k, c| phis[c][k]);
+        // b moves before the sweep clobbers the columns (a failed change refactors it anyway).
+        for c in 0..r {
+            let coef = sign[c] * rho[c];
+            for (bk, pk) in f.b.iter_mut().zip(col_ref(self.cols.as_ref(), c)) {
+                *bk += pk * coef;
+            }
+        }
+        let w = self.cols.as_mut().subcols_mut(0, r);
         let tracked = match (self.tracked.as_mut(), f.beta.as_mut()) {
             (Some(tr), Some(beta)) => Some(TrackedChange {
                 weights: beta,
@@ -156,19 +168,21 @@ impl IncrementalSsgpr {
             }),
             _ => None,
         };
-        if !rank_change(f.l.as_mut(), w, &sign, &rho, tol, tracked) {
+        if !rank_change(
+            f.l.as_mut(),
+            w,
+            &sign[..r],
+            &rho[..r],
+            tol,
+            Some(f.s.as_mut_slice()),
+            tracked,
+        ) {
             return false;
         }
         // `is_nan` too: a NaN pivot fails every comparison.
         let floor = sqrt_lambda * (1.0 - 1e-8);
         if (0..mm).any(|k| f.l[(k, k)].is_nan() || f.l[(k, k)] < floor) {
             return false;
-        }
-        for c in 0..r {
-            let coef = sign[c] * rho[c];
-            for (bk, pk) in f.b.iter_mut().zip(&phis[c]) {
-                *bk += pk * coef;
-            }
         }
         self.window.count_updates(r);
         true
@@ -217,15 +231,10 @@ impl WindowPosterior for IncrementalSsgpr {
         let Some(f) = self.factor.as_ref() else {
             return self.prior(ns);
         };
-        // Columns 0..ns: phi*, then L^-1 phi*; column ns: b, then L^-1 b (one solve).
-        let mm = 2 * self.w.nrows();
-        let mut t = Mat::zeros(mm, ns + 1);
-        t.as_mut()
-            .subcols_mut(0, ns)
-            .copy_from(features(xs, self.w.as_ref()).transpose());
-        col_mut(t.as_mut(), ns).copy_from_slice(&f.b);
+        // phi*, then L^-1 phi*; the mean is (L^-1 phi*)^T s, s = L^-1 b kept current.
+        let mut t = features(xs, self.w.as_ref()).transpose().to_owned();
         solve_lower_triangular_in_place(f.l.as_ref(), t.as_mut(), Par::Seq);
-        let s = col_ref(t.as_ref(), ns);
+        let s = &f.s;
         let (mut mean, mut var) = (Vec::with_capacity(ns), Vec::with_capacity(ns));
         for j in 0..ns {
             let u = col_ref(t.as_ref(), j);
@@ -319,9 +328,12 @@ impl WindowFactors for IncrementalSsgpr {
             1.0,
             Par::Seq,
         );
+        let mut s = b.clone();
+        solve_lower_triangular_in_place(core.l.as_ref(), s.as_mut(), Par::Seq);
         let mut f = Factor {
             l: core.l,
             b: col_ref(b.as_ref(), 0).to_vec(),
+            s: col_ref(s.as_ref(), 0).to_vec(),
             beta: None,
         };
         if let Some(mut tr) = self.tracked.take() {

@@ -5,6 +5,7 @@
 //! `dNLML/dtheta = 1/2 <K^-1 - al al^T, dK/dtheta>` (Rasmussen & Williams eq. 5.9).
 
 pub mod incremental;
+mod lagged;
 
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
@@ -16,7 +17,8 @@ use faer::{Mat, MatRef, Par};
 use super::error::{GpError, Result};
 use super::kernel::{SeKernel, se_and_noise};
 use super::linalg::{
-    LN_2PI, check_data, check_inputs, cholesky_with_jitter, col_ref, half_logdet, tenfold_jitters,
+    LN_2PI, check_data, check_inputs, cholesky_with_jitter, col_mut, col_ref, half_logdet,
+    tenfold_jitters,
 };
 use super::method::GpMethod;
 use super::minimize::{Objective, minimize_hyperparameters};
@@ -28,6 +30,7 @@ use super::types::{
 };
 
 pub use incremental::IncrementalExact;
+pub use lagged::nlml_and_grad_lagged;
 
 /// The exact GP only adds jitter when `K + sn^2 I` fails to factor (tiny sn, duplicate inputs):
 /// first `1e-10 sf^2`, tenfold up to this fraction of `sf^2`. The gradient ignores it.
@@ -168,6 +171,9 @@ pub struct ExactPosterior {
     jitter: f64,
     al: Vec<f64>,
     sn2: f64,
+    /// Trained on targets seen through the ESC's lag: `l` factors `L K L^T + sn^2 I` and
+    /// `K(X, x*)` enters as `L K(X, x*)`.
+    lag: Option<crate::lag::LagOperator>,
     summary: PosteriorSummary,
 }
 
@@ -188,6 +194,7 @@ impl ExactPosterior {
             jitter: f.jitter,
             al: f.al,
             sn2: f.sn2,
+            lag: None,
             summary: PosteriorSummary {
                 hyperparameters: Hyperparameters {
                     points: None,
@@ -207,7 +214,11 @@ impl ExactPosterior {
     /// positive (near-duplicate input at a tiny noise): the caller refactors, with jitter.
     pub fn updated(&self, x: &[f64], y: &[f64], drop_first: bool, priors: &Priors) -> Option<Self> {
         let (n, d) = (self.x.nrows(), self.x.ncols());
-        if x.len() != d || y.len() != n + 1 - usize::from(drop_first) || (drop_first && n < 2) {
+        if self.lag.is_some()
+            || x.len() != d
+            || y.len() != n + 1 - usize::from(drop_first)
+            || (drop_first && n < 2)
+        {
             return None;
         }
         let xs = Mat::from_fn(1, d, |_, j| x[j]);
@@ -255,6 +266,7 @@ impl ExactPosterior {
             jitter: self.jitter,
             al,
             sn2: self.sn2,
+            lag: None,
             summary: PosteriorSummary {
                 hyperparameters: hyp.clone(),
                 nlml,
@@ -296,7 +308,12 @@ fn rank_one_update(l: &mut Mat<f64>, v: &mut [f64]) {
 impl Posterior for ExactPosterior {
     fn predict(&self, xs: MatRef<'_, f64>) -> Result<Predictive> {
         check_inputs(xs, self.x.ncols(), "test inputs")?;
-        let ks = self.kern.cross(self.x.as_ref(), xs);
+        let mut ks = self.kern.cross(self.x.as_ref(), xs);
+        if let Some(op) = &self.lag {
+            for j in 0..ks.ncols() {
+                op.apply(col_mut(ks.as_mut(), j));
+            }
+        }
         let mut mean = vec![self.summary.hyperparameters.mean; xs.nrows()];
         for (j, m) in mean.iter_mut().enumerate() {
             *m += col_ref(ks.as_ref(), j)
@@ -318,6 +335,10 @@ impl Posterior for ExactPosterior {
 
     fn summary(&self) -> &PosteriorSummary {
         &self.summary
+    }
+
+    fn lag_log_tau(&self) -> Option<f64> {
+        self.lag.as_ref().map(|op| op.log_tau())
     }
 }
 

@@ -16,9 +16,10 @@
 //! model                              the dispatcher: Method -> &dyn GpMethod
 //! exact fitc ssgpr kron sod          the methods (sod -> exact: SoD is the exact GP on a subset;
 //!                                    no other arrow between methods)
-//! method  incremental                the GpMethod trait; the IncrementalModel trait and the
-//!                                    sliding Window its models share
-//! minimize  kernel                   CG + the hyperparameter driver; the SE kernel, jitter, start
+//! method  incremental  lagfit        the GpMethod trait; the IncrementalModel trait and the
+//!                                    sliding Window its models share; fits with log tau learned
+//! minimize  kernel  lag              CG + the hyperparameter driver; the SE kernel, jitter, start;
+//!                                    the ESC's lag as an observation operator
 //! spec                               ModelSpec -> CheckedSpec
 //! prior                              priors on the flat parameter vector
 //! types  linalg                      shared data types + Posterior; Cholesky, log-det, constants
@@ -32,6 +33,8 @@ pub mod fitc;
 pub mod incremental;
 pub mod kernel;
 pub mod kron;
+pub mod lag;
+pub mod lagfit;
 mod linalg;
 pub mod method;
 pub mod minimize;

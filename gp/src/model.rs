@@ -9,7 +9,9 @@ use super::kron::Kronecker;
 use super::sod::SubsetOfData;
 use super::ssgpr::Ssgpr;
 
-use super::error::Result;
+use super::error::{GpError, Result};
+use super::lag::LagData;
+use super::lagfit::TauSpec;
 use super::method::GpMethod;
 use super::spec::CheckedSpec;
 use super::types::{Dataset, FitBudget, FitReport, Hyperparameters, Method, Posterior};
@@ -60,4 +62,55 @@ pub fn fit(
     budget: &FitBudget,
 ) -> Result<(Box<dyn Posterior>, FitReport)> {
     implementation(spec.method).fit(spec, data, init, budget)
+}
+
+/// Whether `method` can condition on targets seen through the ESC's lag
+/// ([`condition_lagged`], [`fit_lagged`]): FITC and the exact GP. The subset-of-data methods
+/// pick rows and would cut the lines the lag runs along; SSGPR and Kronecker are not built yet.
+pub fn supports_lag(method: Method) -> bool {
+    matches!(method, Method::Fitc | Method::Exact)
+}
+
+fn unsupported(method: Method) -> GpError {
+    GpError::Unsupported(format!("{method:?} on lagged targets"))
+}
+
+/// The posterior of `data` seen through the ESC's lag (see [`crate::lag`]) at fixed
+/// hyperparameters and `tau.log_tau`. It predicts `f` itself.
+pub fn condition_lagged(
+    spec: &CheckedSpec,
+    data: &Dataset,
+    hyp: &Hyperparameters,
+    lag: &LagData,
+    tau: &TauSpec,
+) -> Result<Box<dyn Posterior>> {
+    match spec.method {
+        Method::Fitc => Ok(Box::new(Fitc.condition_lagged(spec, data, hyp, lag, tau)?)),
+        Method::Exact => Ok(Box::new(Exact.condition_lagged(spec, data, hyp, lag, tau)?)),
+        m => Err(unsupported(m)),
+    }
+}
+
+/// Fits the hyperparameters and `log tau` (under `tau.prior`) from `init` and `tau.log_tau`
+/// within `budget`, then conditions; the posterior's [`Posterior::lag_log_tau`] is the fitted
+/// time constant.
+pub fn fit_lagged(
+    spec: &CheckedSpec,
+    data: &Dataset,
+    init: &Hyperparameters,
+    lag: &LagData,
+    tau: &TauSpec,
+    budget: &FitBudget,
+) -> Result<(Box<dyn Posterior>, FitReport)> {
+    match spec.method {
+        Method::Fitc => {
+            let f = Fitc.fit_lagged(spec, data, init, lag, tau, budget)?;
+            Ok((Box::new(f.posterior), f.report))
+        }
+        Method::Exact => {
+            let f = Exact.fit_lagged(spec, data, init, lag, tau, budget)?;
+            Ok((Box::new(f.posterior), f.report))
+        }
+        m => Err(unsupported(m)),
+    }
 }

@@ -30,6 +30,17 @@ pub enum Prior {
     Clamped(f64),
 }
 
+impl Prior {
+    /// `-log p(theta)` and its derivative (both 0 for a clamped parameter, whose value is
+    /// held instead).
+    pub fn neg_log(&self, theta: f64) -> (f64, f64) {
+        match *self {
+            Prior::Gaussian { mean, std } => gaussian(theta, mean, std),
+            Prior::Clamped(_) => (0.0, 0.0),
+        }
+    }
+}
+
 /// The priors of a model.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Priors(pub Vec<(ParamRef, Prior)>);

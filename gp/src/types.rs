@@ -322,6 +322,11 @@ pub trait Posterior: Send + Sync + std::fmt::Debug {
     fn points_used(&self) -> usize {
         self.summary().points_used
     }
+    /// `log tau` of the ESC's lag its targets were seen through (see [`crate::lag`]); `None`
+    /// for a model of unlagged targets.
+    fn lag_log_tau(&self) -> Option<f64> {
+        None
+    }
     /// The posterior of `data` at `hyp` built from this one's factorisation, when the method can
     /// do that cheaper than conditioning afresh: for FITC, when `data` and the inducing inputs
     /// are this model's training problem moved rigidly (the active window of a raster scan

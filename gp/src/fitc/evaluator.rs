@@ -15,6 +15,7 @@ use super::posterior::{FitcFactor, FitcPosterior};
 use super::workspace::{FitcWorkspace, ensure};
 use crate::error::{GpError, Result};
 use crate::kernel::{SeKernel, se_and_noise};
+use crate::lag::{FilteredDiagonal, LagOperator};
 use crate::linalg::{
     LN_2PI, check_data, check_inputs, cholesky_lower_in_place, cholesky_with_jitter, col_major,
     col_mut, col_ref, half_logdet, tenfold_jitters,
@@ -42,6 +43,16 @@ pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
+/// Targets seen through the ESC's lag (see [`crate::lag`]): the operator at the evaluated `tau`
+/// and the feedforward of every row.
+#[derive(Debug, Clone, Copy)]
+pub struct LagInput<'a> {
+    /// `L` at the evaluated time constant.
+    pub op: &'a LagOperator,
+    /// The feedforward per row.
+    pub feedforward: &'a [f64],
+}
+
 /// Evaluates FITC's NLML (without priors) and its gradient.
 #[derive(Debug, Default)]
 pub struct FitcEvaluator {
@@ -63,6 +74,7 @@ struct LastForward {
     y: Vec<f64>,
     z: Mat<f64>,
     hyp: (Vec<f64>, f64, f64, f64),
+    lag: Option<(LagOperator, Vec<f64>)>,
     nlml: f64,
 }
 
@@ -72,6 +84,7 @@ impl LastForward {
         y: &[f64],
         z: MatRef<'_, f64>,
         h: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
         nlml: f64,
     ) -> Self {
         Self {
@@ -79,12 +92,20 @@ impl LastForward {
             y: y.to_vec(),
             z: z.to_owned(),
             hyp: (h.log_ell.clone(), h.log_sf, h.log_sn, h.mean),
+            lag: lag.map(|l| (l.op.clone(), l.feedforward.to_vec())),
             nlml,
         }
     }
 
     /// Bitwise the same inputs (so the same factors).
-    fn is(&self, x: MatRef<'_, f64>, y: &[f64], z: MatRef<'_, f64>, h: &Hyperparameters) -> bool {
+    fn is(
+        &self,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        h: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
+    ) -> bool {
         let same = |a: MatRef<'_, f64>, b: MatRef<'_, f64>| {
             a.nrows() == b.nrows()
                 && a.ncols() == b.ncols()
@@ -95,7 +116,13 @@ impl LastForward {
             a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
         };
         let (ell, sf, sn, mean) = &self.hyp;
-        bits(ell, &h.log_ell)
+        let same_lag = match (&self.lag, lag) {
+            (None, None) => true,
+            (Some((op, ff)), Some(l)) => op == l.op && bits(ff, l.feedforward),
+            _ => false,
+        };
+        same_lag
+            && bits(ell, &h.log_ell)
             && bits(&[*sf, *sn, *mean], &[h.log_sf, h.log_sn, h.mean])
             && bits(&self.y, y)
             && same(self.x.as_ref(), x)
@@ -143,15 +170,45 @@ impl FitcEvaluator {
         hyp: &Hyperparameters,
         grad: Option<&mut [f64]>,
     ) -> Result<f64> {
+        self.nlml_with(x, y, z, hyp, None, grad)
+    }
+
+    /// [`Self::nlml`] for targets seen through the ESC's lag: `y = ff + L (f - ff) + noise`
+    /// (see [`crate::lag`]); FITC's inducing variables stay values of `f`, so the
+    /// cross-covariances are `Kuf L^T` and the diagonal correction is that of `L Kff L^T`. The
+    /// gradient layout is [`Self::nlml`]'s followed by `dNLML / d log tau`.
+    pub fn nlml_lagged(
+        &mut self,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        hyp: &Hyperparameters,
+        lag: LagInput<'_>,
+        grad: Option<&mut [f64]>,
+    ) -> Result<f64> {
+        check_lag(lag, y.len())?;
+        self.nlml_with(x, y, z, hyp, Some(lag), grad)
+    }
+
+    fn nlml_with(
+        &mut self,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        hyp: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
+        grad: Option<&mut [f64]>,
+    ) -> Result<f64> {
         let (mut xs, mut zs) = (None, None);
         let (x, z) = (col_major(x, &mut xs), col_major(z, &mut zs));
-        let p = self.forward(x, y, z, hyp)?;
+        let p = self.forward(x, y, z, hyp, lag)?;
         let Some(grad) = grad else {
             return Ok(p.1);
         };
         let n_ell = hyp.log_ell.len();
         let (m, d) = (z.nrows(), z.ncols());
-        let base = n_ell + 3;
+        let extra = usize::from(lag.is_some());
+        let base = n_ell + 3 + extra;
         let with_z = match grad.len() {
             l if l == base => false,
             l if l == base + m * d => true,
@@ -162,7 +219,7 @@ impl FitcEvaluator {
                 )));
             }
         };
-        self.backward(x, z, &p.0, n_ell, grad, with_z)?;
+        self.backward(x, z, &p.0, n_ell, grad, with_z, lag)?;
         Ok(p.1)
     }
 
@@ -174,19 +231,20 @@ impl FitcEvaluator {
         y: &[f64],
         z: MatRef<'_, f64>,
         hyp: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
     ) -> Result<(Params, f64)> {
         self.last = None;
         #[cfg(target_arch = "x86_64")]
         let out = if has_avx2_fma() {
             // SAFETY: the CPU supports the features `forward_avx2` is compiled for.
-            unsafe { self.forward_avx2(x, y, z, hyp) }
+            unsafe { self.forward_avx2(x, y, z, hyp, lag) }
         } else {
-            self.forward_body(x, y, z, hyp)
+            self.forward_body(x, y, z, hyp, lag)
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let out = self.forward_body(x, y, z, hyp);
+        let out = self.forward_body(x, y, z, hyp, lag);
         let out = out?;
-        self.last = Some(LastForward::new(x, y, z, hyp, out.1));
+        self.last = Some(LastForward::new(x, y, z, hyp, lag, out.1));
         Ok(out)
     }
 
@@ -200,8 +258,9 @@ impl FitcEvaluator {
         y: &[f64],
         z: MatRef<'_, f64>,
         hyp: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
     ) -> Result<(Params, f64)> {
-        self.forward_body(x, y, z, hyp)
+        self.forward_body(x, y, z, hyp, lag)
     }
 
     #[inline(always)]
@@ -211,6 +270,7 @@ impl FitcEvaluator {
         y: &[f64],
         z: MatRef<'_, f64>,
         hyp: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
     ) -> Result<(Params, f64)> {
         let (n, d, m) = (x.nrows(), x.ncols(), z.nrows());
         if n == 0 {
@@ -239,6 +299,19 @@ impl FitcEvaluator {
         for v in [&mut ws.g, &mut ws.r, &mut ws.al, &mut ws.u] {
             v.resize(n, 0.0);
         }
+        // Under the lag: the prior diagonal diag(L Kff L^T), the residual
+        // y - E[y] = y - ff - L (mean - ff), and L 1 (what the mean's gradient needs).
+        if let Some(lag) = lag {
+            ws.diag = FilteredDiagonal::diag(lag.op, &kern, x);
+            let mut t: Vec<f64> = lag.feedforward.iter().map(|f| f - hyp.mean).collect();
+            lag.op.apply(&mut t);
+            for (i, ri) in ws.r.iter_mut().enumerate() {
+                *ri = y[i] - lag.feedforward[i] + t[i];
+            }
+            ws.lone.clear();
+            ws.lone.resize(n, 1.0);
+            lag.op.apply(&mut ws.lone);
+        }
 
         kern.cross_into(z, z, ws.kuu.as_mut());
         let jit0 = self.opts.jitter.absolute(kern.sf2);
@@ -251,6 +324,9 @@ impl FitcEvaluator {
         )?;
         kern.cross_into(z, x, ws.kuf.as_mut());
         ws.v.copy_from(&ws.kuf);
+        if let Some(lag) = lag {
+            lag.op.filter_columns(ws.v.as_mut());
+        }
         solve_lower_triangular_in_place(ws.luu.as_ref(), ws.v.as_mut(), par);
 
         // g and the scaled columns V Lambda^-1/2 (into c).
@@ -258,9 +334,12 @@ impl FitcEvaluator {
         for i in 0..n {
             let vi = col_ref(ws.v.as_ref(), i);
             let q = dot(vi, vi);
-            let gi = (kern.sf2 - q).max(0.0) + sn2;
+            let prior = if lag.is_some() { ws.diag[i] } else { kern.sf2 };
+            let gi = (prior - q).max(0.0) + sn2;
             ws.g[i] = gi;
-            ws.r[i] = y[i] - hyp.mean;
+            if lag.is_none() {
+                ws.r[i] = y[i] - hyp.mean;
+            }
             let sc = 1.0 / gi.sqrt();
             for (o, t) in col_mut(ws.c.as_mut(), i).iter_mut().zip(vi) {
                 *o = t * sc;
@@ -341,12 +420,39 @@ impl FitcEvaluator {
         hyp: &Hyperparameters,
         prior_nlml: f64,
     ) -> Result<FitcPosterior> {
+        self.posterior_with(x, y, z, hyp, None, prior_nlml)
+    }
+
+    /// [`Self::posterior`] of targets seen through the ESC's lag ([`Self::nlml_lagged`]). It
+    /// predicts `f` itself, not the lagged measurement: the line the ESC should be fed.
+    pub fn posterior_lagged(
+        &mut self,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        hyp: &Hyperparameters,
+        lag: LagInput<'_>,
+        prior_nlml: f64,
+    ) -> Result<FitcPosterior> {
+        check_lag(lag, y.len())?;
+        self.posterior_with(x, y, z, hyp, Some(lag), prior_nlml)
+    }
+
+    fn posterior_with(
+        &mut self,
+        x: MatRef<'_, f64>,
+        y: &[f64],
+        z: MatRef<'_, f64>,
+        hyp: &Hyperparameters,
+        lag: Option<LagInput<'_>>,
+        prior_nlml: f64,
+    ) -> Result<FitcPosterior> {
         let (mut xs, mut zs) = (None, None);
         let (x, z) = (col_major(x, &mut xs), col_major(z, &mut zs));
         let cached = self
             .last
             .as_ref()
-            .filter(|l| l.is(x, y, z, hyp))
+            .filter(|l| l.is(x, y, z, hyp, lag))
             .map(|l| l.nlml);
         self.reused = cached.is_some();
         let (p, nlml) = match cached {
@@ -355,7 +461,7 @@ impl FitcEvaluator {
                 let mean = hyp.mean;
                 (Params { kern, sn2, mean }, nlml)
             }
-            None => self.forward(x, y, z, hyp)?,
+            None => self.forward(x, y, z, hyp, lag)?,
         };
         let ws = &self.ws;
         let factor = FitcFactor {
@@ -370,6 +476,7 @@ impl FitcEvaluator {
             la: ws.la.clone(),
             kern: p.kern,
             sn2: p.sn2,
+            lag_log_tau: lag.map(|l| l.op.log_tau()),
             test: Mutex::new(None),
         };
         Ok(FitcPosterior {
@@ -387,4 +494,19 @@ impl FitcEvaluator {
             },
         })
     }
+}
+
+/// The operator and the feedforward must cover the targets.
+fn check_lag(lag: LagInput<'_>, n: usize) -> Result<()> {
+    if lag.op.len() != n || lag.feedforward.len() != n {
+        return Err(GpError::InvalidInput(format!(
+            "the lag covers {} rows and the feedforward {}, the data has {n}",
+            lag.op.len(),
+            lag.feedforward.len()
+        )));
+    }
+    if lag.feedforward.iter().any(|v| !v.is_finite()) {
+        return Err(GpError::InvalidInput("non-finite feedforward".into()));
+    }
+    Ok(())
 }

@@ -10,10 +10,11 @@ use faer::{Accum, MatRef};
 
 #[cfg(target_arch = "x86_64")]
 use super::evaluator::has_avx2_fma;
-use super::evaluator::{FitcEvaluator, Params, dot};
+use super::evaluator::{FitcEvaluator, LagInput, Params, dot};
 use super::workspace::ensure;
 use crate::error::{GpError, Result};
 use crate::kernel::Jitter;
+use crate::lag::FilteredDiagonal;
 use crate::linalg::{col_mut, col_ref};
 
 /// Accumulators of the gradient reductions over `E = G .* K`, one column of `E` at a time, kept
@@ -75,13 +76,14 @@ impl FitcEvaluator {
         n_ell: usize,
         grad: &mut [f64],
         with_z: bool,
+        lag: Option<LagInput<'_>>,
     ) -> Result<()> {
         #[cfg(target_arch = "x86_64")]
         if has_avx2_fma() {
             // SAFETY: the CPU supports the features `backward_avx2` is compiled for.
-            return unsafe { self.backward_avx2(x, z, p, n_ell, grad, with_z) };
+            return unsafe { self.backward_avx2(x, z, p, n_ell, grad, with_z, lag) };
         }
-        self.backward_body(x, z, p, n_ell, grad, with_z)
+        self.backward_body(x, z, p, n_ell, grad, with_z, lag)
     }
 
     /// [`Self::backward`] compiled for AVX2 (see [`Self::forward_avx2`]).
@@ -95,8 +97,9 @@ impl FitcEvaluator {
         n_ell: usize,
         grad: &mut [f64],
         with_z: bool,
+        lag: Option<LagInput<'_>>,
     ) -> Result<()> {
-        self.backward_body(x, z, p, n_ell, grad, with_z)
+        self.backward_body(x, z, p, n_ell, grad, with_z, lag)
     }
 
     #[inline(always)]
@@ -108,6 +111,7 @@ impl FitcEvaluator {
         n_ell: usize,
         grad: &mut [f64],
         with_z: bool,
+        lag: Option<LagInput<'_>>,
     ) -> Result<()> {
         let (n, d, m) = (x.nrows(), x.ncols(), z.nrows());
         let par = self.opts.par;
@@ -196,12 +200,27 @@ impl FitcEvaluator {
             }
         }
 
+        // Under the lag `c - w al^T` is the gradient w.r.t. `Kuf L^T`: `tau` moves it through
+        // `Kuf dL^T`, and the gradient w.r.t. `Kuf` itself is it times `L`.
+        let mut tau_grad = 0.0;
+        if let Some(lag) = lag {
+            for i in 0..n {
+                let ali = ws.al[i];
+                for (ck, wk) in col_mut(ws.c.as_mut(), i).iter_mut().zip(w) {
+                    *ck -= wk * ali;
+                }
+            }
+            tau_grad += lag.op.tangent_columns_dot(ws.c.as_ref(), ws.kuf.as_ref());
+            lag.op.filter_columns_transpose(ws.c.as_mut());
+        }
+        let w_al = if lag.is_some() { 0.0 } else { 1.0 };
+
         // Reductions: <Guf, dKuf> and <Guu, dKuu> for every parameter at once.
         let inv_ell2 = &p.kern.inv_ell2;
         let zc: Vec<&[f64]> = (0..d).map(|j| col_ref(z, j)).collect();
         let mut red = Reduction::new(m, d);
         for i in 0..n {
-            let ali = ws.al[i];
+            let ali = ws.al[i] * w_al;
             let ci = col_ref(ws.c.as_ref(), i);
             let ki = col_ref(ws.kuf.as_ref(), i);
             for k in 0..m {
@@ -231,20 +250,38 @@ impl FitcEvaluator {
             sum_gd += 0.5 * (1.0 / ws.g[i] - ws.u[i]);
             sum_al += ws.al[i];
         }
+        // The prior diagonal's share: sf^2 everywhere without the lag (no length-scale in it),
+        // diag(L Kff L^T) under it ([`FilteredDiagonal::gradient`]); the mean enters the residual
+        // as L 1, the time constant also as dL (ff - mean).
+        let mut diag_ell = vec![0.0; d];
+        let diag_sf;
+        if let Some(lag) = lag {
+            let gd: Vec<f64> = (0..n).map(|i| 0.5 * (1.0 / ws.g[i] - ws.u[i])).collect();
+            let (e, sf, t) = FilteredDiagonal::gradient(lag.op, &p.kern, x, &gd, &ws.diag);
+            diag_ell = e;
+            diag_sf = sf;
+            tau_grad += t;
+            sum_al = ws.al.iter().zip(&ws.lone).map(|(a, l)| a * l).sum();
+            let dm: Vec<f64> = lag.feedforward.iter().map(|f| f - p.mean).collect();
+            let dr = lag.op.tangent(&dm);
+            tau_grad += ws.al.iter().zip(&dr).map(|(a, r)| a * r).sum::<f64>();
+        } else {
+            diag_sf = 2.0 * p.kern.sf2 * sum_gd;
+        }
 
         grad.fill(0.0);
         if n_ell == 1 {
-            grad[0] = (0..d).map(|j| ell[j] * inv_ell2[j]).sum();
+            grad[0] = (0..d).map(|j| ell[j] * inv_ell2[j] + diag_ell[j]).sum();
         } else {
             for j in 0..d {
-                grad[j] = ell[j] * inv_ell2[j];
+                grad[j] = ell[j] * inv_ell2[j] + diag_ell[j];
             }
         }
         let jitter_term = match self.opts.jitter {
             Jitter::Relative(_) => 2.0 * ws.jitter * trace_guu,
             Jitter::Absolute(_) => 0.0,
         };
-        grad[n_ell] = 2.0 * (sum_uf + sum_uu) + 2.0 * p.kern.sf2 * sum_gd + jitter_term;
+        grad[n_ell] = 2.0 * (sum_uf + sum_uu) + diag_sf + jitter_term;
         grad[n_ell + 1] = 2.0 * p.sn2 * sum_gd;
         grad[n_ell + 2] = -sum_al;
         if with_z {
@@ -257,6 +294,10 @@ impl FitcEvaluator {
                             + 2.0 * (zk * rows_s[k] - red.pz[d + j][k]));
                 }
             }
+        }
+        if lag.is_some() {
+            let last = grad.len() - 1;
+            grad[last] = tau_grad;
         }
         if grad.iter().any(|v| !v.is_finite()) {
             return Err(GpError::NonFinite("FITC gradient"));

@@ -39,6 +39,7 @@
 mod evaluator;
 mod gradient;
 mod incremental;
+mod lagged;
 mod posterior;
 mod update;
 mod workspace;
@@ -47,7 +48,7 @@ use std::time::Instant;
 
 use faer::{Mat, MatRef, Par};
 
-pub use evaluator::FitcEvaluator;
+pub use evaluator::{FitcEvaluator, LagInput};
 pub use incremental::IncrementalFitc;
 pub use posterior::FitcPosterior;
 pub use workspace::FitcWorkspace;

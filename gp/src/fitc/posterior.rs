@@ -32,6 +32,10 @@ pub(super) struct FitcFactor {
     pub(super) la: Mat<f64>,
     pub(super) kern: SeKernel,
     pub(super) sn2: f64,
+    /// Built from targets seen through the ESC's lag at this `log tau`: its `V` and `Lambda`
+    /// hold the operator and its targets were the filtered residuals, so it serves no other
+    /// problem.
+    pub(super) lag_log_tau: Option<f64>,
     /// The last test inputs predicted (in this factor's frame) with their `K(Z, xs)` and latent
     /// variance, which do not depend on the targets either: the next line of a scan is the same
     /// test set moved with the window.
@@ -170,6 +174,10 @@ impl Posterior for FitcPosterior {
 
     fn summary(&self) -> &PosteriorSummary {
         &self.summary
+    }
+
+    fn lag_log_tau(&self) -> Option<f64> {
+        self.factor.lag_log_tau
     }
 
     fn reconditioned(&self, data: &Dataset, hyp: &Hyperparameters) -> Option<Box<dyn Posterior>> {

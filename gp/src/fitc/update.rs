@@ -25,7 +25,8 @@ impl FitcPosterior {
         let f = &*self.factor;
         let (n, d) = (f.x.nrows(), f.x.ncols());
         let z = hyp.points.as_ref()?;
-        if x.nrows() != n
+        if f.lag_log_tau.is_some()
+            || x.nrows() != n
             || x.ncols() != d
             || y.len() != n
             || z.nrows() != f.z.nrows()

@@ -20,6 +20,9 @@ pub struct FitcWorkspace {
     pub(super) r: Vec<f64>,
     pub(super) al: Vec<f64>,
     pub(super) u: Vec<f64>,
+    /// Under the ESC's lag: the prior diagonal `diag(L Kff L^T)` and `L 1`.
+    pub(super) diag: Vec<f64>,
+    pub(super) lone: Vec<f64>,
     /// `w = Kuu^-1 Kuf al`, which is also the predictive weight vector `alpha`.
     pub(super) w: Mat<f64>,
     pub(super) s: Mat<f64>,
@@ -43,6 +46,8 @@ impl Default for FitcWorkspace {
             r: Vec::new(),
             al: Vec::new(),
             u: Vec::new(),
+            diag: Vec::new(),
+            lone: Vec::new(),
             w: e(),
             s: e(),
             jitter: 0.0,

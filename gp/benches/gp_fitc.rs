@@ -311,19 +311,56 @@ fn summary() {
         let (data, z, mut g) = eval_setup(s.width);
         let (n, m) = (data.len(), z.nrows());
         let h = eval_hyp();
-        let mut times = Vec::new();
-        for par in [Par::Seq, Par::rayon(2)] {
-            let mut ev = FitcEvaluator::new(FitcOptions {
+        // Par::Seq and Par::rayon(2) alternate, sample by sample, so both see the same load.
+        let mut evs = [Par::Seq, Par::rayon(2)].map(|par| {
+            FitcEvaluator::new(FitcOptions {
                 par,
                 ..FitcOptions::default()
-            });
-            times.push(median(25, || {
+            })
+        });
+        let mut samples = [Vec::new(), Vec::new()];
+        for rep in 0..26 {
+            for (k, ev) in evs.iter_mut().enumerate() {
+                let (w0, c0) = (Instant::now(), thread_cpu());
                 black_box(
                     ev.nlml(data.x.as_ref(), &data.y, z.as_ref(), &h, Some(&mut g))
                         .unwrap(),
                 );
-            }));
+                let cpu = match (c0, thread_cpu()) {
+                    (Some(a), Some(b)) => b - a,
+                    _ => Duration::ZERO,
+                };
+                if rep > 0 {
+                    samples[k].push((w0.elapsed(), cpu));
+                }
+            }
         }
+        let mut ratios: Vec<f64> = samples[0]
+            .iter()
+            .zip(&samples[1])
+            .map(|(a, b)| a.0.as_secs_f64() / b.0.as_secs_f64())
+            .collect();
+        ratios.sort_by(f64::total_cmp);
+        let times: Vec<(Duration, Duration)> = samples
+            .iter()
+            .map(|v| {
+                let (mut w, mut c): (Vec<_>, Vec<_>) = v.iter().copied().unzip();
+                w.sort();
+                c.sort();
+                (w[w.len() / 2], c[c.len() / 2])
+            })
+            .collect();
+        println!(
+            "{} FITC NLML+grad Par::Seq / Par::rayon(2) wall, median of {} alternating pairs: {:.2}x",
+            s.name,
+            ratios.len(),
+            ratios[ratios.len() / 2]
+        );
+        println!(
+            "MEDIAN {}_fitc_nlml_grad_rayon2_ms={:.4}",
+            s.name,
+            ms(times[1].0)
+        );
         let (a, b, mut d) = gemm_operands(n, m);
         let t_gemm = median(25, || {
             matmul(d.as_mut(), Accum::Replace, &a, &b, 1.0, Par::Seq)

@@ -2,6 +2,8 @@
 //! of data) implements [`GpMethod`]; the dispatcher (`model`, one layer up) picks the
 //! implementation by [`Method`](super::types::Method).
 
+use faer::Par;
+
 use super::error::Result;
 use super::kernel::initial_se;
 use super::spec::CheckedSpec;
@@ -54,4 +56,18 @@ pub trait GpMethod: Sync {
         init: &Hyperparameters,
         budget: &FitBudget,
     ) -> Result<(Box<dyn Posterior>, FitReport)>;
+
+    /// [`Self::fit`] with faer's parallelism `par` for the large products and factorisations
+    /// (by default a method ignores it and runs single-threaded).
+    fn fit_par(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+        par: Par,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        let _ = par;
+        self.fit(spec, data, init, budget)
+    }
 }

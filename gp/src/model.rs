@@ -3,6 +3,8 @@
 //! implements [`GpMethod`]; this file only picks the implementation (the top of the crate's
 //! layers). The types it speaks live in [`crate::types`] and [`crate::spec`].
 
+use faer::Par;
+
 use super::exact::Exact;
 use super::fitc::Fitc;
 use super::kron::Kronecker;
@@ -60,4 +62,15 @@ pub fn fit(
     budget: &FitBudget,
 ) -> Result<(Box<dyn Posterior>, FitReport)> {
     implementation(spec.method).fit(spec, data, init, budget)
+}
+
+/// [`fit`] with faer's parallelism `par` where the method uses it (FITC).
+pub fn fit_par(
+    spec: &CheckedSpec,
+    data: &Dataset,
+    init: &Hyperparameters,
+    budget: &FitBudget,
+    par: Par,
+) -> Result<(Box<dyn Posterior>, FitReport)> {
+    implementation(spec.method).fit_par(spec, data, init, budget, par)
 }

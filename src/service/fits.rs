@@ -85,6 +85,7 @@ impl Service {
                 }
             }
         }
+        job.par = taken.par;
         let t0 = Instant::now();
         let result = (self.inner.fit)(&job);
         let tail = costs.tail() + margin;

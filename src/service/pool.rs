@@ -6,12 +6,21 @@
 //!
 //! The workers run at a lower CPU priority (nice +10 on Linux) than the provisional path (the
 //! async runtime and its blocking threads), so a line's conditioning preempts a running fit.
+//!
+//! A fit taken while fewer fits than cores are running gets the idle cores too: its job is
+//! handed faer's `Par::rayon(1 + idle)` for the large products and factorisations, run on the
+//! pool's own rayon threads, which are as nice as the workers (so the provisional path keeps
+//! its priority over every thread of a fit). A fit taken while the cores are busy gets
+//! `Par::Seq`; a fit already running keeps what it was handed.
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+use faer::Par;
 
 use super::deadline::Clock;
 
@@ -24,6 +33,9 @@ pub struct Taken {
     pub behind: usize,
     /// Workers of the pool.
     pub threads: usize,
+    /// The parallelism the job may use: `Par::rayon(1 + idle cores)` while fewer fits than
+    /// cores run (this one counted), else `Par::Seq`.
+    pub par: Par,
 }
 
 type Job = Box<dyn FnOnce(Taken) + Send + 'static>;
@@ -70,6 +82,13 @@ struct Shared {
     ready: Condvar,
     clock: Arc<dyn Clock>,
     threads: usize,
+    /// Cores of the machine.
+    cores: usize,
+    /// Jobs running now.
+    running: AtomicUsize,
+    /// The threads a parallel fit's faer calls run on (nice like the workers); none on a
+    /// single core.
+    helpers: Option<rayon::ThreadPool>,
 }
 
 /// The fit workers.
@@ -111,14 +130,35 @@ fn lower_priority() {
 }
 
 impl FitPool {
-    /// Starts `threads` workers (at least one), reading the time from `clock`.
+    /// Starts `threads` workers (at least one), reading the time from `clock`; a lone fit may
+    /// use every core of the machine.
     pub fn new(threads: usize, clock: Arc<dyn Clock>) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self::with_cores(threads, cores, clock)
+    }
+
+    /// [`Self::new`] on a machine of `cores` cores (1: every fit runs sequentially).
+    pub fn with_cores(threads: usize, cores: usize, clock: Arc<dyn Clock>) -> Self {
         let threads = threads.max(1);
+        let cores = cores.max(1);
+        let helpers = (cores > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(cores)
+                    .thread_name(|k| format!("sqdm-fit-par-{k}"))
+                    .start_handler(|_| lower_priority())
+                    .build()
+                    .ok()
+            })
+            .flatten();
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue::default()),
             ready: Condvar::new(),
             clock,
             threads,
+            cores,
+            running: AtomicUsize::new(0),
+            helpers,
         });
         let workers = (0..threads)
             .map(|k| {
@@ -222,6 +262,9 @@ fn worker(shared: &Shared) {
                 };
             }
         };
+        let running = shared.running.fetch_add(1, Ordering::SeqCst) + 1;
+        let idle = shared.cores.saturating_sub(running);
+        let helpers = shared.helpers.as_ref().filter(|_| idle > 0);
         let taken = Taken {
             waited: shared
                 .clock
@@ -229,10 +272,20 @@ fn worker(shared: &Shared) {
                 .saturating_duration_since(entry.queued_at),
             behind,
             threads: shared.threads,
+            par: match helpers {
+                Some(_) => Par::rayon(1 + idle),
+                None => Par::Seq,
+            },
         };
         let job = entry.job;
         // A panicking fit must not take the worker down with it.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || job(taken)));
+        let run = std::panic::AssertUnwindSafe(move || job(taken));
+        let _ = match helpers {
+            // On a helper thread, so that faer's rayon calls stay on the pool's nice threads.
+            Some(h) => h.install(|| std::panic::catch_unwind(run)),
+            None => std::panic::catch_unwind(run),
+        };
+        shared.running.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -321,6 +374,40 @@ mod tests {
         pool.stop();
         assert!(!pool.submit(None, |_| {}));
         pool.join();
+    }
+
+    /// A lone fit is handed every core, and runs on a thread as nice as the workers; one taken
+    /// while another runs on a 2-core machine is sequential.
+    #[test]
+    fn a_lone_fit_gets_the_idle_cores_at_the_workers_priority() {
+        let pool = FitPool::with_cores(2, 2, Arc::new(SystemClock));
+        let (tx, rx) = mpsc::channel();
+        let (release, blocked) = mpsc::channel::<()>();
+        let t = tx.clone();
+        pool.submit(None, move |taken| {
+            #[cfg(target_os = "linux")]
+            let nice = this_threads_nice();
+            #[cfg(not(target_os = "linux"))]
+            let nice = 0;
+            t.send((taken.par, nice)).unwrap();
+            let _ = blocked.recv();
+        });
+        let (first, nice) = rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert_eq!(first, Par::rayon(2));
+        #[cfg(target_os = "linux")]
+        {
+            let here = this_threads_nice();
+            assert_eq!(nice, (here + FIT_NICENESS).min(19));
+        }
+        let _ = nice;
+        pool.submit(None, move |taken| tx.send((taken.par, 0)).unwrap());
+        let (second, _) = rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert_eq!(second, Par::Seq);
+        drop(release);
+        let single = FitPool::with_cores(2, 1, Arc::new(SystemClock));
+        let (tx, rx) = mpsc::channel();
+        single.submit(None, move |taken| tx.send(taken.par).unwrap());
+        assert_eq!(rx.recv_timeout(Duration::from_secs(10)).unwrap(), Par::Seq);
     }
 
     #[test]

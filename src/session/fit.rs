@@ -4,6 +4,8 @@
 
 use std::time::{Duration, Instant};
 
+use faer::Par;
+
 use super::outcome::{FitStatus, FitSummary};
 use crate::gp::GpError;
 use crate::gp::model;
@@ -40,6 +42,9 @@ pub struct FitJob {
     /// `data` is already the active set (the evolving GP's): fit on all of it instead of
     /// letting the method select from it again.
     pub preselected: bool,
+    /// faer's parallelism for the fit's large products (the pool's: `Par::Seq` unless cores
+    /// are idle).
+    pub par: Par,
 }
 
 impl FitJob {
@@ -60,7 +65,7 @@ impl FitJob {
                 sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &budget)?;
             (Box::new(post), report)
         } else {
-            model::fit(&self.spec, &self.data, &self.init, &budget)?
+            model::fit_par(&self.spec, &self.data, &self.init, &budget, self.par)?
         };
         if capped {
             // The session's own cap, not the line's deadline, stopped it: not a cut fit.

@@ -67,9 +67,9 @@ pub struct FitcOptions {
     pub jitter: Jitter,
     /// The jitter may grow tenfold per failed attempt up to this factor times its start.
     pub max_escalation: f64,
-    /// faer parallelism. The service runs many sessions at once, so one thread per fit is the
-    /// default: in `benches/gp_fitc.rs` `Par::rayon(2)` was slower at R1 (1.35 vs 1.05 ms) and
-    /// at best level at R2 while occupying both cores.
+    /// faer parallelism. One thread is the default; the service's fit pool hands a fit
+    /// `Par::rayon` only while cores are idle, and [`Fitc`] uses it only for evaluations large
+    /// enough to pay (see `worth_parallel`).
     pub par: Par,
 }
 
@@ -163,6 +163,13 @@ impl Objective for FitcObjective<'_> {
     }
 }
 
+/// Whether an evaluation of `n` points and `m` inducing inputs is large enough for faer's
+/// threads to pay: at R1 (n m^2 = 3.5e6) `Par::rayon(2)` was slower than one thread
+/// (`benches/gp_fitc.rs`), at R2 (1.1e8) faster.
+fn worth_parallel(n: usize, m: usize) -> bool {
+    (n as f64) * (m as f64).powi(2) >= 2e7
+}
+
 /// FITC, inducing inputs learned (or fixed by `spec.fixed_inducing`).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Fitc;
@@ -228,9 +235,21 @@ impl GpMethod for Fitc {
         init: &Hyperparameters,
         budget: &FitBudget,
     ) -> Result<(Box<dyn Posterior>, FitReport)> {
+        self.fit_par(spec, data, init, budget, Par::Seq)
+    }
+
+    /// [`Self::fit`] with every evaluation's products, solves and factorisations at `par`.
+    fn fit_par(
+        &self,
+        spec: &CheckedSpec,
+        data: &Dataset,
+        init: &Hyperparameters,
+        budget: &FitBudget,
+        par: Par,
+    ) -> Result<(Box<dyn Posterior>, FitReport)> {
         let start = Instant::now();
         let d = data.dim();
-        inducing_of(spec, init, d)?;
+        let m = inducing_of(spec, init, d)?.nrows();
         let init = learned_view(spec, init);
         let layout = init.layout(d);
         let mut obj = FitcObjective {
@@ -239,7 +258,14 @@ impl GpMethod for Fitc {
             fixed: spec.fixed_inducing.as_ref().map(|z| z.as_ref()),
             layout,
             priors: &spec.priors,
-            ev: FitcEvaluator::default(),
+            ev: FitcEvaluator::new(FitcOptions {
+                par: if worth_parallel(data.len(), m) {
+                    par
+                } else {
+                    Par::Seq
+                },
+                ..Default::default()
+            }),
         };
         let opt = minimize_hyperparameters(&mut obj, &layout, &spec.priors, &init, budget)?;
         let z = inducing_of(spec, &opt.hyp, d)?;

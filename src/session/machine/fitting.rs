@@ -29,6 +29,7 @@ impl Session {
             points_anchor: self.points_anchor,
             points_n: self.points_n,
             preselected: self.evolving.is_some(),
+            par: faer::Par::Seq,
         })
     }
 

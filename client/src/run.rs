@@ -72,13 +72,38 @@ impl Settings {
 }
 
 /// Starts a learner inside this process on loopback port 0 (gRPC and HTTP).
+///
+/// It runs on runtime threads of its own, as a server process would: on the caller's runtime
+/// its line handling would occupy the workers the client's own tasks (a load test's
+/// microscopes, their timers and streams) wake on, and that wait would count in the client's
+/// latencies but not in the server's.
 pub async fn start_local_learner() -> Result<RunningServer, RunError> {
     let cfg = ServeConfig {
         grpc_addr: ([127, 0, 0, 1], 0).into(),
         http_addr: ([127, 0, 0, 1], 0).into(),
         ..Default::default()
     };
-    Ok(sqdm_learner::server::start(cfg).await?)
+    let rt = learner_runtime()?;
+    Ok(rt.spawn(sqdm_learner::server::start(cfg)).await??)
+}
+
+/// The in-process learners' runtime (as many workers as cores, like the server binary's),
+/// made once and kept for the life of the process.
+fn learner_runtime() -> Result<&'static tokio::runtime::Runtime, RunError> {
+    static RT: std::sync::OnceLock<tokio::runtime::Runtime> = std::sync::OnceLock::new();
+    if let Some(rt) = RT.get() {
+        return Ok(rt);
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .thread_name("sqdm-learner")
+        .enable_all()
+        .build()
+        .map_err(|e| RunError::Config(format!("the in-process learner's runtime: {e}")))?;
+    if let Err(extra) = RT.set(rt) {
+        // Another caller made it first; dropping a runtime inside an async context would panic.
+        std::mem::forget(extra);
+    }
+    Ok(RT.get().expect("set above"))
 }
 
 /// A learner started in this process and a client of it.

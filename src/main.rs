@@ -74,6 +74,10 @@ struct ServeArgs {
     /// estimated from its config when it is created and checked again as it grows).
     #[arg(long, env = "SQDM_SESSION_MEMORY_MIB", default_value_t = SessionLimits::default().memory_budget / MIB)]
     session_memory_mib: u64,
+    /// Memory all live sessions together may hold, MiB: the sum of their estimated footprints,
+    /// charged when a session is created or restored and as it stores lines.
+    #[arg(long, env = "SQDM_SERVER_MEMORY_MIB", default_value_t = Limits::default().memory_budget / MIB)]
+    server_memory_mib: u64,
     /// Fit worker threads, run below the provisional path's CPU priority (default: available
     /// cores minus one, at least one).
     #[arg(long, env = "SQDM_FIT_THREADS")]
@@ -195,6 +199,10 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             args.session_memory_mib.min(usize::MAX as u64) as usize,
         ),
         (
+            "--server-memory-mib",
+            args.server_memory_mib.min(usize::MAX as u64) as usize,
+        ),
+        (
             "--default-max-evaluations",
             args.default_max_evaluations as usize,
         ),
@@ -208,6 +216,10 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             max_sessions: args.max_sessions,
             max_message_bytes: args.max_message_bytes,
             max_points: args.max_points,
+            memory_budget: args
+                .server_memory_mib
+                .checked_mul(MIB)
+                .context("--server-memory-mib is too large")?,
         },
         session_ttl: seconds("session-ttl", args.session_ttl)?,
         default_budget: seconds("default-budget-seconds", args.default_budget_seconds)?,

@@ -54,6 +54,8 @@ pub mod names {
     pub const CONDITIONINGS: &str = "sqdm_conditionings_total";
     /// Gauge: live sessions.
     pub const SESSIONS: &str = "sqdm_sessions";
+    /// Gauge: memory the live sessions are charged against the server's budget, bytes.
+    pub const SESSIONS_MEMORY: &str = "sqdm_sessions_memory_bytes";
     /// Gauge: sessions with a fit queued or running.
     pub const PENDING_FITS: &str = "sqdm_pending_fits";
     /// Counter: predictions sent, label `predictor` (gp, previous_line, linear): which
@@ -118,6 +120,11 @@ const HELP: &[(&str, &str)] = &[
         "Provisional conditionings, by path (reused factorisation or fresh).",
     ),
     (names::SESSIONS, "Live sessions."),
+    (
+        names::SESSIONS_MEMORY,
+        "Memory the live sessions are charged against the server's memory budget \
+         (--server-memory-mib), bytes: the sum of their estimated footprints.",
+    ),
     (
         names::PENDING_FITS,
         "Sessions with a fit queued or running.",
@@ -188,6 +195,8 @@ pub struct Metrics {
     pub fit_duration: Histogram,
     /// Live sessions.
     pub sessions: Gauge,
+    /// The live sessions' estimated memory, bytes.
+    pub sessions_memory: Gauge,
     /// Sessions with a fit queued or running.
     pub pending_fits: Gauge,
     /// Deadline minus send time of refined predictions.
@@ -247,6 +256,7 @@ impl Metrics {
                 .register_histogram(&Key::from_name(names::PROVISIONAL_LATENCY), &META),
             fit_duration: r.register_histogram(&Key::from_name(names::FIT_DURATION), &META),
             sessions: r.register_gauge(&Key::from_name(names::SESSIONS), &META),
+            sessions_memory: r.register_gauge(&Key::from_name(names::SESSIONS_MEMORY), &META),
             pending_fits: r.register_gauge(&Key::from_name(names::PENDING_FITS), &META),
             refined_slack: r.register_histogram(&Key::from_name(names::REFINED_SLACK), &META),
             fit_evaluations: r.register_histogram(&Key::from_name(names::FIT_EVALUATIONS), &META),

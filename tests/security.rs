@@ -692,6 +692,7 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
             max_sessions: 400,
             max_message_bytes: 256 << 10,
             max_points: 2000,
+            ..Limits::default()
         },
     )
     .await;

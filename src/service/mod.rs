@@ -6,7 +6,8 @@
 //! Parts: `ids` (session ids, tokens, replica ids), `registry` (create, restore, authorise,
 //! close, evict), `predict` (`Predict` at points), `slot` (one live session and its marks),
 //! `event` (what a stream carries), [`stream`] (a stream's lines, chunks and events, in order),
-//! `fits` (the fit scheduling), [`deadline`] (the deadline policy), [`pool`] (the fit workers).
+//! `fits` (the fit scheduling), [`deadline`] (the deadline policy), [`pool`] (the fit workers),
+//! `memory` (the server-wide memory budget).
 //!
 //! Locks: the registry `Mutex<HashMap>` is held only to look up, insert or remove (never across
 //! an `.await`, never while taking a session's lock); a session's own lock is held while a line
@@ -18,6 +19,7 @@ mod error;
 mod event;
 mod fits;
 mod ids;
+mod memory;
 pub mod pool;
 mod predict;
 mod registry;
@@ -49,6 +51,10 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Points in one Predict request at most.
     pub max_points: usize,
+    /// Memory all live sessions together may hold, bytes (`--server-memory-mib`): the sum of
+    /// their footprints as the per-session budget estimates them. A create, restore or line
+    /// beyond it is RESOURCE_EXHAUSTED.
+    pub memory_budget: u64,
 }
 
 impl Default for Limits {
@@ -57,6 +63,9 @@ impl Default for Limits {
             max_sessions: 64,
             max_message_bytes: 4 << 20,
             max_points: 100_000,
+            // 16 GiB: a 24 GiB machine keeps 8 GiB for the runtime, the fit workers' stacks
+            // and the page cache, whatever the sessions' sizes.
+            memory_budget: 16 << 30,
         }
     }
 }
@@ -100,6 +109,8 @@ struct Inner {
     registry: Mutex<HashMap<String, Arc<Slot>>>,
     store: Arc<dyn Store>,
     pool: pool::FitPool,
+    /// The live sessions' memory against the server-wide budget.
+    memory: memory::Ledger,
     metrics: Metrics,
     clock: Arc<dyn Clock>,
     fit: Arc<FitFn>,
@@ -152,6 +163,10 @@ impl Service {
         let svc = Self {
             inner: Arc::new(Inner {
                 pool: pool::FitPool::new(cfg.fit_threads, clock.clone()),
+                memory: memory::Ledger::new(
+                    cfg.limits.memory_budget,
+                    metrics.sessions_memory.clone(),
+                ),
                 cfg,
                 registry: Mutex::new(HashMap::new()),
                 store,
@@ -188,6 +203,23 @@ impl Service {
     /// No live session.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Bytes the live sessions are charged against the server's memory budget (the sum of
+    /// their estimated footprints).
+    pub fn sessions_memory(&self) -> u64 {
+        self.inner.memory.total()
+    }
+
+    /// The error for a session or a line that would take the live sessions past the server's
+    /// memory budget (`would`: the total it would make).
+    fn over_server_budget(&self, what: &str, would: u64, then: &str) -> ServiceError {
+        self.count(ServiceError::ResourceExhausted(format!(
+            "{what} would take the live sessions' memory to ~{}, above the server's memory \
+             budget of {} (--server-memory-mib){then}",
+            memory::mib(would),
+            memory::mib(self.inner.memory.limit())
+        )))
     }
 
     /// Stops the fit workers (queued fits are dropped; running ones end at their deadline).

@@ -56,10 +56,25 @@ impl Service {
             if let Err(why) = session.resume(s.model_version, s.points_anchor) {
                 tracing::warn!(session = %s.id, "restored without a model: {why}");
             }
+            // A server restarted with a smaller memory budget leaves out what does not fit, as
+            // for the per-session limits.
+            let charge = session
+                .footprint(&self.inner.cfg.defaults.limits, 0, store_lines)
+                .total();
+            if let Err(would) = self.inner.memory.change(0, charge) {
+                let e = self.over_server_budget("restoring it", would, "");
+                tracing::warn!(session = %s.id, "not restored: {e}");
+                continue;
+            }
             tracing::info!(session = %s.id, lines = session.lines().len(), "session restored");
-            if let Ok(slot) = self.insert(s.id, s.token, session, None) {
-                slot.lock().store_lines = store_lines;
-                self.schedule_fit(&slot);
+            match self.insert(s.id, s.token, session, charge, None) {
+                Ok(slot) => {
+                    slot.lock().store_lines = store_lines;
+                    self.schedule_fit(&slot);
+                }
+                Err(_) => {
+                    let _ = self.inner.memory.change(charge, 0);
+                }
             }
         }
         Ok(())
@@ -70,9 +85,11 @@ impl Service {
         id: String,
         token: String,
         session: Session,
+        charge: u64,
         max: Option<usize>,
     ) -> Result<Arc<Slot>, InsertError> {
         let slot = Arc::new(Slot::new(id.clone(), token, session));
+        slot.lock().footprint = charge;
         let mut reg = self.registry();
         if max.is_some_and(|m| reg.len() >= m) {
             return Err(InsertError::Full);
@@ -115,9 +132,22 @@ impl Service {
         };
         let token = random_hex::<32>();
         let max = self.inner.cfg.limits.max_sessions;
+        // What it holds from the start (its pixel window and largest view included), against
+        // what the live sessions hold.
+        let charge = session
+            .footprint(&self.inner.cfg.defaults.limits, 0, 0)
+            .total();
+        self.inner.memory.change(0, charge).map_err(|would| {
+            self.over_server_budget(
+                &format!("a session of this config (~{})", super::memory::mib(charge)),
+                would,
+                ": close a session first, or use a smaller config",
+            )
+        })?;
         // Check and insert under one registry lock, so concurrent creates cannot overshoot.
-        self.insert(id.clone(), token.clone(), session, Some(max))
+        self.insert(id.clone(), token.clone(), session, charge, Some(max))
             .map_err(|why| {
+                let _ = self.inner.memory.change(charge, 0);
                 self.count(match why {
                     InsertError::Full => ServiceError::ResourceExhausted(format!(
                         "the server holds its maximum of {max} sessions; close one first"
@@ -219,6 +249,10 @@ impl Service {
         if st.fit_running {
             self.inner.metrics.pending_fits.decrement(1.0);
         }
+        let _ = self
+            .inner
+            .memory
+            .change(std::mem::take(&mut st.footprint), 0);
         st.closed = true;
         st.fit_running = false;
         st.fit_pending = false;

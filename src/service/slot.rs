@@ -28,6 +28,9 @@ pub(super) struct SlotState {
     /// Lines the store holds for the session (every line received, rescans included): part
     /// of its memory budget.
     pub(super) store_lines: u64,
+    /// Bytes the session is charged against the server's memory budget (its footprint when
+    /// it was created, restored or last stored a line; 0 once closed).
+    pub(super) footprint: u64,
     /// The stream that gets refined predictions (the latest `open` wins).
     pub(super) subscriber: Option<Subscriber>,
     /// The session's data version when the newest line's event was put on the stream.
@@ -70,6 +73,7 @@ impl Slot {
             state: Mutex::new(SlotState {
                 delivered_version: session.data_version(),
                 store_lines: session.lines().len() as u64,
+                footprint: 0,
                 session,
                 closed: false,
                 fit_running: false,

@@ -270,13 +270,24 @@ impl Service {
             .validate_line(line, &self.inner.cfg.defaults)
             .map_err(|e| self.count(e.into()))?;
         let new_line = !st.session.lines().contains_key(&line.index);
+        let limits = &self.inner.cfg.defaults.limits;
         st.session
-            .check_growth(&self.inner.cfg.defaults.limits, new_line, st.store_lines)
+            .check_growth(limits, new_line, st.store_lines)
             .map_err(|e| self.count(e.into()))?;
-        self.inner
-            .store
-            .commit_line(slot.id(), &line)
-            .map_err(|e| self.count(e.into()))?;
+        let (before, grown) = (
+            st.footprint,
+            st.session
+                .footprint(limits, u64::from(new_line), st.store_lines + 1)
+                .total(),
+        );
+        self.inner.memory.change(before, grown).map_err(|would| {
+            self.over_server_budget("the line", would, "; the line is not stored")
+        })?;
+        if let Err(e) = self.inner.store.commit_line(slot.id(), &line) {
+            let _ = self.inner.memory.change(grown, before);
+            return Err(self.count(e.into()));
+        }
+        st.footprint = grown;
         st.store_lines += 1;
         self.inner.metrics.lines.increment(1);
         let shape = |s: &Session| {

@@ -209,8 +209,8 @@ pub const MAX_TRANSPORT_MARGIN_SECONDS: f64 = 10.0;
 /// One MiB.
 pub const MIB: u64 = 1 << 20;
 
-/// The operator's limits on one session (server flags; the defaults keep 64 sessions, the
-/// default `--max-sessions`, within 16 GiB).
+/// The operator's limits on one session (server flags). What all sessions together hold is
+/// the server-wide budget's (`--server-memory-mib`, `crate::service::Limits`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SessionLimits {
     /// Pixels per line at most (`--max-pixels-per-line`).
@@ -237,8 +237,10 @@ impl Default for SessionLimits {
             // Three times the paper's R2 setting (m = 333 for n = 1000).
             max_inducing: 1024,
             max_points: 100_000,
-            // 64 sessions x 256 MiB = 16 GiB: a 24 GiB machine keeps 8 GiB for the rest.
-            memory_budget: 256 * MIB,
+            // A default FITC session on a 512 x 512 grid is priced ~627 MiB (measured peak
+            // 463 MiB with the pixel path): default FITC squares up to 746 x 746 fit. The server-wide
+            // budget, not this one, bounds the sum.
+            memory_budget: 1024 * MIB,
         }
     }
 }

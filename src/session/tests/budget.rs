@@ -1,6 +1,7 @@
 //! The memory budget: the paper's settings fit, each limit named with its flag.
 
 use super::*;
+use crate::session::config::MIB;
 
 fn spec(method: Method, ppl: u32, lines: u32) -> Result<SessionSpec, SessionError> {
     let cfg = SessionConfig {
@@ -54,4 +55,39 @@ fn the_inducing_set_stops_growing_at_its_cap() {
     assert_eq!(s.inducing_for(1000), 333);
     assert_eq!(s.inducing_for(100_000), 1024);
     assert_eq!(s.model_spec().max_inducing, 1024);
+}
+
+/// What a new user meets: a default FITC session on a 512 x 512 grid is admitted by the
+/// default limits, priced above its measured peak (463 MiB on the release binary, pixel path
+/// included) and within the default budget; a budget below its price refuses it naming the
+/// flag, with the price by part.
+#[test]
+fn a_default_512_square_session_is_admitted_by_default_and_priced_above_its_measured_peak() {
+    let s = spec(Method::Fitc, 512, 512).unwrap();
+    let l = SessionLimits::default();
+    let need = s.footprint_bound(&l).total();
+    assert!(need > 463 * MIB && need <= l.memory_budget, "{need}");
+    let small = SessionDefaults {
+        limits: SessionLimits {
+            memory_budget: 256 * MIB,
+            ..l
+        },
+        ..SessionDefaults::default()
+    };
+    let cfg = SessionConfig {
+        grid: Some(Grid {
+            pixels_per_line: 512,
+            lines: 512,
+            pitch_x: 1.0,
+            pitch_y: 1.0,
+            origin_x: 0.0,
+            origin_y: 0.0,
+        }),
+        ..Default::default()
+    };
+    let m = limit_message(SessionSpec::new(Some(&cfg), &small));
+    assert!(
+        m.contains("--session-memory-mib") && m.contains("256.0 MiB") && m.contains("model"),
+        "{m}"
+    );
 }

@@ -26,6 +26,11 @@ const SLACK_BUCKETS: &[f64] = &[
     0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
 ];
 /// Buckets of CG evaluations per fit (the default budget is 100).
+/// A quarter to four times the stated time constant in steps of sqrt 2, and beyond.
+const TAU_BUCKETS: &[f64] = &[
+    0.125, 0.177, 0.25, 0.354, 0.5, 0.707, 0.8, 0.9, 1.0, 1.1, 1.25, 1.414, 2.0, 2.828, 4.0, 5.657,
+    8.0,
+];
 const EVAL_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0];
 /// Buckets of the fit queue wait, seconds.
 const WAIT_BUCKETS: &[f64] = &[
@@ -83,6 +88,9 @@ pub mod names {
     /// Counter: predictions the guard replaced by the measured line, labels `path` (line,
     /// pixel, predict) and `reason` (non_finite_mean, variance, envelope, step).
     pub const GUARD_REPLACEMENTS: &str = "sqdm_guard_replacements_total";
+    /// Histogram: per fit with `esc_likelihood`, the ESC time constant it learned over the
+    /// stated one.
+    pub const ESC_TAU_RATIO: &str = "sqdm_esc_tau_learned_ratio";
     /// Counter (rendered at scrape time from /proc): CPU time of the process, seconds.
     pub const PROCESS_CPU: &str = "process_cpu_seconds_total";
     /// Gauge (rendered at scrape time from /proc): resident memory, bytes.
@@ -93,6 +101,10 @@ pub mod names {
 /// [`Metrics::render`] itself).
 const HELP: &[(&str, &str)] = &[
     (names::LINES, "Scan lines accepted."),
+    (
+        names::ESC_TAU_RATIO,
+        "Per fit with esc_likelihood: the ESC time constant learned over the stated esc_tau_s.",
+    ),
     (
         names::ERRORS,
         "Errors returned to clients or counted internally, by kind.",
@@ -206,6 +218,8 @@ pub struct Metrics {
     pub pixel_chunks: Counter,
     /// Fits that panicked.
     pub fit_panics: Counter,
+    /// Learned over stated ESC time constant, per fit with `esc_likelihood`.
+    pub esc_tau_ratio: Histogram,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -227,6 +241,7 @@ impl Metrics {
             .set_buckets_for_metric(Matcher::Full(names::FIT_EVALUATIONS.into()), EVAL_BUCKETS)?
             .set_buckets_for_metric(Matcher::Full(names::FIT_QUEUE_WAIT.into()), WAIT_BUCKETS)?
             .set_buckets_for_metric(Matcher::Full(names::PIXEL_LATENCY.into()), PIXEL_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(names::ESC_TAU_RATIO.into()), TAU_BUCKETS)?
             .build_recorder();
         let recorder = Arc::new(recorder);
         let r = &*recorder;
@@ -256,6 +271,7 @@ impl Metrics {
             pixel_latency: r.register_histogram(&Key::from_name(names::PIXEL_LATENCY), &META),
             pixel_chunks: r.register_counter(&Key::from_name(names::PIXEL_CHUNKS), &META),
             fit_panics: r.register_counter(&Key::from_name(names::FIT_PANICS), &META),
+            esc_tau_ratio: r.register_histogram(&Key::from_name(names::ESC_TAU_RATIO), &META),
             recorder,
         })
     }
@@ -417,7 +433,12 @@ mod tests {
         m.pixel_latency.record(2e-4);
         m.pixel_chunks.increment(1);
         m.pixel_rebuild(true);
+        m.esc_tau_ratio.record(0.95);
         let text = m.render();
+        assert!(
+            text.contains("sqdm_esc_tau_learned_ratio_bucket{le=\"1\"} 1"),
+            "{text}"
+        );
         assert!(
             text.contains("sqdm_pixel_latency_seconds_bucket{le=\"0.0002\"} 1"),
             "{text}"

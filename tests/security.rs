@@ -619,6 +619,7 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        esc_likelihood: rng.random_bool(0.3),
         fit_budget_fraction: if small {
             rng.random_range(-0.2..1.2)
         } else {

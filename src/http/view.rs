@@ -146,6 +146,8 @@ pub struct GuardView {
     /// The ESC time constant the lag is undone with, s (the stated one unless the measured
     /// lines contradict it).
     pub esc_tau_in_force_s: Option<f64>,
+    /// With `esc_likelihood`: the ESC time constant in the GP's likelihood (learned), s.
+    pub esc_tau_learned_s: Option<f64>,
 }
 
 impl From<&SessionInfo> for SessionView {
@@ -196,6 +198,7 @@ impl From<&SessionInfo> for SessionView {
                     .collect(),
                 esc_lag_gain: i.esc_lag_gain,
                 esc_tau_in_force_s: i.esc_tau_in_force_s,
+                esc_tau_learned_s: i.esc_tau_learned_s,
             },
         }
     }

@@ -161,6 +161,7 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            esc_likelihood: c.esc_likelihood,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
             bias_min_v: c.bias_min_v,
@@ -226,6 +227,7 @@ impl From<&SessionConfig> for super::SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            esc_likelihood: c.esc_likelihood,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
             bias_min_v: c.bias_min_v,
@@ -333,6 +335,7 @@ impl From<&FitSummary> for super::FitSummary {
             failure: f.failure.clone(),
             status: f.status.wire(),
             reason: f.reason.clone(),
+            esc_tau_s: f.esc_tau_s.unwrap_or(0.0),
         }
     }
 }
@@ -395,6 +398,7 @@ impl From<&SessionInfo> for super::SessionInfo {
             max_step_v: i.guard_bounds.map_or(0.0, |b| b.max_step),
             esc_lag_gain: i.esc_lag_gain.unwrap_or(0.0),
             esc_tau_in_force_s: i.esc_tau_in_force_s.unwrap_or(0.0),
+            esc_tau_learned_s: i.esc_tau_learned_s.unwrap_or(0.0),
         }
     }
 }

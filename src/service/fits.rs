@@ -198,6 +198,11 @@ impl Service {
             tracing::warn!(session = %slot.id(), "fit failed: {e}");
         }
         m.fit(outcome.label(), took);
+        if let (Some(learned), Some(lag)) =
+            (st.session.last_fit().esc_tau_s, st.session.spec().esc_lag)
+        {
+            m.esc_tau_ratio.record(learned / lag.tau_s);
+        }
         if let FitOutcome::Fitted(Some(_)) = &outcome {
             st.costs.predict.observe(t0.elapsed());
             if let Some(why) = shared.filter(|_| cut) {

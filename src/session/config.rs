@@ -179,6 +179,8 @@ pub struct SessionConfig {
     pub pixel_dwell_s: f64,
     /// The ESC's time constant, s; 0 = unknown.
     pub esc_tau_s: f64,
+    /// The GP conditions through the ESC's lag in its likelihood and learns its time constant.
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit's optimiser may run from its start; 0 = the
     /// default ([`DEFAULT_FIT_BUDGET_FRACTION`] under SELECT with `max_evaluations` 0, else 1).
     pub fit_budget_fraction: f64,

@@ -6,6 +6,8 @@ use std::time::{Duration, Instant};
 
 use super::outcome::{FitStatus, FitSummary};
 use crate::gp::GpError;
+use crate::gp::lag::LagData;
+use crate::gp::lagfit::TauSpec;
 use crate::gp::model;
 use crate::gp::sod;
 use crate::gp::spec::CheckedSpec;
@@ -40,6 +42,9 @@ pub struct FitJob {
     /// `data` is already the active set (the evolving GP's): fit on all of it instead of
     /// letting the method select from it again.
     pub preselected: bool,
+    /// With `esc_likelihood`: how `data`'s rows were seen through the ESC's lag, and its time
+    /// constant's start and prior; the fit learns it.
+    pub lag: Option<(LagData, TauSpec)>,
 }
 
 impl FitJob {
@@ -59,6 +64,8 @@ impl FitJob {
             let (post, report) =
                 sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &budget)?;
             (Box::new(post), report)
+        } else if let Some((lag, tau)) = &self.lag {
+            model::fit_lagged(&self.spec, &self.data, &self.init, lag, tau, &budget)?
         } else {
             model::fit(&self.spec, &self.data, &self.init, &budget)?
         };

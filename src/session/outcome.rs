@@ -72,6 +72,8 @@ pub struct FitSummary {
     pub status: FitStatus,
     /// Why it was cut, shared, skipped or late; empty otherwise.
     pub reason: String,
+    /// The ESC time constant the fit learned, s (with `esc_likelihood`).
+    pub esc_tau_s: Option<f64>,
 }
 
 impl FitSummary {
@@ -97,6 +99,7 @@ impl FitSummary {
             } else {
                 String::new()
             },
+            esc_tau_s: None,
         }
     }
 
@@ -250,6 +253,8 @@ pub struct SessionInfo {
     /// The ESC time constant the session corrects with: the stated one unless the measured
     /// lines contradict it, s.
     pub esc_tau_in_force_s: Option<f64>,
+    /// With `esc_likelihood`: the ESC time constant in the GP's likelihood, s.
+    pub esc_tau_learned_s: Option<f64>,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

@@ -69,6 +69,9 @@ pub struct SessionSpec {
     pub transport_margin: Duration,
     /// The ESC's lag, when the client said it (`pixel_dwell_s`, `esc_tau_s`).
     pub esc_lag: Option<EscLag>,
+    /// The GP conditions on the measured lines through the lag in its likelihood and learns
+    /// its time constant (`esc_likelihood`; needs `esc_lag` and FITC or the exact GP).
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit's optimiser may use, in (0, 1]; 1 = the whole budget.
     pub fit_budget_fraction: f64,
     /// Select: linear extrapolation replaces the GP only below this fraction of its recent
@@ -302,6 +305,26 @@ fn check_esc_lag(cfg: &SessionConfig) -> Result<Option<EscLag>, SessionError> {
     }
 }
 
+/// `esc_likelihood` needs the lag (both fields set) and a method whose GP conditions through
+/// it ([`crate::gp::model::supports_lag`]).
+fn check_esc_likelihood(cfg: &SessionConfig, method: Method) -> Result<bool, SessionError> {
+    if !cfg.esc_likelihood {
+        return Ok(false);
+    }
+    if !(cfg.pixel_dwell_s > 0.0 && cfg.esc_tau_s > 0.0) {
+        return Err(invalid(
+            "config.esc_likelihood needs config.pixel_dwell_s and config.esc_tau_s".to_string(),
+        ));
+    }
+    if !crate::gp::model::supports_lag(method) {
+        return Err(invalid(format!(
+            "config.esc_likelihood needs method FITC or EXACT, got {}",
+            method_name(method)
+        )));
+    }
+    Ok(true)
+}
+
 /// The guard's limits of a config: the bias limits both 0 (derived) or
 /// -100 <= min < max <= 100; `max_step_v` 0 (derived) or in (0, 200]. Errors name the field.
 fn check_guard_limits(cfg: &SessionConfig) -> Result<GuardLimits, SessionError> {
@@ -456,6 +479,7 @@ impl SessionSpec {
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
+            esc_likelihood: check_esc_likelihood(cfg, method)?,
             guard: check_guard_limits(cfg)?,
             max_inducing: defaults.limits.max_inducing.max(1),
         };
@@ -530,6 +554,7 @@ impl SessionSpec {
             transport_margin_seconds: Some(self.transport_margin.as_secs_f64()),
             pixel_dwell_s: self.esc_lag.map_or(0.0, |l| l.pixel_dwell_s),
             esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
+            esc_likelihood: self.esc_likelihood,
             fit_budget_fraction: self.fit_budget_fraction,
             selection_linear_margin: self.selection_linear_margin,
             bias_min_v: self.guard.bias.map_or(0.0, |b| b.0),

@@ -106,6 +106,9 @@ pub struct LearnerOptions {
     /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
     /// Default true; false sends 0 (unknown), the behaviour before.
     pub esc_lag: bool,
+    /// With the lag sent (`esc_lag`): ask the server to put the ESC's lag in the GP's likelihood
+    /// and learn its time constant (`esc_likelihood`; FITC and exact only). Default false.
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
     /// default (a cap of 0.03 under SELECT when `max_evaluations` is 0, else the whole budget).
     pub fit_budget_fraction: f64,
@@ -140,6 +143,7 @@ impl Default for LearnerOptions {
             selection_lines: 0,
             selection_margin: 0.0,
             esc_lag: true,
+            esc_likelihood: false,
             fit_budget_fraction: 0.0,
             selection_linear_margin: 0.0,
             access: SessionAccess::default(),

@@ -225,6 +225,7 @@ impl LearnerFeedforward {
         {
             config.pixel_dwell_s = dwell;
             config.esc_tau_s = tau;
+            config.esc_likelihood = self.options.esc_likelihood;
         }
         config
     }
@@ -407,6 +408,12 @@ impl Feedforward for LearnerFeedforward {
                 .iter()
                 .map(|h| (h.name.clone(), h.value))
                 .collect();
+            // The ESC time constant the server's likelihood learned (`esc_likelihood`), s.
+            if fit.esc_tau_s > 0.0 {
+                stats
+                    .hyperparameters
+                    .push(("esc_tau_s".into(), fit.esc_tau_s));
+            }
         }
         self.fed = Some((line + 1, p.mean.clone()));
         Ok(Prediction {

@@ -58,14 +58,8 @@ impl EscLag {
     /// `(a, c)` of the first-order model: the mean of `u` over the second half of a dwell is
     /// `(1 - c) e + c u0`, `u` at its end `(1 - a) e + a u0`.
     fn coefficients(&self) -> (f64, f64) {
-        let r = self.pixel_dwell_s / self.tau_s;
-        let a = (-r).exp();
-        // For small r the difference of exponentials cancels: its series is exact to 1e-13.
-        let c = if r < 1e-4 {
-            1.0 - 0.75 * r + 7.0 / 24.0 * r * r
-        } else {
-            (2.0 / r) * ((-r / 2.0).exp() - a)
-        };
+        // The GP's lag operator uses the same coefficients: one model on both sides.
+        let (a, c, _, _) = crate::gp::lag::lag_coefficients(self.pixel_dwell_s / self.tau_s);
         (a, c)
     }
 

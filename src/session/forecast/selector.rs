@@ -123,6 +123,15 @@ impl Selector {
         self.pending = self.pending.split_off(&(index + 1));
     }
 
+    /// Served line `index` as measured and the feedforward it was scanned with (the last
+    /// [`MAX_CORRECTED_LINES`], while a lag is known): what a model with the lag in its
+    /// likelihood conditions on.
+    pub fn measured_with_feedforward(&self, index: u32) -> Option<(&[f64], &[f64])> {
+        self.history
+            .get(&index)
+            .map(|(m, f, _)| (m.as_slice(), f.as_slice()))
+    }
+
     /// Line `index` was scanned with `feedforward` (the pixel path's refreshed V_FF, sent by
     /// the client), not with the mean last served for it: [`Self::observe`] undoes the lag with it.
     pub fn feedforward_used(&mut self, index: u32, feedforward: Vec<f64>) {

@@ -38,10 +38,15 @@ impl Session {
     /// unchanged hyperparameters: FITC reuses the previous factorisation (O(n m) instead of
     /// O(n m^2)).
     fn condition_active_set(&self) -> Result<Conditioned, SessionError> {
-        let data = self.active_dataset().ok_or(SessionError::NoValidPixel)?;
+        let (data, lag) = self.active_training().ok_or(SessionError::NoValidPixel)?;
         let (h, anchor) = self.hyperparameters_for(&data)?;
-        let (posterior, reused) =
-            model::condition_reusing(self.posterior.as_deref(), &self.checked, &data, &h)?;
+        let (posterior, reused) = match (lag, self.esc_tau_spec()) {
+            (Some(lag), Some(tau)) => (
+                model::condition_lagged(&self.checked, &data, &h, &lag, &tau)?,
+                false,
+            ),
+            _ => model::condition_reusing(self.posterior.as_deref(), &self.checked, &data, &h)?,
+        };
         Ok(Conditioned {
             posterior,
             reused,

@@ -18,8 +18,15 @@ impl Session {
             return None;
         }
         let init = self.hyp.clone()?;
-        let data = self.training_dataset()?;
+        let (data, lag) = match self.esc_tau_spec() {
+            Some(tau) => {
+                let (d, lag) = self.active_training()?;
+                (d, lag.map(|l| (l, tau)))
+            }
+            None => (self.training_dataset()?, None),
+        };
         Some(FitJob {
+            lag,
             spec: self.checked.clone(),
             data,
             init,
@@ -68,6 +75,10 @@ impl Session {
         };
         let stale = self.is_stale(job);
         let mut summary = job.summary(&report);
+        if let Some(t) = post.lag_log_tau().filter(|t| t.is_finite()) {
+            self.esc_log_tau = Some(t);
+            summary.esc_tau_s = Some(t.exp());
+        }
         let Some(newest) = self.newest else {
             // A job is only made once a line arrived; nothing to apply it to otherwise.
             return FitOutcome::Fitted(None);

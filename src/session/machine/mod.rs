@@ -38,6 +38,9 @@ use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{FitSummary, LinePrediction, Phase, SessionInfo, SessionState};
 use super::pixels::PixelState;
 use super::spec::SessionSpec;
+use crate::gp::lag::{LagData, LagLine};
+use crate::gp::lagfit::TauSpec;
+use crate::gp::prior::Prior;
 use crate::gp::spec::CheckedSpec;
 use crate::gp::types::{Dataset, Hyperparameters, Posterior};
 
@@ -75,6 +78,9 @@ pub struct Session {
     pub(super) pixels: PixelState,
     /// The last check of everything served (not persisted: rebuilt from the stored lines).
     pub(super) guard: Guard,
+    /// With `esc_likelihood`: `log tau` of the lag in the GP's likelihood, the stated one until
+    /// a fit learns it (not persisted: a restart starts from the stated one).
+    pub(super) esc_log_tau: Option<f64>,
 }
 
 impl Session {
@@ -85,6 +91,10 @@ impl Session {
         let selector = Selector::new(spec.feedforward, spec.esc_lag)
             .with_linear_margin(spec.selection_linear_margin);
         let guard = Guard::new(spec.guard);
+        let esc_log_tau = spec
+            .esc_lag
+            .filter(|_| spec.esc_likelihood)
+            .map(|l| l.tau_s.ln());
         Ok(Self {
             spec,
             checked,
@@ -106,6 +116,7 @@ impl Session {
             selector,
             pixels: PixelState::default(),
             guard,
+            esc_log_tau,
         })
     }
 
@@ -221,23 +232,77 @@ impl Session {
 
     /// The training data: the valid pixels of the active set. `None` if there is none.
     pub fn active_dataset(&self) -> Option<Dataset> {
+        self.active_training().map(|(d, _)| d)
+    }
+
+    /// The training data and, with `esc_likelihood`, how its rows were seen through the ESC's
+    /// lag. A served line whose every pixel is valid enters as measured, with the feedforward
+    /// it was scanned with; any other (the scan's first line, fed forward with a constant far
+    /// from the surface; a line with invalid pixels, which cuts the ESC's recursion) enters as
+    /// today, with the lag undone where it was, as observations of the surface itself.
+    pub(super) fn active_training(&self) -> Option<(Dataset, Option<LagData>)> {
         let g = &self.spec.grid;
-        let mut xs = Vec::new();
-        let mut ys = Vec::new();
+        let dwell = self
+            .spec
+            .esc_lag
+            .filter(|_| self.esc_log_tau.is_some())
+            .map(|l| l.pixel_dwell_s);
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        let (mut lines, mut feedforward) = (Vec::new(), Vec::new());
         for k in self.active_lines() {
             let line = &self.lines[&k];
+            let lagged = dwell
+                .filter(|_| line.valid.iter().all(|&v| v))
+                .and_then(|d| {
+                    let (m, f) = self.selector.measured_with_feedforward(k)?;
+                    (m.len() == line.values.len() && f.len() == m.len()).then_some((d, f))
+                });
+            if let Some((d, f)) = lagged {
+                for (i, &v) in line.values.iter().enumerate() {
+                    xs.push(g.position(i as u32, k));
+                    ys.push(v);
+                }
+                feedforward.extend_from_slice(f);
+                lines.push(LagLine {
+                    len: f.len(),
+                    pixel_dwell_s: d,
+                });
+                continue;
+            }
+            let before = ys.len();
             for (i, (&v, &ok)) in self.training_values(k).iter().zip(&line.valid).enumerate() {
                 if ok {
                     xs.push(g.position(i as u32, k));
                     ys.push(v);
                 }
             }
+            let count = ys.len() - before;
+            feedforward.resize(ys.len(), 0.0);
+            lines.push(LagLine::unlagged(count));
         }
         if ys.is_empty() {
             return None;
         }
         let x = Mat::from_fn(xs.len(), 2, |i, j| if j == 0 { xs[i].0 } else { xs[i].1 });
-        Dataset::new(x, ys).ok()
+        let data = Dataset::new(x, ys).ok()?;
+        let lag = dwell.map(|_| LagData { lines, feedforward });
+        Some((data, lag))
+    }
+
+    /// The lag's time constant in the GP's likelihood and its prior, with `esc_likelihood`:
+    /// log-normal around the stated value, one factor of 2 per standard deviation (nobody knows
+    /// an ESC's effective time constant better; a quarter or four times the stated value is 2
+    /// standard deviations out, 2 nats, which a few lines of data outweigh).
+    pub(super) fn esc_tau_spec(&self) -> Option<TauSpec> {
+        let log_tau = self.esc_log_tau?;
+        let stated = self.spec.esc_lag?.tau_s.ln();
+        Some(TauSpec {
+            log_tau,
+            prior: Prior::Gaussian {
+                mean: stated,
+                std: std::f64::consts::LN_2,
+            },
+        })
     }
 
     /// Lines the current training points come from, ascending: the evolving GP's set (which can
@@ -390,6 +455,7 @@ impl Session {
             guard_bounds: self.guard.bounds(),
             esc_lag_gain: self.selector.lag().map(|l| l.gain()),
             esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
+            esc_tau_learned_s: self.esc_log_tau.map(f64::exp),
         }
     }
 

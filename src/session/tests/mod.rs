@@ -1,6 +1,7 @@
 //! The session's rules, without a network: one file per part.
 
 mod budget;
+mod esc;
 mod evolving;
 mod fit;
 mod guard;

@@ -8,6 +8,8 @@ use faer::Par;
 
 use super::outcome::{FitStatus, FitSummary};
 use crate::gp::GpError;
+use crate::gp::lag::LagData;
+use crate::gp::lagfit::TauSpec;
 use crate::gp::model;
 use crate::gp::sod;
 use crate::gp::spec::CheckedSpec;
@@ -45,6 +47,9 @@ pub struct FitJob {
     /// faer's parallelism for the fit's large products (the pool's: `Par::Seq` unless cores
     /// are idle).
     pub par: Par,
+    /// With `esc_likelihood`: how `data`'s rows were seen through the ESC's lag, and its time
+    /// constant's start and prior; the fit learns it.
+    pub lag: Option<(LagData, TauSpec)>,
 }
 
 impl FitJob {
@@ -64,6 +69,8 @@ impl FitJob {
             let (post, report) =
                 sod::fit_active_set(&self.data, &self.init, &self.spec.priors, &budget)?;
             (Box::new(post), report)
+        } else if let Some((lag, tau)) = &self.lag {
+            model::fit_lagged(&self.spec, &self.data, &self.init, lag, tau, &budget)?
         } else {
             model::fit_par(&self.spec, &self.data, &self.init, &budget, self.par)?
         };

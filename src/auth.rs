@@ -284,6 +284,17 @@ impl Guard {
         Ok(out)
     }
 
+    /// Whether `who` (an API key, not the anonymous principal) created session `id`.
+    pub fn owns(&self, who: Principal, id: &str) -> bool {
+        who.is_some()
+            && self
+                .owners
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .get(&who)
+                .is_some_and(|ids| ids.iter().any(|s| s == id))
+    }
+
     /// Axum middleware: with API keys configured, the session views (`/v1/...`) need
     /// `Authorization: Bearer <key>` (401 otherwise); health, readiness and metrics stay open.
     pub async fn http_views(

@@ -167,13 +167,25 @@ impl Learner for LearnerService {
         };
         let req = request.into_inner();
         let svc = &self.svc;
+        let owned = req
+            .prior_session
+            .as_ref()
+            .is_some_and(|p| self.guard.owns(who, &p.session_id));
         let (session_id, created) = self
             .guard
             .create_within_quota(
                 who,
                 |id| svc.get(id).is_some(),
                 || {
-                    let cfg = decode_config(svc, req.config.as_ref())?;
+                    let mut cfg = decode_config(svc, req.config.as_ref())?;
+                    if let Some(p) = &req.prior_session {
+                        let from = crate::service::PriorSessionRef {
+                            session_id: &p.session_id,
+                            token: &p.token,
+                            owned_by_caller: owned,
+                        };
+                        cfg = svc.primed_config(cfg, from)?;
+                    }
                     svc.create(cfg.as_ref(), requested.as_deref())
                         .map(|c| (c.session_id.clone(), c))
                 },

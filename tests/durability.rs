@@ -261,6 +261,7 @@ async fn sigkill_mid_scan(cfg: proto::SessionConfig, name: &str) -> proto::Sessi
     let r = rc
         .create_session(proto::CreateSessionRequest {
             config: Some(config()),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -281,12 +282,14 @@ async fn sigkill_mid_scan(cfg: proto::SessionConfig, name: &str) -> proto::Sessi
     let unauthenticated = c
         .create_session(proto::CreateSessionRequest {
             config: Some(config()),
+            ..Default::default()
         })
         .await
         .unwrap_err();
     assert_eq!(unauthenticated.code(), tonic::Code::Unauthenticated);
     let mut req = tonic::Request::new(proto::CreateSessionRequest {
         config: Some(config()),
+        ..Default::default()
     });
     req.metadata_mut().insert(
         "authorization",

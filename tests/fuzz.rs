@@ -684,6 +684,7 @@ async fn create(
     match c
         .create_session(proto::CreateSessionRequest {
             config: Some(cfg.clone()),
+            ..Default::default()
         })
         .await
     {
@@ -978,6 +979,7 @@ async fn a_closed_or_evicted_session_is_not_counted_and_a_wrong_token_spends_not
     let create = async |c: &mut LearnerClient<Channel>| {
         c.create_session(keyed(proto::CreateSessionRequest {
             config: Some(config()),
+            ..Default::default()
         }))
         .await
         .map(|r| {

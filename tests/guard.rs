@@ -45,7 +45,10 @@ async fn client() -> (server::RunningServer, LearnerClient<Channel>) {
 
 async fn create(c: &mut LearnerClient<Channel>, cfg: proto::SessionConfig) -> (String, String) {
     let r = c
-        .create_session(proto::CreateSessionRequest { config: Some(cfg) })
+        .create_session(proto::CreateSessionRequest {
+            config: Some(cfg),
+            ..Default::default()
+        })
         .await
         .expect("created")
         .into_inner();

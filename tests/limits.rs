@@ -90,9 +90,12 @@ async fn create(
     c: &mut LearnerClient<Channel>,
     cfg: proto::SessionConfig,
 ) -> Result<proto::CreateSessionResponse, tonic::Status> {
-    c.create_session(proto::CreateSessionRequest { config: Some(cfg) })
-        .await
-        .map(|r| r.into_inner())
+    c.create_session(proto::CreateSessionRequest {
+        config: Some(cfg),
+        ..Default::default()
+    })
+    .await
+    .map(|r| r.into_inner())
 }
 
 async fn close(c: &mut LearnerClient<Channel>, s: &proto::CreateSessionResponse) {

@@ -87,6 +87,7 @@ async fn create(
         .create_session(with_key(
             proto::CreateSessionRequest {
                 config: Some(config()),
+                ..Default::default()
             },
             key,
         ))
@@ -251,6 +252,7 @@ async fn an_api_key_guards_creation_listing_and_views_but_not_probes() {
     assert_eq!(e.code(), Code::Unauthenticated);
     let mut raw = Request::new(proto::CreateSessionRequest {
         config: Some(config()),
+        ..Default::default()
     });
     raw.metadata_mut()
         .insert("authorization", "key-one".parse().unwrap());
@@ -644,6 +646,22 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        // Drawn last, so the fields above are drawn as before.
+        prior: rng.random_bool(0.1).then(|| proto::PriorMap {
+            values: (0..rng.random_range(0..300))
+                .map(|_| {
+                    if small {
+                        rng.random_range(-2.0..2.0)
+                    } else {
+                        wild(rng)
+                    }
+                })
+                .collect(),
+            valid: (0..rng.random_range(0..3) * 100)
+                .map(|_| rng.random_bool(0.8))
+                .collect(),
+            ..Default::default()
+        }),
     }
 }
 
@@ -724,7 +742,10 @@ async fn a_seeded_fuzz_run_leaves_the_server_serving_and_other_sessions_intact()
                 let cfg = random_config(&mut rng);
                 let g = cfg.grid.unwrap_or_default();
                 let r = c
-                    .create_session(proto::CreateSessionRequest { config: Some(cfg) })
+                    .create_session(proto::CreateSessionRequest {
+                        config: Some(cfg),
+                        ..Default::default()
+                    })
                     .await;
                 if let Ok(r) = &r {
                     let r = r.get_ref();

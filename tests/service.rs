@@ -121,7 +121,10 @@ async fn create(
     cfg: proto::SessionConfig,
 ) -> (String, String) {
     let r = client
-        .create_session(proto::CreateSessionRequest { config: Some(cfg) })
+        .create_session(proto::CreateSessionRequest {
+            config: Some(cfg),
+            ..Default::default()
+        })
         .await
         .expect("session created")
         .into_inner();
@@ -358,7 +361,10 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         ),
     ] {
         let e = client
-            .create_session(proto::CreateSessionRequest { config: Some(cfg) })
+            .create_session(proto::CreateSessionRequest {
+                config: Some(cfg),
+                ..Default::default()
+            })
             .await
             .unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument);
@@ -502,6 +508,7 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
     let e = client
         .create_session(proto::CreateSessionRequest {
             config: Some(grid_config(8, 6)),
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -928,6 +935,7 @@ async fn create_session_adopts_the_affinity_key_as_the_session_id() {
     let create_with = |key: &'static str| {
         let mut req = tonic::Request::new(proto::CreateSessionRequest {
             config: Some(grid_config(PPL, LINES)),
+            ..Default::default()
         });
         req.metadata_mut()
             .insert("x-sqdm-session-id", key.parse().unwrap());

@@ -24,6 +24,7 @@ pub async fn open_scan(
     let created = client
         .create_session(proto::CreateSessionRequest {
             config: Some(config),
+            ..Default::default()
         })
         .await
         .unwrap()

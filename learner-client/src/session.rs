@@ -22,6 +22,9 @@ pub struct CreateOptions {
     pub api_key: Option<String>,
     /// The affinity key (and so the session id); `None` = a fresh random one.
     pub affinity_key: Option<String>,
+    /// Prime the session with another one's lines (`CreateSessionRequest.prior_session`): that
+    /// session's handle (its token authorises the read).
+    pub prior_session: Option<SessionHandle>,
 }
 
 /// What names a session to the server: enough to attach to it again from another process or
@@ -113,6 +116,10 @@ impl LearnerSession {
         let req = with_metadata(
             proto::CreateSessionRequest {
                 config: Some(config),
+                prior_session: options.prior_session.as_ref().map(|h| proto::PriorSession {
+                    session_id: h.session_id.clone(),
+                    token: h.token.clone(),
+                }),
             },
             &key,
             options.api_key.as_deref(),

@@ -524,6 +524,7 @@ mod tests {
             fit: FitSummary::default(),
             predictor: Predictor::Gp,
             guard: None,
+            prior: None,
         };
         feed.prediction(&p, &[(Predictor::Gp, 0.01)]);
         feed.line(&line(1, 0.6));
@@ -551,6 +552,7 @@ mod tests {
             points_used: 3,
             current_guard: None,
             next_guard: None,
+            predictor: Predictor::Gp,
         };
         feed.pixels(2, 0, &[0.1, 0.2], &[], Some(&p));
         let p2 = PixelPrediction {

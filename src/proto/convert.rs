@@ -8,8 +8,8 @@ use crate::gp::prior::Prior;
 use crate::session::{
     Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
     LineInput, LinePrediction, PixelPrediction, PixelsInput, Policy, PredictionKind, Predictor,
-    PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
-    epoch_seconds,
+    PriorConfig, PriorMap, PriorReport, PriorStatus, SessionConfig, SessionError, SessionInfo,
+    SessionSpec, SessionState, SodConfig, epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -58,6 +58,7 @@ sqdm_proto::wire_enum! {
         PreviousLine => PreviousLine,
         Linear => Linear,
         MeasuredLine => MeasuredLine,
+        Prior => Prior,
     } absent => Unspecified
 }
 
@@ -166,6 +167,13 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             bias_min_v: c.bias_min_v,
             bias_max_v: c.bias_max_v,
             max_step_v: c.max_step_v,
+            prior: c.prior.as_ref().map(|p| {
+                std::sync::Arc::new(PriorMap {
+                    values: p.values.clone(),
+                    valid: p.valid.clone(),
+                    source_session_id: p.source_session_id.clone(),
+                })
+            }),
         })
     }
 }
@@ -231,14 +239,46 @@ impl From<&SessionConfig> for super::SessionConfig {
             bias_min_v: c.bias_min_v,
             bias_max_v: c.bias_max_v,
             max_step_v: c.max_step_v,
+            prior: c.prior.as_ref().map(|p| super::PriorMap {
+                values: p.values.clone(),
+                valid: p.valid.clone(),
+                source_session_id: p.source_session_id.clone(),
+                valid_pixels: p.valid_pixels() as u32,
+            }),
         }
     }
 }
 
 impl From<&SessionSpec> for super::SessionConfig {
-    /// The config as the client sees it, every default filled in.
+    /// The config as the client sees it, every default filled in; a prior map is echoed by its
+    /// source and size, not its values (the store keeps them: `From<&SessionConfig>`).
     fn from(s: &SessionSpec) -> Self {
-        Self::from(&s.to_config())
+        let mut c = Self::from(&s.to_config());
+        if let Some(p) = c.prior.as_mut() {
+            p.values = Vec::new();
+            p.valid = Vec::new();
+        }
+        c
+    }
+}
+
+impl From<&PriorReport> for super::PriorReport {
+    fn from(r: &PriorReport) -> Self {
+        let (status, reason) = match &r.status {
+            PriorStatus::InUse => (super::prior_report::Status::InUse, String::new()),
+            PriorStatus::Rejected(why) => (super::prior_report::Status::Rejected, why.clone()),
+        };
+        Self {
+            status: status as i32,
+            reason,
+            scale: if r.scale.is_finite() { r.scale } else { 0.0 },
+            explained: if r.explained.is_finite() {
+                r.explained
+            } else {
+                0.0
+            },
+            lines_served: r.lines_served,
+        }
     }
 }
 
@@ -310,6 +350,7 @@ impl From<PixelPrediction> for super::PixelPrediction {
             points_used: p.points_used,
             current_guard: Wire::wire_or_absent(p.current_guard),
             next_guard: Wire::wire_or_absent(p.next_guard),
+            predictor: p.predictor.wire(),
         }
     }
 }
@@ -352,6 +393,7 @@ impl From<LinePrediction> for super::LinePrediction {
             points_used: p.points_used,
             predictor: p.predictor.wire(),
             guard: Wire::wire_or_absent(p.guard),
+            prior: p.prior.as_ref().map(Into::into),
         }
     }
 }
@@ -395,6 +437,7 @@ impl From<&SessionInfo> for super::SessionInfo {
             max_step_v: i.guard_bounds.map_or(0.0, |b| b.max_step),
             esc_lag_gain: i.esc_lag_gain.unwrap_or(0.0),
             esc_tau_in_force_s: i.esc_tau_in_force_s.unwrap_or(0.0),
+            prior: i.prior.as_ref().map(Into::into),
         }
     }
 }

@@ -4,7 +4,7 @@
 //! types and [`StreamEvent`]s; the gRPC and HTTP adapters encode them.
 //!
 //! Parts: `ids` (session ids, tokens, replica ids), `registry` (create, restore, authorise,
-//! close, evict), `predict` (`Predict` at points), `slot` (one live session and its marks),
+//! close, evict), `predict` (`Predict` at points), `prime` (another session's lines as a prior map), `slot` (one live session and its marks),
 //! `event` (what a stream carries), [`stream`] (a stream's lines, chunks and events, in order),
 //! `fits` (the fit scheduling), [`deadline`] (the deadline policy), [`pool`] (the fit workers).
 //!
@@ -20,6 +20,7 @@ mod fits;
 mod ids;
 pub mod pool;
 mod predict;
+mod prime;
 mod registry;
 mod slot;
 pub mod stream;
@@ -33,6 +34,7 @@ pub use error::ServiceError;
 pub use event::{Opened, StreamEvent, Subscriber};
 pub use ids::{AFFINITY_HEADER, check_replica_id, check_requested_id};
 pub use predict::PointPrediction;
+pub use prime::PriorSessionRef;
 pub use registry::{Created, evict_idle_sessions};
 pub use slot::Slot;
 

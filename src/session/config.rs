@@ -192,6 +192,32 @@ pub struct SessionConfig {
     pub bias_max_v: f64,
     /// Largest served change from the line measured last, V; 0 = derived.
     pub max_step_v: f64,
+    /// A map of the same grid the session starts from ([`super::prior`]); shared, never copied.
+    pub prior: Option<std::sync::Arc<PriorMap>>,
+}
+
+/// A prior map: the other dip's scan, or any map of the same grid, row-major.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PriorMap {
+    /// `pixels_per_line x lines` values, V.
+    pub values: Vec<f64>,
+    /// One per value, or empty = all valid.
+    pub valid: Vec<bool>,
+    /// The session the map was taken from; empty for a map the client sent.
+    pub source_session_id: String,
+}
+
+impl PriorMap {
+    /// Whether pixel `k` (row-major) holds a value.
+    pub fn is_valid(&self, k: usize) -> bool {
+        self.valid.get(k).copied().unwrap_or(true)
+            && self.values.get(k).is_some_and(|v| v.is_finite())
+    }
+
+    /// Valid pixels.
+    pub fn valid_pixels(&self) -> usize {
+        (0..self.values.len()).filter(|&k| self.is_valid(k)).count()
+    }
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left

@@ -10,6 +10,7 @@
 //! - [`line`]: line checks ([`LineInput`] -> [`ScanLine`]).
 //! - [`forecast`]: the feedforward policy: per line the GP, the previous line or linear
 //!   extrapolation, by their one-line-ahead errors on the lines measured.
+//! - [`prior`]: a prior map (the other dip's scan) as one more candidate, and its rejection.
 //! - [`guard`]: the last check of every value served (finite, within the envelope, a bounded
 //!   step from the line measured last), with the measured line as the fallback.
 //! - [`spec`]: the config as run ([`SessionSpec`]).
@@ -38,6 +39,7 @@ pub mod line;
 pub mod machine;
 pub mod outcome;
 pub mod pixels;
+pub mod prior;
 pub mod rate;
 pub mod spec;
 
@@ -45,7 +47,7 @@ pub use conditioning::predict_with;
 pub use config::SessionLimits;
 pub use config::{
     DEFAULT_FIT_BUDGET_FRACTION, Dip, Grid, InitialHyperparameters, MAX_GRID_SIDE, MAX_LABEL_BYTES,
-    PriorConfig, SessionConfig, SessionDefaults, SodConfig,
+    PriorConfig, PriorMap, SessionConfig, SessionDefaults, SodConfig,
 };
 pub use error::SessionError;
 pub use fit::{FitJob, FitResult};
@@ -58,6 +60,7 @@ pub use outcome::{
     SessionInfo, SessionState, Timeliness, epoch_seconds,
 };
 pub use pixels::{PixelPrediction, PixelsInput, PixelsOutcome};
+pub use prior::{PriorModel, PriorReport, PriorStatus};
 pub use spec::{NamedPrior, SessionSpec};
 
 #[cfg(test)]

@@ -132,6 +132,8 @@ pub struct LinePrediction {
     pub predictor: Predictor,
     /// Why the guard replaced the prediction by the measured line, if it did.
     pub guard: Option<GuardReason>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// What happened to a received line.
@@ -250,6 +252,8 @@ pub struct SessionInfo {
     /// The ESC time constant the session corrects with: the stated one unless the measured
     /// lines contradict it, s.
     pub esc_tau_in_force_s: Option<f64>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

@@ -79,6 +79,43 @@ pub struct SessionSpec {
     /// Learned inducing inputs or spectral points at most (the server's `--max-inducing`; not
     /// part of the client's config).
     pub max_inducing: usize,
+    /// The prior map, checked against the grid.
+    pub prior: Option<std::sync::Arc<super::config::PriorMap>>,
+}
+
+/// `config.prior`: one value per pixel of the grid (valid ones finite and within the input
+/// range), a valid mask of the same length or none, and at least one valid pixel.
+fn check_prior(
+    cfg: &SessionConfig,
+    grid: &Grid,
+) -> Result<Option<std::sync::Arc<super::config::PriorMap>>, SessionError> {
+    let Some(p) = &cfg.prior else {
+        return Ok(None);
+    };
+    let n = grid.pixels_per_line as usize * grid.lines as usize;
+    if p.values.len() != n {
+        return Err(invalid(format!(
+            "config.prior.values has {} entries, expected pixels_per_line x lines = {n}",
+            p.values.len()
+        )));
+    }
+    if !p.valid.is_empty() && p.valid.len() != n {
+        return Err(invalid(format!(
+            "config.prior.valid has {} entries, expected 0 or {n}",
+            p.valid.len()
+        )));
+    }
+    for (k, &v) in p.values.iter().enumerate() {
+        if p.valid.get(k).copied().unwrap_or(true) && !(v.is_finite() && v.abs() <= 100.0) {
+            return Err(invalid(format!(
+                "config.prior.values[{k}] must be finite and within [-100, 100] V, got {v}"
+            )));
+        }
+    }
+    if p.valid_pixels() == 0 {
+        return Err(invalid("config.prior has no valid pixel"));
+    }
+    Ok(Some(p.clone()))
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -458,6 +495,7 @@ impl SessionSpec {
             esc_lag: check_esc_lag(cfg)?,
             guard: check_guard_limits(cfg)?,
             max_inducing: defaults.limits.max_inducing.max(1),
+            prior: check_prior(cfg, &grid)?,
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;
@@ -535,6 +573,7 @@ impl SessionSpec {
             bias_min_v: self.guard.bias.map_or(0.0, |b| b.0),
             bias_max_v: self.guard.bias.map_or(0.0, |b| b.1),
             max_step_v: self.guard.max_step.unwrap_or(0.0),
+            prior: self.prior.clone(),
         }
     }
 }

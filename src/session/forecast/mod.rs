@@ -43,15 +43,18 @@ pub enum Predictor {
     /// The last measured line as measured, with no lag correction: the guard's fallback, and
     /// with the lag known the baseline of SELECT.
     MeasuredLine,
+    /// The prior map's prediction (`super::prior`).
+    Prior,
 }
 
 impl Predictor {
     /// Every predictor, in the order ties are broken (the GP first).
-    pub const ALL: [Predictor; 4] = [
+    pub const ALL: [Predictor; 5] = [
         Predictor::Gp,
         Predictor::PreviousLine,
         Predictor::Linear,
         Predictor::MeasuredLine,
+        Predictor::Prior,
     ];
 
     /// Lower-case name for metrics labels and views.
@@ -61,6 +64,7 @@ impl Predictor {
             Predictor::PreviousLine => "previous_line",
             Predictor::Linear => "linear",
             Predictor::MeasuredLine => "measured_line",
+            Predictor::Prior => "prior",
         }
     }
 }
@@ -135,6 +139,8 @@ pub struct Selector {
     served: BTreeMap<Predictor, u64>,
     /// The predictor [`Self::choose`] picked last (the guard may still replace it).
     last_pick: Option<Predictor>,
+    /// The same, kept (the pixel path serves the prior while the line path chose it).
+    last_choice: Option<Predictor>,
     /// Linear extrapolation is the replacement candidate over the GP only below this fraction
     /// of the GP's recent error.
     linear_margin: f64,

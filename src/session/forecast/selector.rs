@@ -19,6 +19,7 @@ impl Selector {
             scores: BTreeMap::new(),
             served: BTreeMap::new(),
             last_pick: None,
+            last_choice: None,
             linear_margin: 1.0,
         }
     }
@@ -161,6 +162,11 @@ impl Selector {
         }
     }
 
+    /// The predictor the last prediction chose (before the guard).
+    pub fn last_choice(&self) -> Option<Predictor> {
+        self.last_choice
+    }
+
     /// Predictions served per predictor.
     pub fn served(&self) -> &BTreeMap<Predictor, u64> {
         &self.served
@@ -179,6 +185,19 @@ impl Selector {
         gp: Vec<f64>,
         previous: Option<&[f64]>,
         before: Option<&[f64]>,
+    ) -> (Vec<f64>, Predictor) {
+        self.choose_with_prior(target, gp, previous, before, None)
+    }
+
+    /// [`Self::choose`] with the prior map's prediction as one more candidate (`None`: no prior,
+    /// or rejected).
+    pub fn choose_with_prior(
+        &mut self,
+        target: u32,
+        gp: Vec<f64>,
+        previous: Option<&[f64]>,
+        before: Option<&[f64]>,
+        prior: Option<Vec<f64>>,
     ) -> (Vec<f64>, Predictor) {
         let n = gp.len();
         let measured = previous.filter(|p| p.len() == n).map(<[f64]>::to_vec);
@@ -208,6 +227,9 @@ impl Selector {
         {
             cands.push((Predictor::MeasuredLine, m));
         }
+        if let Some(p) = prior.filter(|p| p.len() == n && p.iter().all(|v| v.is_finite())) {
+            cands.push((Predictor::Prior, p));
+        }
         let pick = match self.policy {
             Policy::Gp => Predictor::Gp,
             Policy::Select { margin, .. } => self.select(&cands, margin),
@@ -219,6 +241,7 @@ impl Selector {
             .unwrap_or_else(|| cands[0].1.clone());
         *self.served.entry(pick).or_default() += 1;
         self.last_pick = Some(pick);
+        self.last_choice = Some(pick);
         if self.lag.is_some() {
             self.served_means.insert(target, chosen.clone());
         }
@@ -263,6 +286,16 @@ impl Selector {
             (Some(g), Some(l)) if l < self.linear_margin * g => Some((Predictor::Linear, l)),
             (Some(g), _) => Some((Predictor::Gp, g)),
             (None, l) => l.map(|l| (Predictor::Linear, l)),
+        };
+        // The prior map: before any line is scored the client's map is the best guess there is;
+        // after, it competes on its recent error like the others.
+        if has(Predictor::Prior) && mse(baseline).is_none() {
+            return Predictor::Prior;
+        }
+        let best = match (best, mse(Predictor::Prior)) {
+            (Some((_, e)), Some(p)) if p < e => Some((Predictor::Prior, p)),
+            (None, Some(p)) => Some((Predictor::Prior, p)),
+            (b, _) => b,
         };
         // The ESC loses the dip on the worst pixel, not on the RMS: with the lag known (short
         // scan times) a replacement must also not have been further off than the baseline on

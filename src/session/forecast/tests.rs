@@ -46,6 +46,7 @@ fn select_starts_with_the_previous_line_and_follows_the_best_recent_predictor() 
             Predictor::Gp => assert_eq!(m[0], target as f64 + gp_off),
             Predictor::Linear => {}
             Predictor::MeasuredLine => panic!("a candidate only with the lag known"),
+            Predictor::Prior => panic!("no prior offered"),
         }
         s.observe(target, &truth(target), &[], None);
     }

@@ -99,6 +99,12 @@ impl Session {
         let feedforward = (!line.feedforward.is_empty()).then_some(line.feedforward.as_slice());
         self.selector
             .observe(index, &line.values, &line.valid, feedforward);
+        if let Some(p) = self.prior.as_mut() {
+            p.scored(
+                self.selector.recent_mse(Predictor::Prior),
+                self.selector.baseline_mse(),
+            );
+        }
         self.observe_guard(&line);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.fit
@@ -107,6 +113,7 @@ impl Session {
         self.newest = Some(index);
         self.data_version += 1;
         self.updated_at = SystemTime::now();
+        self.refit_prior();
 
         let target = index + 1;
         self.last_conditioning_reused = None;
@@ -175,7 +182,21 @@ impl Session {
         };
         let (previous, before) = (line(Some(source)), line(source.checked_sub(1)));
         let target = source + 1;
-        let (mut mean, mut predictor) = self.selector.choose(target, p.mean, previous, before);
+        // The prior extrapolates the line as the GP trains on it (the lag undone where known).
+        let prior = self.prior.as_ref().and_then(|m| {
+            self.lines
+                .contains_key(&source)
+                .then(|| m.predict_line(target, self.training_values(source)))
+                .flatten()
+        });
+        let (mut mean, mut predictor) = self
+            .selector
+            .choose_with_prior(target, p.mean, previous, before, prior);
+        if predictor == Predictor::Prior
+            && let Some(m) = self.prior.as_mut()
+        {
+            m.served();
+        }
         let mut variance = p.var;
         // A model was conditioned on valid pixels of stored lines, so there is a reference;
         // without one nothing is served.
@@ -206,6 +227,7 @@ impl Session {
             model_version: self.model_version,
             points_used: post.points_used() as u32,
             fit: self.fit.summary().clone(),
+            prior: self.prior_report(),
         })
     }
 

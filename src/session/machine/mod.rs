@@ -37,6 +37,7 @@ use super::guard::{self, Bounds, Guard, GuardReason, ServedPath};
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{FitSummary, LinePrediction, Phase, SessionInfo, SessionState};
 use super::pixels::PixelState;
+use super::prior::{PriorModel, PriorReport};
 use super::spec::SessionSpec;
 use crate::gp::spec::CheckedSpec;
 use crate::gp::types::{Dataset, Hyperparameters, Posterior};
@@ -75,6 +76,9 @@ pub struct Session {
     pub(super) pixels: PixelState,
     /// The last check of everything served (not persisted: rebuilt from the stored lines).
     pub(super) guard: Guard,
+    /// The prior map and what was learned of it (not persisted: refitted from the stored
+    /// lines, judged afresh).
+    pub(super) prior: Option<PriorModel>,
 }
 
 impl Session {
@@ -85,7 +89,15 @@ impl Session {
         let selector = Selector::new(spec.feedforward, spec.esc_lag)
             .with_linear_margin(spec.selection_linear_margin);
         let guard = Guard::new(spec.guard);
+        let prior = spec.prior.clone().map(|m| {
+            PriorModel::new(
+                m,
+                spec.grid.pixels_per_line as usize,
+                spec.grid.lines as usize,
+            )
+        });
         Ok(Self {
+            prior,
             spec,
             checked,
             lines: BTreeMap::new(),
@@ -390,6 +402,46 @@ impl Session {
             guard_bounds: self.guard.bounds(),
             esc_lag_gain: self.selector.lag().map(|l| l.gain()),
             esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
+            prior: self.prior_report(),
+        }
+    }
+
+    /// How the prior map fares, if the session has one.
+    pub fn prior_report(&self) -> Option<PriorReport> {
+        self.prior.as_ref().map(PriorModel::report)
+    }
+
+    /// Refits the prior's scale on the recent stored lines up to the newest, as the session
+    /// trains on them.
+    pub(super) fn refit_prior(&mut self) {
+        let Some(newest) = self.newest else { return };
+        if self.prior.is_none() {
+            return;
+        }
+        let keys: Vec<u32> = self
+            .lines
+            .range(..=newest)
+            .rev()
+            .take(5)
+            .map(|(&k, _)| k)
+            .collect();
+        let owned: Vec<(u32, Vec<f64>, Vec<bool>)> = keys
+            .into_iter()
+            .rev()
+            .map(|k| {
+                (
+                    k,
+                    self.training_values(k).to_vec(),
+                    self.lines[&k].valid.clone(),
+                )
+            })
+            .collect();
+        let recent: Vec<(u32, &[f64], &[bool])> = owned
+            .iter()
+            .map(|(k, v, ok)| (*k, v.as_slice(), ok.as_slice()))
+            .collect();
+        if let Some(p) = self.prior.as_mut() {
+            p.refit(&recent);
         }
     }
 

@@ -23,6 +23,7 @@ impl Session {
             guard: &mut self.guard,
             has_posterior: self.posterior.is_some(),
             model_version: self.model_version,
+            prior: self.prior.as_mut(),
         };
         (&mut self.pixels, view)
     }

@@ -53,6 +53,7 @@ impl Session {
             }
         }
         s.points_anchor = s.active_lines().first().copied();
+        s.refit_prior();
         Ok(s)
     }
 

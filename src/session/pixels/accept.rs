@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use super::super::config::SessionDefaults;
 use super::super::error::SessionError;
+use super::super::forecast::Predictor;
 use super::super::guard::{self, ServedPath, measured_reference};
 use super::super::line::LineInput;
 use super::{LineInProgress, PixelPrediction, PixelState, PixelsInput, PixelsOutcome, SessionView};
@@ -71,6 +72,8 @@ impl PixelState {
             }
         }
         let filled = line.values.len();
+        // What the prior continues the line from: the pixels as the window trains on them.
+        let train_so_far = guard::filled(&line.train, &line.valid);
         if model.is_ok()
             && let Some(inc) = self.inc.as_mut()
         {
@@ -119,7 +122,15 @@ impl PixelState {
                 (None, Some(l)) => guard::filled(&l.values, &l.valid),
                 (None, None) => None,
             };
-            Some(model.and_then(|()| self.pixel_prediction(view, index, filled as u32, so_far)))
+            let from = filled as u32;
+            let train = train_so_far.unwrap_or_default();
+            Some(match model {
+                Ok(()) => self
+                    .pixel_prediction(view, index, from, so_far)
+                    .map(|p| self.with_prior(view, p, &train)),
+                // Before the session's first line (no hyperparameters) the prior alone predicts.
+                Err(e) => self.prior_only(view, index, &train, so_far).ok_or(e),
+            })
         };
         Ok(PixelsOutcome {
             prediction,
@@ -198,8 +209,158 @@ impl PixelState {
             noise_variance: cur.noise_var,
             model_version: view.model_version,
             points_used,
+            predictor: if current_guard.is_some() {
+                Predictor::MeasuredLine
+            } else {
+                Predictor::Gp
+            },
             current_guard,
             next_guard,
+        })
+    }
+
+    /// The prior's line `index` before the previous one, as the pixel path trains on it.
+    fn previous_train<'a>(&'a self, view: &'a SessionView<'_>, index: u32) -> Option<&'a [f64]> {
+        let prev = view.lines.get(&index.checked_sub(1)?)?;
+        Some(self.training_values(prev, view.selector))
+    }
+
+    /// `p` with the prior's rest of the line and next line in place of the GP's, while the line
+    /// path chose the prior (its recent one-line-ahead error is the best); the GP's variances
+    /// stay. Through the guard, as the GP's were.
+    fn with_prior(
+        &self,
+        view: &mut SessionView<'_>,
+        mut p: PixelPrediction,
+        train: &[f64],
+    ) -> PixelPrediction {
+        if view.selector.last_choice() != Some(Predictor::Prior)
+            || p.current_guard.is_some()
+            || p.next_guard.is_some()
+        {
+            return p;
+        }
+        let Some(prior) = view.prior.as_deref() else {
+            return p;
+        };
+        let previous = self.previous_train(view, p.line_index);
+        let Some(rest) = prior.predict_rest(p.line_index, train, previous) else {
+            return p;
+        };
+        let next = p.next_line.and_then(|l| {
+            let whole: Vec<f64> = train.iter().chain(&rest).copied().collect();
+            prior.predict_line(l, &whole)
+        });
+        let (Some(reference), true) = (
+            p.line_index
+                .checked_sub(1)
+                .and_then(|k| measured_reference(view.lines, k))
+                .or_else(|| measured_reference(view.lines, u32::MAX)),
+            rest.len() == p.current_mean.len(),
+        ) else {
+            return p;
+        };
+        let bounds = view.guard.bounds();
+        let from = p.first_pixel as usize;
+        if guard::check_against(bounds, &rest, &p.current_variance, &reference[from..]).is_some() {
+            return p;
+        }
+        if let Some(nm) = &next {
+            let mut next_ref = reference.clone();
+            let n = train.len().min(next_ref.len());
+            next_ref[..n].copy_from_slice(&train[..n]);
+            if nm.len() != p.next_mean.len()
+                || guard::check_against(bounds, nm, &p.next_variance, &next_ref).is_some()
+            {
+                return p;
+            }
+        }
+        p.current_mean = rest;
+        if let Some(nm) = next {
+            p.next_mean = nm;
+        }
+        p.predictor = Predictor::Prior;
+        if let Some(prior) = view.prior.as_deref_mut() {
+            prior.served();
+        }
+        p
+    }
+
+    /// The prior's prediction when there is no model yet (the scan's first line, before the
+    /// session's first line): the rest of the line from the pixels so far, the next line from
+    /// that. Its variance is the guard's fallback's. Through the guard against the pixels so far
+    /// (there is no measured line yet). `None` without a usable prior.
+    fn prior_only(
+        &self,
+        view: &mut SessionView<'_>,
+        index: u32,
+        train: &[f64],
+        so_far: Option<Vec<f64>>,
+    ) -> Option<PixelPrediction> {
+        let n = view.spec.grid.pixels_per_line as usize;
+        let previous = self.previous_train(view, index);
+        let fitted;
+        let prior = match previous {
+            Some(_) => view.prior.as_deref()?,
+            None => {
+                fitted = view.prior.as_deref()?.with_line_in_progress(index, train);
+                &fitted
+            }
+        };
+        let mut current_mean = prior.predict_rest(index, train, previous)?;
+        let next = (index + 1 < view.spec.grid.lines).then_some(index + 1);
+        let whole: Vec<f64> = train.iter().chain(&current_mean).copied().collect();
+        let mut next_mean = match next {
+            Some(l) => prior.predict_line(l, &whole)?,
+            None => Vec::new(),
+        };
+        let fallback = view.selector.baseline_mse();
+        let var = fallback.unwrap_or(guard::MIN_STEP_V * guard::MIN_STEP_V);
+        let mut current_variance = vec![var; current_mean.len()];
+        let mut next_variance = vec![var; next_mean.len()];
+        let mut reference = so_far.unwrap_or_else(|| train.to_vec());
+        let last = *reference.last()?;
+        reference.resize(n, last);
+        let from = train.len().min(n);
+        let current_guard = view.guard.apply(
+            ServedPath::Pixel,
+            &mut current_mean,
+            &mut current_variance,
+            &reference[from..],
+            fallback,
+        );
+        let next_guard = match next {
+            Some(_) => view.guard.apply(
+                ServedPath::Pixel,
+                &mut next_mean,
+                &mut next_variance,
+                &reference,
+                fallback,
+            ),
+            None => None,
+        };
+        let predictor = if current_guard.is_some() || next_guard.is_some() {
+            Predictor::MeasuredLine
+        } else {
+            if let Some(p) = view.prior.as_deref_mut() {
+                p.served();
+            }
+            Predictor::Prior
+        };
+        Some(PixelPrediction {
+            line_index: index,
+            first_pixel: from as u32,
+            current_mean,
+            current_variance,
+            next_line: next,
+            next_mean,
+            next_variance,
+            noise_variance: 0.0,
+            model_version: view.model_version,
+            points_used: 0,
+            current_guard,
+            next_guard,
+            predictor,
         })
     }
 }

@@ -91,6 +91,8 @@ pub struct PixelPrediction {
     pub points_used: u32,
     /// Why the guard replaced `current_mean` (by the line measured last), if it did.
     pub current_guard: Option<GuardReason>,
+    /// Which predictor made the means: the GP, the prior, or the measured line (the guard).
+    pub predictor: crate::session::forecast::Predictor,
     /// Why the guard replaced `next_mean` (by the line in progress so far, then the line
     /// measured last), if it did.
     pub next_guard: Option<GuardReason>,
@@ -144,6 +146,8 @@ pub(crate) struct SessionView<'a> {
     pub(crate) has_posterior: bool,
     /// The session's model version.
     pub(crate) model_version: u64,
+    /// The prior map, if the session has one.
+    pub(crate) prior: Option<&'a mut crate::session::prior::PriorModel>,
 }
 
 /// The pixel path's state in a session.

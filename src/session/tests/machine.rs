@@ -91,6 +91,7 @@ fn select_serves_the_previous_line_once_the_gp_overshoots_and_says_so() {
             Predictor::PreviousLine => assert_eq!(p.mean, surface(p.source_line)),
             Predictor::Linear => {}
             Predictor::MeasuredLine => panic!("no lag known and no guard replacement: {p:?}"),
+            Predictor::Prior => panic!("the session has no prior: {p:?}"),
         }
     }
     // Well after the rise ended the flat surface is predicted exactly by the previous line.

@@ -100,6 +100,12 @@ pub trait Feedforward: Send {
     fn start(&mut self, _grid: &Grid, _dip: Dip, _backward_s: f64) -> Result<(), FeedforwardError> {
         Ok(())
     }
+    /// Line 0's feedforward, from the initial spectrum's estimate `v00` of its first pixel
+    /// (a source with a prior map of the surface); `None` = the constant `v00` (every other
+    /// source).
+    fn first_line(&mut self, _v00: f64) -> Result<Option<Vec<f64>>, FeedforwardError> {
+        Ok(None)
+    }
     /// Line `line` (the last of `measured`) is complete; predict line `line + 1` within
     /// `backward_s` seconds. Not called after the last line.
     fn predict_next(

@@ -13,7 +13,8 @@
 //!   [`error`]: what running can fail with.
 //! - [`sweep`]: MSE against scan time over sources, surfaces and dips; [`reproduce`]: the paper's
 //!   experiments; [`family`]: the family benchmark against previous line and the oracle;
-//!   [`load`]: N simulated microscopes against one learner.
+//!   [`load`]: N simulated microscopes against one learner; [`primed`]: both dips, the second
+//!   primed by the first's session.
 #![warn(missing_docs)]
 // `!(x > 0.0)` is how the configs reject NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -27,6 +28,7 @@ pub mod learner;
 pub mod load;
 pub mod oracle;
 pub mod plant;
+pub mod primed;
 pub mod report;
 pub mod reproduce;
 pub mod run;

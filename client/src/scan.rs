@@ -6,7 +6,9 @@
 //! and dwells `t_px` on each (the true V is the pixel's reference value for the whole dwell).
 //!
 //! Start of a scan: an initial spectrum at pixel (0, 0) locates the dip, so line 0 is scanned with
-//! a constant `V_FF = V(0, 0) + start_offset_v` and the ESC alone, for every feedforward source.
+//! a constant `V_FF = V(0, 0) + start_offset_v` and the ESC alone, for every feedforward source
+//! but a learner primed with a map of the surface (the other dip's scan), whose line 0 comes from
+//! that map and `V(0, 0)`.
 //! Start of each later line: `V_FF` is the source's prediction (the previous line where it has
 //! none) and the ESC integrator is reset to zero, i.e. to the feedforward; the high-pass restarts
 //! and the sensor reads the settled spectrum at the new bias (the backward scan was long).
@@ -195,8 +197,11 @@ pub fn run_scan(
     let mut measured: Vec<Vec<f64>> = Vec::with_capacity(h);
     let mut lines = Vec::with_capacity(h);
     let mut aborted = None;
-    let mut vff = vec![reference[0] + cfg.start_offset_v; w];
-    let mut kind = FfKind::Constant;
+    let v00 = reference[0] + cfg.start_offset_v;
+    let (mut vff, mut kind) = match ff.first_line(v00)? {
+        Some(v) if v.len() == w && v.iter().all(|x| x.is_finite()) => (v, FfKind::Provisional),
+        _ => (vec![v00; w], FfKind::Constant),
+    };
     let mut learner: Option<LearnerLineStats> = None;
     let mut feedforward = Vec::with_capacity(h);
     let mut predicted_std = Vec::with_capacity(h);

@@ -153,6 +153,7 @@ async fn create_carries_the_api_key_and_the_affinity_key_becomes_the_session_id(
     let opts = CreateOptions {
         api_key: Some("test-key-0123".into()),
         affinity_key: Some(key.clone()),
+        ..Default::default()
     };
     let s = LearnerSession::create_with(client, config(), &opts)
         .await

@@ -118,11 +118,18 @@ class Client:
                 time.sleep(delay)
 
     def create_session(self, config: SessionConfig | pb2.SessionConfig, *, affinity_key: str | None = None,
+                       prior: "Session | tuple[str, str] | None" = None,
+                       prior_map: npt.ArrayLike | None = None,
                        timeout: float = 10.0) -> "Session":
         """Creates a session (the server fills in every default of ``config``).
 
         Args:
             config: A :class:`SessionConfig` (or the ``SessionConfig`` message itself).
+            prior: Prime the session with another session's scan (the other dip of the same
+                image, same grid): a :class:`Session` or ``(session_id, token)``; its lines
+                become this session's prior map (docs/design/primed-dips.md).
+            prior_map: Prime it with a map instead: ``(lines, pixels_per_line)`` volts, NaN
+                where not measured.
             affinity_key: The ``x-sqdm-session-id`` to send (16-64 of [A-Za-z0-9_-]); it
                 becomes the session id (prefixed ``rN-`` by a replica with a replica id; every
                 later call sends the id returned). Default: 32 random hex digits.
@@ -141,7 +148,28 @@ class Client:
         md = [(AFFINITY_HEADER, key), *self.auth_metadata()]
         if isinstance(config, SessionConfig):
             config = config.to_proto()
-        resp = self._unary("CreateSession", pb2.CreateSessionRequest(config=config), md, timeout, False)
+        req = pb2.CreateSessionRequest(config=config)
+        if prior is not None and prior_map is not None:
+            raise errors.InvalidInput("prior and prior_map are exclusive: pass one")
+        if prior is not None:
+            sid, token = (prior.id, prior.token) if isinstance(prior, Session) else prior
+            req.prior_session.session_id = str(sid)
+            req.prior_session.token = str(token)
+        if prior_map is not None:
+            import numpy as np
+
+            m = np.asarray(prior_map, dtype=np.float64)
+            g = req.config.grid
+            if m.shape != (g.lines, g.pixels_per_line):
+                raise errors.InvalidInput(
+                    f"prior_map has shape {m.shape}, expected (lines, pixels_per_line) = "
+                    f"({g.lines}, {g.pixels_per_line})")
+            flat = m.ravel()
+            ok = np.isfinite(flat)
+            req.config.prior.values.extend(np.where(ok, flat, 0.0).tolist())
+            if not ok.all():
+                req.config.prior.valid.extend(ok.tolist())
+        resp = self._unary("CreateSession", req, md, timeout, False)
         # Later calls carry the id the server returned: a replica started with --replica-id
         # prefixes it (`r1-<key>`), and the router routes on that prefix.
         return Session(self, resp.session_id, resp.token, resp.config, resp.session_id)

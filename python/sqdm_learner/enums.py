@@ -129,6 +129,9 @@ class Predictor(WireEnum):
     PREVIOUS_LINE = "previous_line"
     LINEAR = "linear"
     MEASURED_LINE = "measured_line"
+    #: The session's prior map (the other dip's scan): the previous line plus the map's scaled
+    #: change.
+    PRIOR = "prior"
 
 
 class GuardReason(WireEnum):

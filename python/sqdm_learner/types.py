@@ -331,6 +331,30 @@ class FitSummary:
 
 
 @dataclass(frozen=True)
+class PriorReport:
+    """How a session's prior map fares (``SessionInfo.prior``).
+
+    Attributes:
+        status: ``"in_use"`` (offered as a candidate) or ``"rejected"`` (the session learns
+            alone for the rest of the scan; ``reason`` says why).
+        scale: The learned factor between this dip's changes and the map's.
+        explained: Fraction of the measured changes the scaled map explains.
+        lines_served: Predictions the prior made, this scan.
+    """
+
+    status: str
+    reason: str
+    scale: float
+    explained: float
+    lines_served: int
+
+    @classmethod
+    def from_proto(cls, r: Any) -> "PriorReport":
+        name = pb2.PriorReport.Status.Name(r.status).removeprefix("STATUS_").lower()
+        return cls(name, r.reason, r.scale, r.explained, r.lines_served)
+
+
+@dataclass(frozen=True)
 class SessionInfo:
     """``GetSession``'s answer.
 
@@ -350,6 +374,7 @@ class SessionInfo:
         guard_replacements: Predictions the server's guard replaced this scan, by reason.
         envelope_v: ``(min, max)`` volts a served mean may take now (None before a line).
         max_step_v: Largest served change from the line measured last, volts.
+        prior: How the session's prior map fares (None without one).
     """
 
     session_id: str
@@ -374,6 +399,7 @@ class SessionInfo:
     envelope_v: tuple[float, float] | None = None
     max_step_v: float = 0.0
     raw: Any = field(repr=False, compare=False, default=None)
+    prior: PriorReport | None = None
 
     @classmethod
     def from_proto(cls, s: Any) -> "SessionInfo":
@@ -401,6 +427,7 @@ class SessionInfo:
             (s.envelope_min_v, s.envelope_max_v) if s.envelope_max_v > s.envelope_min_v else None,
             s.max_step_v,
             s,
+            PriorReport.from_proto(s.prior) if s.HasField("prior") else None,
         )
 
     @property

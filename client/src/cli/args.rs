@@ -121,6 +121,11 @@ pub(crate) struct ScanArgs {
     /// Dip: minus (V-) or plus (V+).
     #[arg(long, value_enum, default_value = "plus")]
     pub(crate) dip: Dip,
+    /// Both dips with one learner: `both` scans V- then V+ with the second session primed by
+    /// the first's scan; `both-plus-first` the other order. Each dip's outputs go to
+    /// `--out/<vminus|vplus>/`. Needs a learner source.
+    #[arg(long, value_enum, conflicts_with = "live")]
+    pub(crate) dips: Option<sqdm_client::primed::PairOrder>,
     /// Total scan time of the image, s.
     #[arg(long, default_value_t = 1200.0)]
     pub(crate) scan_time: f64,

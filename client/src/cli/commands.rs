@@ -91,6 +91,12 @@ pub(crate) async fn family(a: FamilyArgs) -> anyhow::Result<()> {
         family::esc_table(s),
         family::case_table(s)
     );
+    if !a.primed.is_empty() {
+        print!(
+            "{}",
+            family::primed::primed_markdown(&done.rows, &a.primed, a.threshold)
+        );
+    }
     println!(
         "{} scans in {:.0} s ({} skipped at the time bound, {} failed); wrote {}",
         done.rows.len(),
@@ -133,7 +139,80 @@ pub(crate) async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Prints how a scan ended.
+fn print_result(report: &sqdm_client::report::Report) {
+    match (&report.aborted, report.mse_mv2) {
+        (Some(ab), _) => println!(
+            "ABORTED at line {} pixel {} (t = {:.1} s, |error| = {:.1} mV)",
+            ab.line,
+            ab.pixel,
+            ab.time_s,
+            ab.error_v * 1e3
+        ),
+        (None, Some(m)) => println!(
+            "completed: MSE {:.4} mV^2, normalised MSE {:.3e}",
+            m,
+            report.nmse.unwrap_or(0.0)
+        ),
+        _ => {}
+    }
+}
+
+/// `scan --dips both`: the first dip, then the second primed by the first's session.
+async fn scan_pair(a: ScanArgs, order: sqdm_client::primed::PairOrder) -> anyhow::Result<()> {
+    let o = a.common.settings()?;
+    if a.ff.method().is_none() {
+        anyhow::bail!(
+            "--dips primes the second dip's learner session, and --ff {} uses no learner",
+            a.ff
+        );
+    }
+    let surface = Arc::new(o.surface(a.surface)?);
+    let (client, guard) = learner(&a.common.server, true).await?;
+    let client = client.context("no learner")?;
+    let job = |dip| Job {
+        dip,
+        source: a.ff,
+        plant: o.plant.clone(),
+        esc: a.esc.map_or(o.esc.clone(), |m| m.apply(&o.esc)),
+        scan: ScanConfig {
+            scan_time_s: a.scan_time,
+            ..o.scan.clone()
+        },
+        learner: o.learner.clone(),
+    };
+    let (first, second) = order.dips();
+    eprintln!(
+        "{} {} then {} primed by it, {}",
+        surface.name,
+        first.label(),
+        second.label(),
+        a.ff
+    );
+    let (x, y) =
+        sqdm_client::primed::run_primed_pair(surface.clone(), job(first), job(second), client)
+            .await?;
+    for ((report, outcome), dip, what) in [(x, first, "alone"), (y, second, "primed")] {
+        let dir = a.out.join(dip.tag());
+        write_outputs(&dir, &surface, &report, &outcome)?;
+        print!("{} ({what}): ", dip.label());
+        print_result(&report);
+    }
+    let path = a.out.join("surface.json");
+    surface
+        .save_json(&path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("wrote {}", a.out.display());
+    if let Some(g) = guard {
+        g.shutdown().await;
+    }
+    Ok(())
+}
+
 pub(crate) async fn scan(a: ScanArgs) -> anyhow::Result<()> {
+    if let Some(order) = a.dips {
+        return scan_pair(a, order).await;
+    }
     let mut o = a.common.settings()?;
     if a.live && a.ff.method().is_none() {
         anyhow::bail!(
@@ -178,21 +257,7 @@ pub(crate) async fn scan(a: ScanArgs) -> anyhow::Result<()> {
     surface
         .save_json(&path)
         .with_context(|| format!("writing {}", path.display()))?;
-    match (&report.aborted, report.mse_mv2) {
-        (Some(ab), _) => println!(
-            "ABORTED at line {} pixel {} (t = {:.1} s, |error| = {:.1} mV)",
-            ab.line,
-            ab.pixel,
-            ab.time_s,
-            ab.error_v * 1e3
-        ),
-        (None, Some(m)) => println!(
-            "completed: MSE {:.4} mV^2, normalised MSE {:.3e}",
-            m,
-            report.nmse.unwrap_or(0.0)
-        ),
-        _ => {}
-    }
+    print_result(&report);
     if let Some(s) = &report.learner_summary {
         println!(
             "learner: mean compute {:.3} s/line (max {:.3} s) of {:.2} s backward scan ({:.1} %); refined {} provisional {} fallback {}",

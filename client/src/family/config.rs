@@ -79,6 +79,14 @@ pub struct FamilyArgs {
     /// line-to-line change, 3 widths, plus the ESC's capture range, 2).
     #[arg(long, default_value_t = 0.1)]
     pub envelope_margin_v: f64,
+    /// Also scan each image's second dip with its first dip's map as the learner's prior
+    /// (`both`: V+ primed by V-; `both-plus-first`: V- primed by V+), comma separated; learner
+    /// sources only. The prior is the first dip's scan at its shortest good time.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub primed: Vec<crate::primed::PairOrder>,
+    /// With --primed: also prime the second dip with the next seed's first dip (a wrong prior).
+    #[arg(long)]
+    pub wrong_prior: bool,
 }
 
 /// A list of seeds.
@@ -151,5 +159,10 @@ pub fn len(a: &FamilyArgs) -> usize {
                 .count()
         })
         .sum();
-    cases * a.dips.len() * per_case * a.times.len()
+    let learner_sources = sources(a).iter().filter(|s| s.method().is_some()).count();
+    let random = a.surfaces.contains(&SurfaceKind::Random) && a.seeds.0.len() > 1;
+    let primed_per_case = a.primed.len() * (1 + usize::from(a.wrong_prior && random));
+    cases
+        * (a.dips.len() * per_case + primed_per_case * learner_sources * a.esc.len())
+        * a.times.len()
 }

@@ -16,10 +16,12 @@
 //! its envelope.
 //!
 //! Parts: [`config`] (the arguments and what they imply), [`rows`] (one scan's row and the CSV),
-//! [`summary`] (the arithmetic), [`output`] (tables and files written), [`run`] (the ladder).
+//! [`summary`] (the arithmetic), [`output`] (tables and files written), [`run`] (the ladder),
+//! [`primed`] (the second dip primed by the first, and its arithmetic).
 
 pub mod config;
 pub mod output;
+pub mod primed;
 pub mod rows;
 pub mod run;
 pub mod summary;

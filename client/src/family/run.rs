@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use super::config::{FamilyArgs, sources, stands_in};
 use super::output::{candidates_csv, write_all};
+use super::primed;
 use super::rows::{FamilyRow, rows_from_csv};
 use super::summary::{Summary, summarise};
 use crate::error::RunError;
@@ -17,6 +18,7 @@ use crate::run::{Job, Settings, run_job};
 use crate::scan::ScanConfig;
 use crate::source::Source;
 use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
+use sqdm_learner_client::proto;
 
 /// What [`run`] produced (and wrote to `--out`).
 #[derive(Debug)]
@@ -48,6 +50,7 @@ pub fn resummarise(a: &FamilyArgs, csv: &Path) -> Result<Summary, RunError> {
         &s,
         serde_json::json!({"summarised_from": csv}),
     )?;
+    write_primed(a, &rows)?;
     Ok(s)
 }
 
@@ -136,6 +139,8 @@ pub async fn run(
                             },
                             learner: o.learner.clone(),
                         };
+                        let keep_map =
+                            src.method().is_some() && a.primed.iter().any(|o| o.dips().0 == dip);
                         let (s, sem, client, done, seed) = (
                             s.clone(),
                             sem.clone(),
@@ -186,8 +191,12 @@ pub async fn run(
                                     .and_then(|csv| std::fs::write(&path, csv))
                                     .map_err(RunError::io(&path))?;
                             }
-                            Ok::<_, RunError>(Some(FamilyRow::from_scan(
-                                &report, &outcome, seed, &mismatch, margin,
+                            let map = keep_map.then(|| {
+                                crate::primed::prior_map(&outcome, s.grid.width, s.grid.height)
+                            });
+                            Ok::<_, RunError>(Some((
+                                FamilyRow::from_scan(&report, &outcome, seed, &mismatch, margin),
+                                map,
                             )))
                         }));
                     }
@@ -196,13 +205,31 @@ pub async fn run(
         }
     }
     let (mut rows, mut skipped, mut failures) = (Vec::new(), 0usize, Vec::new());
+    let mut maps = Maps::new();
     for t in tasks {
         match t.await? {
-            Ok(Some(r)) => rows.push(r),
+            Ok(Some((r, map))) => {
+                if let Some(m) = map {
+                    maps.insert(map_key(&r), m);
+                }
+                rows.push(r);
+            }
             Ok(None) => skipped += 1,
             Err(e) => failures.push(e.to_string()),
         }
     }
+    let primed = Primed {
+        a,
+        o: &o,
+        surfaces: &surfaces,
+        sources: &sources,
+        maps: &maps,
+        deadline,
+    };
+    let (more, more_skipped, more_failures) = primed.run(&rows, learner, on_done).await?;
+    rows.extend(more);
+    skipped += more_skipped;
+    failures.extend(more_failures);
     for (surface, dip, src, from, to) in copies {
         let (from, to, src) = (from.to_string(), to.to_string(), src.to_string());
         let same: Vec<FamilyRow> = rows
@@ -237,10 +264,13 @@ pub async fn run(
         "times_s": a.times, "jobs": a.jobs, "elapsed_s": elapsed_s,
         "esc": a.esc.iter().map(EscMismatch::to_string).collect::<Vec<_>>(),
         "envelope_margin_v": a.envelope_margin_v,
+        "primed": a.primed.iter().map(|o| o.name()).collect::<Vec<_>>(),
+        "wrong_prior": a.wrong_prior,
         "skipped_scans": skipped, "failed_scans": failures.len(),
         "learner": o.learner,
     });
     write_all(&a.out, &rows, &summary, meta)?;
+    write_primed(a, &rows)?;
     Ok(FamilyOutcome {
         rows,
         summary,
@@ -248,4 +278,156 @@ pub async fn run(
         failures,
         elapsed_s,
     })
+}
+
+/// `primed.md` under `--out`, with `--primed`.
+fn write_primed(a: &FamilyArgs, rows: &[FamilyRow]) -> Result<(), RunError> {
+    if a.primed.is_empty() {
+        return Ok(());
+    }
+    let path = a.out.join("primed.md");
+    std::fs::write(&path, primed::primed_markdown(rows, &a.primed, a.threshold))
+        .map_err(RunError::io(&path))
+}
+
+/// The first dips' measured maps by (surface, dip, source, esc, scan time's bits).
+type Maps = std::collections::HashMap<(String, String, String, String, u64), proto::PriorMap>;
+
+fn map_key(r: &FamilyRow) -> (String, String, String, String, u64) {
+    (
+        r.surface.clone(),
+        r.dip.clone(),
+        r.source.clone(),
+        r.esc.clone(),
+        r.scan_time_s.to_bits(),
+    )
+}
+
+/// The second pass of `--primed`: the second dip of each image primed by the first dip's map
+/// (at its shortest good time), and with `--wrong-prior` by the next seed's.
+struct Primed<'a> {
+    a: &'a FamilyArgs,
+    o: &'a Settings,
+    surfaces: &'a [(u64, Arc<Surface>)],
+    sources: &'a [Source],
+    maps: &'a Maps,
+    deadline: Instant,
+}
+
+impl Primed<'_> {
+    /// The prior of (surface `k`, first dip, source, esc): the first dip's map at its prior rung.
+    fn prior(
+        &self,
+        rows: &[FamilyRow],
+        k: usize,
+        first: &str,
+        src: &str,
+        esc: &str,
+    ) -> Option<proto::PriorMap> {
+        let name = &self.surfaces[k].1.name;
+        let t = primed::prior_rung(rows, (name, first, src, esc), self.a.threshold)?;
+        self.maps
+            .get(&(
+                name.clone(),
+                first.to_string(),
+                src.to_string(),
+                esc.to_string(),
+                t.to_bits(),
+            ))
+            .cloned()
+    }
+
+    async fn run(
+        &self,
+        rows: &[FamilyRow],
+        learner: Option<LearnerClient>,
+        on_done: impl Fn() + Clone + Send + 'static,
+    ) -> Result<(Vec<FamilyRow>, usize, Vec<String>), RunError> {
+        let a = self.a;
+        let (mut out, mut skipped, mut failures) = (Vec::new(), 0usize, Vec::new());
+        if a.primed.is_empty() {
+            return Ok((out, skipped, failures));
+        }
+        let Some(client) = learner else {
+            return Err(RunError::Config("--primed needs a learner source".into()));
+        };
+        let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
+        let mut tasks = Vec::new();
+        // Only random surfaces share a grid across seeds: they are the wrong priors' cases.
+        let random: Vec<usize> = (0..self.surfaces.len())
+            .filter(|&k| self.surfaces[k].1.name.starts_with("random-"))
+            .collect();
+        for (k, (seed, s)) in self.surfaces.iter().enumerate() {
+            let wrong_from = random
+                .iter()
+                .position(|&j| j == k)
+                .filter(|_| a.wrong_prior && random.len() > 1)
+                .map(|p| random[(p + 1) % random.len()]);
+            for &order in &a.primed {
+                let (first, second) = order.dips();
+                for mismatch in &a.esc {
+                    for src in self.sources.iter().filter(|s| s.method().is_some()) {
+                        let (sname, esc) = (src.to_string(), mismatch.to_string());
+                        let priors = [
+                            (false, self.prior(rows, k, first.tag(), &sname, &esc)),
+                            (
+                                true,
+                                wrong_from
+                                    .and_then(|j| self.prior(rows, j, first.tag(), &sname, &esc)),
+                            ),
+                        ];
+                        for (wrong, prior) in priors {
+                            let Some(prior) = prior else { continue };
+                            for &t in &a.times {
+                                let mut job = Job {
+                                    dip: second,
+                                    source: *src,
+                                    plant: self.o.plant.clone(),
+                                    esc: mismatch.apply(&self.o.esc),
+                                    scan: ScanConfig {
+                                        scan_time_s: t,
+                                        seed: *seed,
+                                        ..self.o.scan.clone()
+                                    },
+                                    learner: self.o.learner.clone(),
+                                };
+                                job.learner.access.prior_map = Some(prior.clone());
+                                let permit =
+                                    sem.clone().acquire_owned().await.map_err(|e| {
+                                        RunError::Config(format!("scan queue: {e}"))
+                                    })?;
+                                let (s, client, done, seed, mismatch) =
+                                    (s.clone(), client.clone(), on_done.clone(), *seed, *mismatch);
+                                let (margin, deadline) = (a.envelope_margin_v, self.deadline);
+                                let tag = primed::primed_tag(second, wrong);
+                                tasks.push(tokio::spawn(async move {
+                                    let _permit = permit;
+                                    if Instant::now() > deadline {
+                                        done();
+                                        return Ok(None);
+                                    }
+                                    let r = run_job(s, job, Some(client), |_, _| {}).await;
+                                    done();
+                                    let (report, outcome) = r?;
+                                    let mut row = FamilyRow::from_scan(
+                                        &report, &outcome, seed, &mismatch, margin,
+                                    );
+                                    row.dip = tag;
+                                    Ok::<_, RunError>(Some(row))
+                                }));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        for t in tasks {
+            match t.await? {
+                Ok(Some(r)) => out.push(r),
+                Ok(None) => skipped += 1,
+                Err(e) => failures.push(e.to_string()),
+            }
+        }
+        Ok((out, skipped, failures))
+    }
 }

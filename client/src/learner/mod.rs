@@ -24,7 +24,9 @@ use sqdm_learner_client::proto;
 pub mod options;
 pub mod session;
 
-pub use options::{FeedforwardPolicy, KernelForm, LearnerOptions, PriorOption, SessionAccess};
+pub use options::{
+    FeedforwardPolicy, HandleSlot, KernelForm, LearnerOptions, PriorOption, SessionAccess,
+};
 pub use session::{LearnerFeedforward, scan_reconnect_policy};
 
 /// The generated gRPC client on a tonic channel, as every learner source holds it.

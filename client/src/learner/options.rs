@@ -124,6 +124,43 @@ pub struct SessionAccess {
     pub api_key: Option<sqdm_learner::auth::Secret>,
     /// Leave the session open when the scan ends (for its live page); else it is closed.
     pub keep_open: bool,
+    /// Prime the session with another session's lines (the other dip's scan).
+    pub prior_session: Option<sqdm_learner_client::SessionHandle>,
+    /// Prime the session with a map the client holds (`SessionConfig.prior`).
+    pub prior_map: Option<proto::PriorMap>,
+    /// Where the source leaves its session's handle once created (to prime another with it).
+    pub created: Option<HandleSlot>,
+}
+
+impl SessionAccess {
+    /// Whether the session is primed (by a session or a map).
+    pub fn primed(&self) -> bool {
+        self.prior_session.is_some() || self.prior_map.is_some()
+    }
+}
+
+/// A place a source leaves its session's handle in; two slots are equal when they are the same.
+#[derive(Clone, Debug, Default)]
+pub struct HandleSlot(
+    pub std::sync::Arc<std::sync::Mutex<Option<sqdm_learner_client::SessionHandle>>>,
+);
+
+impl HandleSlot {
+    /// The handle left there, if any.
+    pub fn get(&self) -> Option<sqdm_learner_client::SessionHandle> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Leaves `h` there.
+    pub fn set(&self, h: sqdm_learner_client::SessionHandle) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(h);
+    }
+}
+
+impl PartialEq for HandleSlot {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
 }
 
 impl Default for LearnerOptions {

@@ -221,6 +221,7 @@ impl LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
+        config.prior = self.options.access.prior_map.clone();
         if let Some((dwell, tau)) = esc_lag_fields(&self.options, grid, backward_s, self.esc_tau_s)
         {
             config.pixel_dwell_s = dwell;
@@ -288,14 +289,53 @@ impl Feedforward for LearnerFeedforward {
                 .as_ref()
                 .map(|k| k.expose().to_string()),
             affinity_key: None,
+            prior_session: self.options.access.prior_session.clone(),
         };
         let session = self.handle.block_on(async move {
             let s = LearnerSession::create_with(client, config, &create).await?;
             let stream = s.open().await?;
             Ok((s, stream))
         });
-        self.session = Some(session.map_err(err)?);
+        let session = session.map_err(err)?;
+        if let Some(slot) = &self.options.access.created {
+            slot.set(session.0.handle().clone());
+        }
+        self.session = Some(session);
         Ok(())
+    }
+
+    /// A primed session predicts line 0 from the first pixel: `v00` goes as a one-pixel chunk
+    /// and the prior's answer (the rest of the line) becomes line 0's feedforward. The line
+    /// itself, sent when it is complete, replaces the chunk on the server.
+    fn first_line(&mut self, v00: f64) -> Result<Option<Vec<f64>>, FeedforwardError> {
+        if !self.options.access.primed() || self.pixelwise {
+            return Ok(None);
+        }
+        let Some((_, session)) = self.session.as_mut() else {
+            return Ok(None);
+        };
+        let chunk = proto::ScanPixels {
+            line_index: 0,
+            first_pixel: 0,
+            values: vec![v00],
+            ..Default::default()
+        };
+        let deadline = Instant::now() + Duration::from_secs_f64(self.backward_s.max(0.05));
+        let outstanding = &mut self.outstanding;
+        let answer = self.handle.block_on(async {
+            session.send_pixels(chunk).await?;
+            *outstanding += 1;
+            read_chunk_answers(session, outstanding, Some((0, 1)), deadline).await
+        });
+        let ahead = match answer {
+            Ok(Some(p)) if p.current_mean.len() + 1 == self.width => p.current_mean,
+            Ok(_) => return Ok(None),
+            Err(e) if e.is_transient() => return Ok(None),
+            Err(e) => return Err(err(e)),
+        };
+        let line: Vec<f64> = std::iter::once(v00).chain(ahead).collect();
+        self.fed = Some((0, line.clone()));
+        Ok(Some(line))
     }
 
     fn predict_next(
@@ -394,6 +434,7 @@ impl Feedforward for LearnerFeedforward {
                 proto::Predictor::PreviousLine => "previous_line",
                 proto::Predictor::Linear => "linear",
                 proto::Predictor::MeasuredLine => "measured_line",
+                proto::Predictor::Prior => "prior",
                 proto::Predictor::Unspecified => "unspecified",
             }
             .to_string(),

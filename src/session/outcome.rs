@@ -135,6 +135,8 @@ pub struct LinePrediction {
     pub predictor: Predictor,
     /// Why the guard replaced the prediction by the measured line, if it did.
     pub guard: Option<GuardReason>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// What happened to a received line.
@@ -255,6 +257,8 @@ pub struct SessionInfo {
     pub esc_tau_in_force_s: Option<f64>,
     /// With `esc_likelihood`: the ESC time constant in the GP's likelihood, s.
     pub esc_tau_learned_s: Option<f64>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

@@ -127,7 +127,7 @@ class Client:
             config: A :class:`SessionConfig` (or the ``SessionConfig`` message itself).
             prior: Prime the session with another session's scan (the other dip of the same
                 image, same grid): a :class:`Session` or ``(session_id, token)``; its lines
-                become this session's prior map (docs/design/primed-dips.md).
+                become the new session's prior map (docs/design/primed-dips.md).
             prior_map: Prime it with a map instead: ``(lines, pixels_per_line)`` volts, NaN
                 where not measured.
             affinity_key: The ``x-sqdm-session-id`` to send (16-64 of [A-Za-z0-9_-]); it

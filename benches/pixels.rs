@@ -77,6 +77,7 @@ fn main() {
             valid: Vec::new(),
             budget_seconds: 1.0,
             feedforward: Vec::new(),
+            pixel_dwell_s: 0.0,
         };
         let checked = session.validate_line(l.clone(), &defaults).unwrap();
         session.accept_line(checked, Instant::now());

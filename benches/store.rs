@@ -21,6 +21,7 @@ fn line(k: u32) -> ScanLine {
         valid: vec![true; 200],
         budget: Duration::from_secs(9),
         feedforward: Vec::new(),
+        pixel_dwell_s: None,
     }
 }
 

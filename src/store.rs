@@ -206,6 +206,7 @@ mod tests {
             valid: vec![true],
             budget: Duration::from_secs(1),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         };
         s.commit_line("a", &line(0)).unwrap();
         s.commit_line("a", &line(1)).unwrap();
@@ -230,6 +231,7 @@ mod tests {
             valid: vec![true],
             budget: Duration::from_secs(1),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         };
         s.commit_line("a", &line(0)).unwrap();
         s.commit_line("a", &line(1)).unwrap();

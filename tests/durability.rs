@@ -38,6 +38,7 @@ fn line(k: u32) -> proto::ScanLine {
         valid: Vec::new(),
         budget_seconds: 1.0,
         feedforward: Vec::new(),
+        pixel_dwell_s: 0.0,
     }
 }
 

@@ -443,6 +443,7 @@ fn valid_line(rng: &mut ChaCha8Rng, s: &Live, k: u32) -> proto::ScanLine {
             0.0
         },
         feedforward,
+        ..Default::default()
     }
 }
 
@@ -480,6 +481,7 @@ fn wild_line(rng: &mut ChaCha8Rng, s: &Live) -> proto::ScanLine {
         } else {
             (0..rng.random_range(0..n + 2)).map(|_| wild(rng)).collect()
         },
+        ..Default::default()
     }
 }
 
@@ -509,6 +511,7 @@ fn next_chunk(rng: &mut ChaCha8Rng, s: &mut Live) -> proto::ScanPixels {
         no_prediction: rng.random_bool(0.1),
         budget_seconds: rng.random_range(0.05..0.3),
         feedforward,
+        ..Default::default()
     };
     s.pixels += n;
     if s.pixels >= s.ppl {
@@ -557,6 +560,7 @@ fn wild_chunk(rng: &mut ChaCha8Rng, s: &Live) -> proto::ScanPixels {
         } else {
             (0..rng.random_range(0..n + 2)).map(|_| wild(rng)).collect()
         },
+        ..Default::default()
     }
 }
 

@@ -100,6 +100,7 @@ async fn a_mis_stated_lag_never_serves_a_value_outside_the_envelope() {
                     valid: Vec::new(),
                     budget_seconds: 5.0,
                     feedforward: std::mem::take(&mut served),
+                    ..Default::default()
                 })),
             })
             .await

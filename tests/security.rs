@@ -644,6 +644,7 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
         } else {
             wild(rng)
         },
+        ..Default::default()
     }
 }
 
@@ -681,6 +682,7 @@ fn random_line(rng: &mut ChaCha8Rng, ppl: u32, lines: u32) -> proto::ScanLine {
         } else {
             (0..rng.random_range(0..n + 2)).map(|_| wild(rng)).collect()
         },
+        ..Default::default()
     }
 }
 

@@ -151,6 +151,7 @@ impl Scan {
             valid: Vec::new(),
             budget_seconds: 5.0,
             feedforward: Vec::new(),
+            pixel_dwell_s: 0.0,
         })
         .await
     }
@@ -403,6 +404,7 @@ async fn bad_inputs_get_the_right_status_naming_the_field_and_the_session_surviv
         valid,
         budget_seconds: 5.0,
         feedforward: Vec::new(),
+        pixel_dwell_s: 0.0,
     };
     let mut with_nan = surface(0);
     with_nan[5] = f64::NAN;

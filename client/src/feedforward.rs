@@ -80,6 +80,19 @@ pub struct Prediction {
     pub learner: Option<LearnerLineStats>,
     /// The learner's predictive standard deviation per pixel (latent), V, if a learner made it.
     pub std: Option<Vec<f64>>,
+    /// The dwell the source recommends for the line, if it does (`scan --adaptive` follows it).
+    pub dwell: Option<DwellAdvice>,
+}
+
+/// A recommended pixel dwell for the next line and why.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DwellAdvice {
+    /// Pixel dwell, s.
+    pub pixel_dwell_s: f64,
+    /// What set it (`variance`, `change`, `esc-margin`, `limit`).
+    pub reason: String,
+    /// The feedforward error the recommendation allows for, V (the learner's bound).
+    pub expected_error_v: f64,
 }
 
 /// A pixelwise source's answer after a pixel: the feedforward for the pixels ahead on the line.
@@ -128,6 +141,12 @@ pub trait Feedforward: Send {
     ) -> Result<Option<PixelAnswer>, FeedforwardError> {
         Ok(None)
     }
+    /// Line `line` is about to be scanned at pixel dwell `pixel_dwell_s` (it may differ from
+    /// line to line: adaptive scans, rescans).
+    fn line_dwell(&mut self, _line: usize, _pixel_dwell_s: f64) {}
+    /// The attempt at line `line` was abandoned (the dip was being lost); it is scanned again
+    /// from its start.
+    fn line_lost(&mut self, _line: usize) {}
     /// Called once after the scan (finished or aborted).
     fn finish(&mut self) {}
 }
@@ -153,6 +172,7 @@ impl Feedforward for EscOnly {
             kind: Some(FfKind::Constant),
             learner: None,
             std: None,
+            dwell: None,
         })
     }
 }
@@ -175,6 +195,7 @@ impl Feedforward for PreviousLine {
             kind: Some(FfKind::Previous),
             learner: None,
             std: None,
+            dwell: None,
         })
     }
 }
@@ -202,6 +223,7 @@ impl Feedforward for LinearExtrapolation {
             kind: Some(FfKind::Linear),
             learner: None,
             std: None,
+            dwell: None,
         })
     }
 }

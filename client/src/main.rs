@@ -123,6 +123,20 @@ mod tests {
     }
 
     #[test]
+    fn the_main_command_scans_with_the_best_source_and_recovers_lost_lines() {
+        let Cmd::Scan(a) = parse(&["scan"]) else {
+            panic!("not a scan")
+        };
+        assert_eq!(a.ff, Source::ROBUST_PIXEL);
+        assert_eq!((a.speed.rescans, a.speed.adaptive), (3, false));
+        // The paper's method stays one flag away, and so does a scan that loses the image.
+        let Cmd::Scan(a) = parse(&["scan", "--ff", "fitc", "--rescans", "0"]) else {
+            panic!("not a scan")
+        };
+        assert_eq!((a.ff, a.speed.rescans), (Source::FITC, 0));
+    }
+
+    #[test]
     fn a_misspelt_choice_is_refused_with_the_choices() {
         for args in [
             &["scan", "--ff", "fitcc"][..],

@@ -53,6 +53,7 @@ impl Feedforward for Oracle {
             kind: Some(FfKind::Oracle),
             learner: None,
             std: None,
+            dwell: None,
         })
     }
 }

@@ -83,6 +83,13 @@ pub struct Report {
     pub esc: EscConfig,
     /// Configs used.
     pub scan: ScanConfig,
+    /// Lines abandoned and scanned again at a longer dwell (the dip was being lost).
+    #[serde(default)]
+    pub rescans: usize,
+    /// Simulated time the scan took, s (the scan time unless lines were rescanned or scanned
+    /// at their own dwell).
+    #[serde(default)]
+    pub elapsed_s: f64,
 }
 
 impl Report {
@@ -143,6 +150,8 @@ impl Report {
             plant: plant.clone(),
             esc: esc.clone(),
             scan: scan.clone(),
+            rescans: outcome.rescans.len(),
+            elapsed_s: outcome.elapsed_s,
         }
     }
 
@@ -176,6 +185,9 @@ impl Report {
                 fit_seconds: s.and_then(|s| s.fit_seconds),
                 deadline_hit: s.map(|s| s.deadline_hit),
                 learner_unavailable: s.map(|s| s.learner_unavailable),
+                pixel_dwell_ms: l.pixel_dwell_s * 1e3,
+                rescans: l.rescans,
+                dwell_reason: l.dwell_advice.as_ref().map(|a| a.reason.clone()),
             }
         });
         std::fs::write(dir.join("lines.csv"), csv_bytes(rows)?)
@@ -198,6 +210,12 @@ struct LineRow {
     deadline_hit: Option<bool>,
     /// The learner could not be reached for this line (the previous line fed it forward).
     learner_unavailable: Option<bool>,
+    /// Pixel dwell the line was measured at, ms.
+    pixel_dwell_ms: f64,
+    /// Times the line was scanned again.
+    rescans: u32,
+    /// Why the source recommended the dwell, if it did.
+    dwell_reason: Option<String>,
 }
 
 /// The name a feedforward kind has in report.json (`gp`, `previous`, ...), for CSV columns.

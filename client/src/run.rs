@@ -97,11 +97,17 @@ pub fn feedforward(
     learner: Option<(LearnerClient, tokio::runtime::Handle)>,
 ) -> Result<Box<dyn crate::feedforward::Feedforward>, RunError> {
     let label = format!("{} {} {}", surface.name, job.dip.tag(), job.source);
+    let mut options = job.learner.clone();
+    if job.scan.adaptive && options.dwell_limits_s.is_none() {
+        let g = surface.grid;
+        let pixel_s = job.scan.scan_time_s / g.height as f64 / (2.0 * g.width as f64);
+        options.dwell_limits_s = Some(job.scan.dwell_limits(pixel_s));
+    }
     Ok(match job.source {
         Source::ORACLE => Box::new(crate::oracle::Oracle::new(surface, job.dip)),
         _ => job.source.build(
             learner,
-            &job.learner,
+            &options,
             &job.plant,
             job.esc.stated_tau_s(),
             job.scan.seed,

@@ -27,6 +27,8 @@ pub(super) struct PartialLine {
     /// Of the latest chunk.
     budget_seconds: f64,
     no_prediction: bool,
+    /// The line's pixel dwell (its chunks'; 0 = the session's).
+    pixel_dwell_s: f64,
 }
 
 impl PartialLine {
@@ -44,6 +46,7 @@ impl PartialLine {
             no_prediction: self.no_prediction,
             budget_seconds: self.budget_seconds,
             feedforward: self.feedforward.get(from..).unwrap_or_default().to_vec(),
+            pixel_dwell_s: self.pixel_dwell_s,
         })
     }
 
@@ -54,6 +57,7 @@ impl PartialLine {
             valid: if self.masked { self.valid } else { Vec::new() },
             budget_seconds: self.budget_seconds,
             feedforward: self.feedforward,
+            pixel_dwell_s: self.pixel_dwell_s,
         }
     }
 }
@@ -129,6 +133,7 @@ impl PixelBuffer {
         }
         p.feedforward.extend_from_slice(&c.feedforward);
         p.budget_seconds = c.budget_seconds;
+        p.pixel_dwell_s = c.pixel_dwell_s;
         p.no_prediction = c.no_prediction;
         if p.values.len() == pixels_per_line as usize {
             self.completed = self.partial.take();
@@ -188,6 +193,7 @@ impl PixelBuffer {
                 feedforward: l.feedforward.clone(),
                 budget_seconds: l.budget_seconds,
                 no_prediction: false,
+                pixel_dwell_s: l.pixel_dwell_s,
             });
         }
         Resend { line, chunk }

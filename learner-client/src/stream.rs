@@ -335,5 +335,6 @@ pub fn scan_line(line_index: u32, values: Vec<f64>, budget_seconds: f64) -> prot
         valid: vec![],
         budget_seconds,
         feedforward: vec![],
+        pixel_dwell_s: 0.0,
     }
 }

@@ -481,6 +481,7 @@ mod tests {
             valid: vec![true, true, false, true],
             budget: Duration::from_millis(250),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         }
     }
 
@@ -524,6 +525,7 @@ mod tests {
             fit: FitSummary::default(),
             predictor: Predictor::Gp,
             guard: None,
+            dwell: None,
         };
         feed.prediction(&p, &[(Predictor::Gp, 0.01)]);
         feed.line(&line(1, 0.6));

@@ -5,6 +5,7 @@
 
 use super::wire::Wire;
 use crate::gp::prior::Prior;
+use crate::session::dwell::DwellReason;
 use crate::session::{
     Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
     LineInput, LinePrediction, PixelPrediction, PixelsInput, Policy, PredictionKind, Predictor,
@@ -166,6 +167,9 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             bias_min_v: c.bias_min_v,
             bias_max_v: c.bias_max_v,
             max_step_v: c.max_step_v,
+            min_pixel_dwell_s: c.min_pixel_dwell_s,
+            max_pixel_dwell_s: c.max_pixel_dwell_s,
+            dwell_margin_v: c.dwell_margin_v,
         })
     }
 }
@@ -231,6 +235,9 @@ impl From<&SessionConfig> for super::SessionConfig {
             bias_min_v: c.bias_min_v,
             bias_max_v: c.bias_max_v,
             max_step_v: c.max_step_v,
+            min_pixel_dwell_s: c.min_pixel_dwell_s,
+            max_pixel_dwell_s: c.max_pixel_dwell_s,
+            dwell_margin_v: c.dwell_margin_v,
         }
     }
 }
@@ -250,6 +257,7 @@ impl From<super::ScanLine> for LineInput {
             valid: l.valid,
             budget_seconds: l.budget_seconds,
             feedforward: l.feedforward,
+            pixel_dwell_s: l.pixel_dwell_s,
         }
     }
 }
@@ -262,6 +270,7 @@ impl From<&LineInput> for super::ScanLine {
             valid: l.valid.clone(),
             budget_seconds: l.budget_seconds,
             feedforward: l.feedforward.clone(),
+            pixel_dwell_s: l.pixel_dwell_s,
         }
     }
 }
@@ -276,6 +285,7 @@ impl From<super::ScanPixels> for PixelsInput {
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
             feedforward: c.feedforward,
+            pixel_dwell_s: c.pixel_dwell_s,
         }
     }
 }
@@ -290,6 +300,7 @@ impl From<&PixelsInput> for super::ScanPixels {
             no_prediction: c.no_prediction,
             budget_seconds: c.budget_seconds,
             feedforward: c.feedforward.clone(),
+            pixel_dwell_s: c.pixel_dwell_s,
         }
     }
 }
@@ -352,6 +363,18 @@ impl From<LinePrediction> for super::LinePrediction {
             points_used: p.points_used,
             predictor: p.predictor.wire(),
             guard: Wire::wire_or_absent(p.guard),
+            dwell: p.dwell.map(|d| super::DwellAdvice {
+                pixel_dwell_s: d.pixel_dwell_s,
+                reason: match d.reason {
+                    DwellReason::Variance => super::DwellReason::Variance,
+                    DwellReason::Change => super::DwellReason::Change,
+                    DwellReason::EscMargin => super::DwellReason::EscMargin,
+                    DwellReason::MinLimit => super::DwellReason::MinLimit,
+                    DwellReason::MaxLimit => super::DwellReason::MaxLimit,
+                } as i32,
+                expected_error_v: d.expected_error_v,
+                error_slope_v: d.error_slope_v,
+            }),
         }
     }
 }
@@ -395,6 +418,7 @@ impl From<&SessionInfo> for super::SessionInfo {
             max_step_v: i.guard_bounds.map_or(0.0, |b| b.max_step),
             esc_lag_gain: i.esc_lag_gain.unwrap_or(0.0),
             esc_tau_in_force_s: i.esc_tau_in_force_s.unwrap_or(0.0),
+            lines_other_dwell: i.lines_other_dwell,
         }
     }
 }
@@ -516,6 +540,7 @@ mod tests {
             valid: vec![],
             budget_seconds: 1.0,
             feedforward: vec![0.15, 0.25],
+            pixel_dwell_s: 0.0,
         };
         let input = LineInput::from(l.clone());
         assert_eq!(input.feedforward, vec![0.15, 0.25]);
@@ -623,6 +648,7 @@ mod tests {
                     valid: Vec::new(),
                     budget_seconds: 0.0,
                     feedforward: Vec::new(),
+                    pixel_dwell_s: 0.0,
                 },
                 &SessionDefaults::default(),
             )

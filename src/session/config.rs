@@ -192,6 +192,13 @@ pub struct SessionConfig {
     pub bias_max_v: f64,
     /// Largest served change from the line measured last, V; 0 = derived.
     pub max_step_v: f64,
+    /// Adaptive line speed: the shortest and longest pixel dwell the server may recommend, s;
+    /// both 0 = no recommendation.
+    pub min_pixel_dwell_s: f64,
+    /// See `min_pixel_dwell_s`.
+    pub max_pixel_dwell_s: f64,
+    /// The feedforward error the ESC may be left with, V; 0 = the default.
+    pub dwell_margin_v: f64,
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left

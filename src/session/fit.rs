@@ -116,6 +116,8 @@ pub(super) struct FitState {
     cap: Option<(Duration, Duration)>,
     /// Summary of the last fit.
     last: FitSummary,
+    /// Optimiser time per evaluation of the session's last fit that ran one.
+    eval_cost: Option<Duration>,
 }
 
 impl FitState {
@@ -134,9 +136,24 @@ impl FitState {
         }
     }
 
-    /// The session's own cap on the next job ([`FitJob::cap`]).
-    pub(super) fn cap(&self) -> Option<(Duration, Duration)> {
-        self.cap
+    /// The session's own cap on the next job ([`FitJob::cap`]), long enough for
+    /// `min_evals` evaluations at the last fit's cost per evaluation (none before a fit ran
+    /// one), never beyond the line's budget.
+    pub(super) fn cap(&self, min_evals: u32) -> Option<(Duration, Duration)> {
+        self.cap.map(|(share, budget)| {
+            let floor = self
+                .eval_cost
+                .map_or(Duration::ZERO, |c| c.saturating_mul(min_evals));
+            (share.max(floor).min(budget), budget)
+        })
+    }
+
+    /// A fit ended with `report`: its cost per evaluation sizes the next cap.
+    pub(super) fn measured(&mut self, report: &FitReport) {
+        if report.evals > 0 {
+            let optimiser = report.elapsed.saturating_sub(report.conditioning);
+            self.eval_cost = Some(optimiser / report.evals as u32);
+        }
     }
 
     /// Summary of the last fit.

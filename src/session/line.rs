@@ -22,6 +22,8 @@ pub struct LineInput {
     pub budget_seconds: f64,
     /// The feedforward the line was scanned with, V per pixel; empty = the mean last served.
     pub feedforward: Vec<f64>,
+    /// The pixel dwell the line was measured at, s; 0 = the session's.
+    pub pixel_dwell_s: f64,
 }
 
 /// One received forward-scan line, validated.
@@ -39,6 +41,9 @@ pub struct ScanLine {
     /// empty: the mean the server last served for it. Not persisted (only the lag correction of
     /// the live session uses it).
     pub feedforward: Vec<f64>,
+    /// The pixel dwell the line was measured at, s, when the client gave one (else the
+    /// session's): the lag correction of this line uses it. Not persisted, as `feedforward`.
+    pub pixel_dwell_s: Option<f64>,
 }
 
 /// Largest |V| a line may carry. A dip position is a bias voltage, a few volts in any SQDM;
@@ -98,13 +103,32 @@ pub fn check_line(
         )));
     };
     check_feedforward("line.feedforward", &line.feedforward, n, "the served mean")?;
+    let pixel_dwell_s = check_dwell("line.pixel_dwell_s", line.pixel_dwell_s)?;
     Ok(ScanLine {
         index: line.index,
         values: line.values,
         valid,
         budget,
         feedforward: line.feedforward,
+        pixel_dwell_s,
     })
+}
+
+/// Longest pixel dwell a line may say it was measured at, s (an hour, as the config's).
+pub const MAX_LINE_DWELL_S: f64 = 3600.0;
+
+/// A line's or a chunk's pixel dwell: 0 = the session's (`None`), else in (0, 3600] s; errors
+/// name `field`.
+pub(super) fn check_dwell(field: &str, dwell: f64) -> Result<Option<f64>, SessionError> {
+    if dwell == 0.0 {
+        Ok(None)
+    } else if dwell > 0.0 && dwell <= MAX_LINE_DWELL_S {
+        Ok(Some(dwell))
+    } else {
+        Err(invalid(format!(
+            "{field} must be 0 (the session's) or in (0, {MAX_LINE_DWELL_S}] s, got {dwell}"
+        )))
+    }
 }
 
 /// A line's or a chunk's optional feedforward (the V_FF each pixel was measured with): empty

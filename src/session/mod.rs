@@ -29,6 +29,7 @@
 pub mod budget;
 mod conditioning;
 pub mod config;
+pub mod dwell;
 pub mod error;
 mod evolving;
 pub mod fit;

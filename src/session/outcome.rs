@@ -132,6 +132,8 @@ pub struct LinePrediction {
     pub predictor: Predictor,
     /// Why the guard replaced the prediction by the measured line, if it did.
     pub guard: Option<GuardReason>,
+    /// The pixel dwell recommended for the target line, when the session's config asks for it.
+    pub dwell: Option<super::dwell::DwellAdvice>,
 }
 
 /// What happened to a received line.
@@ -250,6 +252,8 @@ pub struct SessionInfo {
     /// The ESC time constant the session corrects with: the stated one unless the measured
     /// lines contradict it, s.
     pub esc_tau_in_force_s: Option<f64>,
+    /// Lines received at a pixel dwell of their own, this scan.
+    pub lines_other_dwell: u32,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

@@ -71,11 +71,17 @@ pub struct SessionSpec {
     pub esc_lag: Option<EscLag>,
     /// Share of each line's budget a fit's optimiser may use, in (0, 1]; 1 = the whole budget.
     pub fit_budget_fraction: f64,
+    /// Evaluations a fit under the default cap may always run (at the last fit's cost per
+    /// evaluation, within the line's budget): [`DEFAULT_CAPPED_MIN_EVALUATIONS`] when the
+    /// fraction is the default, else 0 (another fraction is exactly that).
+    pub fit_min_evaluations: u32,
     /// Select: linear extrapolation replaces the GP only below this fraction of its recent
     /// error, in (0, 1].
     pub selection_linear_margin: f64,
     /// What the guard on served values holds every prediction to.
     pub guard: GuardLimits,
+    /// Adaptive line speed: the client's limits and margin, when it asked for recommendations.
+    pub dwell: Option<super::dwell::DwellLimits>,
     /// Learned inducing inputs or spectral points at most (the server's `--max-inducing`; not
     /// part of the client's config).
     pub max_inducing: usize,
@@ -336,6 +342,14 @@ fn check_guard_limits(cfg: &SessionConfig) -> Result<GuardLimits, SessionError> 
     Ok(GuardLimits { bias, max_step })
 }
 
+/// Evaluations the default fit cap always allows (their time from the session's last fit,
+/// within the line's budget). The fraction alone suits small active sets, whose evaluations take
+/// a millisecond; on a 200-pixel line FITC's take tens of ms, 3 % of a short scan's budget is
+/// one or two of them, and the hyperparameters lag the surface until the dip is lost (R2 at
+/// 450 s, `docs/results/adaptive/README.md`). 20 is the evaluation budget the R2 reproduction
+/// runs.
+pub const DEFAULT_CAPPED_MIN_EVALUATIONS: u32 = 20;
+
 /// The fit budget fraction of a config: 0 = the default (a cap only for a SELECT session whose
 /// client left `max_evaluations` to the server, so the paper's settings and an explicit
 /// evaluation budget keep fits that use the whole line budget), else in (0, 1].
@@ -350,6 +364,56 @@ fn check_fit_budget_fraction(cfg: &SessionConfig, policy: Policy) -> Result<f64,
             "config.fit_budget_fraction must be 0 (default) or in (0, 1], got {f}"
         ))),
     }
+}
+
+/// The adaptive line speed's limits: both dwells 0 = none (the margin must then be 0 too),
+/// else 0 < min <= max <= 3600 s with the ESC's time constant set; the margin 0 (the
+/// default) or in (0, 10] V.
+fn check_dwell_limits(
+    cfg: &SessionConfig,
+) -> Result<Option<super::dwell::DwellLimits>, SessionError> {
+    let (lo, hi, m) = (
+        cfg.min_pixel_dwell_s,
+        cfg.max_pixel_dwell_s,
+        cfg.dwell_margin_v,
+    );
+    if lo == 0.0 && hi == 0.0 {
+        return if m == 0.0 {
+            Ok(None)
+        } else {
+            Err(invalid(
+                "config.dwell_margin_v is set but config.min_pixel_dwell_s and \
+                 config.max_pixel_dwell_s are not"
+                    .to_string(),
+            ))
+        };
+    }
+    if !(lo > 0.0 && hi >= lo && hi <= MAX_LAG_SECONDS) {
+        return Err(invalid(format!(
+            "config.min_pixel_dwell_s and config.max_pixel_dwell_s must be both 0 or \
+             0 < min <= max <= {MAX_LAG_SECONDS} s, got {lo} and {hi}"
+        )));
+    }
+    if !(cfg.esc_tau_s > 0.0) {
+        return Err(invalid(
+            "config.esc_tau_s must be set for dwell recommendations (config.min_pixel_dwell_s)"
+                .to_string(),
+        ));
+    }
+    let margin_v = match m {
+        0.0 => super::dwell::DEFAULT_DWELL_MARGIN_V,
+        m if m > 0.0 && m <= 10.0 => m,
+        m => {
+            return Err(invalid(format!(
+                "config.dwell_margin_v must be 0 (default) or in (0, 10] V, got {m}"
+            )));
+        }
+    };
+    Ok(Some(super::dwell::DwellLimits {
+        min_s: lo,
+        max_s: hi,
+        margin_v,
+    }))
 }
 
 fn check_linear_margin(v: f64) -> Result<f64, SessionError> {
@@ -453,10 +517,19 @@ impl SessionSpec {
             label: cfg.label.clone(),
             feedforward,
             fit_budget_fraction: check_fit_budget_fraction(cfg, feedforward)?,
+            // The default fraction as a restored or echoed config states it counts as the default.
+            fit_min_evaluations: if cfg.fit_budget_fraction == 0.0
+                || cfg.fit_budget_fraction == DEFAULT_FIT_BUDGET_FRACTION
+            {
+                DEFAULT_CAPPED_MIN_EVALUATIONS
+            } else {
+                0
+            },
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
             guard: check_guard_limits(cfg)?,
+            dwell: check_dwell_limits(cfg)?,
             max_inducing: defaults.limits.max_inducing.max(1),
         };
         // The GP's own validation catches what the field checks above do not know about.
@@ -535,6 +608,9 @@ impl SessionSpec {
             bias_min_v: self.guard.bias.map_or(0.0, |b| b.0),
             bias_max_v: self.guard.bias.map_or(0.0, |b| b.1),
             max_step_v: self.guard.max_step.unwrap_or(0.0),
+            min_pixel_dwell_s: self.dwell.map_or(0.0, |d| d.min_s),
+            max_pixel_dwell_s: self.dwell.map_or(0.0, |d| d.max_s),
+            dwell_margin_v: self.dwell.map_or(0.0, |d| d.margin_v),
         }
     }
 }

@@ -448,6 +448,7 @@ mod tests {
             valid: vec![true, false, true, true],
             budget: Duration::from_nanos(1_234_567_891),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         }
     }
 
@@ -600,6 +601,7 @@ mod tests {
             valid: vec![true],
             budget: Duration::from_secs(1),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         };
         let quantiles = |mut t: Vec<Duration>| {
             t.sort();
@@ -653,6 +655,7 @@ mod tests {
             valid: (0..8).map(|i| i != 3 || k != 1).collect(),
             budget: Duration::from_nanos(1_234_567_891),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         }
     }
 

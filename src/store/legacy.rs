@@ -66,6 +66,7 @@ pub(super) fn decode_line(b: &[u8]) -> Option<ScanLine> {
         valid,
         budget,
         feedforward: Vec::new(),
+        pixel_dwell_s: None,
     })
 }
 
@@ -137,6 +138,7 @@ mod tests {
                 valid: vec![true],
                 budget: Duration::from_secs(1),
                 feedforward: Vec::new(),
+                pixel_dwell_s: None,
             })
         );
         b[12] = 0xff; // the value count

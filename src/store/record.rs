@@ -86,6 +86,7 @@ impl From<LineRecord> for ScanLine {
             valid: r.valid,
             budget: Duration::from_nanos(r.budget_nanos),
             feedforward: Vec::new(),
+            pixel_dwell_s: None,
         }
     }
 }

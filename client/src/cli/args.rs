@@ -124,8 +124,10 @@ pub(crate) struct ScanArgs {
     /// Total scan time of the image, s.
     #[arg(long, default_value_t = 1200.0)]
     pub(crate) scan_time: f64,
-    /// Feedforward source.
-    #[arg(long, value_enum, default_value = "fitc")]
+    /// Feedforward source. The default, `robust-pixel`, is the best measured on seeded random
+    /// surfaces (docs/results/adaptive): FITC under the server's feedforward policy, streamed
+    /// pixel by pixel. The paper's method is `--ff fitc`.
+    #[arg(long, value_enum, default_value = "robust-pixel")]
     pub(crate) ff: Source,
     /// Output directory.
     #[arg(long, default_value = "scan-out")]
@@ -144,7 +146,55 @@ pub(crate) struct ScanArgs {
     #[arg(long)]
     pub(crate) esc: Option<sqdm_client::esc::EscMismatch>,
     #[command(flatten)]
+    pub(crate) speed: Speed,
+    #[command(flatten)]
     pub(crate) common: Common,
+}
+
+/// Line speed: rescans of lost lines and the adaptive dwell.
+#[derive(Args, Clone, Debug)]
+pub(crate) struct Speed {
+    /// Rescans a line may have when the instrument sees the dip being lost (its observed depth),
+    /// each at twice the dwell; 0 = the image is lost instead (a fixed-speed scan as the
+    /// paper's).
+    #[arg(long, default_value_t = 3)]
+    pub(crate) rescans: u32,
+    /// Scan each line at the dwell the learner recommends (from its variance, the predicted
+    /// line-to-line change and the ESC's tracking margin), within --min-dwell-ms and
+    /// --max-dwell-ms; --scan-time sets the fixed dwell the limits default around.
+    #[arg(long)]
+    pub(crate) adaptive: bool,
+    /// Shortest pixel dwell of an adaptive scan, ms (default: the fixed dwell / 8).
+    #[arg(long)]
+    pub(crate) min_dwell_ms: Option<f64>,
+    /// Longest, ms (default: the fixed dwell x 4).
+    #[arg(long)]
+    pub(crate) max_dwell_ms: Option<f64>,
+    /// The feedforward error the ESC may be left with, mV (the quality goal: smaller is
+    /// slower and better; default 20, one dip width).
+    #[arg(long)]
+    pub(crate) dwell_margin_mv: Option<f64>,
+}
+
+impl Speed {
+    /// Applies the flags over a scan config and the learner options.
+    pub(crate) fn apply(
+        &self,
+        scan: &mut sqdm_client::scan::ScanConfig,
+        learner: &mut sqdm_client::learner::LearnerOptions,
+    ) {
+        scan.max_rescans = self.rescans;
+        scan.adaptive |= self.adaptive;
+        if let Some(v) = self.min_dwell_ms {
+            scan.min_pixel_dwell_s = v * 1e-3;
+        }
+        if let Some(v) = self.max_dwell_ms {
+            scan.max_pixel_dwell_s = v * 1e-3;
+        }
+        if let Some(v) = self.dwell_margin_mv {
+            learner.dwell_margin_v = v * 1e-3;
+        }
+    }
 }
 
 #[derive(Args)]

@@ -135,6 +135,13 @@ pub(crate) async fn reproduce(a: ReproduceArgs) -> anyhow::Result<()> {
 
 pub(crate) async fn scan(a: ScanArgs) -> anyhow::Result<()> {
     let mut o = a.common.settings()?;
+    a.speed.apply(&mut o.scan, &mut o.learner);
+    if o.scan.adaptive && a.ff.method().is_none() {
+        anyhow::bail!(
+            "--adaptive follows the learner's dwell, and --ff {} uses no learner",
+            a.ff
+        );
+    }
     if a.live && a.ff.method().is_none() {
         anyhow::bail!(
             "--live shows the learner's page, and --ff {} uses no learner",
@@ -178,6 +185,12 @@ pub(crate) async fn scan(a: ScanArgs) -> anyhow::Result<()> {
     surface
         .save_json(&path)
         .with_context(|| format!("writing {}", path.display()))?;
+    if report.rescans > 0 || report.scan.adaptive {
+        println!(
+            "{} lines rescanned at a longer dwell; total time {:.1} s (fixed: {:.1} s)",
+            report.rescans, report.elapsed_s, report.scan.scan_time_s
+        );
+    }
     match (&report.aborted, report.mse_mv2) {
         (Some(ab), _) => println!(
             "ABORTED at line {} pixel {} (t = {:.1} s, |error| = {:.1} mV)",

@@ -33,13 +33,17 @@ pub struct FamilyArgs {
         default_value = "previous,fitc,oracle"
     )]
     pub sources: Vec<Source>,
-    /// The scan-time ladder, s.
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "60,90,120,180,240,360,480,960"
-    )]
-    pub times: Vec<f64>,
+    /// A scan-time ladder, s (every time scanned). Absent = floors by bisection between
+    /// --bounds to --tolerance.
+    #[arg(long, value_delimiter = ',')]
+    pub times: Option<Vec<f64>>,
+    /// Bisection: lower and upper bound of the total scan time, s.
+    #[arg(long, value_delimiter = ',', default_value = "30,960")]
+    pub bounds: Vec<f64>,
+    /// Bisection: the relative tolerance of a floor (0.05 = the floor is within 5 % of a
+    /// failing time below it).
+    #[arg(long, default_value_t = 0.05)]
+    pub tolerance: f64,
     /// Normalised-MSE threshold of "good".
     #[arg(long, default_value_t = 1e-5)]
     pub threshold: f64,
@@ -79,6 +83,17 @@ pub struct FamilyArgs {
     /// line-to-line change, 3 widths, plus the ESC's capture range, 2).
     #[arg(long, default_value_t = 0.1)]
     pub envelope_margin_v: f64,
+    /// Rescans a line may have when the instrument sees the dip being lost (0 = the image is
+    /// lost instead); a scan's time is then the time it took.
+    #[arg(long, default_value_t = 0)]
+    pub rescans: u32,
+    /// Learner sources scan each line at the dwell the learner recommends (`scan --adaptive`),
+    /// its limits around the dwell of the scan time tried; the others at a fixed speed.
+    #[arg(long)]
+    pub adaptive: bool,
+    /// Adaptive: the feedforward error the ESC may be left with, mV (default 20).
+    #[arg(long)]
+    pub dwell_margin_mv: Option<f64>,
 }
 
 /// A list of seeds.
@@ -133,7 +148,7 @@ pub fn needs_learner(a: &FamilyArgs) -> bool {
     sources(a).iter().any(|s| s.method().is_some())
 }
 
-/// Scans in the benchmark.
+/// Scans in the benchmark (with bisection an estimate: 15 per case and source).
 pub fn len(a: &FamilyArgs) -> usize {
     let cases: usize = a
         .surfaces
@@ -151,5 +166,5 @@ pub fn len(a: &FamilyArgs) -> usize {
                 .count()
         })
         .sum();
-    cases * a.dips.len() * per_case * a.times.len()
+    cases * a.dips.len() * per_case * a.times.as_ref().map_or(15, Vec::len)
 }

@@ -2,8 +2,10 @@
 //! set of feedforward sources, summarised as "how short a scan does each source allow, against the
 //! instrument's previous-line feedforward and against the oracle".
 //!
-//! Per case (surface, seed, dip) and source: the shortest scan time that completes, and the
-//! shortest that completes with normalised MSE below a threshold. Per source: how often those are
+//! Per case (surface, seed, dip) and source: the floor of the scan time that completes, and the
+//! floor that completes with normalised MSE below a threshold: by bisection between two bounds
+//! to a tolerance ([`bisect`], the default), or over a ladder of times (`--times`). Either way
+//! a floor is the shortest time scanned above which no scanned time fails ([`bisect`] says why). Per source: how often those are
 //! no later than the baseline's (previous line), their geometric-mean speed-up over the baseline
 //! and ratio to the oracle, and the MSE ratio to the baseline wherever both complete. The summary
 //! is a pure function of the rows ([`summarise`]), so it is tested on hand-made rows and can be
@@ -15,10 +17,13 @@
 //! range measured so far ([`ServedStats`]), so that a study says whether anything served left
 //! its envelope.
 //!
-//! Parts: [`config`] (the arguments and what they imply), [`rows`] (one scan's row and the CSV),
+//! Parts: [`config`] (the arguments and what they imply), [`bisect`] (the floors' arithmetic),
+//! [`floors`] (one scan as a task, the search of a case), [`rows`] (one scan's row and the CSV),
 //! [`summary`] (the arithmetic), [`output`] (tables and files written), [`run`] (the ladder).
 
+pub mod bisect;
 pub mod config;
+pub mod floors;
 pub mod output;
 pub mod rows;
 pub mod run;

@@ -49,7 +49,7 @@ pub fn markdown(s: &Summary) -> String {
     );
     let th = format!("{:.0e}", s.threshold);
     row(
-        &format!("shortest time with nMSE < {th}: no later than baseline"),
+        &format!("floor with nMSE < {th}: no later than baseline"),
         &|x| format!("{} of {}", x.good_no_later, x.cases),
     );
     row(
@@ -59,7 +59,7 @@ pub fn markdown(s: &Summary) -> String {
     row("  the same: geo-mean time / oracle's", &|x| {
         f(x.good_vs_oracle_geo)
     });
-    row("shortest completing time: no later than baseline", &|x| {
+    row("completing floor: no later than baseline", &|x| {
         format!("{} of {}", x.complete_no_later, x.cases)
     });
     row(
@@ -69,8 +69,11 @@ pub fn markdown(s: &Summary) -> String {
     row("  the same: geo-mean time / oracle's", &|x| {
         f(x.complete_vs_oracle_geo)
     });
+    row("cases not monotone in the scan time", &|x| {
+        format!("{} of {}", x.non_monotonic, x.cases)
+    });
     row(
-        "max compute / backward scan at shortest completing time",
+        "max compute / backward scan at the completing floor",
         &|x| {
             x.compute_share_max
                 .map(|v| format!("{:.1} %", 100.0 * v))

@@ -52,6 +52,13 @@ pub struct FamilyRow {
     /// Fed-forward values outside the envelope ([`ServedStats`]).
     #[serde(default)]
     pub served_outside: Option<usize>,
+    /// Lines scanned again at a longer dwell.
+    #[serde(default)]
+    pub rescans: Option<usize>,
+    /// Simulated time the scan took, s (longer than `scan_time_s` with rescans; an adaptive
+    /// scan's own total).
+    #[serde(default)]
+    pub elapsed_s: Option<f64>,
 }
 
 fn as_stated() -> String {
@@ -161,6 +168,8 @@ impl FamilyRow {
             served_max_abs_v: None,
             served_excess_v: None,
             served_outside: None,
+            rescans: Some(r.rescans),
+            elapsed_s: Some(r.elapsed_s),
         }
     }
 }

@@ -7,14 +7,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use super::config::{FamilyArgs, sources, stands_in};
-use super::output::{candidates_csv, write_all};
+use super::floors::{OneScan, Search};
+use super::output::write_all;
 use super::rows::{FamilyRow, rows_from_csv};
 use super::summary::{Summary, summarise};
 use crate::error::RunError;
 use crate::esc::EscMismatch;
 use crate::learner::LearnerClient;
-use crate::run::{Job, Settings, run_job};
-use crate::scan::ScanConfig;
+use crate::run::Settings;
 use crate::source::Source;
 use crate::surface::{Surface, SurfaceConfig, SurfaceKind};
 
@@ -83,8 +83,20 @@ pub async fn run(
     learner: Option<LearnerClient>,
     on_done: impl Fn() + Clone + Send + 'static,
 ) -> Result<FamilyOutcome, RunError> {
-    if a.times.iter().any(|t| !(*t > 0.0)) {
+    if a.times
+        .iter()
+        .flatten()
+        .any(|t| !(*t > 0.0 && t.is_finite()))
+    {
         return Err(RunError::Config("--times must be > 0".into()));
+    }
+    if !(a.bounds.len() == 2 && a.bounds[0] > 0.0 && a.bounds[1] > a.bounds[0]) {
+        return Err(RunError::Config(
+            "--bounds must be two times LO,HI with 0 < LO < HI".into(),
+        ));
+    }
+    if !(a.tolerance > 0.0 && a.tolerance < 1.0) {
+        return Err(RunError::Config("--tolerance must be in (0, 1)".into()));
     }
     if !(a.threshold > 0.0) {
         return Err(RunError::Config("--threshold must be > 0".into()));
@@ -100,16 +112,24 @@ pub async fn run(
             return Err(RunError::Config(format!("--esc lists {m} twice")));
         }
     }
-    let o = match &a.config {
+    let mut o = match &a.config {
         Some(p) => Settings::read(p)?,
         None => Settings::default(),
     };
+    if a.rescans > 0 {
+        o.scan.max_rescans = a.rescans;
+    }
+    o.scan.adaptive |= a.adaptive;
+    if let Some(m) = a.dwell_margin_mv {
+        o.learner.dwell_margin_v = m * 1e-3;
+    }
     let surfaces = surfaces(a, &o)?;
     let sources = sources(a);
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(a.max_minutes.max(0.0) * 60.0);
     let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
-    let mut tasks = Vec::new();
+    let mut tasks: Vec<tokio::task::JoinHandle<Result<Vec<Option<FamilyRow>>, RunError>>> =
+        Vec::new();
     // Scans a source that tells the learner nothing would repeat under another stated time
     // constant: (surface, dip, source, the mismatch scanned, the one it stands for).
     let mut copies = Vec::new();
@@ -121,75 +141,48 @@ pub async fn run(
                         copies.push((s.name.clone(), dip, src, a.esc[j], *mismatch));
                         continue;
                     }
-                    for &t in &a.times {
-                        let mismatch = *mismatch;
-                        let margin = a.envelope_margin_v;
-                        let job = Job {
-                            dip,
-                            source: src,
-                            plant: o.plant.clone(),
-                            esc: mismatch.apply(&o.esc),
-                            scan: ScanConfig {
-                                scan_time_s: t,
-                                seed: *seed,
-                                ..o.scan.clone()
-                            },
-                            learner: o.learner.clone(),
-                        };
-                        let (s, sem, client, done, seed) = (
-                            s.clone(),
-                            sem.clone(),
-                            learner.clone(),
-                            on_done.clone(),
-                            *seed,
-                        );
-                        let per_line = a.per_line.then(|| {
-                            let esc = if mismatch == EscMismatch::default() {
-                                String::new()
-                            } else {
-                                format!("-{mismatch}")
+                    let one = OneScan {
+                        surface: s.clone(),
+                        seed: *seed,
+                        dip,
+                        source: src,
+                        mismatch: *mismatch,
+                        settings: o.clone(),
+                        learner: learner.clone().filter(|_| src.method().is_some()),
+                        per_line: a.per_line.then(|| a.out.join("scans")),
+                        margin_v: a.envelope_margin_v,
+                        deadline,
+                    };
+                    match &a.times {
+                        Some(times) => {
+                            for &t in times {
+                                // Permits are taken here, in order, so the time bound skips the
+                                // last cases whole rather than random scans of every case. The
+                                // semaphore is never closed.
+                                let permit =
+                                    sem.clone().acquire_owned().await.map_err(|e| {
+                                        RunError::Config(format!("scan queue: {e}"))
+                                    })?;
+                                let (one, done) = (one.clone(), on_done.clone());
+                                tasks.push(tokio::spawn(async move {
+                                    let _permit = permit;
+                                    let r = one.run(t).await;
+                                    done();
+                                    Ok(vec![r?])
+                                }));
+                            }
+                        }
+                        None => {
+                            let (sem, done) = (sem.clone(), on_done.clone());
+                            let search = Search {
+                                bounds: (a.bounds[0], a.bounds[1]),
+                                tolerance: a.tolerance,
+                                threshold: a.threshold,
                             };
-                            a.out.join("scans").join(format!(
-                                "{}-{}{esc}-{}-{}",
-                                s.name,
-                                dip.tag(),
-                                src,
-                                t
-                            ))
-                        });
-                        // Permits are taken here, in order, so the time bound skips the last cases
-                        // whole rather than random scans of every case. The semaphore is never
-                        // closed.
-                        let permit = sem
-                            .acquire_owned()
-                            .await
-                            .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
-                        tasks.push(tokio::spawn(async move {
-                            let _permit = permit;
-                            if Instant::now() > deadline {
-                                done();
-                                return Ok(None);
-                            }
-                            let r = run_job(
-                                s.clone(),
-                                job,
-                                client.filter(|_| src.method().is_some()),
-                                |_, _| {},
-                            )
-                            .await;
-                            done();
-                            let (report, outcome) = r?;
-                            if let Some(dir) = per_line {
-                                report.write(&dir).map_err(RunError::io(&dir))?;
-                                let path = dir.join("candidates.csv");
-                                candidates_csv(&report, &outcome, s.reference(dip))
-                                    .and_then(|csv| std::fs::write(&path, csv))
-                                    .map_err(RunError::io(&path))?;
-                            }
-                            Ok::<_, RunError>(Some(FamilyRow::from_scan(
-                                &report, &outcome, seed, &mismatch, margin,
-                            )))
-                        }));
+                            tasks.push(tokio::spawn(
+                                async move { search.run(&one, &sem, done).await },
+                            ));
+                        }
                     }
                 }
             }
@@ -198,8 +191,14 @@ pub async fn run(
     let (mut rows, mut skipped, mut failures) = (Vec::new(), 0usize, Vec::new());
     for t in tasks {
         match t.await? {
-            Ok(Some(r)) => rows.push(r),
-            Ok(None) => skipped += 1,
+            Ok(rs) => {
+                for r in rs {
+                    match r {
+                        Some(r) => rows.push(r),
+                        None => skipped += 1,
+                    }
+                }
+            }
             Err(e) => failures.push(e.to_string()),
         }
     }
@@ -234,7 +233,8 @@ pub async fn run(
     let meta = serde_json::json!({
         "seeds": seeds, "pixels": a.pixels, "surfaces": a.surfaces, "dips": a.dips,
         "sources": sources.iter().map(Source::to_string).collect::<Vec<_>>(),
-        "times_s": a.times, "jobs": a.jobs, "elapsed_s": elapsed_s,
+        "times_s": a.times, "bounds_s": a.times.is_none().then_some(&a.bounds),
+        "tolerance": a.times.is_none().then_some(a.tolerance), "jobs": a.jobs, "elapsed_s": elapsed_s,
         "esc": a.esc.iter().map(EscMismatch::to_string).collect::<Vec<_>>(),
         "envelope_margin_v": a.envelope_margin_v,
         "skipped_scans": skipped, "failed_scans": failures.len(),

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use super::bisect::{floor_of, passes_below_floor};
 use super::rows::FamilyRow;
 
 /// One source on one case.
@@ -17,6 +18,10 @@ pub struct SourceCase {
     pub shortest_good_s: Option<f64>,
     /// Learner compute per line at the shortest completing time: mean over the budget.
     pub compute_share_at_shortest: Option<f64>,
+    /// Scans that completed (or were good) below their floor: the outcome was not monotone in
+    /// the scan time ([`super::bisect`]).
+    #[serde(default)]
+    pub passes_below_floor: usize,
 }
 
 /// One case: every source's result.
@@ -62,6 +67,9 @@ pub struct SourceSummary {
     pub complete_vs_oracle_geo: Option<f64>,
     /// Largest mean compute per line over the backward scan at the shortest completing time.
     pub compute_share_max: Option<f64>,
+    /// Cases with a scan passing below its floor (not monotone in the scan time).
+    #[serde(default)]
+    pub non_monotonic: usize,
 }
 
 /// The whole summary.
@@ -160,14 +168,24 @@ fn summarise_plain(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summar
             sources: by_src
                 .iter()
                 .map(|(s, rs)| {
-                    let min_t = |ok: &dyn Fn(&FamilyRow) -> bool| {
-                        rs.iter()
-                            .filter(|r| ok(r))
-                            .map(|r| r.scan_time_s)
-                            .min_by(f64::total_cmp)
+                    let table = |ok: &dyn Fn(&FamilyRow) -> bool| -> Vec<(f64, bool)> {
+                        rs.iter().map(|r| (r.scan_time_s, ok(r))).collect()
                     };
-                    let sc = min_t(&|r| r.completed);
-                    let share = sc.and_then(|t| {
+                    let good = |r: &FamilyRow| r.completed && r.nmse.is_some_and(|n| n < threshold);
+                    let (complete, good) = (table(&|r| r.completed), table(&good));
+                    // A floor is found on the scan time asked for; the time the scan took
+                    // (rescans, an adaptive scan's own dwells) is what is reported.
+                    let took = |t: Option<f64>| {
+                        t.map(|t| {
+                            rs.iter()
+                                .find(|r| r.scan_time_s == t)
+                                .and_then(|r| r.elapsed_s.filter(|e| *e > 0.0))
+                                .unwrap_or(t)
+                        })
+                    };
+                    let floor_t = floor_of(&complete);
+                    let sc = took(floor_t);
+                    let share = floor_t.and_then(|t| {
                         rs.iter()
                             .find(|r| r.scan_time_s == t && r.completed)
                             .and_then(|r| {
@@ -180,10 +198,10 @@ fn summarise_plain(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summar
                         s.clone(),
                         SourceCase {
                             shortest_complete_s: sc,
-                            shortest_good_s: min_t(&|r| {
-                                r.completed && r.nmse.is_some_and(|n| n < threshold)
-                            }),
+                            shortest_good_s: took(floor_of(&good)),
                             compute_share_at_shortest: share,
+                            passes_below_floor: passes_below_floor(&complete)
+                                + passes_below_floor(&good),
                         },
                     )
                 })
@@ -261,6 +279,10 @@ fn summarise_plain(rows: &[FamilyRow], baseline: &str, threshold: f64) -> Summar
                     .iter()
                     .filter_map(|c| c.sources.get(s).and_then(|x| x.compute_share_at_shortest))
                     .max_by(f64::total_cmp),
+                non_monotonic: ran
+                    .iter()
+                    .filter(|c| c.sources.get(s).is_some_and(|x| x.passes_below_floor > 0))
+                    .count(),
             }
         })
         .collect();

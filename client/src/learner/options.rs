@@ -112,6 +112,12 @@ pub struct LearnerOptions {
     /// Fraction of the GP's recent MSE linear extrapolation must beat to be chosen over it
     /// (`selection_linear_margin`); 0 = the server's default.
     pub selection_linear_margin: f64,
+    /// Ask the server to recommend each line's pixel dwell within these limits, s (set from
+    /// the scan's limits by an adaptive scan); absent = no recommendation.
+    pub dwell_limits_s: Option<(f64, f64)>,
+    /// The feedforward error the ESC may be left with, V (`dwell_margin_v`); 0 = the
+    /// server's default.
+    pub dwell_margin_v: f64,
     /// How the session is created and left: not a learner setting, never in a report.
     #[serde(skip)]
     pub access: SessionAccess,
@@ -142,6 +148,8 @@ impl Default for LearnerOptions {
             esc_lag: true,
             fit_budget_fraction: 0.0,
             selection_linear_margin: 0.0,
+            dwell_limits_s: None,
+            dwell_margin_v: 0.0,
             access: SessionAccess::default(),
         }
     }

@@ -14,7 +14,7 @@ use crate::step;
 use tokio::runtime::Handle;
 
 use crate::feedforward::{
-    Feedforward, FeedforwardError, FfKind, LearnerLineStats, PixelAnswer, Prediction,
+    DwellAdvice, Feedforward, FeedforwardError, FfKind, LearnerLineStats, PixelAnswer, Prediction,
 };
 use crate::plant::{Dip, PlantConfig};
 use crate::surface::Grid;
@@ -57,6 +57,12 @@ pub struct LearnerFeedforward {
     /// The values this source last gave the scan and the line they were for: what the line
     /// is scanned with (sent back with it as `ScanLine.feedforward`).
     fed: Option<(usize, Vec<f64>)>,
+    /// The line being scanned and its pixel dwell, s (sent with it where it is not the
+    /// session's).
+    dwell: Option<(usize, f64)>,
+    /// A pixelwise scan's line scanned again after a lost attempt: its pixels are not
+    /// streamed (the server holds the lost attempt's), the line goes as a whole.
+    rescanning: Option<usize>,
 }
 
 /// The stream is broken since `since`; `gave_up` once the policy's deadline has passed.
@@ -115,6 +121,7 @@ fn unavailable(backward_s: f64) -> Prediction {
             ..Default::default()
         }),
         std: None,
+        dwell: None,
     }
 }
 
@@ -147,6 +154,16 @@ impl LearnerFeedforward {
             line_sent: None,
             outstanding: 0,
             fed: None,
+            dwell: None,
+            rescanning: None,
+        }
+    }
+
+    /// The dwell to send with line `line`: its own where it is not the session's, else 0.
+    fn dwell_field(&self, line: usize) -> f64 {
+        match self.dwell {
+            Some((l, d)) if l == line && (d - self.pixel_s).abs() > 1e-12 * self.pixel_s => d,
+            _ => 0.0,
         }
     }
 
@@ -221,6 +238,11 @@ impl LearnerFeedforward {
             ..Default::default()
         };
         self.options.apply(&mut config, self.dip_width_v);
+        if let Some((lo, hi)) = self.options.dwell_limits_s {
+            config.min_pixel_dwell_s = lo;
+            config.max_pixel_dwell_s = hi;
+            config.dwell_margin_v = self.options.dwell_margin_v;
+        }
         if let Some((dwell, tau)) = esc_lag_fields(&self.options, grid, backward_s, self.esc_tau_s)
         {
             config.pixel_dwell_s = dwell;
@@ -317,6 +339,8 @@ impl Feedforward for LearnerFeedforward {
                 None => return Ok(unavailable(backward_s)),
             }
         }
+        let dwell = self.dwell_field(line);
+        let rescanned = self.rescanning.take() == Some(line);
         let (_, session) = self
             .session
             .as_mut()
@@ -336,7 +360,16 @@ impl Feedforward for LearnerFeedforward {
             _ => {
                 let mut l = scan_line(line as u32, values, budget_s);
                 l.feedforward = used;
-                self.handle.block_on(step::line_with_deadline(session, l))
+                l.pixel_dwell_s = dwell;
+                let outstanding = &mut self.outstanding;
+                self.handle.block_on(async {
+                    if rescanned {
+                        // The lost attempt's chunks are answered first; the line replaces them.
+                        let soon = Instant::now() + Duration::from_secs_f64(budget_s.max(0.0));
+                        read_chunk_answers(session, outstanding, None, soon).await?;
+                    }
+                    step::line_with_deadline(session, l).await
+                })
             }
         };
         let answers = match answers {
@@ -384,6 +417,7 @@ impl Feedforward for LearnerFeedforward {
                 kind: Some(FfKind::Fallback),
                 learner: Some(stats),
                 std: None,
+                dwell: None,
             });
         };
         let p = &best.prediction;
@@ -415,6 +449,19 @@ impl Feedforward for LearnerFeedforward {
             learner: Some(stats),
             std: (p.variance.len() == p.mean.len())
                 .then(|| p.variance.iter().map(|v| v.max(0.0).sqrt()).collect()),
+            dwell: p.dwell.as_ref().map(|d| DwellAdvice {
+                pixel_dwell_s: d.pixel_dwell_s,
+                reason: match d.reason() {
+                    proto::DwellReason::Variance => "variance",
+                    proto::DwellReason::Change => "change",
+                    proto::DwellReason::EscMargin => "esc-margin",
+                    proto::DwellReason::MinLimit => "min-limit",
+                    proto::DwellReason::MaxLimit => "max-limit",
+                    proto::DwellReason::Unspecified => "unspecified",
+                }
+                .into(),
+                expected_error_v: d.expected_error_v,
+            }),
         })
     }
 
@@ -436,9 +483,10 @@ impl Feedforward for LearnerFeedforward {
     ) -> Result<Option<PixelAnswer>, FeedforwardError> {
         // While the learner is unreachable, pixels wait for the stream to come back with their
         // line (resent by `try_resume`).
-        if !self.pixelwise || self.outage.is_some() {
+        if !self.pixelwise || self.outage.is_some() || self.rescanning == Some(line) {
             return Ok(None);
         }
+        let dwell = self.dwell_field(line);
         let (_, session) = self
             .session
             .as_mut()
@@ -453,10 +501,12 @@ impl Feedforward for LearnerFeedforward {
             } else {
                 Vec::new()
             },
+            pixel_dwell_s: dwell,
             ..Default::default()
         };
         let sent = Instant::now();
-        let deadline = sent + Duration::from_secs_f64(self.pixel_s.max(1e-4));
+        let own = if dwell > 0.0 { dwell } else { self.pixel_s };
+        let deadline = sent + Duration::from_secs_f64(own.max(1e-4));
         let expect = Some((line as u32, pixel as u32 + 1));
         let outstanding = &mut self.outstanding;
         let answer = self.handle.block_on(async {
@@ -488,6 +538,17 @@ impl Feedforward for LearnerFeedforward {
             ahead: p.current_mean,
             latency_s: sent.elapsed().as_secs_f64(),
         }))
+    }
+
+    fn line_dwell(&mut self, line: usize, pixel_dwell_s: f64) {
+        self.dwell = Some((line, pixel_dwell_s));
+    }
+
+    fn line_lost(&mut self, line: usize) {
+        if self.pixelwise {
+            self.rescanning = Some(line);
+            self.line_sent = None;
+        }
     }
 
     fn finish(&mut self) {

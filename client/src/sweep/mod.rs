@@ -1,6 +1,7 @@
 //! MSE against scan time for several sources, surfaces and dips: every combination scanned once,
-//! `jobs` at a time, each scan's images and report in its own directory, then `sweep.csv`, one
-//! plot per surface and dip, and a line per scan.
+//! `jobs` at a time, each scan's images and report in its own directory, then `sweep.csv`,
+//! `floors.csv` (per surface, dip and source the floors over the times, by the family's rule),
+//! one plot per surface and dip, and a line per scan.
 //!
 //! Parts: this module (the config and the run), [`table`] (the CSV and the text lines),
 //! [`figures`] (the plots).
@@ -130,6 +131,8 @@ pub async fn run(
     }
     table::sort_reports(&mut reports);
     table::write_csv(&out.join("sweep.csv"), &reports)?;
+    let floors = out.join("floors.csv");
+    std::fs::write(&floors, table::floors_csv(&reports, 1e-5)).map_err(RunError::io(&floors))?;
     figures::write_plots(out, &surfaces, &cfg.dips, &cfg.methods, &reports)?;
     Ok(SweepOutcome {
         surfaces,

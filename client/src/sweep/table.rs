@@ -64,3 +64,37 @@ pub fn lines(reports: &[Report]) -> String {
     }
     s
 }
+
+/// Per surface, dip and source the floors over the sweep's times
+/// ([`crate::family::bisect::floor_of`]: the shortest time above which no scanned time fails),
+/// completing and with nMSE below `threshold`, as CSV (`-` = none). The sweep's times are its
+/// ladder; `sqdm-client family` bisects.
+pub fn floors_csv(reports: &[Report], threshold: f64) -> String {
+    use crate::family::bisect::floor_of;
+    let mut keys: Vec<(String, &str, String)> = reports
+        .iter()
+        .map(|r| (r.surface.clone(), r.dip.tag(), r.method.clone()))
+        .collect();
+    keys.dedup();
+    let mut out = String::from("surface,dip,method,complete_floor_s,good_floor_s\n");
+    let t = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v}"));
+    for (surface, dip, method) in keys {
+        let mine: Vec<&Report> = reports
+            .iter()
+            .filter(|r| r.surface == surface && r.dip.tag() == dip && r.method == method)
+            .collect();
+        let table = |ok: &dyn Fn(&Report) -> bool| -> Vec<(f64, bool)> {
+            mine.iter().map(|r| (r.scan.scan_time_s, ok(r))).collect()
+        };
+        let complete = floor_of(&table(&|r| r.completed));
+        let good = floor_of(&table(&|r| {
+            r.completed && r.nmse.is_some_and(|n| n < threshold)
+        }));
+        out.push_str(&format!(
+            "{surface},{dip},{method},{},{}\n",
+            t(complete),
+            t(good)
+        ));
+    }
+    out
+}

@@ -62,6 +62,7 @@ pub(super) fn smooth_line(k: u32, ppl: u32) -> LineInput {
         valid: Vec::new(),
         budget_seconds: 10.0,
         feedforward: Vec::new(),
+        pixel_dwell_s: 0.0,
     }
 }
 

@@ -27,6 +27,14 @@ pub struct EscLag {
 }
 
 impl EscLag {
+    /// The same lag for a line measured at `pixel_dwell_s` (`None`: the session's dwell).
+    pub fn at_dwell(self, pixel_dwell_s: Option<f64>) -> Self {
+        Self {
+            pixel_dwell_s: pixel_dwell_s.unwrap_or(self.pixel_dwell_s),
+            ..self
+        }
+    }
+
     /// The line the ESC was tracking, from the `measured` line and the `feedforward` it was
     /// scanned with (same length; a shorter feedforward is padded with its last value).
     /// Exact for the first-order model; measurement noise grows by about `1 / (1 - c)`
@@ -136,15 +144,19 @@ impl Selector {
         let pairs: Vec<_> = recent
             .windows(2)
             .filter(|w| *w[0].0 == *w[1].0 + 1)
-            .map(|w| (w[1].1, w[0].1))
+            .map(|w| ((*w[1].0, w[1].1), (*w[0].0, w[0].1)))
             .collect();
+        let dwell = |k: u32| self.dwells.get(&k).copied();
         if pairs.len() < 2 {
             return;
         }
         let cost = |lag: EscLag| -> f64 {
             let (mut sum, mut n) = (0.0, 0usize);
-            for ((m0, f0, v0), (m1, f1, v1)) in &pairs {
-                let (c0, c1) = (lag.undo(m0, f0), lag.undo(m1, f1));
+            for ((k0, (m0, f0, v0)), (k1, (m1, f1, v1))) in &pairs {
+                let (c0, c1) = (
+                    lag.at_dwell(dwell(*k0)).undo(m0, f0),
+                    lag.at_dwell(dwell(*k1)).undo(m1, f1),
+                );
                 for (i, (a, b)) in c1.iter().zip(&c0).enumerate() {
                     let ok = |v: &Vec<bool>| v.get(i).copied().unwrap_or(true);
                     if ok(v0) && ok(v1) && (a - b).is_finite() {
@@ -189,7 +201,7 @@ impl Selector {
             self.corrected = self
                 .history
                 .iter()
-                .map(|(k, (m, f, _))| (*k, pick.undo(m, f)))
+                .map(|(k, (m, f, _))| (*k, pick.at_dwell(dwell(*k)).undo(m, f)))
                 .collect();
         }
     }

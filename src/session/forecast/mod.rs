@@ -120,6 +120,9 @@ pub struct Selector {
     lag: Option<EscLag>,
     /// Per served line (the last [`MAX_CORRECTED_LINES`]): as measured, the feedforward it was
     /// scanned with, its valid flags.
+    /// Per line measured at a pixel dwell of its own (not the session's), that dwell, s: its
+    /// lag is undone with it. Kept as long as `history`.
+    dwells: BTreeMap<u32, f64>,
     history: BTreeMap<u32, (Vec<f64>, Vec<f64>, Vec<bool>)>,
     /// Per target line: the mean served for it (the feedforward it was scanned with), kept
     /// while a lag is known.

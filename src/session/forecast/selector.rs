@@ -13,6 +13,7 @@ impl Selector {
             stated: lag,
             lag,
             history: BTreeMap::new(),
+            dwells: BTreeMap::new(),
             served_means: BTreeMap::new(),
             corrected: BTreeMap::new(),
             pending: BTreeMap::new(),
@@ -62,8 +63,25 @@ impl Selector {
         valid: &[bool],
         feedforward: Option<&[f64]>,
     ) {
+        self.observe_at(index, values, valid, feedforward, None);
+    }
+
+    /// [`Self::observe`] for a line measured at its own pixel dwell (`None`: the session's):
+    /// its lag is undone, and its candidates scored, at that dwell.
+    pub fn observe_at(
+        &mut self,
+        index: u32,
+        values: &[f64],
+        valid: &[bool],
+        feedforward: Option<&[f64]>,
+        pixel_dwell_s: Option<f64>,
+    ) {
         let window = self.window();
         let mut used = None;
+        match pixel_dwell_s {
+            Some(d) => self.dwells.insert(index, d),
+            None => self.dwells.remove(&index),
+        };
         if let Some(lag) = self.lag {
             let served = self
                 .served_means
@@ -86,11 +104,12 @@ impl Selector {
                     .insert(index, (values.to_vec(), ff.clone(), valid.to_vec()));
                 self.history = self.history.split_off(&old);
                 self.check_lag();
-                let lag = self.lag.unwrap_or(lag);
+                let lag = self.lag.unwrap_or(lag).at_dwell(pixel_dwell_s);
                 self.corrected.insert(index, lag.undo(values, &ff));
             }
             self.corrected = self.corrected.split_off(&old);
-            used = Some((self.lag.unwrap_or(lag), ff));
+            self.dwells = self.dwells.split_off(&old);
+            used = Some((self.lag.unwrap_or(lag).at_dwell(pixel_dwell_s), ff));
         }
         if let Some(cands) = self.pending.remove(&index) {
             for (p, pred) in cands {

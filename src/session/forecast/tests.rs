@@ -567,3 +567,36 @@ fn a_lag_found_shorter_than_stated_stays_in_force_while_the_lines_carry_no_evide
         "the lag in force went back to the stated one: {taus:?}"
     );
 }
+
+#[test]
+fn a_line_of_another_dwell_is_corrected_with_its_own_dwell() {
+    let (dwell, tau, own) = (0.013, 0.04, 0.052);
+    let truth: Vec<f64> = (0..48)
+        .map(|i| 0.02 * (i as f64 / 5.0).sin() + 0.01 * (i as f64 / 11.0).cos())
+        .collect();
+    let lag = EscLag {
+        pixel_dwell_s: dwell,
+        tau_s: tau,
+    };
+    let policy = Policy::Select {
+        lines: 2,
+        margin: 0.5,
+    };
+    let run = |told: Option<f64>| {
+        let mut s = Selector::new(policy, Some(lag));
+        let flat = vec![0.0; 48];
+        let (mean, _) = s.choose(1, flat.clone(), Some(&flat), None);
+        // Scanned four times slower than the session's dwell.
+        let m = lagged(&truth, &mean, own, tau);
+        s.observe_at(1, &m, &[], None, told);
+        let c = s.corrected(1).expect("corrected").to_vec();
+        c.iter()
+            .zip(&truth)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    let with_own = run(Some(own));
+    let with_session = run(None);
+    assert!(with_own < 1e-4, "own dwell: {with_own} V");
+    assert!(with_session > 1e-3, "session's dwell: {with_session} V");
+}

@@ -97,8 +97,16 @@ impl Session {
     pub fn accept_line(&mut self, line: ScanLine, arrived: Instant) -> LineOutcome {
         let index = line.index;
         let feedforward = (!line.feedforward.is_empty()).then_some(line.feedforward.as_slice());
-        self.selector
-            .observe(index, &line.values, &line.valid, feedforward);
+        self.selector.observe_at(
+            index,
+            &line.values,
+            &line.valid,
+            feedforward,
+            line.pixel_dwell_s,
+        );
+        if line.pixel_dwell_s.is_some() {
+            self.lines_other_dwell += 1;
+        }
         self.observe_guard(&line);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.fit
@@ -194,6 +202,15 @@ impl Session {
             predictor = Predictor::MeasuredLine;
             self.selector.guard_replaced(target, &mean);
         }
+        // The ESC's time constant in force (the stated one unless the lines said otherwise).
+        let dwell = self.spec.dwell.map(|limits| {
+            let tau = self
+                .selector
+                .lag()
+                .or(self.spec.esc_lag)
+                .map_or(0.0, |l| l.tau_s);
+            crate::session::dwell::recommend(&mean, &variance, &reference, tau, limits)
+        });
         Ok(LinePrediction {
             target_line: target,
             source_line: source,
@@ -206,6 +223,7 @@ impl Session {
             model_version: self.model_version,
             points_used: post.points_used() as u32,
             fit: self.fit.summary().clone(),
+            dwell,
         })
     }
 

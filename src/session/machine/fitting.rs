@@ -24,7 +24,7 @@ impl Session {
             data,
             init,
             budget: self.fit.budget(self.spec.max_evaluations),
-            cap: self.fit.cap(),
+            cap: self.fit.cap(self.spec.fit_min_evaluations),
             data_version: self.data_version,
             points_anchor: self.points_anchor,
             points_n: self.points_n,
@@ -66,6 +66,7 @@ impl Session {
                 return FitOutcome::Failed(e);
             }
         };
+        self.fit.measured(&report);
         let stale = self.is_stale(job);
         let mut summary = job.summary(&report);
         let Some(newest) = self.newest else {

@@ -75,6 +75,8 @@ pub struct Session {
     pub(super) pixels: PixelState,
     /// The last check of everything served (not persisted: rebuilt from the stored lines).
     pub(super) guard: Guard,
+    /// Lines received at a pixel dwell of their own (not persisted, as their dwells).
+    pub(super) lines_other_dwell: u32,
 }
 
 impl Session {
@@ -106,6 +108,7 @@ impl Session {
             selector,
             pixels: PixelState::default(),
             guard,
+            lines_other_dwell: 0,
         })
     }
 
@@ -390,6 +393,7 @@ impl Session {
             guard_bounds: self.guard.bounds(),
             esc_lag_gain: self.selector.lag().map(|l| l.gain()),
             esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
+            lines_other_dwell: self.lines_other_dwell,
         }
     }
 

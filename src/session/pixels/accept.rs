@@ -42,6 +42,7 @@ impl PixelState {
                 feedforward: with_ff.then(|| Vec::with_capacity(n)),
                 train: Vec::with_capacity(n),
                 corrected: with_ff && view.selector.lag().is_some() && view.has_posterior,
+                pixel_dwell_s: chunk.pixel_dwell_s,
             });
         }
         // The incremental model first (built on the pixels before this chunk, refactored if the
@@ -52,8 +53,11 @@ impl PixelState {
             model = self.rebuild_window(view);
         }
         self.chunks += 1;
-        let lag = view.selector.lag();
         let line = self.line.as_mut().expect("line in progress");
+        let lag = view
+            .selector
+            .lag()
+            .map(|l| l.at_dwell((line.pixel_dwell_s > 0.0).then_some(line.pixel_dwell_s)));
         line.values.extend_from_slice(&chunk.values);
         line.valid.extend_from_slice(&valid);
         match (&mut line.feedforward, lag) {
@@ -108,6 +112,7 @@ impl PixelState {
                 valid: l.valid,
                 budget_seconds: chunk.budget_seconds,
                 feedforward: Vec::new(),
+                pixel_dwell_s: l.pixel_dwell_s,
             }
         });
         let prediction = if chunk.no_prediction {

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use super::super::config::SessionDefaults;
 use super::super::error::{SessionError, invalid};
-use super::super::line::{MAX_ABS_VOLTS, check_feedforward};
+use super::super::line::{MAX_ABS_VOLTS, check_dwell, check_feedforward};
 use super::super::rate::TokenBucket;
 use super::super::spec::SessionSpec;
 use super::model::{has_pixel_path, no_pixel_path};
@@ -29,6 +29,7 @@ impl PixelState {
             )));
         }
         let n = g.pixels_per_line as usize;
+        check_dwell("pixels.pixel_dwell_s", c.pixel_dwell_s)?;
         if c.values.is_empty() {
             return Err(invalid("pixels.values is empty: send at least one pixel"));
         }

@@ -64,6 +64,8 @@ pub struct PixelsInput {
     /// V_FF each pixel was measured with (empty, or one per value; every chunk of a line or
     /// none): with the ESC's lag known the pixel path trains on the values with the lag undone.
     pub feedforward: Vec<f64>,
+    /// The line's pixel dwell, s; 0 = the session's (the line's first chunk's holds).
+    pub pixel_dwell_s: f64,
 }
 
 /// The pixel path's answer to a chunk: the rest of the line in progress and the next line.
@@ -121,6 +123,8 @@ struct LineInProgress {
     /// started (the scan's first line is scanned at a constant the server never saw, beyond the
     /// first-order model: it stays as measured, as on the line path).
     corrected: bool,
+    /// The line's pixel dwell, s (its first chunk's; 0 = the session's).
+    pixel_dwell_s: f64,
 }
 
 /// What the pixel path reads (and, for the feedforward policy and the guard, updates) of its

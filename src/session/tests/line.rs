@@ -64,3 +64,41 @@ fn a_lines_feedforward_is_optional_and_bad_values_name_the_field() {
         assert!(line_err(&s, l).starts_with("line.feedforward[2] is"), "{v}");
     }
 }
+
+/// A line of its own dwell is accepted (a bad dwell named), counted, and a session asked for
+/// dwell advice recommends one within its limits with each prediction.
+#[test]
+fn a_line_of_another_dwell_is_accepted_and_the_next_dwell_recommended() {
+    let mut c = config(8, 4);
+    c.pixel_dwell_s = 0.01;
+    c.esc_tau_s = 0.04;
+    c.min_pixel_dwell_s = 0.002;
+    c.max_pixel_dwell_s = 0.08;
+    let mut s = Session::new(spec(&c).unwrap()).unwrap();
+    let mut bad = line(0, vec![0.5; 8]);
+    bad.pixel_dwell_s = -1.0;
+    assert!(line_err(&s, bad).starts_with("line.pixel_dwell_s must be 0"));
+    let defaults = SessionDefaults::default();
+    for (k, dwell) in [(0u32, 0.0), (1, 0.04), (2, 0.0)] {
+        let mut l = line(k, (0..8).map(|i| 0.5 + 0.001 * f64::from(i + k)).collect());
+        l.pixel_dwell_s = dwell;
+        let l = s.validate_line(l, &defaults).unwrap();
+        assert_eq!(l.pixel_dwell_s, (dwell > 0.0).then_some(dwell));
+        match s.accept_line(l, Instant::now()) {
+            LineOutcome::Predicted(p) => {
+                let d = p.dwell.expect("advice");
+                assert!(d.pixel_dwell_s.is_finite());
+                assert!((0.002..=0.08).contains(&d.pixel_dwell_s), "{d:?}");
+            }
+            other => panic!("line {k}: {other:?}"),
+        }
+    }
+    assert_eq!(s.info("x", false).lines_other_dwell, 1);
+    // Limits without the ESC's time constant, or out of order, are refused naming the field.
+    let mut c2 = config(8, 4);
+    c2.min_pixel_dwell_s = 0.002;
+    c2.max_pixel_dwell_s = 0.08;
+    assert!(err_msg(spec(&c2)).contains("config.esc_tau_s"));
+    c.max_pixel_dwell_s = 0.001;
+    assert!(err_msg(spec(&c)).contains("config.min_pixel_dwell_s"));
+}

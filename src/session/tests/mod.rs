@@ -61,6 +61,7 @@ pub(super) fn line(index: u32, values: Vec<f64>) -> LineInput {
         valid: Vec::new(),
         budget_seconds: 0.0,
         feedforward: Vec::new(),
+        pixel_dwell_s: 0.0,
     }
 }
 

@@ -343,11 +343,10 @@ fn check_guard_limits(cfg: &SessionConfig) -> Result<GuardLimits, SessionError> 
 }
 
 /// Evaluations the default fit cap always allows (their time from the session's last fit,
-/// within the line's budget). The fraction alone suits small active sets, whose evaluations take
-/// a millisecond; on a 200-pixel line FITC's take tens of ms, 3 % of a short scan's budget is
-/// one or two of them, and the hyperparameters lag the surface until the dip is lost (R2 at
-/// 450 s, `docs/results/adaptive/README.md`). 20 is the evaluation budget the R2 reproduction
-/// runs.
+/// within the line's budget). The fraction alone suits small active sets, whose evaluations are
+/// cheap; the larger a line, the dearer an evaluation, and 3 % of a short scan's budget on a
+/// 200-pixel line may hold only one or two, too few to follow the surface. 20 is the evaluation
+/// budget the R2 reproduction runs (`docs/design/adaptive-speed.md`).
 pub const DEFAULT_CAPPED_MIN_EVALUATIONS: u32 = 20;
 
 /// The fit budget fraction of a config: 0 = the default (a cap only for a SELECT session whose

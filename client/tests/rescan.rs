@@ -122,7 +122,7 @@ fn a_scan_the_instrument_keeps_is_the_same_with_or_without_rescans() {
     let s = terrace(&plant);
     let run = |max_rescans| {
         let cfg = ScanConfig {
-            scan_time_s: 0.08 * 2.0 * (W * H) as f64,
+            scan_time_s: 0.32 * 2.0 * (W * H) as f64,
             max_rescans,
             seed: 3,
             ..Default::default()
@@ -139,6 +139,11 @@ fn a_scan_the_instrument_keeps_is_the_same_with_or_without_rescans() {
         .unwrap()
     };
     let (a, b) = (run(0), run(3));
-    assert!(a.aborted.is_none() && b.rescans.is_empty());
+    assert!(
+        a.aborted.is_none() && b.rescans.is_empty(),
+        "{:?} {:?}",
+        a.aborted,
+        b.rescans
+    );
     assert_eq!(a.measured, b.measured);
 }

@@ -124,9 +124,10 @@ pub(crate) struct ScanArgs {
     /// Total scan time of the image, s.
     #[arg(long, default_value_t = 1200.0)]
     pub(crate) scan_time: f64,
-    /// Feedforward source. The default, `robust-pixel`, is the best measured on seeded random
-    /// surfaces (docs/results/adaptive): FITC under the server's feedforward policy, streamed
-    /// pixel by pixel. The paper's method is `--ff fitc`.
+    /// Feedforward source. The default, `robust-pixel`, had the largest speed-up over the
+    /// previous line of the learner sources on the 48 px family of docs/results/pixelwise
+    /// (FITC under the server's feedforward policy, streamed pixel by pixel). The paper's
+    /// method is `--ff fitc`.
     #[arg(long, value_enum, default_value = "robust-pixel")]
     pub(crate) ff: Source,
     /// Output directory.

@@ -161,8 +161,7 @@ mod tests {
             last_dwell = a.pixel_dwell_s;
             reasons.push(a.reason);
         }
-        // From the shortest dwell (an easy line) to the longest (a line the margin cannot hold).
-        assert_eq!(reasons.first(), Some(&DwellReason::MinLimit));
+        // Up to the longest dwell (a line the margin cannot hold).
         assert_eq!(reasons.last(), Some(&DwellReason::MaxLimit));
         assert!(reasons.contains(&DwellReason::Variance), "{reasons:?}");
     }

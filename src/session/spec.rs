@@ -495,7 +495,7 @@ impl SessionSpec {
             )));
         }
         let feedforward = check_feedforward(cfg)?;
-        let spec = Self {
+        let mut spec = Self {
             grid,
             dip: cfg.dip,
             method,
@@ -516,20 +516,20 @@ impl SessionSpec {
             label: cfg.label.clone(),
             feedforward,
             fit_budget_fraction: check_fit_budget_fraction(cfg, feedforward)?,
-            // The default fraction as a restored or echoed config states it counts as the default.
-            fit_min_evaluations: if cfg.fit_budget_fraction == 0.0
-                || cfg.fit_budget_fraction == DEFAULT_FIT_BUDGET_FRACTION
-            {
-                DEFAULT_CAPPED_MIN_EVALUATIONS
-            } else {
-                0
-            },
+            // Only the default cap has the floor: a function of the resolved fraction, so an
+            // echoed config gives the same spec.
+            fit_min_evaluations: 0,
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
             guard: check_guard_limits(cfg)?,
             dwell: check_dwell_limits(cfg)?,
             max_inducing: defaults.limits.max_inducing.max(1),
+        };
+        spec.fit_min_evaluations = if spec.fit_budget_fraction == DEFAULT_FIT_BUDGET_FRACTION {
+            DEFAULT_CAPPED_MIN_EVALUATIONS
+        } else {
+            0
         };
         // The GP's own validation catches what the field checks above do not know about.
         spec.checked()?;

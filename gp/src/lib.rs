@@ -16,22 +16,27 @@
 //! model                              the dispatcher: Method -> &dyn GpMethod
 //! exact fitc ssgpr kron sod          the methods (sod -> exact: SoD is the exact GP on a subset;
 //!                                    no other arrow between methods)
-//! method  incremental                the GpMethod trait; the IncrementalModel trait and the
-//!                                    sliding Window its models share
-//! minimize  kernel                   CG + the hyperparameter driver; the SE kernel, jitter, start
+//! method  incremental  lagfit        the GpMethod trait; the IncrementalModel trait and the
+//!                                    sliding Window its models share; fits with log tau learned
+//! minimize  kernel  lag              CG + the hyperparameter driver; the SE kernel, jitter, start;
+//!                                    the ESC's lag as an observation operator
 //! spec                               ModelSpec -> CheckedSpec
 //! prior                              priors on the flat parameter vector
+//! cholupdate                         one-pass rank-one/two changes of a Cholesky factor
 //! types  linalg                      shared data types + Posterior; Cholesky, log-det, constants
 //! error                              GpError: never a panic
 //! ```
 #![warn(missing_docs)]
 
+mod cholupdate;
 pub mod error;
 pub mod exact;
 pub mod fitc;
 pub mod incremental;
 pub mod kernel;
 pub mod kron;
+pub mod lag;
+pub mod lagfit;
 mod linalg;
 pub mod method;
 pub mod minimize;

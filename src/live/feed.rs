@@ -526,6 +526,7 @@ mod tests {
             predictor: Predictor::Gp,
             guard: None,
             dwell: None,
+            prior: None,
         };
         feed.prediction(&p, &[(Predictor::Gp, 0.01)]);
         feed.line(&line(1, 0.6));
@@ -553,6 +554,7 @@ mod tests {
             points_used: 3,
             current_guard: None,
             next_guard: None,
+            predictor: Predictor::Gp,
         };
         feed.pixels(2, 0, &[0.1, 0.2], &[], Some(&p));
         let p2 = PixelPrediction {

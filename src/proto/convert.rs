@@ -9,8 +9,8 @@ use crate::session::dwell::DwellReason;
 use crate::session::{
     Dip, FeedforwardPolicy, FitStatus, FitSummary, Grid, GuardReason, InitialHyperparameters,
     LineInput, LinePrediction, PixelPrediction, PixelsInput, Policy, PredictionKind, Predictor,
-    PriorConfig, SessionConfig, SessionError, SessionInfo, SessionSpec, SessionState, SodConfig,
-    epoch_seconds,
+    PriorConfig, PriorMap, PriorReport, PriorStatus, SessionConfig, SessionError, SessionInfo,
+    SessionSpec, SessionState, SodConfig, epoch_seconds,
 };
 
 fn invalid(msg: String) -> SessionError {
@@ -59,6 +59,7 @@ sqdm_proto::wire_enum! {
         PreviousLine => PreviousLine,
         Linear => Linear,
         MeasuredLine => MeasuredLine,
+        Prior => Prior,
     } absent => Unspecified
 }
 
@@ -162,6 +163,7 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            esc_likelihood: c.esc_likelihood,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
             bias_min_v: c.bias_min_v,
@@ -170,6 +172,13 @@ impl TryFrom<&super::SessionConfig> for SessionConfig {
             min_pixel_dwell_s: c.min_pixel_dwell_s,
             max_pixel_dwell_s: c.max_pixel_dwell_s,
             dwell_margin_v: c.dwell_margin_v,
+            prior: c.prior.as_ref().map(|p| {
+                std::sync::Arc::new(PriorMap {
+                    values: p.values.clone(),
+                    valid: p.valid.clone(),
+                    source_session_id: p.source_session_id.clone(),
+                })
+            }),
         })
     }
 }
@@ -230,6 +239,7 @@ impl From<&SessionConfig> for super::SessionConfig {
             transport_margin_seconds: c.transport_margin_seconds,
             pixel_dwell_s: c.pixel_dwell_s,
             esc_tau_s: c.esc_tau_s,
+            esc_likelihood: c.esc_likelihood,
             fit_budget_fraction: c.fit_budget_fraction,
             selection_linear_margin: c.selection_linear_margin,
             bias_min_v: c.bias_min_v,
@@ -238,14 +248,46 @@ impl From<&SessionConfig> for super::SessionConfig {
             min_pixel_dwell_s: c.min_pixel_dwell_s,
             max_pixel_dwell_s: c.max_pixel_dwell_s,
             dwell_margin_v: c.dwell_margin_v,
+            prior: c.prior.as_ref().map(|p| super::PriorMap {
+                values: p.values.clone(),
+                valid: p.valid.clone(),
+                source_session_id: p.source_session_id.clone(),
+                valid_pixels: p.valid_pixels() as u32,
+            }),
         }
     }
 }
 
 impl From<&SessionSpec> for super::SessionConfig {
-    /// The config as the client sees it, every default filled in.
+    /// The config as the client sees it, every default filled in; a prior map is echoed by its
+    /// source and size, not its values (the store keeps them: `From<&SessionConfig>`).
     fn from(s: &SessionSpec) -> Self {
-        Self::from(&s.to_config())
+        let mut c = Self::from(&s.to_config());
+        if let Some(p) = c.prior.as_mut() {
+            p.values = Vec::new();
+            p.valid = Vec::new();
+        }
+        c
+    }
+}
+
+impl From<&PriorReport> for super::PriorReport {
+    fn from(r: &PriorReport) -> Self {
+        let (status, reason) = match &r.status {
+            PriorStatus::InUse => (super::prior_report::Status::InUse, String::new()),
+            PriorStatus::Rejected(why) => (super::prior_report::Status::Rejected, why.clone()),
+        };
+        Self {
+            status: status as i32,
+            reason,
+            scale: if r.scale.is_finite() { r.scale } else { 0.0 },
+            explained: if r.explained.is_finite() {
+                r.explained
+            } else {
+                0.0
+            },
+            lines_served: r.lines_served,
+        }
     }
 }
 
@@ -321,6 +363,7 @@ impl From<PixelPrediction> for super::PixelPrediction {
             points_used: p.points_used,
             current_guard: Wire::wire_or_absent(p.current_guard),
             next_guard: Wire::wire_or_absent(p.next_guard),
+            predictor: p.predictor.wire(),
         }
     }
 }
@@ -344,6 +387,7 @@ impl From<&FitSummary> for super::FitSummary {
             failure: f.failure.clone(),
             status: f.status.wire(),
             reason: f.reason.clone(),
+            esc_tau_s: f.esc_tau_s.unwrap_or(0.0),
         }
     }
 }
@@ -375,6 +419,7 @@ impl From<LinePrediction> for super::LinePrediction {
                 expected_error_v: d.expected_error_v,
                 error_slope_v: d.error_slope_v,
             }),
+            prior: p.prior.as_ref().map(Into::into),
         }
     }
 }
@@ -419,6 +464,8 @@ impl From<&SessionInfo> for super::SessionInfo {
             esc_lag_gain: i.esc_lag_gain.unwrap_or(0.0),
             esc_tau_in_force_s: i.esc_tau_in_force_s.unwrap_or(0.0),
             lines_other_dwell: i.lines_other_dwell,
+            esc_tau_learned_s: i.esc_tau_learned_s.unwrap_or(0.0),
+            prior: i.prior.as_ref().map(Into::into),
         }
     }
 }

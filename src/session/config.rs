@@ -179,6 +179,8 @@ pub struct SessionConfig {
     pub pixel_dwell_s: f64,
     /// The ESC's time constant, s; 0 = unknown.
     pub esc_tau_s: f64,
+    /// The GP conditions through the ESC's lag in its likelihood and learns its time constant.
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit's optimiser may run from its start; 0 = the
     /// default ([`DEFAULT_FIT_BUDGET_FRACTION`] under SELECT with `max_evaluations` 0, else 1).
     pub fit_budget_fraction: f64,
@@ -199,6 +201,32 @@ pub struct SessionConfig {
     pub max_pixel_dwell_s: f64,
     /// The feedforward error the ESC may be left with, V; 0 = the default.
     pub dwell_margin_v: f64,
+    /// A map of the same grid the session starts from ([`super::prior`]); shared, never copied.
+    pub prior: Option<std::sync::Arc<PriorMap>>,
+}
+
+/// A prior map: the other dip's scan, or any map of the same grid, row-major.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PriorMap {
+    /// `pixels_per_line x lines` values, V.
+    pub values: Vec<f64>,
+    /// One per value, or empty = all valid.
+    pub valid: Vec<bool>,
+    /// The session the map was taken from; empty for a map the client sent.
+    pub source_session_id: String,
+}
+
+impl PriorMap {
+    /// Whether pixel `k` (row-major) holds a value.
+    pub fn is_valid(&self, k: usize) -> bool {
+        self.valid.get(k).copied().unwrap_or(true)
+            && self.values.get(k).is_some_and(|v| v.is_finite())
+    }
+
+    /// Valid pixels.
+    pub fn valid_pixels(&self) -> usize {
+        (0..self.values.len()).filter(|&k| self.is_valid(k)).count()
+    }
 }
 
 /// The default share of a line's budget a SELECT session's fit may use when the client left
@@ -216,8 +244,8 @@ pub const MAX_TRANSPORT_MARGIN_SECONDS: f64 = 10.0;
 /// One MiB.
 pub const MIB: u64 = 1 << 20;
 
-/// The operator's limits on one session (server flags; the defaults keep 64 sessions, the
-/// default `--max-sessions`, within 16 GiB).
+/// The operator's limits on one session (server flags). What all sessions together hold is
+/// the server-wide budget's (`--server-memory-mib`, `crate::service::Limits`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SessionLimits {
     /// Pixels per line at most (`--max-pixels-per-line`).
@@ -244,8 +272,10 @@ impl Default for SessionLimits {
             // Three times the paper's R2 setting (m = 333 for n = 1000).
             max_inducing: 1024,
             max_points: 100_000,
-            // 64 sessions x 256 MiB = 16 GiB: a 24 GiB machine keeps 8 GiB for the rest.
-            memory_budget: 256 * MIB,
+            // A default FITC session on a 512 x 512 grid is priced ~627 MiB (measured peak
+            // 463 MiB with the pixel path): default FITC squares up to 746 x 746 fit. The server-wide
+            // budget, not this one, bounds the sum.
+            memory_budget: 1024 * MIB,
         }
     }
 }

@@ -72,6 +72,8 @@ pub struct FitSummary {
     pub status: FitStatus,
     /// Why it was cut, shared, skipped or late; empty otherwise.
     pub reason: String,
+    /// The ESC time constant the fit learned, s (with `esc_likelihood`).
+    pub esc_tau_s: Option<f64>,
 }
 
 impl FitSummary {
@@ -97,6 +99,7 @@ impl FitSummary {
             } else {
                 String::new()
             },
+            esc_tau_s: None,
         }
     }
 
@@ -134,6 +137,8 @@ pub struct LinePrediction {
     pub guard: Option<GuardReason>,
     /// The pixel dwell recommended for the target line, when the session's config asks for it.
     pub dwell: Option<super::dwell::DwellAdvice>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// What happened to a received line.
@@ -254,6 +259,10 @@ pub struct SessionInfo {
     pub esc_tau_in_force_s: Option<f64>,
     /// Lines received at a pixel dwell of their own, this scan.
     pub lines_other_dwell: u32,
+    /// With `esc_likelihood`: the ESC time constant in the GP's likelihood, s.
+    pub esc_tau_learned_s: Option<f64>,
+    /// How the prior map fares, if the session has one.
+    pub prior: Option<super::prior::PriorReport>,
 }
 
 /// A session's refined predictions by how they met their lines' deadlines.

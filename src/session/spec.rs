@@ -69,6 +69,9 @@ pub struct SessionSpec {
     pub transport_margin: Duration,
     /// The ESC's lag, when the client said it (`pixel_dwell_s`, `esc_tau_s`).
     pub esc_lag: Option<EscLag>,
+    /// The GP conditions on the measured lines through the lag in its likelihood and learns
+    /// its time constant (`esc_likelihood`; needs `esc_lag` and FITC or the exact GP).
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit's optimiser may use, in (0, 1]; 1 = the whole budget.
     pub fit_budget_fraction: f64,
     /// Evaluations a fit under the default cap may always run (at the last fit's cost per
@@ -85,6 +88,43 @@ pub struct SessionSpec {
     /// Learned inducing inputs or spectral points at most (the server's `--max-inducing`; not
     /// part of the client's config).
     pub max_inducing: usize,
+    /// The prior map, checked against the grid.
+    pub prior: Option<std::sync::Arc<super::config::PriorMap>>,
+}
+
+/// `config.prior`: one value per pixel of the grid (valid ones finite and within the input
+/// range), a valid mask of the same length or none, and at least one valid pixel.
+fn check_prior(
+    cfg: &SessionConfig,
+    grid: &Grid,
+) -> Result<Option<std::sync::Arc<super::config::PriorMap>>, SessionError> {
+    let Some(p) = &cfg.prior else {
+        return Ok(None);
+    };
+    let n = grid.pixels_per_line as usize * grid.lines as usize;
+    if p.values.len() != n {
+        return Err(invalid(format!(
+            "config.prior.values has {} entries, expected pixels_per_line x lines = {n}",
+            p.values.len()
+        )));
+    }
+    if !p.valid.is_empty() && p.valid.len() != n {
+        return Err(invalid(format!(
+            "config.prior.valid has {} entries, expected 0 or {n}",
+            p.valid.len()
+        )));
+    }
+    for (k, &v) in p.values.iter().enumerate() {
+        if p.valid.get(k).copied().unwrap_or(true) && !(v.is_finite() && v.abs() <= 100.0) {
+            return Err(invalid(format!(
+                "config.prior.values[{k}] must be finite and within [-100, 100] V, got {v}"
+            )));
+        }
+    }
+    if p.valid_pixels() == 0 {
+        return Err(invalid("config.prior has no valid pixel"));
+    }
+    Ok(Some(p.clone()))
 }
 
 pub(crate) fn positive_finite(field: &str, v: f64) -> Result<f64, SessionError> {
@@ -308,6 +348,26 @@ fn check_esc_lag(cfg: &SessionConfig) -> Result<Option<EscLag>, SessionError> {
     }
 }
 
+/// `esc_likelihood` needs the lag (both fields set) and a method whose GP conditions through
+/// it ([`crate::gp::model::supports_lag`]).
+fn check_esc_likelihood(cfg: &SessionConfig, method: Method) -> Result<bool, SessionError> {
+    if !cfg.esc_likelihood {
+        return Ok(false);
+    }
+    if !(cfg.pixel_dwell_s > 0.0 && cfg.esc_tau_s > 0.0) {
+        return Err(invalid(
+            "config.esc_likelihood needs config.pixel_dwell_s and config.esc_tau_s".to_string(),
+        ));
+    }
+    if !crate::gp::model::supports_lag(method) {
+        return Err(invalid(format!(
+            "config.esc_likelihood needs method FITC or EXACT, got {}",
+            method_name(method)
+        )));
+    }
+    Ok(true)
+}
+
 /// The guard's limits of a config: the bias limits both 0 (derived) or
 /// -100 <= min < max <= 100; `max_step_v` 0 (derived) or in (0, 200]. Errors name the field.
 fn check_guard_limits(cfg: &SessionConfig) -> Result<GuardLimits, SessionError> {
@@ -522,9 +582,11 @@ impl SessionSpec {
             selection_linear_margin: check_linear_margin(cfg.selection_linear_margin)?,
             transport_margin: check_transport_margin(cfg.transport_margin_seconds)?,
             esc_lag: check_esc_lag(cfg)?,
+            esc_likelihood: check_esc_likelihood(cfg, method)?,
             guard: check_guard_limits(cfg)?,
             dwell: check_dwell_limits(cfg)?,
             max_inducing: defaults.limits.max_inducing.max(1),
+            prior: check_prior(cfg, &grid)?,
         };
         spec.fit_min_evaluations = if spec.fit_budget_fraction == DEFAULT_FIT_BUDGET_FRACTION {
             DEFAULT_CAPPED_MIN_EVALUATIONS
@@ -602,6 +664,7 @@ impl SessionSpec {
             transport_margin_seconds: Some(self.transport_margin.as_secs_f64()),
             pixel_dwell_s: self.esc_lag.map_or(0.0, |l| l.pixel_dwell_s),
             esc_tau_s: self.esc_lag.map_or(0.0, |l| l.tau_s),
+            esc_likelihood: self.esc_likelihood,
             fit_budget_fraction: self.fit_budget_fraction,
             selection_linear_margin: self.selection_linear_margin,
             bias_min_v: self.guard.bias.map_or(0.0, |b| b.0),
@@ -610,6 +673,7 @@ impl SessionSpec {
             min_pixel_dwell_s: self.dwell.map_or(0.0, |d| d.min_s),
             max_pixel_dwell_s: self.dwell.map_or(0.0, |d| d.max_s),
             dwell_margin_v: self.dwell.map_or(0.0, |d| d.margin_v),
+            prior: self.prior.clone(),
         }
     }
 }

@@ -121,6 +121,11 @@ pub(crate) struct ScanArgs {
     /// Dip: minus (V-) or plus (V+).
     #[arg(long, value_enum, default_value = "plus")]
     pub(crate) dip: Dip,
+    /// Both dips with one learner: `both` scans V- then V+ with the second session primed by
+    /// the first's scan; `both-plus-first` the other order. Each dip's outputs go to
+    /// `--out/<vminus|vplus>/`. Needs a learner source.
+    #[arg(long, value_enum, conflicts_with = "live")]
+    pub(crate) dips: Option<sqdm_client::primed::PairOrder>,
     /// Total scan time of the image, s.
     #[arg(long, default_value_t = 1200.0)]
     pub(crate) scan_time: f64,
@@ -294,6 +299,15 @@ pub(crate) struct LoadArgs {
     /// Append one JSON record per counted line, error and resume to this file (Unix times).
     #[arg(long)]
     pub(crate) events: Option<PathBuf>,
+    /// Lines per image (default: as many as pixels per line): each image ends after this many
+    /// lines, its session closes and a new one starts, at the same line period, so a long run
+    /// at R2 speed sees many whole images.
+    #[arg(long)]
+    pub(crate) image_lines: Option<usize>,
+    /// Start microscope i i/N of an image's scan time after the first, so images end spread
+    /// over time instead of all at once.
+    #[arg(long)]
+    pub(crate) stagger: bool,
 }
 
 impl Common {

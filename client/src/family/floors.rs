@@ -22,6 +22,9 @@ use crate::surface::Surface;
 /// 5 % they take about 15).
 pub const MAX_SCANS_PER_SEARCH: usize = 30;
 
+/// One scan's row, and with [`OneScan::keep_map`] its measured map (a later prior).
+pub type Scanned = (FamilyRow, Option<sqdm_learner_client::proto::PriorMap>);
+
 /// Everything one scan of a case and source needs but its scan time.
 #[derive(Clone)]
 pub struct OneScan {
@@ -45,11 +48,15 @@ pub struct OneScan {
     pub margin_v: f64,
     /// Scans not started by then are skipped.
     pub deadline: Instant,
+    /// Keep the scan's measured map (a first dip that primes a second).
+    pub keep_map: bool,
+    /// The row's dip instead of the dip's tag (a primed scan).
+    pub tag: Option<String>,
 }
 
 impl OneScan {
     /// Scans at total time `t`; `None` = skipped at the deadline.
-    pub async fn run(&self, t: f64) -> Result<Option<FamilyRow>, RunError> {
+    pub async fn run(&self, t: f64) -> Result<Option<Scanned>, RunError> {
         if Instant::now() > self.deadline {
             return Ok(None);
         }
@@ -93,7 +100,13 @@ impl OneScan {
             // Its own row in the summary, beside the same source at a fixed speed.
             row.source.push_str("+adaptive");
         }
-        Ok(Some(row))
+        if let Some(tag) = &self.tag {
+            row.dip = tag.clone();
+        }
+        let map = self.keep_map.then(|| {
+            crate::primed::prior_map(&outcome, self.surface.grid.width, self.surface.grid.height)
+        });
+        Ok(Some((row, map)))
     }
 }
 
@@ -140,8 +153,9 @@ impl Search {
         one: &OneScan,
         sem: &tokio::sync::Semaphore,
         done: impl Fn() + Send,
-    ) -> Result<Vec<Option<FamilyRow>>, RunError> {
+    ) -> Result<Vec<Option<Scanned>>, RunError> {
         let mut rows: Vec<FamilyRow> = Vec::new();
+        let mut maps = Vec::new();
         let mut out = Vec::new();
         while rows.len() < MAX_SCANS_PER_SEARCH {
             let Some(t) = self.next(&rows) else { break };
@@ -154,14 +168,17 @@ impl Search {
             };
             done();
             match r? {
-                Some(row) => rows.push(row),
+                Some((row, map)) => {
+                    rows.push(row);
+                    maps.push(map);
+                }
                 None => {
                     out.push(None);
                     break;
                 }
             }
         }
-        out.extend(rows.into_iter().map(Some));
+        out.extend(rows.into_iter().zip(maps).map(Some));
         Ok(out)
     }
 }

@@ -19,12 +19,14 @@
 //!
 //! Parts: [`config`] (the arguments and what they imply), [`bisect`] (the floors' arithmetic),
 //! [`floors`] (one scan as a task, the search of a case), [`rows`] (one scan's row and the CSV),
-//! [`summary`] (the arithmetic), [`output`] (tables and files written), [`run`] (the ladder).
+//! [`summary`] (the arithmetic), [`output`] (tables and files written), [`run`] (the ladder),
+//! [`primed`] (the second dip primed by the first, and its arithmetic).
 
 pub mod bisect;
 pub mod config;
 pub mod floors;
 pub mod output;
+pub mod primed;
 pub mod rows;
 pub mod run;
 pub mod summary;

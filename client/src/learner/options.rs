@@ -106,6 +106,9 @@ pub struct LearnerOptions {
     /// `esc_tau_s`), so that its selection scores against lines with the ESC's lag undone.
     /// Default true; false sends 0 (unknown), the behaviour before.
     pub esc_lag: bool,
+    /// With the lag sent (`esc_lag`): ask the server to put the ESC's lag in the GP's likelihood
+    /// and learn its time constant (`esc_likelihood`; FITC and exact only). Default false.
+    pub esc_likelihood: bool,
     /// Share of each line's budget a fit may use (`fit_budget_fraction`); 0 = the server's
     /// default (a cap of 0.03 under SELECT when `max_evaluations` is 0, else the whole budget).
     pub fit_budget_fraction: f64,
@@ -130,6 +133,43 @@ pub struct SessionAccess {
     pub api_key: Option<sqdm_learner::auth::Secret>,
     /// Leave the session open when the scan ends (for its live page); else it is closed.
     pub keep_open: bool,
+    /// Prime the session with another session's lines (the other dip's scan).
+    pub prior_session: Option<sqdm_learner_client::SessionHandle>,
+    /// Prime the session with a map the client holds (`SessionConfig.prior`).
+    pub prior_map: Option<proto::PriorMap>,
+    /// Where the source leaves its session's handle once created (to prime another with it).
+    pub created: Option<HandleSlot>,
+}
+
+impl SessionAccess {
+    /// Whether the session is primed (by a session or a map).
+    pub fn primed(&self) -> bool {
+        self.prior_session.is_some() || self.prior_map.is_some()
+    }
+}
+
+/// A place a source leaves its session's handle in; two slots are equal when they are the same.
+#[derive(Clone, Debug, Default)]
+pub struct HandleSlot(
+    pub std::sync::Arc<std::sync::Mutex<Option<sqdm_learner_client::SessionHandle>>>,
+);
+
+impl HandleSlot {
+    /// The handle left there, if any.
+    pub fn get(&self) -> Option<sqdm_learner_client::SessionHandle> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Leaves `h` there.
+    pub fn set(&self, h: sqdm_learner_client::SessionHandle) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(h);
+    }
+}
+
+impl PartialEq for HandleSlot {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
 }
 
 impl Default for LearnerOptions {
@@ -146,6 +186,7 @@ impl Default for LearnerOptions {
             selection_lines: 0,
             selection_margin: 0.0,
             esc_lag: true,
+            esc_likelihood: false,
             fit_budget_fraction: 0.0,
             selection_linear_margin: 0.0,
             dwell_limits_s: None,

@@ -58,8 +58,11 @@ pub fn run_scan(
     let mut measured: Vec<Vec<f64>> = Vec::with_capacity(h);
     let mut lines = Vec::with_capacity(h);
     let mut aborted = None;
-    let mut vff = vec![reference[0] + cfg.start_offset_v; w];
-    let mut kind = FfKind::Constant;
+    let v00 = reference[0] + cfg.start_offset_v;
+    let (mut vff, mut kind) = match ff.first_line(v00)? {
+        Some(v) if v.len() == w && v.iter().all(|x| x.is_finite()) => (v, FfKind::Provisional),
+        _ => (vec![v00; w], FfKind::Constant),
+    };
     let mut learner: Option<LearnerLineStats> = None;
     let mut feedforward = Vec::with_capacity(h);
     let mut predicted_std = Vec::with_capacity(h);

@@ -38,10 +38,15 @@ impl Session {
     /// unchanged hyperparameters: FITC reuses the previous factorisation (O(n m) instead of
     /// O(n m^2)).
     fn condition_active_set(&self) -> Result<Conditioned, SessionError> {
-        let data = self.active_dataset().ok_or(SessionError::NoValidPixel)?;
+        let (data, lag) = self.active_training().ok_or(SessionError::NoValidPixel)?;
         let (h, anchor) = self.hyperparameters_for(&data)?;
-        let (posterior, reused) =
-            model::condition_reusing(self.posterior.as_deref(), &self.checked, &data, &h)?;
+        let (posterior, reused) = match (lag, self.esc_tau_spec()) {
+            (Some(lag), Some(tau)) => (
+                model::condition_lagged(&self.checked, &data, &h, &lag, &tau)?,
+                false,
+            ),
+            _ => model::condition_reusing(self.posterior.as_deref(), &self.checked, &data, &h)?,
+        };
         Ok(Conditioned {
             posterior,
             reused,
@@ -107,6 +112,12 @@ impl Session {
         if line.pixel_dwell_s.is_some() {
             self.lines_other_dwell += 1;
         }
+        if let Some(p) = self.prior.as_mut() {
+            p.scored(
+                self.selector.recent_mse(Predictor::Prior),
+                self.selector.baseline_mse(),
+            );
+        }
         self.observe_guard(&line);
         let pixel_line = self.pixels.in_use().then(|| line.clone());
         self.fit
@@ -115,6 +126,7 @@ impl Session {
         self.newest = Some(index);
         self.data_version += 1;
         self.updated_at = SystemTime::now();
+        self.refit_prior();
 
         let target = index + 1;
         self.last_conditioning_reused = None;
@@ -183,7 +195,21 @@ impl Session {
         };
         let (previous, before) = (line(Some(source)), line(source.checked_sub(1)));
         let target = source + 1;
-        let (mut mean, mut predictor) = self.selector.choose(target, p.mean, previous, before);
+        // The prior extrapolates the line as the GP trains on it (the lag undone where known).
+        let prior = self.prior.as_ref().and_then(|m| {
+            self.lines
+                .contains_key(&source)
+                .then(|| m.predict_line(target, self.training_values(source)))
+                .flatten()
+        });
+        let (mut mean, mut predictor) = self
+            .selector
+            .choose_with_prior(target, p.mean, previous, before, prior);
+        if predictor == Predictor::Prior
+            && let Some(m) = self.prior.as_mut()
+        {
+            m.served();
+        }
         let mut variance = p.var;
         // A model was conditioned on valid pixels of stored lines, so there is a reference;
         // without one nothing is served.
@@ -224,6 +250,7 @@ impl Session {
             points_used: post.points_used() as u32,
             fit: self.fit.summary().clone(),
             dwell,
+            prior: self.prior_report(),
         })
     }
 

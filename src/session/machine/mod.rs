@@ -37,7 +37,11 @@ use super::guard::{self, Bounds, Guard, GuardReason, ServedPath};
 use super::line::{LineInput, ScanLine, check_line};
 use super::outcome::{FitSummary, LinePrediction, Phase, SessionInfo, SessionState};
 use super::pixels::PixelState;
+use super::prior::{PriorModel, PriorReport};
 use super::spec::SessionSpec;
+use crate::gp::lag::{LagData, LagLine};
+use crate::gp::lagfit::TauSpec;
+use crate::gp::prior::Prior;
 use crate::gp::spec::CheckedSpec;
 use crate::gp::types::{Dataset, Hyperparameters, Posterior};
 
@@ -77,6 +81,12 @@ pub struct Session {
     pub(super) guard: Guard,
     /// Lines received at a pixel dwell of their own (not persisted, as their dwells).
     pub(super) lines_other_dwell: u32,
+    /// With `esc_likelihood`: `log tau` of the lag in the GP's likelihood, the stated one until
+    /// a fit learns it (not persisted: a restart starts from the stated one).
+    pub(super) esc_log_tau: Option<f64>,
+    /// The prior map and what was learned of it (not persisted: refitted from the stored
+    /// lines, judged afresh).
+    pub(super) prior: Option<PriorModel>,
 }
 
 impl Session {
@@ -87,7 +97,19 @@ impl Session {
         let selector = Selector::new(spec.feedforward, spec.esc_lag)
             .with_linear_margin(spec.selection_linear_margin);
         let guard = Guard::new(spec.guard);
+        let esc_log_tau = spec
+            .esc_lag
+            .filter(|_| spec.esc_likelihood)
+            .map(|l| l.tau_s.ln());
+        let prior = spec.prior.clone().map(|m| {
+            PriorModel::new(
+                m,
+                spec.grid.pixels_per_line as usize,
+                spec.grid.lines as usize,
+            )
+        });
         Ok(Self {
+            prior,
             spec,
             checked,
             lines: BTreeMap::new(),
@@ -109,6 +131,7 @@ impl Session {
             pixels: PixelState::default(),
             guard,
             lines_other_dwell: 0,
+            esc_log_tau,
         })
     }
 
@@ -224,23 +247,77 @@ impl Session {
 
     /// The training data: the valid pixels of the active set. `None` if there is none.
     pub fn active_dataset(&self) -> Option<Dataset> {
+        self.active_training().map(|(d, _)| d)
+    }
+
+    /// The training data and, with `esc_likelihood`, how its rows were seen through the ESC's
+    /// lag. A served line whose every pixel is valid enters as measured, with the feedforward
+    /// it was scanned with; any other (the scan's first line, fed forward with a constant far
+    /// from the surface; a line with invalid pixels, which cuts the ESC's recursion) enters as
+    /// today, with the lag undone where it was, as observations of the surface itself.
+    pub(super) fn active_training(&self) -> Option<(Dataset, Option<LagData>)> {
         let g = &self.spec.grid;
-        let mut xs = Vec::new();
-        let mut ys = Vec::new();
+        let dwell = self
+            .spec
+            .esc_lag
+            .filter(|_| self.esc_log_tau.is_some())
+            .map(|l| l.pixel_dwell_s);
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        let (mut lines, mut feedforward) = (Vec::new(), Vec::new());
         for k in self.active_lines() {
             let line = &self.lines[&k];
+            let lagged = dwell
+                .filter(|_| line.valid.iter().all(|&v| v))
+                .and_then(|d| {
+                    let (m, f) = self.selector.measured_with_feedforward(k)?;
+                    (m.len() == line.values.len() && f.len() == m.len()).then_some((d, f))
+                });
+            if let Some((d, f)) = lagged {
+                for (i, &v) in line.values.iter().enumerate() {
+                    xs.push(g.position(i as u32, k));
+                    ys.push(v);
+                }
+                feedforward.extend_from_slice(f);
+                lines.push(LagLine {
+                    len: f.len(),
+                    pixel_dwell_s: d,
+                });
+                continue;
+            }
+            let before = ys.len();
             for (i, (&v, &ok)) in self.training_values(k).iter().zip(&line.valid).enumerate() {
                 if ok {
                     xs.push(g.position(i as u32, k));
                     ys.push(v);
                 }
             }
+            let count = ys.len() - before;
+            feedforward.resize(ys.len(), 0.0);
+            lines.push(LagLine::unlagged(count));
         }
         if ys.is_empty() {
             return None;
         }
         let x = Mat::from_fn(xs.len(), 2, |i, j| if j == 0 { xs[i].0 } else { xs[i].1 });
-        Dataset::new(x, ys).ok()
+        let data = Dataset::new(x, ys).ok()?;
+        let lag = dwell.map(|_| LagData { lines, feedforward });
+        Some((data, lag))
+    }
+
+    /// The lag's time constant in the GP's likelihood and its prior, with `esc_likelihood`:
+    /// log-normal around the stated value, one factor of 2 per standard deviation (nobody knows
+    /// an ESC's effective time constant better; a quarter or four times the stated value is 2
+    /// standard deviations out, 2 nats, which a few lines of data outweigh).
+    pub(super) fn esc_tau_spec(&self) -> Option<TauSpec> {
+        let log_tau = self.esc_log_tau?;
+        let stated = self.spec.esc_lag?.tau_s.ln();
+        Some(TauSpec {
+            log_tau,
+            prior: Prior::Gaussian {
+                mean: stated,
+                std: std::f64::consts::LN_2,
+            },
+        })
     }
 
     /// Lines the current training points come from, ascending: the evolving GP's set (which can
@@ -394,6 +471,47 @@ impl Session {
             esc_lag_gain: self.selector.lag().map(|l| l.gain()),
             esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
             lines_other_dwell: self.lines_other_dwell,
+            esc_tau_learned_s: self.esc_log_tau.map(f64::exp),
+            prior: self.prior_report(),
+        }
+    }
+
+    /// How the prior map fares, if the session has one.
+    pub fn prior_report(&self) -> Option<PriorReport> {
+        self.prior.as_ref().map(PriorModel::report)
+    }
+
+    /// Refits the prior's scale on the recent stored lines up to the newest, as the session
+    /// trains on them.
+    pub(super) fn refit_prior(&mut self) {
+        let Some(newest) = self.newest else { return };
+        if self.prior.is_none() {
+            return;
+        }
+        let keys: Vec<u32> = self
+            .lines
+            .range(..=newest)
+            .rev()
+            .take(5)
+            .map(|(&k, _)| k)
+            .collect();
+        let owned: Vec<(u32, Vec<f64>, Vec<bool>)> = keys
+            .into_iter()
+            .rev()
+            .map(|k| {
+                (
+                    k,
+                    self.training_values(k).to_vec(),
+                    self.lines[&k].valid.clone(),
+                )
+            })
+            .collect();
+        let recent: Vec<(u32, &[f64], &[bool])> = owned
+            .iter()
+            .map(|(k, v, ok)| (*k, v.as_slice(), ok.as_slice()))
+            .collect();
+        if let Some(p) = self.prior.as_mut() {
+            p.refit(&recent);
         }
     }
 

@@ -278,9 +278,10 @@ impl Session {
                     ys.push(v);
                 }
                 feedforward.extend_from_slice(f);
+                // A line scanned at a dwell of its own lags by that dwell.
                 lines.push(LagLine {
                     len: f.len(),
-                    pixel_dwell_s: d,
+                    pixel_dwell_s: line.pixel_dwell_s.unwrap_or(d),
                 });
                 continue;
             }

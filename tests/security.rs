@@ -663,6 +663,7 @@ fn random_config(rng: &mut ChaCha8Rng) -> proto::SessionConfig {
                 .collect(),
             ..Default::default()
         }),
+        ..Default::default()
     }
 }
 
@@ -700,6 +701,7 @@ fn random_line(rng: &mut ChaCha8Rng, ppl: u32, lines: u32) -> proto::ScanLine {
         } else {
             (0..rng.random_range(0..n + 2)).map(|_| wild(rng)).collect()
         },
+        ..Default::default()
     }
 }
 

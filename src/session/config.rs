@@ -194,6 +194,13 @@ pub struct SessionConfig {
     pub bias_max_v: f64,
     /// Largest served change from the line measured last, V; 0 = derived.
     pub max_step_v: f64,
+    /// Adaptive line speed: the shortest and longest pixel dwell the server may recommend, s;
+    /// both 0 = no recommendation.
+    pub min_pixel_dwell_s: f64,
+    /// See `min_pixel_dwell_s`.
+    pub max_pixel_dwell_s: f64,
+    /// The feedforward error the ESC may be left with, V; 0 = the default.
+    pub dwell_margin_v: f64,
     /// A map of the same grid the session starts from ([`super::prior`]); shared, never copied.
     pub prior: Option<std::sync::Arc<PriorMap>>,
 }

@@ -135,6 +135,8 @@ pub struct LinePrediction {
     pub predictor: Predictor,
     /// Why the guard replaced the prediction by the measured line, if it did.
     pub guard: Option<GuardReason>,
+    /// The pixel dwell recommended for the target line, when the session's config asks for it.
+    pub dwell: Option<super::dwell::DwellAdvice>,
     /// How the prior map fares, if the session has one.
     pub prior: Option<super::prior::PriorReport>,
 }
@@ -255,6 +257,8 @@ pub struct SessionInfo {
     /// The ESC time constant the session corrects with: the stated one unless the measured
     /// lines contradict it, s.
     pub esc_tau_in_force_s: Option<f64>,
+    /// Lines received at a pixel dwell of their own, this scan.
+    pub lines_other_dwell: u32,
     /// With `esc_likelihood`: the ESC time constant in the GP's likelihood, s.
     pub esc_tau_learned_s: Option<f64>,
     /// How the prior map fares, if the session has one.

@@ -292,6 +292,8 @@ mod tests {
             served_max_abs_v: None,
             served_excess_v: None,
             served_outside: None,
+            rescans: None,
+            elapsed_s: None,
         }
     }
 

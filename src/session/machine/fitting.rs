@@ -31,7 +31,7 @@ impl Session {
             data,
             init,
             budget: self.fit.budget(self.spec.max_evaluations),
-            cap: self.fit.cap(),
+            cap: self.fit.cap(self.spec.fit_min_evaluations),
             data_version: self.data_version,
             points_anchor: self.points_anchor,
             points_n: self.points_n,
@@ -74,6 +74,7 @@ impl Session {
                 return FitOutcome::Failed(e);
             }
         };
+        self.fit.measured(&report);
         let stale = self.is_stale(job);
         let mut summary = job.summary(&report);
         if let Some(t) = post.lag_log_tau().filter(|t| t.is_finite()) {

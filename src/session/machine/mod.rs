@@ -79,6 +79,8 @@ pub struct Session {
     pub(super) pixels: PixelState,
     /// The last check of everything served (not persisted: rebuilt from the stored lines).
     pub(super) guard: Guard,
+    /// Lines received at a pixel dwell of their own (not persisted, as their dwells).
+    pub(super) lines_other_dwell: u32,
     /// With `esc_likelihood`: `log tau` of the lag in the GP's likelihood, the stated one until
     /// a fit learns it (not persisted: a restart starts from the stated one).
     pub(super) esc_log_tau: Option<f64>,
@@ -128,6 +130,7 @@ impl Session {
             selector,
             pixels: PixelState::default(),
             guard,
+            lines_other_dwell: 0,
             esc_log_tau,
         })
     }
@@ -275,9 +278,10 @@ impl Session {
                     ys.push(v);
                 }
                 feedforward.extend_from_slice(f);
+                // A line scanned at a dwell of its own lags by that dwell.
                 lines.push(LagLine {
                     len: f.len(),
-                    pixel_dwell_s: d,
+                    pixel_dwell_s: line.pixel_dwell_s.unwrap_or(d),
                 });
                 continue;
             }
@@ -467,6 +471,7 @@ impl Session {
             guard_bounds: self.guard.bounds(),
             esc_lag_gain: self.selector.lag().map(|l| l.gain()),
             esc_tau_in_force_s: self.selector.lag().map(|l| l.tau_s),
+            lines_other_dwell: self.lines_other_dwell,
             esc_tau_learned_s: self.esc_log_tau.map(f64::exp),
             prior: self.prior_report(),
         }

@@ -228,13 +228,16 @@ async fn a_simulated_scan_survives_a_learner_restart_mid_scan() {
     let dir = data.join("out");
     write_outputs(&dir, &surface, &report, &outcome).unwrap();
     let csv = std::fs::read_to_string(dir.join("lines.csv")).unwrap();
-    assert!(
-        csv.lines()
-            .next()
-            .unwrap()
-            .ends_with(",learner_unavailable")
-    );
-    let marked = csv.lines().filter(|l| l.ends_with(",true")).count();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "learner_unavailable")
+        .unwrap_or_else(|| panic!("no learner_unavailable column: {header:?}"));
+    let marked = csv
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(col) == Some("true"))
+        .count();
     assert_eq!(marked, down.len(), "{csv}");
 
     if let Some(mut s) = server.lock().unwrap().take() {

@@ -131,8 +131,7 @@ pub async fn run(
     let started = Instant::now();
     let deadline = started + Duration::from_secs_f64(a.max_minutes.max(0.0) * 60.0);
     let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
-    let mut tasks: Vec<tokio::task::JoinHandle<Result<Vec<Option<Scanned>>, RunError>>> =
-        Vec::new();
+    let mut tasks: Tasks = Vec::new();
     // Scans a source that tells the learner nothing would repeat under another stated time
     // constant: (surface, dip, source, the mismatch scanned, the one it stands for).
     let mut copies = Vec::new();
@@ -159,37 +158,7 @@ pub async fn run(
                             && a.primed.iter().any(|o| o.dips().0 == dip),
                         tag: None,
                     };
-                    match &a.times {
-                        Some(times) => {
-                            for &t in times {
-                                // Permits are taken here, in order, so the time bound skips the
-                                // last cases whole rather than random scans of every case. The
-                                // semaphore is never closed.
-                                let permit =
-                                    sem.clone().acquire_owned().await.map_err(|e| {
-                                        RunError::Config(format!("scan queue: {e}"))
-                                    })?;
-                                let (one, done) = (one.clone(), on_done.clone());
-                                tasks.push(tokio::spawn(async move {
-                                    let _permit = permit;
-                                    let r = one.run(t).await;
-                                    done();
-                                    Ok(vec![r?])
-                                }));
-                            }
-                        }
-                        None => {
-                            let (sem, done) = (sem.clone(), on_done.clone());
-                            let search = Search {
-                                bounds: (a.bounds[0], a.bounds[1]),
-                                tolerance: a.tolerance,
-                                threshold: a.threshold,
-                            };
-                            tasks.push(tokio::spawn(
-                                async move { search.run(&one, &sem, done).await },
-                            ));
-                        }
-                    }
+                    schedule(one, a, &sem, &on_done, &mut tasks).await?;
                 }
             }
         }
@@ -278,6 +247,50 @@ pub async fn run(
 }
 
 /// `primed.md` under `--out`, with `--primed`.
+type Tasks = Vec<tokio::task::JoinHandle<Result<Vec<Option<Scanned>>, RunError>>>;
+
+/// Queues `one` at every rung of `--times`, or as one bisection search when there is none.
+/// A ladder's permits are taken here, in order, so the time bound skips the last cases whole
+/// rather than random scans of every case. The semaphore is never closed.
+async fn schedule(
+    one: OneScan,
+    a: &FamilyArgs,
+    sem: &Arc<tokio::sync::Semaphore>,
+    on_done: &(impl Fn() + Clone + Send + 'static),
+    tasks: &mut Tasks,
+) -> Result<(), RunError> {
+    match &a.times {
+        Some(times) => {
+            for &t in times {
+                let permit = sem
+                    .clone()
+                    .acquire_owned()
+                    .await
+                    .map_err(|e| RunError::Config(format!("scan queue: {e}")))?;
+                let (one, done) = (one.clone(), on_done.clone());
+                tasks.push(tokio::spawn(async move {
+                    let _permit = permit;
+                    let r = one.run(t).await;
+                    done();
+                    Ok(vec![r?])
+                }));
+            }
+        }
+        None => {
+            let (sem, done) = (sem.clone(), on_done.clone());
+            let search = Search {
+                bounds: (a.bounds[0], a.bounds[1]),
+                tolerance: a.tolerance,
+                threshold: a.threshold,
+            };
+            tasks.push(tokio::spawn(
+                async move { search.run(&one, &sem, done).await },
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn write_primed(a: &FamilyArgs, rows: &[FamilyRow]) -> Result<(), RunError> {
     if a.primed.is_empty() {
         return Ok(());
@@ -349,8 +362,7 @@ impl Primed<'_> {
             return Err(RunError::Config("--primed needs a learner source".into()));
         };
         let sem = Arc::new(tokio::sync::Semaphore::new(a.jobs.max(1)));
-        let mut tasks: Vec<tokio::task::JoinHandle<Result<Vec<Option<Scanned>>, RunError>>> =
-            Vec::new();
+        let mut tasks: Tasks = Vec::new();
         // Only random surfaces share a grid across seeds: they are the wrong priors' cases.
         let random: Vec<usize> = (0..self.surfaces.len())
             .filter(|&k| self.surfaces[k].1.name.starts_with("random-"))
@@ -398,34 +410,7 @@ impl Primed<'_> {
                                 keep_map: false,
                                 tag: Some(primed::primed_tag(second, wrong)),
                             };
-                            match &a.times {
-                                Some(times) => {
-                                    for &t in times {
-                                        let permit =
-                                            sem.clone().acquire_owned().await.map_err(|e| {
-                                                RunError::Config(format!("scan queue: {e}"))
-                                            })?;
-                                        let (one, done) = (one.clone(), on_done.clone());
-                                        tasks.push(tokio::spawn(async move {
-                                            let _permit = permit;
-                                            let r = one.run(t).await;
-                                            done();
-                                            Ok(vec![r?])
-                                        }));
-                                    }
-                                }
-                                None => {
-                                    let (sem, done) = (sem.clone(), on_done.clone());
-                                    let search = Search {
-                                        bounds: (a.bounds[0], a.bounds[1]),
-                                        tolerance: a.tolerance,
-                                        threshold: a.threshold,
-                                    };
-                                    tasks.push(tokio::spawn(async move {
-                                        search.run(&one, &sem, done).await
-                                    }));
-                                }
-                            }
+                            schedule(one, a, &sem, &on_done, &mut tasks).await?;
                         }
                     }
                 }
